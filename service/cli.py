@@ -1,0 +1,51 @@
+"""The ``ftc`` command line: one typer app, each command group in its own module under service/commands.
+
+Groups are imported when the app is built so that a broken optional part (say, Ray) only affects its
+own command.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+
+import typer
+
+app = typer.Typer(no_args_is_help=True, add_completion=False, help="Fault-tolerant fuel-system control.")
+
+# (module under service.commands, attribute, group name or None for top-level commands)
+_GROUPS: list[tuple[str, str, str | None]] = [
+    ("simulate", "register", None),
+    ("db", "app", "db"),
+    ("library", "app", "library"),
+    ("train", "register", None),
+    ("serve", "register", None),
+    ("demo", "register", None),
+    ("experiment", "app", "experiment"),
+]
+
+
+def _build() -> None:
+    for module_name, attr, group in _GROUPS:
+        try:
+            module = importlib.import_module(f"service.commands.{module_name}")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"service.commands.{module_name}":
+                continue  # that command group is not written yet
+            raise
+        target = getattr(module, attr)
+        if group is None:
+            target(app)
+        else:
+            app.add_typer(target, name=group)
+
+
+def main() -> None:
+    """Entry point of the console script."""
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    _build()
+    app()
+
+
+if __name__ == "__main__":
+    main()

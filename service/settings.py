@@ -1,0 +1,46 @@
+"""Runtime settings of the controller, the CLI and the experiments (environment prefix ``FTC_``).
+
+One pydantic-settings class, no default secrets: the API key comes from ``FTC_API_KEY`` or is generated on
+first start and kept in the data directory (see :mod:`service.api.auth`).
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    """Everything the processes read from the environment."""
+
+    model_config = SettingsConfigDict(env_prefix="FTC_", env_file=None, extra="ignore")
+
+    data_dir: Path = Field(default=Path(".ftc"), description="Where the embedded database, keys and logs live.")
+    database_url: str | None = Field(
+        default=None, description="SQLAlchemy URL; default is SQLite at <data_dir>/library.db."
+    )
+    api_key: str | None = Field(default=None, description="API key for /v1 routes; generated when unset.")
+    host: str = "127.0.0.1"
+    port: int = 8000
+    buffer_steps: int = Field(default=500, ge=1, description="N: transitions buffered after a fault event.")
+    finetune_steps: int = Field(default=40_000, ge=0, description="Online fine-tuning budget after a fault.")
+    scorer: str = "seed-return"
+    checkpoint_every: int = Field(default=5, ge=1, description="K: PPO updates between checkpoints.")
+    lockstep: bool = Field(default=False, description="Run PPO updates in the control thread (reproducible).")
+    max_body_bytes: int = 65_536
+    log_level: str = "INFO"
+
+    def resolved_database_url(self) -> str:
+        """The database URL in use: FTC_DATABASE_URL, or SQLite inside the data directory."""
+        if self.database_url:
+            return self.database_url
+        return f"sqlite:///{(self.data_dir / 'library.db').resolve()}"
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    """Settings read once per process (tests construct ``Settings`` directly instead)."""
+    return Settings()
