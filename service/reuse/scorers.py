@@ -1,0 +1,288 @@
+"""Scorers: rank library candidates on the buffer M collected after a fault (method.md, "Scorers").
+
+Every scorer maps ``(candidates, buffer) -> ScoreResult(scores, diagnostics)``, one score per
+candidate, higher is better. Scorers are registered by name in :data:`SCORERS`; adding one is a single
+subclass of :class:`Scorer` decorated with :func:`register_scorer`.
+
+All candidates are evaluated in one torch no-grad pass: :class:`PolicyStack` stacks the candidates'
+actor and critic weights (``(C, out, in)`` tensors) and runs batched matrix products, so scoring
+1,000 candidates on a 500-step buffer is a handful of ``bmm`` calls. Candidates whose networks do not
+share one layout fall back to one forward pass each (same numbers, slower).
+
+For the MultiBinary(6) valve action, SB3's policy head gives six Bernoulli logits; the probability of a
+commanded valve pattern is the product of the six Bernoulli probabilities (the log-probability the sum
+of their logs).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+import torch
+from gymnasium import spaces
+from stable_baselines3.common.policies import ActorCriticPolicy
+from torch import nn
+from torch.nn import functional as F
+
+from service.reuse.buffer import TransitionBuffer
+
+GAMMA = 0.99
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """A library policy offered to the scorer (``policy_id`` None for one not stored, e.g. the extant)."""
+
+    policy_id: int | None
+    policy: ActorCriticPolicy
+    name: str
+
+
+@dataclass
+class ScoreResult:
+    """One score per candidate (in the candidates' order) and what the scorer wants to show about it."""
+
+    scores: list[float]
+    diagnostics: dict[str, Any] = field(default_factory=dict)
+
+    def best_index(self) -> int:
+        """Index of the highest-scoring candidate (the first one on ties)."""
+        return int(np.argmax(self.scores))
+
+
+def as_policy(policy_or_model: Any) -> ActorCriticPolicy:
+    """The ActorCriticPolicy of an SB3 PPO model, or the policy itself."""
+    policy = getattr(policy_or_model, "policy", policy_or_model)
+    if not isinstance(policy, ActorCriticPolicy):
+        kind = type(policy_or_model).__name__
+        raise TypeError(f"expected an SB3 ActorCriticPolicy or PPO model, got {kind}")
+    if not isinstance(policy.action_space, spaces.MultiBinary):
+        raise ValueError(f"policy action space must be MultiBinary (valves), got {policy.action_space}")
+    return policy
+
+
+def _layer_signature(net: nn.Module) -> tuple:
+    """Module types and weight shapes of a Sequential (what must agree for weights to be stacked)."""
+    modules = list(net) if isinstance(net, nn.Sequential) else [net]
+    return tuple(
+        (type(m).__name__, tuple(m.weight.shape) if isinstance(m, nn.Linear) else ()) for m in modules
+    )
+
+
+def _stackable(policy: ActorCriticPolicy) -> bool:
+    extractor = policy.mlp_extractor
+    return (
+        isinstance(getattr(extractor, "policy_net", None), nn.Sequential)
+        and isinstance(getattr(extractor, "value_net", None), nn.Sequential)
+        and isinstance(policy.action_net, nn.Linear)
+        and isinstance(policy.value_net, nn.Linear)
+        and type(policy.features_extractor).__name__ == "FlattenExtractor"
+        and all(
+            isinstance(m, nn.Linear) or not list(m.parameters())
+            for m in list(extractor.policy_net) + list(extractor.value_net)
+        )
+    )
+
+
+class _StackedMLP:
+    """Weights of C same-shaped Sequentials (Linear + parameter-free activations) stacked on axis 0."""
+
+    def __init__(self, nets: Sequence[nn.Module]) -> None:
+        self.steps: list[tuple[torch.Tensor, torch.Tensor] | nn.Module] = []
+        first = list(nets[0]) if isinstance(nets[0], nn.Sequential) else [nets[0]]
+        columns = [list(n) if isinstance(n, nn.Sequential) else [n] for n in nets]
+        for k, module in enumerate(first):
+            if isinstance(module, nn.Linear):
+                weight = torch.stack([c[k].weight.detach() for c in columns]).transpose(1, 2)  # (C, in, out)
+                bias = torch.stack([c[k].bias.detach() for c in columns]).unsqueeze(1)  # (C, 1, out)
+                self.steps.append((weight, bias))
+            else:
+                self.steps.append(module)
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        """``x`` (T, in) shared by all, or (C, T, in) per candidate -> (C, T, out)."""
+        for step in self.steps:
+            if isinstance(step, tuple):
+                weight, bias = step
+                x = torch.baddbmm(bias, x, weight) if x.dim() == 3 else torch.matmul(x, weight) + bias
+            else:
+                x = step(x)
+        return x
+
+
+class PolicyStack:
+    """Batched evaluation of C policies' valve probabilities, action log-probabilities and values."""
+
+    def __init__(self, policies: Sequence[Any]) -> None:
+        if not policies:
+            raise ValueError("no candidates to evaluate")
+        self.policies = [as_policy(p) for p in policies]
+        self.batched = all(_stackable(p) for p in self.policies) and (
+            len(
+                {
+                    (
+                        _layer_signature(p.mlp_extractor.policy_net),
+                        _layer_signature(p.mlp_extractor.value_net),
+                        _layer_signature(p.action_net),
+                        _layer_signature(p.value_net),
+                    )
+                    for p in self.policies
+                }
+            )
+            == 1
+        )
+        if self.batched:
+            with torch.no_grad():
+                self._actor = _StackedMLP([p.mlp_extractor.policy_net for p in self.policies])
+                self._action = _StackedMLP([p.action_net for p in self.policies])
+                self._critic = _StackedMLP([p.mlp_extractor.value_net for p in self.policies])
+                self._value = _StackedMLP([p.value_net for p in self.policies])
+
+    def __len__(self) -> int:
+        return len(self.policies)
+
+    @staticmethod
+    def _obs(levels: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(np.asarray(levels, dtype=np.float32).reshape(-1, 6))
+
+    @torch.no_grad()
+    def logits(self, levels: np.ndarray) -> torch.Tensor:
+        """Bernoulli logits of opening each valve, (C, T, 6)."""
+        obs = self._obs(levels)
+        if self.batched:
+            return self._action(self._actor(obs))
+        out = []
+        for policy in self.policies:
+            latent = policy.mlp_extractor.forward_actor(policy.extract_features(obs))
+            out.append(policy.action_net(latent))
+        return torch.stack(out)
+
+    @torch.no_grad()
+    def open_probabilities(self, levels: np.ndarray) -> np.ndarray:
+        """Probability each policy opens each valve in each state, (C, T, 6)."""
+        return torch.sigmoid(self.logits(levels)).double().numpy()
+
+    @torch.no_grad()
+    def action_log_probs(self, levels: np.ndarray, valves: np.ndarray) -> np.ndarray:
+        """log pi_c(u_t | x_t) of the given valve patterns, (C, T): sum of six Bernoulli log-probs."""
+        logits = self.logits(levels).double()
+        actions = torch.as_tensor(np.asarray(valves, dtype=np.float64).reshape(-1, 6))
+        per_valve = actions * F.logsigmoid(logits) + (1.0 - actions) * F.logsigmoid(-logits)
+        return per_valve.sum(dim=-1).numpy()
+
+    @torch.no_grad()
+    def values(self, levels: np.ndarray) -> np.ndarray:
+        """Each candidate's own critic V_c(x_t), (C, T)."""
+        obs = self._obs(levels)
+        if self.batched:
+            return self._value(self._critic(obs)).squeeze(-1).double().numpy()
+        out = [policy.predict_values(obs).squeeze(-1) for policy in self.policies]
+        return torch.stack(out).double().numpy()
+
+
+class Scorer:
+    """Base class: subclasses set ``name`` and implement :meth:`score`."""
+
+    name: ClassVar[str] = ""
+    description: ClassVar[str] = ""
+
+    def score(self, candidates: Sequence[Candidate], buffer: TransitionBuffer) -> ScoreResult:
+        """One score per candidate on ``buffer`` (higher is better)."""
+        raise NotImplementedError
+
+    @staticmethod
+    def _check(candidates: Sequence[Candidate], buffer: TransitionBuffer) -> None:
+        if not candidates:
+            raise ValueError("no candidates to score")
+        if len(buffer) == 0:
+            raise ValueError("the buffer is empty: nothing to score on")
+
+
+SCORERS: dict[str, type[Scorer]] = {}
+
+
+def register_scorer(cls: type[Scorer]) -> type[Scorer]:
+    """Class decorator: make a scorer available by its ``name``."""
+    if not cls.name:
+        raise ValueError(f"{cls.__name__} has no name")
+    SCORERS[cls.name] = cls
+    return cls
+
+
+def get_scorer(name: str, **options: Any) -> Scorer:
+    """An instance of the scorer registered as ``name``; ValueError naming the known ones otherwise."""
+    try:
+        cls = SCORERS[name]
+    except KeyError:
+        raise ValueError(f"unknown scorer {name!r}; known scorers: {', '.join(sorted(SCORERS))}") from None
+    return cls(**options)
+
+
+def _diagnostics(
+    candidates: Sequence[Candidate], started: float, **per_candidate: np.ndarray
+) -> dict[str, Any]:
+    return {
+        "candidates": [
+            {"policy_id": c.policy_id, "name": c.name, **{k: float(v[i]) for k, v in per_candidate.items()}}
+            for i, c in enumerate(candidates)
+        ],
+        "seconds": time.perf_counter() - started,
+    }
+
+
+@register_scorer
+class SeedCriticScorer(Scorer):
+    """Equation 3 as the paper writes it: ``S_l = sum_t V_l(x_t) * pi_l(u_t | x_t)``.
+
+    ``V_l`` is the candidate's own PPO critic, ``pi_l(u_t|x_t)`` the probability it gives the buffered
+    valve pattern.
+    """
+
+    name = "seed-critic"
+    description = "sum over the buffer of the candidate's value times its probability of the buffered valves"
+
+    def score(self, candidates: Sequence[Candidate], buffer: TransitionBuffer) -> ScoreResult:
+        self._check(candidates, buffer)
+        started = time.perf_counter()
+        stack = PolicyStack([c.policy for c in candidates])
+        probs = np.exp(stack.action_log_probs(buffer.levels, buffer.valves))
+        values = stack.values(buffer.levels)
+        scores = (values * probs).sum(axis=1)
+        return ScoreResult(
+            scores=[float(s) for s in scores],
+            diagnostics=_diagnostics(
+                candidates, started, mean_action_prob=probs.mean(axis=1), mean_value=values.mean(axis=1)
+            ),
+        )
+
+
+@register_scorer
+class SeedReturnScorer(Scorer):
+    """Equation 3 as the authors' code computed it: ``S_l = sum_t pi_l(u_t | x_t) * G_{t+1}``.
+
+    ``G`` is the buffer's own discounted Monte-Carlo return (gamma 0.99, reset at episode ends), the same
+    for every candidate; only the candidates' probabilities of the buffered actions tell them apart.
+    """
+
+    name = "seed-return"
+    description = "sum over the buffer of the candidate's probability of the buffered valves times the return"
+
+    def __init__(self, gamma: float = GAMMA) -> None:
+        self.gamma = gamma
+
+    def score(self, candidates: Sequence[Candidate], buffer: TransitionBuffer) -> ScoreResult:
+        self._check(candidates, buffer)
+        started = time.perf_counter()
+        stack = PolicyStack([c.policy for c in candidates])
+        probs = np.exp(stack.action_log_probs(buffer.levels, buffer.valves))
+        returns = buffer.discounted_returns(self.gamma)
+        scores = probs @ returns
+        diagnostics = _diagnostics(candidates, started, mean_action_prob=probs.mean(axis=1))
+        diagnostics["mean_return"] = float(returns.mean())
+        return ScoreResult(scores=[float(s) for s in scores], diagnostics=diagnostics)
+
+
