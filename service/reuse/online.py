@@ -1,0 +1,414 @@
+"""Online PPO fine-tuning fed by streamed transitions.
+
+The controller receives one measurement at a time from a live plant; it cannot hand the plant to
+Stable-Baselines3's ``learn()`` loop. This module splits PPO the way SB3's maintainers suggest for that
+situation: *collection* (answer each step, store the transition) is done here, and the *update* is SB3's
+own ``RolloutBuffer`` + ``compute_returns_and_advantage`` + ``PPO.train()``.
+
+Two roles, two threads:
+
+* **behaviour copy** -- a frozen copy of the policy network that answers every control step under
+  ``torch.no_grad()`` (the actor samples the valves; the critic's value and the action's log-probability are
+  kept with the transition, as PPO needs them). It is replaced, never mutated: the learner builds a new copy
+  and publishes it with a single reference assignment, together with its *weights version*, so a step
+  always sees one consistent set of weights. Every transition carries the version that chose it.
+* **learner** -- when ``n_steps`` transitions have been observed, the rollout goes through a bounded queue
+  to a learner thread that fills SB3's rollout buffer, bootstraps from the value of the last observation,
+  runs ``model.train()`` and publishes the new weights (version + 1). The control thread never waits: if
+  the learner has fallen behind by more than ``max_pending_rollouts`` rollouts, the newest rollout is
+  dropped and counted (``dropped_transitions``, and ``ftc_dropped_transitions_total``).
+
+``lockstep=True`` runs the update in the calling thread at the moment the rollout completes. With the same
+seed and the same data this reproduces SB3's ``learn()`` bit for bit (see tests/controller/test_online.py):
+actions are sampled through the same ``policy.forward`` on the global torch generator, the rollout buffer's
+minibatch permutation draws from the global numpy generator at the same moments, a time-limit truncation adds
+``gamma * V(terminal observation)`` to the reward exactly as SB3 does (its issue #633), the first transition
+and every transition after an episode end are marked as episode starts, and the learning-rate / clip-range
+progress is advanced from the step count and the budget (``total_timesteps``) the same way.
+
+Transitions must be contiguous: ``observe`` is called once per step, in order, with the ``next_levels`` of
+one call being the ``levels`` of the next unless that transition ended the episode.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import queue
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import PPO
+from stable_baselines3.common.buffers import RolloutBuffer
+from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.policies import ActorCriticPolicy
+
+from service import metrics
+
+logger = logging.getLogger(__name__)
+
+N_VALVES = 6
+
+
+@dataclass(frozen=True)
+class Decision:
+    """The behaviour policy's answer to one measurement.
+
+    :param valves: commanded valve states (0/1 per tank), int8, shape (6,)
+    :param action: the sampled action as the policy returned it (float32, shape (6,)), what PPO stores
+    :param log_prob: log-probability of ``action`` under the behaviour weights
+    :param value: the behaviour critic's value of the measurement
+    :param version: the weights version that chose the action
+    """
+
+    valves: np.ndarray
+    action: np.ndarray
+    log_prob: float
+    value: float
+    version: int
+
+
+@dataclass(frozen=True)
+class UpdateReport:
+    """What one PPO update did; handed to ``on_update`` after the new weights are published.
+
+    :param version: the weights version now answering steps
+    :param updates: PPO updates done by this tuner so far
+    :param timesteps: transitions observed when the rollout was complete
+    :param rollout_reward: mean reward over the rollout
+    :param rollout_versions: (lowest, highest) weights version that chose the rollout's actions
+    :param losses: SB3's train/* figures for this update (policy_gradient_loss, value_loss, ...)
+    """
+
+    version: int
+    updates: int
+    timesteps: int
+    rollout_reward: float
+    rollout_versions: tuple[int, int]
+    losses: dict[str, float]
+
+
+@dataclass
+class _Rollout:
+    """One rollout of contiguous transitions, in SB3's shapes (n_envs = 1)."""
+
+    levels: np.ndarray  # (n, 6) float64
+    actions: np.ndarray  # (n, 6) float32
+    rewards: np.ndarray  # (n,) dtype of the rewards given
+    episode_starts: np.ndarray  # (n,) bool
+    values: np.ndarray  # (n,) float32
+    log_probs: np.ndarray  # (n,) float32
+    versions: np.ndarray  # (n,) int64
+    last_levels: np.ndarray | None = None  # (6,) next levels of the final transition
+    last_done: bool = False
+    timesteps: int = 0  # transitions observed when this rollout was complete
+
+
+def _frozen_copy(policy: ActorCriticPolicy) -> ActorCriticPolicy:
+    """A copy of ``policy`` for answering steps: same weights, no optimizer, no gradients.
+
+    ``deepcopy`` (rather than building a new policy) keeps the global torch generator untouched. The optimizer
+    and the last action distribution (which holds tensors of the last training graph, not copyable) are
+    left out of the copy; the distribution is rebuilt on the copy's first forward pass.
+    """
+    memo: dict[int, Any] = {id(policy.optimizer): None}
+    last_distribution = getattr(policy.action_dist, "distribution", None)
+    if last_distribution is not None:
+        memo[id(last_distribution)] = None
+    behaviour = copy.deepcopy(policy, memo)
+    behaviour.set_training_mode(False)
+    for parameter in behaviour.parameters():
+        parameter.requires_grad_(False)
+    return behaviour
+
+
+class OnlineFineTuner:
+    """PPO fine-tuning of ``model`` on transitions streamed from a live plant.
+
+    :param model: the PPO model to fine-tune (its ``n_steps``, ``batch_size``, ``n_epochs`` etc. are used;
+        it is trained in place, by the learner thread, or by the caller in lockstep mode)
+    :param lockstep: run each update in the thread that completes the rollout (reproducible)
+    :param total_timesteps: the fine-tuning budget, for SB3's progress-dependent schedules (None: progress
+        stays at 1, i.e. the initial learning rate and clip range)
+    :param max_pending_rollouts: rollouts that may wait for the learner before new ones are dropped
+    :param on_update: called after every update (in the learner thread, or the caller's in lockstep), with
+        the model quiescent: a safe point to checkpoint it
+    :param plant_id: label for logs
+    """
+
+    def __init__(
+        self,
+        model: PPO,
+        lockstep: bool = False,
+        *,
+        total_timesteps: int | None = None,
+        max_pending_rollouts: int = 2,
+        on_update: Callable[[UpdateReport], None] | None = None,
+        plant_id: str = "",
+    ) -> None:
+        if not isinstance(model.action_space, spaces.MultiBinary):
+            raise ValueError(f"OnlineFineTuner needs a MultiBinary action space, got {model.action_space}")
+        if max_pending_rollouts < 1:
+            raise ValueError("max_pending_rollouts must be >= 1")
+        self.model = model
+        self.lockstep = lockstep
+        self.total_timesteps = total_timesteps
+        self.on_update = on_update
+        self.plant_id = plant_id
+        self.n_steps = int(model.n_steps)
+        self._prepare_model(model)
+
+        self._behaviour: tuple[ActorCriticPolicy, int] = (_frozen_copy(model.policy), 0)
+        self._lock = threading.Lock()  # guards the collection state below
+        self._rollout = self._new_rollout()
+        self._fill = 0
+        self._episode_start = True
+        self.timesteps = 0
+        self.updates = 0
+        self.dropped_transitions = 0
+        self.last_report: UpdateReport | None = None
+        self.error: BaseException | None = None
+        self._closed = False
+
+        self._queue: queue.Queue[_Rollout | None] = queue.Queue(maxsize=max_pending_rollouts)
+        self._idle = threading.Condition()
+        self._in_flight = 0
+        self._thread: threading.Thread | None = None
+        if not lockstep:
+            self._thread = threading.Thread(
+                target=self._learn_forever, name=f"ppo-learner-{plant_id}", daemon=True
+            )
+            self._thread.start()
+
+    # ------------------------------------------------------------------ set-up
+    def _prepare_model(self, model: PPO) -> None:
+        """Make ``model`` trainable outside ``learn()``: a one-stream rollout buffer, a silent logger."""
+        buffer = getattr(model, "rollout_buffer", None)
+        if buffer is None or buffer.n_envs != 1 or buffer.buffer_size != self.n_steps:
+            model.rollout_buffer = RolloutBuffer(
+                self.n_steps,
+                model.observation_space,
+                model.action_space,
+                device=model.device,
+                gamma=model.gamma,
+                gae_lambda=model.gae_lambda,
+                n_envs=1,
+            )
+        model.n_envs = 1
+        if getattr(model, "_logger", None) is None:
+            model.set_logger(Logger(folder=None, output_formats=[]))
+        model.policy.set_training_mode(False)
+
+    def _new_rollout(self) -> _Rollout:
+        n = self.n_steps
+        return _Rollout(
+            levels=np.zeros((n, N_VALVES), dtype=np.float64),
+            actions=np.zeros((n, N_VALVES), dtype=np.float32),
+            rewards=np.zeros(n, dtype=np.float64),
+            episode_starts=np.zeros(n, dtype=bool),
+            values=np.zeros(n, dtype=np.float32),
+            log_probs=np.zeros(n, dtype=np.float32),
+            versions=np.zeros(n, dtype=np.int64),
+        )
+
+    # ------------------------------------------------------------------ control path
+    @property
+    def version(self) -> int:
+        """The weights version answering steps now."""
+        return self._behaviour[1]
+
+    @property
+    def behaviour_policy(self) -> ActorCriticPolicy:
+        """The published (frozen) policy answering steps now."""
+        return self._behaviour[0]
+
+    def act(self, levels: np.ndarray | list[float] | tuple[float, ...]) -> Decision:
+        """Sample valves for one measurement with the behaviour copy (never waits for the learner)."""
+        policy, version = self._behaviour  # one read: weights and version agree
+        obs = th.as_tensor(np.asarray(levels, dtype=np.float64).reshape(1, N_VALVES), device=policy.device)
+        with th.no_grad():
+            actions, values, log_probs = policy(obs)
+        action = actions.cpu().numpy()[0]
+        return Decision(
+            valves=action.astype(np.int8),
+            action=action,
+            log_prob=float(log_probs[0]),
+            value=float(values[0, 0]),
+            version=version,
+        )
+
+    def observe(
+        self,
+        levels: np.ndarray | list[float] | tuple[float, ...],
+        decision: Decision,
+        reward: float | np.floating[Any],
+        next_levels: np.ndarray | list[float] | tuple[float, ...],
+        terminated: bool,
+        truncated: bool,
+    ) -> UpdateReport | None:
+        """Store one transition; when it completes a rollout, start (or, in lockstep, run) the update.
+
+        :param levels: the measurement ``decision`` answered
+        :param decision: what :meth:`act` returned for it
+        :param reward: reward of the transition (simulator.reward, as the controller computes it)
+        :param next_levels: the measurement after the action (the terminal one if the episode ended)
+        :param terminated: the episode ended in a terminal state (no bootstrap)
+        :param truncated: the episode was cut by its time limit (bootstrap from ``next_levels``)
+        :return: the update's report in lockstep mode when this transition completed a rollout, else None
+        """
+        if self.error is not None:
+            raise RuntimeError("the PPO learner failed") from self.error
+        if self._closed:
+            raise RuntimeError("OnlineFineTuner is closed")
+        rewards = np.asarray([reward])
+        if truncated and not terminated:
+            # Time limit: bootstrap with the value of the terminal observation, as SB3 does (issue #633).
+            policy = self._behaviour[0]
+            terminal_obs = policy.obs_to_tensor(np.asarray(next_levels, dtype=np.float64))[0]
+            with th.no_grad():
+                terminal_value = policy.predict_values(terminal_obs)[0]  # type: ignore[arg-type]
+            rewards[0] += self.model.gamma * terminal_value
+        done = bool(terminated or truncated)
+
+        complete: _Rollout | None = None
+        with self._lock:
+            rollout, i = self._rollout, self._fill
+            rollout.levels[i] = levels
+            rollout.actions[i] = decision.action
+            rollout.rewards[i] = rewards[0]
+            rollout.episode_starts[i] = self._episode_start
+            rollout.values[i] = decision.value
+            rollout.log_probs[i] = decision.log_prob
+            rollout.versions[i] = decision.version
+            self._episode_start = done
+            self._fill += 1
+            self.timesteps += 1
+            if self._fill == self.n_steps:
+                rollout.last_levels = np.asarray(next_levels, dtype=np.float64).copy()
+                rollout.last_done = done
+                rollout.timesteps = self.timesteps
+                complete = rollout
+                self._rollout = self._new_rollout()
+                self._fill = 0
+        if complete is None:
+            return None
+        if self.lockstep:
+            return self._update(complete)
+        self._submit(complete)
+        return None
+
+    def _submit(self, rollout: _Rollout) -> None:
+        with self._idle:
+            try:
+                self._queue.put_nowait(rollout)
+                self._in_flight += 1
+            except queue.Full:
+                self.dropped_transitions += self.n_steps
+                metrics.DROPPED_TRANSITIONS.inc(self.n_steps)
+                logger.warning(
+                    "learner behind: dropped a rollout of %d transitions", self.n_steps,
+                    extra={"plant_id": self.plant_id},
+                )
+
+    # ------------------------------------------------------------------ learner
+    def _learn_forever(self) -> None:
+        while True:
+            rollout = self._queue.get()
+            if rollout is None:
+                return
+            try:
+                if self.error is None:
+                    self._update(rollout)
+            except BaseException as exc:  # noqa: BLE001 - kept and re-raised in the control thread
+                logger.exception("PPO update failed", extra={"plant_id": self.plant_id})
+                self.error = exc
+            finally:
+                with self._idle:
+                    self._in_flight -= 1
+                    self._idle.notify_all()
+
+    def _update(self, rollout: _Rollout) -> UpdateReport:
+        """Fill SB3's rollout buffer from ``rollout``, run ``model.train()`` and publish the new weights."""
+        model = self.model
+        buffer = model.rollout_buffer
+        buffer.reset()
+        for i in range(self.n_steps):
+            buffer.add(
+                rollout.levels[i : i + 1],
+                rollout.actions[i : i + 1],
+                rollout.rewards[i : i + 1],
+                rollout.episode_starts[i : i + 1],
+                th.as_tensor(rollout.values[i : i + 1].reshape(1, 1)),
+                th.as_tensor(rollout.log_probs[i : i + 1]),
+            )
+        assert rollout.last_levels is not None
+        with th.no_grad():
+            last_values = model.policy.predict_values(
+                th.as_tensor(rollout.last_levels.reshape(1, N_VALVES), device=model.device)
+            )
+        buffer.compute_returns_and_advantage(last_values=last_values, dones=np.array([rollout.last_done]))
+
+        model.num_timesteps = rollout.timesteps
+        if self.total_timesteps:
+            model._update_current_progress_remaining(rollout.timesteps, self.total_timesteps)
+        model.train()
+        model.policy.set_training_mode(False)
+
+        new_version = self._behaviour[1] + 1
+        self._behaviour = (_frozen_copy(model.policy), new_version)  # atomic publish
+        self.updates += 1
+        metrics.PPO_UPDATES.inc()
+        values = model.logger.name_to_value
+        report = UpdateReport(
+            version=new_version,
+            updates=self.updates,
+            timesteps=rollout.timesteps,
+            rollout_reward=float(np.mean(rollout.rewards)),
+            rollout_versions=(int(rollout.versions.min()), int(rollout.versions.max())),
+            losses={k.split("/", 1)[1]: float(v) for k, v in values.items() if k.startswith("train/")},
+        )
+        self.last_report = report
+        logger.debug("PPO update %d -> weights version %d", self.updates, new_version)
+        if self.on_update is not None:
+            self.on_update(report)
+        return report
+
+    # ------------------------------------------------------------------ lifecycle
+    def wait_idle(self, timeout: float | None = None) -> bool:
+        """Wait until every submitted rollout has been trained on; True if idle (always, in lockstep)."""
+        with self._idle:
+            return self._idle.wait_for(lambda: self._in_flight == 0, timeout=timeout)
+
+    @property
+    def pending_rollouts(self) -> int:
+        """Rollouts submitted to the learner and not yet trained on."""
+        return self._in_flight
+
+    @property
+    def rollout_fill(self) -> int:
+        """Transitions in the rollout being collected."""
+        return self._fill
+
+    def close(self, wait: bool = True, timeout: float | None = None) -> None:
+        """Stop the learner (after the queued updates, when ``wait``); a partial rollout is discarded."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._thread is None:
+            return
+        if not wait:
+            # Discard what is queued so the learner stops after its current update.
+            while True:
+                try:
+                    if self._queue.get_nowait() is not None:
+                        with self._idle:
+                            self._in_flight -= 1
+                except queue.Empty:
+                    break
+        self._queue.put(None)
+        self._thread.join(timeout=timeout)
