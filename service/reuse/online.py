@@ -47,6 +47,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.policies import ActorCriticPolicy
+from torch.distributions import Bernoulli
 
 from service import metrics
 
@@ -114,7 +115,7 @@ def _frozen_copy(policy: ActorCriticPolicy) -> ActorCriticPolicy:
 
     ``deepcopy`` (rather than building a new policy) keeps the global torch generator untouched. The optimizer
     and the last action distribution (which holds tensors of the last training graph, not copyable) are
-    left out of the copy; the distribution is rebuilt on the copy's first forward pass.
+    left out of the copy.
     """
     memo: dict[int, Any] = {id(policy.optimizer): None}
     last_distribution = getattr(policy.action_dist, "distribution", None)
@@ -125,6 +126,65 @@ def _frozen_copy(policy: ActorCriticPolicy) -> ActorCriticPolicy:
     for parameter in behaviour.parameters():
         parameter.requires_grad_(False)
     return behaviour
+
+
+class BehaviourPolicy:
+    """A frozen copy of a PPO policy that samples valves for measurements; safe to share between threads.
+
+    SB3's ``policy.forward`` stores the action distribution on the policy object, so two threads using one
+    policy could sample from each other's distribution. This class computes the same operations
+    (features -> actor/critic latents -> Bernoulli logits -> sample -> summed log-probability) without
+    mutating anything, so the numbers and the draws from the global torch generator are the ones
+    ``forward`` would give.
+
+    :param policy: the policy (or PPO model) to copy
+    :param version: the weights version this copy carries
+    :param policy_id: the library id of the policy, if stored (for replies and logs)
+    """
+
+    def __init__(
+        self, policy: ActorCriticPolicy | PPO, version: int = 0, policy_id: int | None = None
+    ) -> None:
+        source = policy.policy if isinstance(policy, PPO) else policy
+        if not isinstance(source.action_space, spaces.MultiBinary):
+            raise ValueError(f"a valve policy needs a MultiBinary action space, got {source.action_space}")
+        self.policy = _frozen_copy(source)
+        self.version = version
+        self.policy_id = policy_id
+
+    def _latents(self, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        policy = self.policy
+        features = policy.extract_features(obs)
+        if policy.share_features_extractor:
+            return policy.mlp_extractor(features)
+        pi_features, vf_features = features
+        extractor = policy.mlp_extractor
+        return extractor.forward_actor(pi_features), extractor.forward_critic(vf_features)
+
+    def act(self, levels: np.ndarray | list[float] | tuple[float, ...]) -> Decision:
+        """Sample valves for one measurement (stochastic, as PPO collects its rollouts)."""
+        levels_row = np.asarray(levels, dtype=np.float64).reshape(1, N_VALVES)
+        obs = th.as_tensor(levels_row, device=self.policy.device)
+        with th.no_grad():
+            latent_pi, latent_vf = self._latents(obs)
+            values = self.policy.value_net(latent_vf)
+            distribution = Bernoulli(logits=self.policy.action_net(latent_pi))
+            actions = distribution.sample()
+            log_probs = distribution.log_prob(actions).sum(dim=1)
+        action = actions.cpu().numpy().reshape(N_VALVES)
+        return Decision(
+            valves=action.astype(np.int8),
+            action=action,
+            log_prob=float(log_probs[0]),
+            value=float(values[0, 0]),
+            version=self.version,
+        )
+
+    def value(self, levels: np.ndarray | list[float] | tuple[float, ...]) -> th.Tensor:
+        """The critic's value of one measurement, shaped as SB3's ``predict_values(...)[0]`` (1,)."""
+        obs = self.policy.obs_to_tensor(np.asarray(levels, dtype=np.float64))[0]
+        with th.no_grad():
+            return self.policy.predict_values(obs)[0]  # type: ignore[arg-type]
 
 
 class OnlineFineTuner:
@@ -139,6 +199,7 @@ class OnlineFineTuner:
     :param on_update: called after every update (in the learner thread, or the caller's in lockstep), with
         the model quiescent: a safe point to checkpoint it
     :param plant_id: label for logs
+    :param policy_id: library id of the policy being fine-tuned (carried by the behaviour copies)
     """
 
     def __init__(
@@ -150,6 +211,7 @@ class OnlineFineTuner:
         max_pending_rollouts: int = 2,
         on_update: Callable[[UpdateReport], None] | None = None,
         plant_id: str = "",
+        policy_id: int | None = None,
     ) -> None:
         if not isinstance(model.action_space, spaces.MultiBinary):
             raise ValueError(f"OnlineFineTuner needs a MultiBinary action space, got {model.action_space}")
@@ -163,7 +225,7 @@ class OnlineFineTuner:
         self.n_steps = int(model.n_steps)
         self._prepare_model(model)
 
-        self._behaviour: tuple[ActorCriticPolicy, int] = (_frozen_copy(model.policy), 0)
+        self._behaviour = BehaviourPolicy(model.policy, version=0, policy_id=policy_id)
         self._lock = threading.Lock()  # guards the collection state below
         self._rollout = self._new_rollout()
         self._fill = 0
@@ -220,27 +282,16 @@ class OnlineFineTuner:
     @property
     def version(self) -> int:
         """The weights version answering steps now."""
-        return self._behaviour[1]
+        return self._behaviour.version
 
     @property
-    def behaviour_policy(self) -> ActorCriticPolicy:
-        """The published (frozen) policy answering steps now."""
-        return self._behaviour[0]
+    def behaviour(self) -> BehaviourPolicy:
+        """The published (frozen) copy answering steps now; replaced, never mutated, by each update."""
+        return self._behaviour
 
     def act(self, levels: np.ndarray | list[float] | tuple[float, ...]) -> Decision:
         """Sample valves for one measurement with the behaviour copy (never waits for the learner)."""
-        policy, version = self._behaviour  # one read: weights and version agree
-        obs = th.as_tensor(np.asarray(levels, dtype=np.float64).reshape(1, N_VALVES), device=policy.device)
-        with th.no_grad():
-            actions, values, log_probs = policy(obs)
-        action = actions.cpu().numpy()[0]
-        return Decision(
-            valves=action.astype(np.int8),
-            action=action,
-            log_prob=float(log_probs[0]),
-            value=float(values[0, 0]),
-            version=version,
-        )
+        return self._behaviour.act(levels)
 
     def observe(
         self,
@@ -268,10 +319,7 @@ class OnlineFineTuner:
         rewards = np.asarray([reward])
         if truncated and not terminated:
             # Time limit: bootstrap with the value of the terminal observation, as SB3 does (issue #633).
-            policy = self._behaviour[0]
-            terminal_obs = policy.obs_to_tensor(np.asarray(next_levels, dtype=np.float64))[0]
-            with th.no_grad():
-                terminal_value = policy.predict_values(terminal_obs)[0]  # type: ignore[arg-type]
+            terminal_value = self._behaviour.value(next_levels)
             rewards[0] += self.model.gamma * terminal_value
         done = bool(terminated or truncated)
 
@@ -359,8 +407,10 @@ class OnlineFineTuner:
         model.train()
         model.policy.set_training_mode(False)
 
-        new_version = self._behaviour[1] + 1
-        self._behaviour = (_frozen_copy(model.policy), new_version)  # atomic publish
+        new_version = self._behaviour.version + 1
+        # atomic publish: one reference assignment; the old copy is never mutated
+        policy_id = self._behaviour.policy_id
+        self._behaviour = BehaviourPolicy(model.policy, version=new_version, policy_id=policy_id)
         self.updates += 1
         metrics.PPO_UPDATES.inc()
         values = model.logger.name_to_value
