@@ -1,0 +1,117 @@
+"""Scenario files: what users write is read as they meant it, and mistakes are named by field."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from simulator.faults import CATALOGUE
+from simulator.scenario import ScenarioError, load_scenario, parse_scenario, resolve_fault
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def write(tmp_path: Path, name: str, text: str) -> Path:
+    path = tmp_path / name
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+def test_yaml_scenario_with_fault_and_delayed_diagnosis(tmp_path: Path) -> None:
+    path = write(tmp_path, "s.yaml", """
+name: leak
+seed: 3
+episodes: 2
+events:
+  - step: 120
+    fault: 9
+    diagnosis: {delay: 7}
+""")
+    scenario = load_scenario(path)
+    event = scenario.events[0]
+    assert scenario.episodes == 2 and scenario.seed == 3
+    assert event.resolved_fault().name == CATALOGUE[9].name
+    assert event.diagnosis_step() == 127
+    assert event.diagnosed_fault() == CATALOGUE[9]
+
+
+def test_json_scenario_with_never_and_wrong_diagnosis(tmp_path: Path) -> None:
+    document = {
+        "steps": 500,
+        "events": [
+            {"step": 10, "fault": CATALOGUE[10].name, "diagnosis": "never"},
+            {"step": 20, "fault": {"kind": "leak", "tanks": [4], "magnitude": 0.005},
+             "diagnosis": {"delay": 0, "fault": 13}},
+            {"step": 30, "fault": 12, "diagnosis": {"anonymous": True}},
+        ],
+    }
+    scenario = load_scenario(write(tmp_path, "s.json", json.dumps(document)))
+    never, wrong, anonymous = scenario.events
+    assert never.diagnosis_step() is None and never.diagnosed_fault() is None
+    assert wrong.diagnosed_fault() == CATALOGUE[13]
+    assert wrong.resolved_fault().key == CATALOGUE[11].key
+    assert anonymous.diagnosis_step() == 30 and anonymous.diagnosed_fault() is None
+
+
+@pytest.mark.parametrize(
+    ("text", "index"),
+    [("leak in tank 0", 9), ("Leak in tank 5", 12), ("pumps 2 and 3 at 10 %", 15), ("valves 1 and 3 stuck at 50 %", 5)],
+)
+def test_faults_described_in_words(text: str, index: int) -> None:
+    assert resolve_fault(text).key == CATALOGUE[index].key
+
+
+@pytest.mark.parametrize(
+    ("document", "field"),
+    [
+        ({"episodes": 0}, "episodes"),
+        ({"episodes": 1, "events": [{"step": -1, "fault": 9}]}, "events.0.step"),
+        ({"episodes": 1, "events": [{"step": 5, "fault": "no such fault"}]}, "events.0.fault"),
+        ({"episodes": 1, "events": [{"step": 5, "fault": 99}]}, "events.0.fault"),
+        ({"episodes": 1, "events": [{"step": 5, "fault": 9, "diagnosis": {"delay": -2}}]},
+         "events.0.diagnosis.delay"),
+        ({"episodes": 1, "events": [{"step": 5, "fault": 9, "diagnosis": "later"}]}, "events.0.diagnosis"),
+        ({"episodes": 1, "events": [{"step": 5, "fault": 9, "when": 3}]}, "events.0.when"),
+        ({"episodes": 1, "initial_levels": [0.5] * 5}, "initial_levels"),
+        ({"episodes": 1, "initial_levels": [0.5] * 5 + [1.5]}, "initial_levels"),
+        ({"episodes": 1, "plants": ["a", "a"]}, "plants"),
+        ({"episods": 1}, "episods"),
+    ],
+)
+def test_bad_fields_are_named(document: dict, field: str) -> None:
+    with pytest.raises(ScenarioError) as caught:
+        parse_scenario(document, source="bad.yaml")
+    message = str(caught.value)
+    assert message.startswith("bad.yaml")
+    assert field in caught.value.fields, message
+    assert f"{field}:" in message
+
+
+def test_length_must_be_given_once() -> None:
+    with pytest.raises(ScenarioError, match="exactly one of 'episodes', 'steps' or 'after_adaptation'"):
+        parse_scenario({"episodes": 2, "steps": 100})
+    with pytest.raises(ScenarioError, match="exactly one"):
+        parse_scenario({"events": []})
+
+
+def test_event_after_the_end_is_rejected() -> None:
+    with pytest.raises(ScenarioError, match=r"events\.0\.step"):
+        parse_scenario({"steps": 100, "events": [{"step": 100, "fault": 9}]})
+
+
+def test_unreadable_files(tmp_path: Path) -> None:
+    with pytest.raises(ScenarioError, match="cannot read"):
+        load_scenario(tmp_path / "missing.yaml")
+    with pytest.raises(ScenarioError, match="not valid YAML"):
+        load_scenario(write(tmp_path, "broken.yaml", "events: [\n"))
+    with pytest.raises(ScenarioError, match="mapping"):
+        load_scenario(write(tmp_path, "list.yaml", "- 1\n- 2\n"))
+
+
+def test_shipped_scenarios_are_valid() -> None:
+    files = sorted((REPO / "scenarios").glob("*.y*ml")) + sorted((REPO / "scenarios").glob("*.json"))
+    assert files, "scenarios/ should hold example scenarios"
+    for path in files:
+        load_scenario(path)
