@@ -1,0 +1,74 @@
+"""The FastAPI application of the controller service.
+
+:func:`create_app` builds the app from settings. Its lifespan opens the policy library (refusing a schema
+that is not at head: migrations are an explicit step, ``ftc db upgrade``), builds the
+:class:`~service.controller.ControllerHub` that resumes every known plant, and closes both on shutdown.
+A hub passed in by the caller (the experiments, tests) is used as it is and left open.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import Depends, FastAPI
+from library_store.store import LibraryStore
+
+from service.api.auth import resolve_api_key
+from service.api.deps import require_api_key
+from service.api.errors import install_error_handlers
+from service.api.limits import BodySizeLimit
+from service.api.routes import adaptations, faults, health, plants, policies, stream
+from service.controller import ControllerHub
+from service.settings import Settings
+
+logger = logging.getLogger(__name__)
+
+API_PREFIX = "/v1"
+
+
+def create_app(settings: Settings, hub: ControllerHub | None = None) -> FastAPI:
+    """Build the service.
+
+    :param settings: the service settings (database URL, data directory, key, limits, controller knobs).
+    :param hub: an already-built hub to serve (its store is used too); ``None`` opens the store named by
+        the settings and builds a hub in the lifespan.
+    :return: the app, ready for uvicorn or ``TestClient``.
+    """
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        if hub is not None:
+            app.state.hub = hub
+            app.state.store = hub.store
+            yield
+            return
+        store = LibraryStore.open(settings.resolved_database_url())
+        try:
+            app.state.store = store
+            app.state.hub = ControllerHub(store, settings)
+            logger.info("controller serving %d known plants", len(app.state.hub.plants()))
+            try:
+                yield
+            finally:
+                app.state.hub.close()
+        finally:
+            store.close()
+
+    app = FastAPI(
+        title="ftc controller",
+        summary="Fault-tolerant control of a six-tank fuel system, adapting by policy reuse.",
+        version="0.1.0",
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.state.api_key = resolve_api_key(settings)
+    install_error_handlers(app)
+    guarded = [Depends(require_api_key)]
+    for module in (plants, faults, adaptations, policies):
+        app.include_router(module.router, prefix=API_PREFIX, dependencies=guarded)
+    app.include_router(stream.router, prefix=API_PREFIX)  # checks the key itself, before accepting
+    app.include_router(health.router)
+    app.add_middleware(BodySizeLimit, max_body_bytes=settings.max_body_bytes)
+    return app

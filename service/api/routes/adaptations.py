@@ -1,0 +1,29 @@
+"""Adaptations: what the controller did about each fault event."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Path, Query
+
+from service.api.deps import StoreDep
+from service.api.schemas import MAX_INT, PLANT_ID_PATTERN, AdaptationList, AdaptationOut
+
+router = APIRouter(prefix="/adaptations", tags=["adaptations"])
+
+
+@router.get("", response_model=AdaptationList)
+def list_adaptations(
+    store: StoreDep,
+    plant_id: Annotated[str | None, Query(pattern=PLANT_ID_PATTERN)] = None,
+    status: Annotated[str | None, Query(max_length=16)] = None,
+) -> AdaptationList:
+    """List adaptations, optionally of one plant or in one state."""
+    records = store.list_adaptations(plant_id=plant_id, status=status)
+    return AdaptationList(adaptations=[AdaptationOut.model_validate(record) for record in records])
+
+
+@router.get("/{adaptation_id}", response_model=AdaptationOut)
+def get_adaptation(adaptation_id: Annotated[int, Path(ge=1, le=MAX_INT)], store: StoreDep) -> AdaptationOut:
+    """Show one adaptation: scores of every candidate, the choice, the fine-tuning curve, the outcome."""
+    return AdaptationOut.model_validate(store.get_adaptation(adaptation_id))

@@ -1,0 +1,82 @@
+"""The policy library: list, inspect, download and upload SB3 PPO policies."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Path, Query, Request, Response, status
+from simulator.faults import parse_fault
+from starlette.concurrency import run_in_threadpool
+
+from service.api.deps import StoreDep
+from service.api.schemas import MAX_INT, PolicyList, PolicyOut
+
+router = APIRouter(prefix="/policies", tags=["policies"])
+
+PolicyId = Annotated[int, Path(ge=1, le=MAX_INT, description="The policy's library id.")]
+PolicyStatus = Literal["active", "retired", "checkpoint"]
+
+
+@router.get("", response_model=PolicyList)
+def list_policies(
+    store: StoreDep,
+    fault_key: Annotated[str | None, Query(max_length=512)] = None,
+    category: Annotated[str | None, Query(max_length=64)] = None,
+    status: PolicyStatus | None = None,
+    parent_id: Annotated[int | None, Query(ge=1, le=MAX_INT)] = None,
+) -> PolicyList:
+    """List the library's policies, optionally filtered by fault, category, status or parent."""
+    records = store.list_policies(fault_key=fault_key, category=category, status=status, parent_id=parent_id)
+    return PolicyList(policies=[PolicyOut.model_validate(record) for record in records])
+
+
+@router.post(
+    "",
+    status_code=status.HTTP_201_CREATED,
+    response_model=PolicyOut,
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "description": "The SB3 PPO zip (as written by `model.save`).",
+            "content": {"application/zip": {"schema": {"type": "string", "format": "binary"}}},
+        }
+    },
+)
+async def upload_policy(
+    request: Request,
+    store: StoreDep,
+    name: Annotated[str, Query(min_length=1, max_length=200, description="Policy name (versions count up).")],
+    fault: Annotated[
+        str | None,
+        Query(max_length=4096, description="Fault it was trained for: catalogue name or JSON spec."),
+    ] = None,
+    parent_id: Annotated[int | None, Query(ge=1, le=MAX_INT)] = None,
+) -> PolicyOut:
+    """Upload an SB3 PPO zip with its fault; the library validates it before it becomes a candidate."""
+    artifact = await request.body()
+    fault_spec = parse_fault(fault) if fault is not None else None  # FaultSpecError -> 422
+    record = await run_in_threadpool(
+        store.add_policy, artifact, name=name, fault=fault_spec, parent_id=parent_id
+    )
+    return PolicyOut.model_validate(record)
+
+
+@router.get("/{policy_id}", response_model=PolicyOut)
+def get_policy(policy_id: PolicyId, store: StoreDep) -> PolicyOut:
+    """Show one policy's metadata: fault, lineage, hyperparameters, versions, sha256."""
+    return PolicyOut.model_validate(store.get_policy(policy_id))
+
+
+@router.get(
+    "/{policy_id}/artifact",
+    response_class=Response,
+    responses={200: {"content": {"application/zip": {}}, "description": "The SB3 zip."}},
+)
+def get_artifact(policy_id: PolicyId, store: StoreDep) -> Response:
+    """Download the policy's SB3 zip (its sha256 is checked first)."""
+    artifact = store.load_artifact(policy_id)
+    return Response(
+        artifact,
+        media_type="application/zip",
+        headers={"Content-Disposition": f'attachment; filename="policy-{policy_id}.zip"'},
+    )

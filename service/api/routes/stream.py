@@ -1,0 +1,111 @@
+"""The WebSocket stream of control steps: the step protocol, one JSON message each way, for high rates.
+
+The client sends :class:`StepIn` messages and receives :class:`StepOut` messages in order. A message that
+is not a valid step gets ``{"error": {"status": 4xx, "detail": ...}}`` naming the field (and the ``seq``
+when it could be read); the stream goes on and the next valid step is answered. The key is checked before
+the connection is accepted (a refused handshake is an HTTP 403).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+from typing import Any
+
+from fastapi import APIRouter, WebSocket, WebSocketDisconnect
+from pydantic import ValidationError
+
+from service.api.auth import API_KEY_HEADER, key_matches
+from service.api.routes.plants import to_step_request
+from service.api.schemas import PLANT_ID_PATTERN, StepIn
+from service.controller import SeqOutOfOrderError
+
+logger = logging.getLogger(__name__)
+
+router = APIRouter(prefix="/plants", tags=["plants"])
+
+#: WebSocket close code for a refused key (RFC 6455 "policy violation").
+POLICY_VIOLATION = 1008
+_PLANT_ID = re.compile(PLANT_ID_PATTERN)
+
+
+@router.websocket("/{plant_id}/stream")
+async def stream(websocket: WebSocket, plant_id: str) -> None:
+    """Stream steps: each text message is a step, each answer the valve command (or an error)."""
+    app = websocket.app
+    if not key_matches(app.state.api_key, websocket.headers.get(API_KEY_HEADER)):
+        await websocket.close(code=POLICY_VIOLATION, reason=f"missing or wrong {API_KEY_HEADER} header")
+        return
+    if _PLANT_ID.fullmatch(plant_id) is None:
+        await websocket.close(code=POLICY_VIOLATION, reason="plant_id must match " + PLANT_ID_PATTERN)
+        return
+    await websocket.accept()
+    controller = app.state.hub.get(plant_id)
+    max_bytes: int = app.state.settings.max_body_bytes
+    try:
+        while True:
+            message = await websocket.receive_text()
+            if len(message) > max_bytes:
+                await websocket.send_text(
+                    _error(
+                        413,
+                        [
+                            {
+                                "loc": ["body"],
+                                "type": "body_too_large",
+                                "msg": f"message is larger than {max_bytes} bytes",
+                            }
+                        ],
+                    )
+                )
+                continue
+            try:
+                step = StepIn.model_validate_json(message)
+            except ValidationError as exc:
+                await websocket.send_text(_error(422, _errors(exc), _seq_of(message)))
+                continue
+            try:
+                reply = controller.step(to_step_request(step))
+            except SeqOutOfOrderError as exc:
+                await websocket.send_text(
+                    _error(
+                        409, [{"loc": ["body", "seq"], "msg": str(exc), "type": "seq_out_of_order"}], step.seq
+                    )
+                )
+                continue
+            await websocket.send_text(
+                json.dumps(
+                    {
+                        "seq": reply.seq,
+                        "valves": reply.valves,
+                        "policy_id": reply.policy_id,
+                        "mode": reply.mode.value,
+                    },
+                    separators=(",", ":"),
+                )
+            )
+    except WebSocketDisconnect:
+        logger.debug("stream of plant %s closed", plant_id)
+
+
+def _errors(exc: ValidationError) -> list[dict[str, Any]]:
+    return [
+        {"loc": ["body", *error["loc"]], "msg": error["msg"], "type": error["type"]}
+        for error in exc.errors(include_url=False, include_context=False, include_input=False)
+    ]
+
+
+def _seq_of(message: str) -> int | None:
+    try:
+        seq = json.loads(message).get("seq")
+    except (ValueError, AttributeError):
+        return None
+    return seq if isinstance(seq, int) else None
+
+
+def _error(status: int, detail: list[dict[str, Any]], seq: int | None = None) -> str:
+    error: dict[str, Any] = {"status": status, "detail": detail}
+    if seq is not None:
+        error["seq"] = seq
+    return json.dumps({"error": error}, separators=(",", ":"))

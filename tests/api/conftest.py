@@ -1,0 +1,87 @@
+"""Fixtures of the API tests: a library with a nominal policy, and a real ``ftc serve`` on loopback.
+
+One server per test module and database (``database_url`` is parametrised over SQLite and PostgreSQL by
+tests/conftest.py), since starting one costs seconds; tests use their own plant ids so they do not meet.
+"""
+
+from __future__ import annotations
+
+import io
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+
+from tests.api.server import LiveServer
+
+#: Small limits so the tests can reach them; the fine-tuning budget keeps adaptations short.
+SERVER_ENV = {
+    "FTC_MAX_BODY_BYTES": "4096",
+    "FTC_BUFFER_STEPS": "16",
+    "FTC_FINETUNE_STEPS": "256",
+    "FTC_CHECKPOINT_EVERY": "1",
+}
+
+
+def nominal_artifact() -> bytes:
+    """The SB3 zip of an (untrained) PPO policy for FuelTanks-v0 with the project's configuration."""
+    import torch
+    from service.reuse.training import make_ppo
+    from simulator.env import FuelTanksEnv
+
+    torch.set_num_threads(1)
+    model = make_ppo(FuelTanksEnv(), seed=0)
+    buffer = io.BytesIO()
+    model.save(buffer)
+    return buffer.getvalue()
+
+
+@pytest.fixture(scope="session")
+def nominal_zip() -> bytes:
+    return nominal_artifact()
+
+
+def seed_library(database_url: str, artifact: bytes) -> int:
+    """Bring the database to head and store the nominal policy; returns its id."""
+    from library_store.migrate import upgrade
+    from library_store.store import LibraryStore
+
+    upgrade(database_url)
+    with LibraryStore.open(database_url) as store:
+        return store.add_policy(artifact, name="nominal", fault="nominal", training={"note": "untrained"}).id
+
+
+@pytest.fixture(scope="module")
+def seeded_database(database_url: str, nominal_zip: bytes) -> tuple[str, int]:
+    """(url, nominal policy id) of this module's database."""
+    return database_url, seed_library(database_url, nominal_zip)
+
+
+@pytest.fixture(scope="module")
+def nominal_policy_id(seeded_database: tuple[str, int]) -> int:
+    return seeded_database[1]
+
+
+@pytest.fixture(scope="module")
+def server(
+    seeded_database: tuple[str, int], tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[LiveServer]:
+    """A running ``ftc serve`` on this module's database."""
+    live = LiveServer(
+        database_url=seeded_database[0],
+        data_dir=Path(tmp_path_factory.mktemp("data")),
+        env_overrides=SERVER_ENV,
+    )
+    live.start()
+    try:
+        yield live
+    finally:
+        live.stop()
+
+
+@pytest.fixture()
+def client(server: LiveServer) -> Iterator[httpx.Client]:
+    """An HTTP client of the server that sends the right key."""
+    with httpx.Client(base_url=server.base_url, headers=server.headers, timeout=30) as http:
+        yield http
