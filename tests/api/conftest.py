@@ -6,14 +6,13 @@ tests/conftest.py), since starting one costs seconds; tests use their own plant 
 
 from __future__ import annotations
 
-import io
 from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
 import pytest
 
-from tests.api.server import LiveServer
+from tests.api.server import LiveServer, nominal_artifact, seed_library
 
 #: Small limits so the tests can reach them; the fine-tuning budget keeps adaptations short.
 SERVER_ENV = {
@@ -24,32 +23,9 @@ SERVER_ENV = {
 }
 
 
-def nominal_artifact() -> bytes:
-    """The SB3 zip of an (untrained) PPO policy for FuelTanks-v0 with the project's configuration."""
-    import torch
-    from service.reuse.training import make_ppo
-    from simulator.env import FuelTanksEnv
-
-    torch.set_num_threads(1)
-    model = make_ppo(FuelTanksEnv(), seed=0)
-    buffer = io.BytesIO()
-    model.save(buffer)
-    return buffer.getvalue()
-
-
 @pytest.fixture(scope="session")
 def nominal_zip() -> bytes:
     return nominal_artifact()
-
-
-def seed_library(database_url: str, artifact: bytes) -> int:
-    """Bring the database to head and store the nominal policy; returns its id."""
-    from library_store.migrate import upgrade
-    from library_store.store import LibraryStore
-
-    upgrade(database_url)
-    with LibraryStore.open(database_url) as store:
-        return store.add_policy(artifact, name="nominal", fault="nominal", training={"note": "untrained"}).id
 
 
 @pytest.fixture(scope="module")

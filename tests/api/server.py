@@ -6,6 +6,7 @@ database) on a free port, and is ready when ``/healthz`` answers.
 
 from __future__ import annotations
 
+import io
 import os
 import signal
 import socket
@@ -109,3 +110,26 @@ class LiveServer:
             self.process.wait(timeout=30)
         except subprocess.TimeoutExpired:
             self.kill()
+
+
+def nominal_artifact() -> bytes:
+    """The SB3 zip of an (untrained) PPO policy for FuelTanks-v0 with the project's configuration."""
+    import torch
+    from service.reuse.training import make_ppo
+    from simulator.env import FuelTanksEnv
+
+    torch.set_num_threads(1)
+    model = make_ppo(FuelTanksEnv(), seed=0)
+    buffer = io.BytesIO()
+    model.save(buffer)
+    return buffer.getvalue()
+
+
+def seed_library(database_url: str, artifact: bytes) -> int:
+    """Bring the database to head and store the nominal policy; returns its id."""
+    from library_store.migrate import upgrade
+    from library_store.store import LibraryStore
+
+    upgrade(database_url)
+    with LibraryStore.open(database_url) as store:
+        return store.add_policy(artifact, name="nominal", fault="nominal", training={"note": "untrained"}).id

@@ -1,0 +1,237 @@
+"""Control-loop performance of the controller service, over a real ``ftc serve`` on loopback.
+
+Prints (median over ``--repeats`` runs of ``--steps`` steps each):
+
+* HTTP step latency p50 / p99 (one keep-alive httpx connection, one plant),
+* WebSocket step latency p50 / p99 and steps/s on one stream (request -> answer, one at a time),
+* both again while PPO updates run (another plant is adapting and fed as fast as it answers, from a
+  separate process; the number of updates that ran during the window is printed),
+* 50 plants at 10 Hz for ``--duration`` seconds over HTTP: steps, errors, latency p50 / p99 / max.
+
+Targets (issue 5): HTTP p50 <= 1.5 ms, p99 <= 5 ms; WebSocket >= 2,000 steps/s; p99 during an update
+<= 2x idle. This script asserts nothing.
+
+Usage: ``python benchmarks/bench_control_loop.py [--duration 60] [--steps 2000] [--repeats 3]``
+(``--database-url`` to run against PostgreSQL; default is a fresh SQLite file).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import multiprocessing
+import re
+import statistics
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+from websockets.sync.client import connect
+
+from tests.api.server import API_KEY_HEADER, LiveServer, nominal_artifact, seed_library
+
+LEVELS = [0.95, 0.9, 0.85, 0.85, 0.9, 0.95]
+
+
+def message(seq: int, levels: list[float] | None = None) -> dict[str, Any]:
+    return {
+        "seq": seq,
+        "episode": 0,
+        "levels": levels or LEVELS,
+        "supplied": 0.02,
+        "terminated": False,
+        "truncated": False,
+    }
+
+
+def wobble(seq: int) -> list[float]:
+    """Levels that change from step to step (so no answer comes from a cache)."""
+    return [round(0.5 + 0.4 * np.sin(seq * 0.01 + tank), 6) for tank in range(6)]
+
+
+def percentiles(latencies_s: list[float]) -> tuple[float, float]:
+    values = np.asarray(latencies_s) * 1e3
+    return float(np.percentile(values, 50)), float(np.percentile(values, 99))
+
+
+def http_run(server: LiveServer, plant_id: str, steps: int, first_seq: int) -> list[float]:
+    latencies: list[float] = []
+    with httpx.Client(base_url=server.base_url, headers=server.headers) as client:
+        url = f"/v1/plants/{plant_id}/step"
+        client.post(url, json=message(first_seq)).raise_for_status()  # connect + warm up
+        for seq in range(first_seq + 1, first_seq + 1 + steps):
+            start = time.perf_counter()
+            response = client.post(url, json=message(seq, wobble(seq)))
+            latencies.append(time.perf_counter() - start)
+            response.raise_for_status()
+    return latencies
+
+
+def ws_run(server: LiveServer, plant_id: str, steps: int, first_seq: int) -> tuple[list[float], float]:
+    latencies: list[float] = []
+    url = f"{server.ws_url}/v1/plants/{plant_id}/stream"
+    with connect(url, additional_headers={API_KEY_HEADER: server.api_key}) as websocket:
+        websocket.send(json.dumps(message(first_seq)))
+        websocket.recv()
+        began = time.perf_counter()
+        for seq in range(first_seq + 1, first_seq + 1 + steps):
+            start = time.perf_counter()
+            websocket.send(json.dumps(message(seq, wobble(seq))))
+            answer = websocket.recv()
+            latencies.append(time.perf_counter() - start)
+            if '"valves"' not in answer:
+                raise RuntimeError(answer)
+        rate = steps / (time.perf_counter() - began)
+    return latencies, rate
+
+
+def measure(server: LiveServer, label: str, steps: int, repeats: int, plant_prefix: str) -> None:
+    http_p50, http_p99, ws_p50, ws_p99, ws_rate = [], [], [], [], []
+    for repeat in range(repeats):
+        seq0 = repeat * (steps + 10)
+        p50, p99 = percentiles(http_run(server, f"{plant_prefix}-http", steps, seq0))
+        http_p50.append(p50)
+        http_p99.append(p99)
+        latencies, rate = ws_run(server, f"{plant_prefix}-ws", steps, seq0)
+        p50, p99 = percentiles(latencies)
+        ws_p50.append(p50)
+        ws_p99.append(p99)
+        ws_rate.append(rate)
+    med = statistics.median
+    print(f"[{label}] HTTP step latency  p50 {med(http_p50):6.3f} ms  p99 {med(http_p99):6.3f} ms")
+    print(
+        f"[{label}] WS   step latency  p50 {med(ws_p50):6.3f} ms  p99 {med(ws_p99):6.3f} ms  "
+        f"rate {med(ws_rate):8.0f} steps/s (one stream)"
+    )
+
+
+def ppo_updates(server: LiveServer) -> float:
+    text = httpx.get(server.base_url + "/metrics").text
+    match = re.search(r"^ftc_ppo_updates_total (\S+)$", text, re.MULTILINE)
+    return float(match.group(1)) if match else 0.0
+
+
+def feed_adapting_plant(base_url: str, api_key: str, plant_id: str, stop_after_s: float) -> None:
+    """Keep an adapting plant stepping as fast as it answers, so PPO updates keep running."""
+    ws_url = base_url.replace("http://", "ws://") + f"/v1/plants/{plant_id}/stream"
+    deadline = time.monotonic() + stop_after_s
+    seq = 1_000_000
+    with connect(ws_url, additional_headers={API_KEY_HEADER: api_key}) as websocket:
+        while time.monotonic() < deadline:
+            websocket.send(json.dumps(message(seq, wobble(seq))))
+            websocket.recv()
+            seq += 1
+
+
+def start_adaptation(server: LiveServer, plant_id: str) -> None:
+    with httpx.Client(base_url=server.base_url, headers=server.headers, timeout=60) as client:
+        client.post(f"/v1/plants/{plant_id}/step", json=message(0)).raise_for_status()
+        diagnosis = {"kind": "leak", "tanks": [1], "magnitude": 0.02}
+        client.post(
+            f"/v1/plants/{plant_id}/faults", json={"event_id": f"bench-{plant_id}", "diagnosis": diagnosis}
+        ).raise_for_status()
+        seq = 1
+        deadline = time.monotonic() + 120
+        while client.get(f"/v1/plants/{plant_id}").json()["mode"] != "adapting":
+            if time.monotonic() > deadline:
+                raise RuntimeError("the benchmark plant did not reach ADAPTING within 120 s")
+            for _ in range(50):
+                client.post(f"/v1/plants/{plant_id}/step", json=message(seq, wobble(seq))).raise_for_status()
+                seq += 1
+
+
+async def fleet(server: LiveServer, plants: int, rate_hz: float, duration_s: float) -> None:
+    """``plants`` plants each stepping at ``rate_hz`` over HTTP for ``duration_s`` seconds."""
+    latencies: list[float] = []
+    errors = 0
+    limits = httpx.Limits(max_connections=plants, max_keepalive_connections=plants)
+    async with httpx.AsyncClient(
+        base_url=server.base_url, headers=server.headers, limits=limits, timeout=5
+    ) as client:
+
+        async def plant(index: int) -> None:
+            nonlocal errors
+            period = 1.0 / rate_hz
+            began = time.perf_counter() + index * period / plants  # spread the plants over the period
+            seq = 0
+            while True:
+                tick = began + seq * period
+                now = time.perf_counter()
+                if tick - began > duration_s:
+                    return
+                if tick > now:
+                    await asyncio.sleep(tick - now)
+                start = time.perf_counter()
+                try:
+                    response = await client.post(
+                        f"/v1/plants/fleet-{index}/step", json=message(seq, wobble(seq))
+                    )
+                    if response.status_code != 200:
+                        errors += 1
+                except httpx.HTTPError:
+                    errors += 1
+                latencies.append(time.perf_counter() - start)
+                seq += 1
+
+        began = time.perf_counter()
+        await asyncio.gather(*(plant(index) for index in range(plants)))
+        elapsed = time.perf_counter() - began
+    values = np.asarray(latencies) * 1e3
+    print(
+        f"[fleet] {plants} plants at {rate_hz:g} Hz for {duration_s:g} s: {len(latencies)} steps "
+        f"({len(latencies) / elapsed:.0f}/s), {errors} errors, "
+        f"latency p50 {np.percentile(values, 50):.3f} ms "
+        f"p99 {np.percentile(values, 99):.3f} ms max {values.max():.3f} ms"
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--duration", type=float, default=60.0, help="seconds of the 50-plant run")
+    parser.add_argument("--plants", type=int, default=50)
+    parser.add_argument("--rate", type=float, default=10.0, help="steps per second per plant")
+    parser.add_argument("--steps", type=int, default=2000, help="steps per latency run")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--database-url", default=None)
+    args = parser.parse_args()
+
+    with tempfile.TemporaryDirectory(prefix="ftc-bench-") as workdir:
+        database_url = args.database_url or f"sqlite:///{Path(workdir) / 'library.db'}"
+        seed_library(database_url, nominal_artifact())
+        server = LiveServer(
+            database_url=database_url,
+            data_dir=Path(workdir) / "data",
+            env_overrides={"FTC_BUFFER_STEPS": "64", "FTC_FINETUNE_STEPS": "100000000"},
+        )
+        server.start()
+        try:
+            print(f"controller at {server.base_url}, database {database_url.split('@')[-1]}")
+            measure(server, "idle", args.steps, args.repeats, "idle")
+
+            start_adaptation(server, "learner")
+            before = ppo_updates(server)
+            feeder = multiprocessing.get_context("spawn").Process(
+                target=feed_adapting_plant,
+                args=(server.base_url, server.api_key, "learner", 3600.0),
+                daemon=True,
+            )
+            feeder.start()
+            try:
+                time.sleep(2.0)  # let the first rollouts fill
+                measure(server, "during PPO updates", args.steps, args.repeats, "busy")
+            finally:
+                feeder.terminate()
+                feeder.join()
+            print(f"[during PPO updates] {ppo_updates(server) - before:.0f} PPO updates ran in the window")
+
+            asyncio.run(fleet(server, args.plants, args.rate, args.duration))
+        finally:
+            server.stop()
+
+
+if __name__ == "__main__":
+    main()
