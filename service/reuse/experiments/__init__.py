@@ -1,0 +1,31 @@
+"""The paper's evaluation (tables 2 and 3, figures 4 and 5) with seeds, intervals and extra baselines.
+
+Modules: :mod:`.metrics` (pure functions on per-step curves), :mod:`.protocol` (splits and trials),
+:mod:`.mpc` (model-predictive reference), :mod:`.fmatrix` (the cached fine-tuning runs and their
+execution on local processes or Ray), :mod:`.evaluation` (methods from the F-matrix and the scorers),
+:mod:`.pipeline` (one experiment end to end) and :mod:`.report` (markdown, figures, JSON).
+"""
+
+from service.reuse.experiments.fmatrix import ExperimentConfig, PolicySet, Run, RunCache
+from service.reuse.experiments.pipeline import (
+    ExperimentPlan,
+    ExperimentResult,
+    policies_from_store,
+    run_experiment,
+)
+from service.reuse.experiments.protocol import Trial, make_trials
+from service.reuse.experiments.report import write_report
+
+__all__ = [
+    "ExperimentConfig",
+    "ExperimentPlan",
+    "ExperimentResult",
+    "PolicySet",
+    "Run",
+    "RunCache",
+    "Trial",
+    "make_trials",
+    "policies_from_store",
+    "run_experiment",
+    "write_report",
+]

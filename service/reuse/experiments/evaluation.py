@@ -1,0 +1,171 @@
+"""From F-matrix curves and scorer picks to per-unit method outcomes (one unit = a trial and a seed).
+
+Methods (method.md, Experiments), all on the same target, seed and step budget:
+
+- ``Vanilla``: the extant policy fine-tuned from fault onset.
+- ``Ours (<scorer>)``: the buffer's N steps, then the scorer's pick fine-tuned (a lookup in F).
+- ``Average``: the mean curve over picking each library policy (the extant left out), i.e. the
+  expected outcome of a uniformly random library pick.
+- ``Oracle``: the candidate (extant included) whose fine-tuning gave the largest total-reward AuC on
+  this unit, in hindsight: the upper bound of any selector that ranks the same candidates.
+- ``Scratch``: a random initialisation trained from fault onset.
+- ``Closed``, ``Random``, ``MPC``: all valves closed, random valves, the model-predictive reference.
+
+Metrics per method and unit: AuC (sum over the budget) of the total reward and of every component,
+the paper's per-episode trapezoid AuC, jump-start, asymptote, learning speed (against this unit's
+Vanilla asymptote), the normalised score against Closed and MPC, and the difference to Vanilla
+(absolute and in percent). ``Average``'s learning speed is computed on its mean curve.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from service.reuse.experiments import metrics
+from service.reuse.experiments.fmatrix import COMPONENTS, Run
+from service.reuse.experiments.protocol import Trial
+
+RULE_METHODS = {"closed": "Closed", "random": "Random", "mpc": "MPC"}
+
+
+def ours(scorer: str) -> str:
+    """The method name of a scorer's pick."""
+    return f"Ours ({scorer})"
+
+
+@dataclass
+class UnitOutcome:
+    """Every method's metrics on one (trial, seed), with the selection diagnostics per scorer."""
+
+    trial: Trial
+    seed: int
+    methods: dict[str, dict[str, float]]
+    selection: dict[str, dict[str, Any]]
+    zero_shot: dict[str, float]
+    candidate_auc: dict[str, float]
+    curves: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready (binned curves left out; the report stores those separately)."""
+        return {
+            "split": self.trial.split,
+            "category": self.trial.category,
+            "target": self.trial.target,
+            "library": list(self.trial.library),
+            "seed": self.seed,
+            "methods": self.methods,
+            "selection": self.selection,
+            "zero_shot": self.zero_shot,
+            "candidate_auc": self.candidate_auc,
+        }
+
+
+def curve_metrics(
+    result: Mapping[str, np.ndarray], jump_window: int, asymptote_window: int
+) -> dict[str, float]:
+    """Metrics of one run's curves that do not need a reference."""
+    reward = np.asarray(result["reward"], dtype=np.float64)
+    out = {
+        "auc": metrics.auc_sum(reward),
+        "auc_trapezoid": metrics.auc_episode_trapezoid(reward, result["episode_end"]),
+        "jump_start": metrics.jump_start(reward, jump_window),
+        "asymptote": metrics.asymptote(reward, asymptote_window),
+    }
+    for name in COMPONENTS:
+        out[f"auc_{name}"] = metrics.auc_sum(result[name])
+    return out
+
+
+def _mean_result(results: Sequence[Mapping[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """Pointwise mean of several runs' curves (episode ends of the first, for the trapezoid form)."""
+    out = {key: np.mean([np.asarray(r[key], dtype=np.float64) for r in results], axis=0)
+           for key in ("reward", *COMPONENTS)}
+    out["episode_end"] = results[0]["episode_end"]
+    return out
+
+
+def evaluate_unit(
+    trial: Trial,
+    seed: int,
+    results: Mapping[Run, Mapping[str, np.ndarray]],
+    picks: Mapping[str, tuple[int, list[float]]],
+    budget: int,
+) -> UnitOutcome:
+    """Method outcomes of one unit from the cached runs and the scorers' (pick, scores).
+
+    :param picks: scorer name -> (index into ``trial.candidates``, the scores in that order).
+    """
+    jump_window, asymptote_window = metrics.windows_for_budget(budget)
+    target = trial.target
+    candidate_runs = {name: results[Run("finetune", name, target, seed)] for name in trial.candidates}
+    candidate_auc = {name: metrics.auc_sum(run["reward"]) for name, run in candidate_runs.items()}
+    names = list(trial.candidates)
+    aucs = [candidate_auc[n] for n in names]
+    oracle_index = int(np.argmax(aucs))
+
+    vanilla_run = results[Run("vanilla", "nominal", target, seed)]
+    chosen: dict[str, Mapping[str, np.ndarray]] = {"Vanilla": vanilla_run}
+    for scorer, (index, _) in picks.items():
+        chosen[ours(scorer)] = candidate_runs[names[index]]
+    if trial.library:
+        chosen["Average"] = _mean_result([candidate_runs[n] for n in trial.library])
+    chosen["Oracle"] = candidate_runs[names[oracle_index]]
+    chosen["Scratch"] = results[Run("scratch", "random-init", target, seed)]
+    for rule, label in RULE_METHODS.items():
+        chosen[label] = results[Run("rule", rule, target, seed)]
+
+    methods = {name: curve_metrics(run, jump_window, asymptote_window) for name, run in chosen.items()}
+    vanilla = methods["Vanilla"]
+    closed, mpc = methods["Closed"]["auc"], methods["MPC"]["auc"]
+    for name, run in chosen.items():
+        row = methods[name]
+        row["learning_speed"] = metrics.learning_speed(
+            np.asarray(run["reward"], dtype=np.float64), vanilla["asymptote"], window=jump_window
+        )
+        row["normalised"] = metrics.normalised_score(row["auc"], closed, mpc)
+        row["diff_auc"] = row["auc"] - vanilla["auc"]
+        row["diff_auc_pct"] = metrics.relative_difference(row["auc"], vanilla["auc"])
+        row["diff_auc_trapezoid_pct"] = metrics.relative_difference(
+            row["auc_trapezoid"], vanilla["auc_trapezoid"]
+        )
+        row["diff_jump_start"] = row["jump_start"] - vanilla["jump_start"]
+        row["diff_asymptote"] = row["asymptote"] - vanilla["asymptote"]
+
+    selection: dict[str, dict[str, Any]] = {}
+    for scorer, (index, scores) in picks.items():
+        selection[scorer] = {
+            "pick": names[index],
+            "oracle": names[oracle_index],
+            "scores": dict(zip(names, map(float, scores), strict=True)),
+            "regret": metrics.selection_regret(aucs, index),
+            "regret_pct": metrics.selection_regret(aucs, index) / abs(max(aucs)) * 100.0,
+            "top1": metrics.top1_hit(aucs, index),
+            "spearman": metrics.rank_correlation(scores, aucs),
+        }
+    zero_shot = {
+        name: float(np.mean(results[Run("zero-shot", name, target, 0)]["returns"])) for name in names
+    }
+    curves = {name: np.asarray(run["reward"], dtype=np.float64) for name, run in chosen.items()}
+    return UnitOutcome(trial, seed, methods, selection, zero_shot, candidate_auc, curves)
+
+
+def runs_for(trials: Sequence[Trial], seeds: Sequence[int]) -> list[Run]:
+    """Every run the trials need (deduplicated: trials that share a target share its runs)."""
+    wanted: dict[Run, None] = {}
+    for trial in trials:
+        for seed in seeds:
+            t = trial.target
+            wanted[Run("buffer", "nominal", t, seed)] = None
+            wanted[Run("vanilla", "nominal", t, seed)] = None
+            wanted[Run("scratch", "random-init", t, seed)] = None
+            for rule in RULE_METHODS:
+                wanted[Run("rule", rule, t, seed)] = None
+            for name in trial.candidates:
+                wanted[Run("finetune", name, t, seed)] = None
+        for name in trial.candidates:
+            wanted[Run("zero-shot", name, trial.target, 0)] = None
+    return list(wanted)

@@ -1,0 +1,190 @@
+"""One experiment end to end: trials -> F-matrix runs (cached) -> scorer picks -> unit outcomes.
+
+:func:`run_experiment` is what ``ftc experiment`` calls; the report is written separately by
+:func:`service.reuse.experiments.report.write_report` from the :class:`ExperimentResult`.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from service.reuse.experiments.evaluation import UnitOutcome, evaluate_unit, runs_for
+from service.reuse.experiments.fmatrix import (
+    ExperimentConfig,
+    PolicySet,
+    Run,
+    RunCache,
+    compute_runs,
+    load_model,
+    load_results,
+)
+from service.reuse.experiments.protocol import DEFAULT_CATEGORIES, EXTANT, Trial, make_trials
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_SCORERS = ("seed-critic", "seed-return")
+
+
+@dataclass(frozen=True)
+class ExperimentPlan:
+    """What to run: splits, seeds, scorers, categories (and optionally a subset of targets)."""
+
+    splits: tuple[str, ...] = ("single-mode", "novel")
+    seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
+    scorers: tuple[str, ...] = DEFAULT_SCORERS
+    categories: tuple[str, ...] = DEFAULT_CATEGORIES
+    targets: tuple[str, ...] | None = None
+    config: ExperimentConfig = field(default_factory=ExperimentConfig)
+
+    def trials(self, faults_by_category: Mapping[str, Sequence[str]] | None = None) -> list[Trial]:
+        """Every trial of every split in the plan."""
+        out: list[Trial] = []
+        for split in self.splits:
+            out += make_trials(split, self.categories, faults_by_category, self.targets)
+        return out
+
+
+@dataclass
+class ExperimentResult:
+    """Everything the report needs."""
+
+    plan: ExperimentPlan
+    trials: list[Trial]
+    units: list[UnitOutcome]
+    timing: dict[str, float]
+    run_seconds: dict[str, list[float]]
+    buffers: dict[tuple[str, int], Any]
+    policies: PolicySet
+    wall_seconds: float
+    workers: int
+    command: str = ""
+
+
+def policies_from_store(store: Any, names: Sequence[str]) -> PolicySet:
+    """The active library policy of each named catalogue fault (``nominal`` = the extant policy).
+
+    :raises LookupError: naming the faults the library has no policy for, and how to train them.
+    """
+    from simulator.faults import parse_fault
+
+    zips: dict[str, bytes] = {}
+    ids: dict[str, int | None] = {}
+    missing: list[str] = []
+    for name in names:
+        record = store.find_policy_for_fault(parse_fault(name).key)
+        if record is None:
+            missing.append(name)
+            continue
+        zips[name] = store.load_artifact(record.id)
+        ids[name] = record.id
+    if missing:
+        raise LookupError(
+            f"the library has no policy for {', '.join(missing)}; train them first (ftc train)"
+        )
+    return PolicySet(zips=zips, ids=ids)
+
+
+def needed_policies(trials: Sequence[Trial]) -> list[str]:
+    """Names of every policy the trials start from (the extant first)."""
+    names: dict[str, None] = {EXTANT: None}
+    for trial in trials:
+        for name in trial.library:
+            names[name] = None
+    return list(names)
+
+
+def _buffer_from(result: Mapping[str, np.ndarray]) -> Any:
+    from service.reuse.buffer import TransitionBuffer
+
+    return TransitionBuffer(
+        levels=result["buffer_levels"],
+        valves=result["buffer_valves"],
+        rewards=result["buffer_rewards"],
+        next_levels=result["buffer_next_levels"],
+        dones=result["buffer_dones"],
+        log_probs=result["buffer_log_probs"],
+    )
+
+
+def run_experiment(
+    plan: ExperimentPlan,
+    policies: PolicySet,
+    out: Path,
+    workers: int = 2,
+    ray_address: str | None = None,
+    progress: bool = True,
+    faults_by_category: Mapping[str, Sequence[str]] | None = None,
+    command: str = "",
+) -> ExperimentResult:
+    """Compute what is missing of the F-matrix, then every unit's outcome.
+
+    :raises ValueError: when the plan has no trials or names an unknown scorer.
+    :raises LookupError: when ``policies`` lacks a policy the trials start from.
+    """
+    from service.reuse.scorers import Candidate, get_scorer
+
+    started = time.perf_counter()
+    trials = plan.trials(faults_by_category)
+    if not trials:
+        raise ValueError("the plan has no trials (check --categories and --targets)")
+    scorers = {name: get_scorer(name) for name in plan.scorers}
+    missing = [name for name in needed_policies(trials) if name not in policies.zips]
+    if missing:
+        raise LookupError(f"no policy for {', '.join(missing)}; train them first (ftc train)")
+
+    runs = runs_for(trials, plan.seeds)
+    cache = RunCache(Path(out) / "cache")
+    timing = compute_runs(runs, plan.config, policies, cache, workers, ray_address, progress)
+    results = load_results(runs, plan.config, policies, cache)
+
+    loaded = {name: load_model(policies.zips[name]).policy for name in needed_policies(trials)}
+    buffers = {(r.target, r.seed): _buffer_from(res) for r, res in results.items() if r.kind == "buffer"}
+    units: list[UnitOutcome] = []
+    for trial in trials:
+        candidates = [Candidate(policies.ids.get(n), loaded[n], n) for n in trial.candidates]
+        for seed in plan.seeds:
+            buffer = buffers[(trial.target, seed)]
+            picks = {}
+            for name, scorer in scorers.items():
+                scored = scorer.score(candidates, buffer)
+                picks[name] = (scored.best_index(), list(scored.scores))
+            units.append(evaluate_unit(trial, seed, results, picks, plan.config.budget))
+
+    run_seconds: dict[str, list[float]] = {}
+    for run, res in results.items():
+        if "seconds" in res:
+            run_seconds.setdefault(run.kind, []).append(float(res["seconds"]) / run.steps(plan.config))
+    return ExperimentResult(
+        plan=plan,
+        trials=trials,
+        units=units,
+        timing=timing,
+        run_seconds=run_seconds,
+        buffers=buffers,
+        policies=policies,
+        wall_seconds=time.perf_counter() - started,
+        workers=workers,
+        command=command,
+    )
+
+
+def full_protocol_runs(seeds: int = 5, budget: int = 40_000) -> tuple[list[Run], ExperimentConfig]:
+    """The runs of the full protocol (both splits, all four categories) for a time estimate."""
+    plan = ExperimentPlan(seeds=tuple(range(seeds)), config=ExperimentConfig(budget=budget))
+    return runs_for(plan.trials(), plan.seeds), plan.config
+
+
+def estimate_seconds(
+    runs: Sequence[Run], config: ExperimentConfig, seconds_per_step: Mapping[str, float], workers: int
+) -> float:
+    """Wall time of ``runs`` on ``workers`` parallel workers at measured seconds per step per kind."""
+    fallback = max(seconds_per_step.values()) if seconds_per_step else float("nan")
+    total = sum(r.steps(config) * seconds_per_step.get(r.kind, fallback) for r in runs)
+    return total / max(1, workers)

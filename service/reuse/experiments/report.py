@@ -1,0 +1,377 @@
+"""The experiment report: markdown tables shaped like the paper's tables 2 and 3, figures, raw JSON.
+
+Written into one directory:
+
+- ``report.md``: configuration and timing; the paper-shaped table (total-reward AuC, Ours vs Vanilla
+  in percent, with 95 % bootstrap confidence intervals over seeds and targets, and the paper's own
+  number beside ours); every method with normalised score, jump-start, asymptote and learning speed;
+  AuC per reward component; selection quality per scorer (regret against the oracle, top-1 accuracy,
+  rank correlation); the estimate of what the full protocol costs on this machine.
+- ``figures/curves_<split>_<category>.png``: learning curves (mean and 95 % band), Vanilla vs Ours vs
+  Oracle, with the MPC and all-closed levels for scale.
+- ``figures/fig4_distances.png`` and ``figures/fig5_mds.png``: policy distances on the buffers.
+- ``results.json``: every unit's metrics, the aggregates and the binned curves.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from service.reuse.experiments import metrics
+from service.reuse.experiments.evaluation import RULE_METHODS, UnitOutcome, ours
+from service.reuse.experiments.fmatrix import COMPONENTS
+from service.reuse.experiments.pipeline import ExperimentResult, estimate_seconds, full_protocol_runs
+from service.reuse.experiments.protocol import EXTANT
+
+logger = logging.getLogger(__name__)
+
+#: The paper's total-reward AuC differences, Ours vs Vanilla, in percent (one seed, no intervals).
+PAPER_DIFF_PCT: dict[tuple[str, str], float] = {
+    ("single-mode", "valves50"): 0.67,
+    ("single-mode", "leaks"): 0.41,
+    ("single-mode", "pumps"): -1.25,
+    ("novel", "valves50"): 0.54,
+    ("novel", "leaks"): -1.56,
+    ("novel", "pumps"): -0.93,
+}
+
+
+def method_order(scorers: Sequence[str]) -> list[str]:
+    """Methods in the order the tables show them."""
+    return ["Vanilla", *[ours(s) for s in scorers], "Average", "Oracle", "Scratch", *RULE_METHODS.values()]
+
+
+def _groups(units: Sequence[UnitOutcome]) -> dict[tuple[str, str], list[UnitOutcome]]:
+    groups: dict[tuple[str, str], list[UnitOutcome]] = {}
+    for unit in units:
+        groups.setdefault((unit.trial.split, unit.trial.category), []).append(unit)
+    return groups
+
+
+def _values(units: Sequence[UnitOutcome], method: str, key: str) -> np.ndarray:
+    return np.array([u.methods[method][key] for u in units if method in u.methods], dtype=np.float64)
+
+
+def _ci(values: np.ndarray) -> dict[str, float]:
+    mean, low, high = metrics.bootstrap_ci(values)
+    return {"mean": mean, "low": low, "high": high, "n": int(np.sum(~np.isnan(values)))}
+
+
+def _fmt(stat: dict[str, float], digits: int = 2, signed: bool = True) -> str:
+    if stat is None or math.isnan(stat["mean"]):
+        return "n/a"
+    sign = "+" if signed else ""
+    if stat["low"] == stat["high"]:
+        return f"{stat['mean']:{sign}.{digits}f}"
+    spec = f"{sign}.{digits}f"
+    return f"{stat['mean']:{spec}} [{stat['low']:{spec}}, {stat['high']:{spec}}]"
+
+
+def _verdict(stat: dict[str, float]) -> str:
+    if math.isnan(stat["mean"]) or stat["n"] < 2:
+        return "n/a"
+    if stat["high"] < 0:
+        return "loss"
+    if stat["low"] > 0:
+        return "gain"
+    return "no detectable difference"
+
+
+def aggregate(result: ExperimentResult) -> dict[str, Any]:
+    """Per (split, category, method): means and bootstrap CIs of the metrics; per scorer: selection."""
+    out: dict[str, Any] = {}
+    for (split, category), units in _groups(result.units).items():
+        group: dict[str, Any] = {"units": len(units), "targets": sorted({u.trial.target for u in units}),
+                                 "methods": {}, "selection": {}}
+        for method in method_order(result.plan.scorers):
+            if not any(method in u.methods for u in units):
+                continue
+            row: dict[str, Any] = {}
+            for key in ("auc", "auc_trapezoid", "diff_auc_pct", "diff_auc_trapezoid_pct", "normalised",
+                        "jump_start", "asymptote", "diff_jump_start", "diff_asymptote",
+                        *[f"auc_{c}" for c in COMPONENTS]):
+                row[key] = _ci(_values(units, method, key))
+            speeds = _values(units, method, "learning_speed")
+            reached = speeds[~np.isnan(speeds)]
+            row["learning_speed_median"] = float(np.median(reached)) if reached.size else float("nan")
+            row["learning_speed_reached"] = float(reached.size / max(1, speeds.size))
+            group["methods"][method] = row
+        for scorer in result.plan.scorers:
+            picks = [u.selection[scorer] for u in units]
+            counts: dict[str, int] = {}
+            for p in picks:
+                counts[p["pick"]] = counts.get(p["pick"], 0) + 1
+            group["selection"][scorer] = {
+                "regret_pct": _ci(np.array([p["regret_pct"] for p in picks])),
+                "top1": float(np.mean([p["top1"] for p in picks])),
+                "spearman": _ci(np.array([p["spearman"] for p in picks])),
+                "picked_extant": float(np.mean([p["pick"] == EXTANT for p in picks])),
+                "picks": counts,
+            }
+        oracle_picks: dict[str, int] = {}
+        for u in units:
+            name = next(iter(u.selection.values()))["oracle"] if u.selection else ""
+            oracle_picks[name] = oracle_picks.get(name, 0) + 1
+        group["oracle_picks"] = oracle_picks
+        out[f"{split}/{category}"] = group
+    return out
+
+
+def _binned_curves(units: Sequence[UnitOutcome], method: str, bins: int) -> np.ndarray:
+    return np.stack([metrics.binned(u.curves[method], bins) for u in units if method in u.curves])
+
+
+def plot_learning_curves(result: ExperimentResult, directory: Path) -> dict[str, Any]:
+    """One PNG per (split, category): mean and 95 % band of the per-step reward over the budget."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    budget = result.plan.config.budget
+    bins = max(10, min(80, budget // 250))
+    x = (np.arange(bins) + 0.5) * budget / bins
+    shown = ["Vanilla", *[ours(s) for s in result.plan.scorers], "Oracle"]
+    stored: dict[str, Any] = {}
+    directory.mkdir(parents=True, exist_ok=True)
+    for (split, category), units in _groups(result.units).items():
+        fig, ax = plt.subplots(figsize=(7, 4.2))
+        for method in shown:
+            mean, low, high = metrics.bootstrap_band(_binned_curves(units, method, bins))
+            (line,) = ax.plot(x, mean, label=method, lw=1.6)
+            ax.fill_between(x, low, high, color=line.get_color(), alpha=0.2, lw=0)
+            stored[f"{split}/{category}/{method}"] = {"x": x.tolist(), "mean": mean.tolist(),
+                                                      "low": low.tolist(), "high": high.tolist()}
+        for method, style in (("MPC", ":"), ("Closed", "--")):
+            level = float(np.mean([u.methods[method]["auc"] for u in units])) / budget
+            ax.axhline(level, color="grey", ls=style, lw=1, label=f"{method} (mean)")
+        ax.axvline(result.plan.config.buffer_steps, color="black", lw=0.6, alpha=0.5)
+        ax.set_xlabel("steps since the fault (buffer included)")
+        ax.set_ylabel("reward per step")
+        ax.set_title(f"{split}, {category}: {len(units)} target x seed units, 95 % bootstrap band")
+        ax.legend(fontsize=7, loc="lower right")
+        fig.tight_layout()
+        fig.savefig(directory / f"curves_{split}_{category}.png", dpi=90)
+        plt.close(fig)
+    return stored
+
+
+def plot_distances(result: ExperimentResult, directory: Path) -> list[str]:
+    """Figures 4 and 5: JSD distances between the run's policies on its buffers, and their MDS."""
+    from service.reuse.buffer import TransitionBuffer
+    from service.reuse.distances import distance_matrix, mds_embedding, normalise, plot_heatmap, plot_mds
+    from service.reuse.experiments.fmatrix import load_model
+
+    seed = result.plan.seeds[0]
+    pieces = [b for (target, s), b in sorted(result.buffers.items()) if s == seed]
+    if not pieces:
+        return []
+    buffer = TransitionBuffer(
+        **{k: np.concatenate([getattr(b, k) for b in pieces])
+           for k in ("levels", "valves", "rewards", "next_levels", "dones", "log_probs")}
+    )
+    names = list(result.policies.zips)
+    category_of = {EXTANT: None}
+    for trial in result.trials:
+        category_of[trial.target] = trial.category
+        for name in trial.library:
+            category_of.setdefault(name, None)
+    for trial in result.trials:  # library faults not themselves targets: category from the name
+        for name in trial.library:
+            if category_of.get(name) is None:
+                category_of[name] = name.rsplit("-", 1)[0]
+    categories = [category_of.get(n) for n in names]
+    policies = [load_model(result.policies.zips[n]).policy for n in names]
+    matrix = normalise(distance_matrix(policies, buffer, metric="jsd"))
+    directory.mkdir(parents=True, exist_ok=True)
+    plot_heatmap(matrix, names, categories, directory / "fig4_distances.png",
+                 title="Figure 4: JSD policy distances on the buffers (normalised)")
+    written = ["fig4_distances.png"]
+    if len(names) >= 3:
+        plot_mds(mds_embedding(matrix), names, categories, directory / "fig5_mds.png",
+                 title="Figure 5: MDS of the policy distances")
+        written.append("fig5_mds.png")
+    return written
+
+
+def _estimate(result: ExperimentResult) -> dict[str, Any]:
+    per_step = {kind: float(np.median(v)) for kind, v in result.run_seconds.items() if v}
+    runs, config = full_protocol_runs()
+    total_steps = sum(r.steps(config) for r in runs)
+    seconds = estimate_seconds(runs, config, per_step, result.workers)
+    return {"full_protocol_runs": len(runs), "full_protocol_steps": total_steps,
+            "seconds_per_step_by_kind": per_step, "workers": result.workers, "estimated_seconds": seconds}
+
+
+def _markdown(result: ExperimentResult, summary: dict[str, Any], estimate: dict[str, Any],
+              figures: list[str]) -> str:
+    plan, cfg = result.plan, result.plan.config
+    jump, asym = metrics.windows_for_budget(cfg.budget)
+    methods = method_order(plan.scorers)
+    lines = [
+        "# Policy reuse on the six-tank plant: the paper's tables 2 and 3, with intervals",
+        "",
+        "Generated by `ftc experiment` (service/reuse/experiments). Numbers are means over (target, seed)",
+        "units with 95 % percentile-bootstrap confidence intervals (10,000 resamples of whole units, so",
+        "each method-minus-Vanilla pair stays together).",
+        "",
+        "## Configuration",
+        "",
+        f"- command: `{result.command or 'n/a'}`",
+        f"- splits: {', '.join(plan.splits)}; categories: {', '.join(plan.categories)}; "
+        f"targets: {', '.join(plan.targets) if plan.targets else 'all'}",
+        f"- seeds: {len(plan.seeds)} ({', '.join(map(str, plan.seeds))}); budget {cfg.budget:,} steps from "
+        f"fault onset, of which the buffer's N = {cfg.buffer_steps} steps under the extant policy",
+        f"- windows: jump-start = first {jump:,} steps, asymptote = last {asym:,} steps (the paper's 2,000 "
+        f"and 4,000 at 40,000 steps, scaled to the budget); learning speed = steps until the "
+        f"{jump:,}-step moving average reaches 98 % of Vanilla's asymptote",
+        f"- scorers: {', '.join(plan.scorers)}; MPC horizon {cfg.mpc_horizon} steps over the 64 valve "
+        f"patterns; zero-shot J0 over {cfg.zero_shot_episodes} episodes",
+        f"- F-matrix: {int(result.timing['runs'])} runs, {int(result.timing['computed'])} computed in "
+        f"this invocation ({int(result.timing['computed_steps']):,} steps in "
+        f"{result.timing['seconds']:.0f} s), "
+        f"the rest from the cache; wall time of this invocation {result.wall_seconds:.0f} s with "
+        f"{result.workers} worker(s)",
+        "",
+    ]
+    lines += ["## Ours vs Vanilla (the paper's tables 2 and 3)", "",
+              "Total-reward AuC difference to Vanilla in percent of Vanilla's AuC. `sum` = the sum of the "
+              "per-step reward over the budget; `trapezoid` = the paper's form (per-episode returns "
+              "integrated over the episode index).", ""]
+    header = "| split | category | units | Vanilla AuC (sum) |"
+    rule = "|---|---|---|---|"
+    for s in plan.scorers:
+        header += f" {ours(s)} % (sum) | {ours(s)} % (trapezoid) |"
+        rule += "---|---|"
+    header += " paper % |"
+    rule += "---|"
+    lines += [header, rule]
+    for key, group in summary.items():
+        split, category = key.split("/")
+        vanilla_auc = _fmt(group["methods"]["Vanilla"]["auc"], 0, False)
+        row = f"| {split} | {category} | {group['units']} | {vanilla_auc} |"
+        for s in plan.scorers:
+            m = group["methods"][ours(s)]
+            row += f" {_fmt(m['diff_auc_pct'])} | {_fmt(m['diff_auc_trapezoid_pct'])} |"
+        paper = PAPER_DIFF_PCT.get((split, category))
+        row += f" {paper:+.2f} |" if paper is not None else " - |"
+        lines.append(row)
+    lines += ["", "## Every method", "",
+              "Difference to Vanilla (total-reward AuC, %), normalised score "
+              "(J - J_closed) / (J_mpc - J_closed), jump-start and asymptote (mean reward per step), "
+              "learning speed (median steps over the units that got there, and the share that did).", ""]
+    for key, group in summary.items():
+        lines += [f"### {key}", "",
+                  "| method | AuC (sum) | vs Vanilla % | normalised | jump-start | asymptote "
+                  "| learning speed |",
+                  "|---|---|---|---|---|---|---|"]
+        for method in methods:
+            if method not in group["methods"]:
+                continue
+            m = group["methods"][method]
+            speed = m["learning_speed_median"]
+            speed_text = "n/a" if math.isnan(speed) else f"{speed:,.0f} ({m['learning_speed_reached']:.0%})"
+            lines.append(
+                f"| {method} | {_fmt(m['auc'], 0, False)} | {_fmt(m['diff_auc_pct'])} | "
+                f"{_fmt(m['normalised'], 3, False)} | {m['jump_start']['mean']:.3f} | "
+                f"{m['asymptote']['mean']:.3f} | {speed_text} |"
+            )
+        lines.append("")
+    lines += ["## AuC of each reward component (mean over units)", "",
+              "`centre` is signed (positive = right-heavy); `activity` and `deficit` are costs.", ""]
+    lines += ["| split/category | method | " + " | ".join(COMPONENTS) + " |",
+              "|---|---|" + "---|" * len(COMPONENTS)]
+    for key, group in summary.items():
+        for method in methods:
+            if method in group["methods"]:
+                m = group["methods"][method]
+                lines.append(f"| {key} | {method} | " +
+                             " | ".join(f"{m[f'auc_{c}']['mean']:.1f}" for c in COMPONENTS) + " |")
+    lines += ["", "## Selection quality", "",
+              "Regret = the oracle's AuC minus the pick's, in % of the oracle's; top-1 = share of "
+              "units where the pick is the oracle's; Spearman = rank correlation between the scores "
+              "and the fine-tuned AuCs of the candidates (extant included).", "",
+              "| split/category | scorer | regret % | top-1 | Spearman | picked extant | picks |",
+              "|---|---|---|---|---|---|---|"]
+    for key, group in summary.items():
+        for scorer, sel in group["selection"].items():
+            picks = ", ".join(f"{k}: {v}" for k, v in sorted(sel["picks"].items()))
+            lines.append(f"| {key} | {scorer} | {_fmt(sel['regret_pct'], 2, False)} | {sel['top1']:.0%} | "
+                         f"{_fmt(sel['spearman'])} | {sel['picked_extant']:.0%} | {picks} |")
+        oracle = ", ".join(f"{k}: {v}" for k, v in sorted(group["oracle_picks"].items()))
+        lines.append(f"| {key} | (oracle) | 0 | 100% | - | - | {oracle} |")
+    lines += ["", "## What it shows (generated from the intervals)", ""]
+    for key, group in summary.items():
+        for s in plan.scorers:
+            stat = group["methods"][ours(s)]["diff_auc_pct"]
+            lines.append(f"- {key}, {ours(s)} vs Vanilla: {_fmt(stat)} % -> {_verdict(stat)}")
+        for method in ("Oracle", "Average", "Scratch"):
+            if method in group["methods"]:
+                stat = group["methods"][method]["diff_auc_pct"]
+                lines.append(f"- {key}, {method} vs Vanilla: {_fmt(stat)} % -> {_verdict(stat)}")
+    lines += ["", "## Figures", ""]
+    for name in figures:
+        lines.append(f"![{name}](figures/{name})")
+        lines.append("")
+    hours = estimate["estimated_seconds"] / 3600
+    per_kind = sorted(estimate["seconds_per_step_by_kind"].items())
+    rates = ", ".join(f"{k}: {v * 1e3:.2f} ms" for k, v in per_kind)
+    workers = estimate["workers"]
+    lines += ["## Cost of the full protocol on this machine", "",
+              f"Both splits, all four categories, 5 seeds, 40,000 steps: {estimate['full_protocol_runs']:,} "
+              f"runs, {estimate['full_protocol_steps']:,} environment steps. At the seconds per step "
+              f"measured here ({rates}, per worker with {workers} worker(s) running), that is about "
+              f"{hours:,.1f} hours of wall time with {workers} worker(s).", ""]
+    return "\n".join(lines)
+
+
+def write_report(result: ExperimentResult, out: Path) -> dict[str, Path]:
+    """Write report.md, results.json and the figures into ``out``; returns their paths."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    figures_dir = out / "figures"
+    summary = aggregate(result)
+    curves = plot_learning_curves(result, figures_dir)
+    figures = sorted(p.name for p in figures_dir.glob("curves_*.png"))
+    try:
+        figures += plot_distances(result, figures_dir)
+    except Exception:  # the figures are a by-product; the tables must still be written
+        logger.exception("could not draw the distance figures")
+    estimate = _estimate(result)
+    report = out / "report.md"
+    report.write_text(_markdown(result, summary, estimate, figures))
+    raw = {
+        "command": result.command,
+        "plan": {
+            "splits": list(result.plan.splits), "seeds": list(result.plan.seeds),
+            "scorers": list(result.plan.scorers), "categories": list(result.plan.categories),
+            "targets": list(result.plan.targets) if result.plan.targets else None,
+            "config": {k: v for k, v in result.plan.config.fingerprint().items()},
+        },
+        "timing": result.timing,
+        "wall_seconds": result.wall_seconds,
+        "workers": result.workers,
+        "estimate": estimate,
+        "paper_diff_pct": {f"{s}/{c}": v for (s, c), v in PAPER_DIFF_PCT.items()},
+        "summary": summary,
+        "units": [u.to_dict() for u in result.units],
+        "curves": curves,
+    }
+    raw_path = out / "results.json"
+    raw_path.write_text(json.dumps(raw, indent=1, default=_json_default, allow_nan=True))
+    return {"report": report, "results": raw_path, "figures": figures_dir}
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return str(value)
