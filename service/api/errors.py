@@ -11,8 +11,8 @@ import logging
 from typing import Any
 
 from fastapi import FastAPI, Request, status
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-from simulator.faults import FaultSpecError
 
 from library_store.errors import (
     AdaptationNotFoundError,
@@ -22,6 +22,7 @@ from library_store.errors import (
     PolicyNotFoundError,
 )
 from service.controller import SeqOutOfOrderError, UnknownPlantError
+from simulator.faults import FaultSpecError
 
 logger = logging.getLogger(__name__)
 
@@ -29,6 +30,17 @@ logger = logging.getLogger(__name__)
 def field_problem(loc: list[str | int], msg: str, kind: str) -> dict[str, Any]:
     """A body naming one field, in FastAPI's validation-error shape."""
     return {"detail": [{"loc": loc, "msg": msg, "type": kind}]}
+
+
+async def _invalid_request(_: Request, exc: Exception) -> JSONResponse:
+    # FastAPI's own handler echoes each offending input, which fails to serialise for NaN/infinity (a 500)
+    # and repeats oversize payloads: answer with where, what and why only.
+    assert isinstance(exc, RequestValidationError)
+    detail = [
+        {"loc": list(error.get("loc", ())), "msg": str(error.get("msg")), "type": str(error.get("type"))}
+        for error in exc.errors()
+    ]
+    return JSONResponse({"detail": detail}, status.HTTP_422_UNPROCESSABLE_CONTENT)
 
 
 async def _seq_out_of_order(_: Request, exc: Exception) -> JSONResponse:
@@ -61,6 +73,7 @@ async def _artifact_integrity(_: Request, exc: Exception) -> JSONResponse:
 
 def install_error_handlers(app: FastAPI) -> None:
     """Register the domain-error handlers on ``app``."""
+    app.add_exception_handler(RequestValidationError, _invalid_request)
     app.add_exception_handler(SeqOutOfOrderError, _seq_out_of_order)
     app.add_exception_handler(UnknownPlantError, _not_found)
     app.add_exception_handler(PolicyNotFoundError, _not_found)
