@@ -43,7 +43,6 @@ def test_targets_restrict_the_trials_and_bad_input_is_refused():
 
 
 def test_catalogue_has_four_categories_of_four():
-    pytest.importorskip("simulator.faults")
     table = catalogue_categories()
     assert sorted(table) == ["leaks", "pumps", "valves25", "valves50"]
     assert all(len(names) == 4 for names in table.values())

@@ -1,0 +1,183 @@
+"""``ftc experiment``: the paper's evaluation (tables 2 and 3, figures 4 and 5) with intervals.
+
+``ftc experiment single-mode|novel|all`` computes what is missing of the F-matrix (cached under
+``OUT/cache``, so an interrupted or extended run picks up where it stopped), scores the buffers, and
+writes ``OUT/report.md``, ``OUT/results.json`` and ``OUT/figures/``.
+"""
+
+from __future__ import annotations
+
+import logging
+import shlex
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+app = typer.Typer(no_args_is_help=True, help="Reproduce the paper's experiments (tables 2/3, figures 4/5).")
+
+logger = logging.getLogger(__name__)
+
+SeedsOpt = Annotated[int, typer.Option("--seeds", min=1, help="Seeds per (target, method), paired.")]
+StepsOpt = Annotated[
+    int, typer.Option("--steps", min=2, help="Step budget from fault onset (buffer included).")
+]
+ScorersOpt = Annotated[str, typer.Option("--scorers", help="Comma-separated scorer names.")]
+WorkersOpt = Annotated[int, typer.Option("--workers", min=1, help="Local worker processes.")]
+RayOpt = Annotated[str | None, typer.Option("--ray-address", help="Run the F-matrix on this Ray cluster.")]
+OutOpt = Annotated[Path, typer.Option("--out", help="Directory for the cache, report, figures and JSON.")]
+CategoriesOpt = Annotated[
+    str, typer.Option("--categories", help="Comma-separated fault categories (targets and novel libraries).")
+]
+TargetsOpt = Annotated[
+    str | None, typer.Option("--targets", help="Comma-separated target faults (a reduced run); default all.")
+]
+BufferOpt = Annotated[int, typer.Option("--buffer-steps", min=1, help="N: buffered steps before ranking.")]
+DatabaseOpt = Annotated[
+    str | None, typer.Option("--database-url", help="Library database (default: settings).")
+]
+TrainMissingOpt = Annotated[
+    int,
+    typer.Option(
+        "--train-missing",
+        min=0,
+        help="Train policies the library lacks for this many steps (kept under OUT/library, not stored).",
+    ),
+]
+HorizonOpt = Annotated[int, typer.Option("--mpc-horizon", min=1, help="MPC look-ahead in steps.")]
+ProgressOpt = Annotated[bool, typer.Option("--progress/--no-progress", help="Show progress bars.")]
+
+
+def _split_list(text: str) -> tuple[str, ...]:
+    return tuple(part.strip() for part in text.split(",") if part.strip())
+
+
+def _fail(message: str) -> None:
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(code=2)
+
+
+def _policies(names: list[str], database_url: str | None, out: Path, train_steps: int, progress: bool):
+    """The named policies from the library; missing ones trained (when asked) and cached under OUT."""
+    from service.reuse.experiments import PolicySet
+    from simulator.faults import parse_fault
+
+    zips: dict[str, bytes] = {}
+    ids: dict[str, int | None] = {}
+    missing = list(names)
+    try:
+        from library_store.store import LibraryStore
+        from service.settings import get_settings
+
+        store = LibraryStore.open(database_url or get_settings().resolved_database_url())
+        for name in names:
+            record = store.find_policy_for_fault(parse_fault(name).key)
+            if record is not None:
+                zips[name] = store.load_artifact(record.id)
+                ids[name] = record.id
+        missing = [n for n in names if n not in zips]
+    except Exception as exc:  # no database, or a schema not at head: fall back to training if allowed
+        if not train_steps:
+            _fail(f"cannot read the policy library ({exc}); run `ftc db upgrade` and `ftc train`, "
+                  "or pass --train-missing STEPS")
+        logger.warning("library unavailable (%s); training every policy", exc)
+    if missing and not train_steps:
+        _fail(f"the library has no policy for {', '.join(missing)}; run `ftc train` first "
+              "or pass --train-missing STEPS")
+    if missing:
+        from service.reuse.training import train_policy
+
+        directory = out / "library"
+        directory.mkdir(parents=True, exist_ok=True)
+        for name in missing:
+            path = directory / f"{name}__{train_steps}.zip"
+            if not path.exists():
+                typer.echo(f"training {name} for {train_steps:,} steps (not in the library)")
+                model, _ = train_policy(name, steps=train_steps, seed=0)
+                tmp = path.with_suffix(".tmp.zip")
+                model.save(tmp)
+                tmp.replace(path)
+            zips[name] = path.read_bytes()
+            ids[name] = None
+    return PolicySet(zips={n: zips[n] for n in names}, ids=ids)
+
+
+def _run(
+    splits: tuple[str, ...],
+    seeds: int,
+    steps: int,
+    scorers: str,
+    workers: int,
+    ray_address: str | None,
+    out: Path,
+    categories: str,
+    targets: str | None,
+    buffer_steps: int,
+    database_url: str | None,
+    train_missing: int,
+    mpc_horizon: int,
+    progress: bool,
+) -> None:
+    from service.reuse.experiments import ExperimentConfig, ExperimentPlan, run_experiment, write_report
+    from service.reuse.experiments.pipeline import needed_policies
+    from service.reuse.scorers import SCORERS
+
+    scorer_names = _split_list(scorers)
+    unknown = [s for s in scorer_names if s not in SCORERS]
+    if unknown or not scorer_names:
+        given = ", ".join(unknown) or "(none given)"
+        _fail(f"unknown scorer(s) {given}; known: {', '.join(sorted(SCORERS))}")
+    try:
+        config = ExperimentConfig(budget=steps, buffer_steps=buffer_steps, mpc_horizon=mpc_horizon)
+        plan = ExperimentPlan(
+            splits=splits,
+            seeds=tuple(range(seeds)),
+            scorers=scorer_names,
+            categories=_split_list(categories),
+            targets=_split_list(targets) if targets else None,
+            config=config,
+        )
+        trials = plan.trials()
+    except ValueError as exc:
+        _fail(str(exc))
+    if not trials:
+        _fail("no trials: check --categories and --targets")
+    policies = _policies(needed_policies(trials), database_url, out, train_missing, progress)
+    command = "ftc experiment " + " ".join(shlex.quote(a) for a in sys.argv[2:])
+    result = run_experiment(plan, policies, out, workers=workers, ray_address=ray_address,
+                            progress=progress, command=command)
+    paths = write_report(result, out)
+    typer.echo(f"report: {paths['report']}")
+    typer.echo(f"raw results: {paths['results']}")
+    typer.echo(f"wall time {result.wall_seconds:.0f} s with {workers} worker(s); "
+               f"{int(result.timing['computed'])} of {int(result.timing['runs'])} runs computed now")
+
+
+def _command(splits: tuple[str, ...]):
+    def command(
+        seeds: SeedsOpt = 5,
+        steps: StepsOpt = 40_000,
+        scorers: ScorersOpt = "seed-critic,seed-return",
+        workers: WorkersOpt = 2,
+        ray_address: RayOpt = None,
+        out: OutOpt = Path("results"),
+        categories: CategoriesOpt = "valves25,valves50,leaks,pumps",
+        targets: TargetsOpt = None,
+        buffer_steps: BufferOpt = 500,
+        database_url: DatabaseOpt = None,
+        train_missing: TrainMissingOpt = 0,
+        mpc_horizon: HorizonOpt = 5,
+        progress: ProgressOpt = True,
+    ) -> None:
+        _run(splits, seeds, steps, scorers, workers, ray_address, out, categories, targets, buffer_steps,
+             database_url, train_missing, mpc_horizon, progress)
+
+    return command
+
+
+app.command("single-mode", help="Leave one fault out within each category (table 2).")(
+    _command(("single-mode",))
+)
+app.command("novel", help="Target category absent from the library (table 3).")(_command(("novel",)))
+app.command("all", help="Both splits, sharing one F-matrix.")(_command(("single-mode", "novel")))
