@@ -56,6 +56,10 @@ logger = logging.getLogger(__name__)
 API_KEY_HEADER = "X-API-Key"
 FALLBACK_VALVES: tuple[int, ...] = (0,) * N_TANKS
 Transport = Literal["http", "ws"]
+#: Adaptation states after which the controller is done with a fault (library_store's final states).
+ADAPTATION_FINAL_STATUSES = frozenset({"completed", "superseded", "interrupted", "failed"})
+#: Steps between polls of the adaptation's state while the run waits for it to finish.
+ADAPTATION_POLL_STEPS = 100
 
 
 class RunnerError(RuntimeError):
@@ -365,6 +369,7 @@ class PlantRunner:
         self.result = PlantRunResult(plant_id=plant_id)
         self._run_token = uuid.uuid4().hex[:12]
         self._pending: list[_PendingDiagnosis] = []
+        self._adaptations_unsupported = False
         self._backoff_s = config.backoff_initial_s
         self._next_attempt = 0.0
         self._failing = False
@@ -541,7 +546,10 @@ class PlantRunner:
                 fallback = False
                 if mode != "nominal" and diagnosed:
                     seen_adapting = True
-                elif seen_adapting and mode == "nominal" and self.result.adaptation_done_step is None:
+                finished = seen_adapting and mode == "nominal"
+                if not finished and diagnosed and step % ADAPTATION_POLL_STEPS == 0:
+                    finished = self._adaptation_finished()
+                if finished and self.result.adaptation_done_step is None:
                     self.result.adaptation_done_step = step
                     self.log.info("plant %s: adaptation finished at step %d", self.plant_id, step)
                     if scenario.after_adaptation is not None:

@@ -215,7 +215,8 @@ def plot_run(records: Iterable[StepRecord], path: str | Path, title: str | None 
             plt.Line2D([], [], color="red", lw=1.2, label="fault injected"),
             plt.Line2D([], [], color="red", lw=1.0, ls="--", label="diagnosis sent"),
         ]
-        reward_axis.legend(handles=handles + reward_axis.get_lines(), loc="lower left", ncol=4, fontsize=7)
+        curves = [line for line in reward_axis.get_lines() if not str(line.get_label()).startswith("_")]
+        reward_axis.legend(handles=handles + curves, loc="lower left", ncol=4, fontsize=7)
     figure.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -53,12 +53,16 @@ def make_app(state: FakeState) -> FastAPI:
             raise HTTPException(status_code=401, detail="missing or wrong API key")
 
     @app.post("/v1/plants/{plant_id}/step")
-    def step(plant_id: str, body: dict[str, Any], x_api_key: str | None = Header(default=None)) -> dict[str, Any]:
+    def step(
+        plant_id: str, body: dict[str, Any], x_api_key: str | None = Header(default=None)
+    ) -> dict[str, Any]:
         check(x_api_key)
         return state.answer({**body, "plant_id": plant_id})
 
     @app.post("/v1/plants/{plant_id}/faults", status_code=202)
-    def fault(plant_id: str, body: dict[str, Any], x_api_key: str | None = Header(default=None)) -> dict[str, Any]:
+    def fault(
+        plant_id: str, body: dict[str, Any], x_api_key: str | None = Header(default=None)
+    ) -> dict[str, Any]:
         check(x_api_key)
         with state.lock:
             known = [f for f in state.faults if f["event_id"] == body["event_id"]]
@@ -98,8 +102,14 @@ class FakeServer:
         self._thread: threading.Thread | None = None
 
     def start(self) -> None:
-        config = uvicorn.Config(make_app(self.state), host="127.0.0.1", port=self.port, log_level="warning",
-                                ws="websockets", timeout_graceful_shutdown=1)
+        config = uvicorn.Config(
+            make_app(self.state),
+            host="127.0.0.1",
+            port=self.port,
+            log_level="warning",
+            ws="websockets",
+            timeout_graceful_shutdown=1,
+        )
         self._server = uvicorn.Server(config)
         self._thread = threading.Thread(target=self._server.run, daemon=True)
         self._thread.start()

@@ -33,18 +33,25 @@ def server() -> Iterator[FakeServer]:
 
 
 def config(server: FakeServer, **overrides: object) -> RunnerConfig:
-    settings: dict = {"controller_url": server.url, "api_key": KEY, "deadline_s": 2.0,
-                      "backoff_initial_s": 0.05, "backoff_max_s": 0.2}
+    settings: dict = {
+        "controller_url": server.url,
+        "api_key": KEY,
+        "deadline_s": 2.0,
+        "backoff_initial_s": 0.05,
+        "backoff_max_s": 0.2,
+    }
     settings.update(overrides)
     return RunnerConfig(**settings)
 
 
-LEAK = parse_scenario({
-    "name": "leak",
-    "seed": 4,
-    "steps": 400,
-    "events": [{"step": 40, "fault": 9, "diagnosis": {"delay": 5}}],
-})
+LEAK = parse_scenario(
+    {
+        "name": "leak",
+        "seed": 4,
+        "steps": 400,
+        "events": [{"step": 40, "fault": 9, "diagnosis": {"delay": 5}}],
+    }
+)
 
 
 @pytest.mark.parametrize("transport", ["http", "ws"])
@@ -100,8 +107,9 @@ def test_episodes_summary_splits_before_and_after_the_fault(server: FakeServer) 
 
 
 def test_after_adaptation_runs_whole_episodes_past_the_adaptation(server: FakeServer) -> None:
-    scenario = parse_scenario({"after_adaptation": {"episodes": 1, "max_steps": 5000},
-                               "events": [{"step": 10, "fault": 9}]})
+    scenario = parse_scenario(
+        {"after_adaptation": {"episodes": 1, "max_steps": 5000}, "events": [{"step": 10, "fault": 9}]}
+    )
     result = PlantRunner(scenario, "p1", config(server)).run()
     done = result.adaptation_done_step
     assert done is not None

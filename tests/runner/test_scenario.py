@@ -20,7 +20,10 @@ def write(tmp_path: Path, name: str, text: str) -> Path:
 
 
 def test_yaml_scenario_with_fault_and_delayed_diagnosis(tmp_path: Path) -> None:
-    path = write(tmp_path, "s.yaml", """
+    path = write(
+        tmp_path,
+        "s.yaml",
+        """
 name: leak
 seed: 3
 episodes: 2
@@ -28,7 +31,8 @@ events:
   - step: 120
     fault: 9
     diagnosis: {delay: 7}
-""")
+""",
+    )
     scenario = load_scenario(path)
     event = scenario.events[0]
     assert scenario.episodes == 2 and scenario.seed == 3
@@ -42,8 +46,11 @@ def test_json_scenario_with_never_and_wrong_diagnosis(tmp_path: Path) -> None:
         "steps": 500,
         "events": [
             {"step": 10, "fault": CATALOGUE[10].name, "diagnosis": "never"},
-            {"step": 20, "fault": {"kind": "leak", "tanks": [4], "magnitude": 0.005},
-             "diagnosis": {"delay": 0, "fault": 13}},
+            {
+                "step": 20,
+                "fault": {"kind": "leak", "tanks": [4], "magnitude": 0.005},
+                "diagnosis": {"delay": 0, "fault": 13},
+            },
             {"step": 30, "fault": 12, "diagnosis": {"anonymous": True}},
         ],
     }
@@ -57,7 +64,12 @@ def test_json_scenario_with_never_and_wrong_diagnosis(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize(
     ("text", "index"),
-    [("leak in tank 0", 9), ("Leak in tank 5", 12), ("pumps 2 and 3 at 10 %", 15), ("valves 1 and 3 stuck at 50 %", 5)],
+    [
+        ("leak in tank 0", 9),
+        ("Leak in tank 5", 12),
+        ("pumps 2 and 3 at 10 %", 15),
+        ("valves 1 and 3 stuck at 50 %", 5),
+    ],
 )
 def test_faults_described_in_words(text: str, index: int) -> None:
     assert resolve_fault(text).key == CATALOGUE[index].key
@@ -70,8 +82,10 @@ def test_faults_described_in_words(text: str, index: int) -> None:
         ({"episodes": 1, "events": [{"step": -1, "fault": 9}]}, "events.0.step"),
         ({"episodes": 1, "events": [{"step": 5, "fault": "no such fault"}]}, "events.0.fault"),
         ({"episodes": 1, "events": [{"step": 5, "fault": 99}]}, "events.0.fault"),
-        ({"episodes": 1, "events": [{"step": 5, "fault": 9, "diagnosis": {"delay": -2}}]},
-         "events.0.diagnosis.delay"),
+        (
+            {"episodes": 1, "events": [{"step": 5, "fault": 9, "diagnosis": {"delay": -2}}]},
+            "events.0.diagnosis.delay",
+        ),
         ({"episodes": 1, "events": [{"step": 5, "fault": 9, "diagnosis": "later"}]}, "events.0.diagnosis"),
         ({"episodes": 1, "events": [{"step": 5, "fault": 9, "when": 3}]}, "events.0.when"),
         ({"episodes": 1, "initial_levels": [0.5] * 5}, "initial_levels"),
