@@ -6,7 +6,6 @@ policies can be filtered by it.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from typing import Any
 
@@ -41,28 +40,9 @@ def canonical_fault(spec: Any) -> CanonicalFault | None:
         return None
     if hasattr(spec, "to_dict") and hasattr(spec, "key"):
         return _from_fault_object(spec)
-    try:
-        from simulator.faults import parse_fault
-    except ModuleNotFoundError as exc:
-        if exc.name not in ("simulator", "simulator.faults"):
-            raise
-        return _fallback(spec)
+    from simulator.faults import parse_fault
+
     try:
         return _from_fault_object(parse_fault(spec))
     except ValueError as exc:  # simulator.faults.FaultSpecError is a ValueError
         raise FaultSpecInvalidError(f"invalid fault {spec!r}: {exc}") from exc
-
-
-def _fallback(spec: Any) -> CanonicalFault:
-    """Used only while simulator.faults is not importable: a dict is keyed by its sorted JSON."""
-    if isinstance(spec, str):
-        try:
-            spec = json.loads(spec)
-        except json.JSONDecodeError as exc:
-            raise FaultSpecInvalidError(
-                f"cannot parse fault {spec!r}: simulator.faults is not available to resolve names"
-            ) from exc
-    if not isinstance(spec, dict):
-        raise FaultSpecInvalidError(f"cannot parse fault {spec!r} without simulator.faults")
-    key = json.dumps(spec, sort_keys=True, separators=(",", ":"))
-    return CanonicalFault(key=key, name=str(spec.get("name", key)), category=spec.get("category"), spec=spec)

@@ -1,0 +1,62 @@
+"""``ftc db``: bring the policy library's database to the schema the code needs (Alembic, explicit step)."""
+
+from __future__ import annotations
+
+import typer
+
+app = typer.Typer(no_args_is_help=True, help="Database schema migrations of the policy library.")
+
+_URL_OPTION = typer.Option(
+    None, "--database-url", help="SQLAlchemy URL (default: FTC_DATABASE_URL or SQLite)."
+)
+
+
+def _url(url: str | None) -> str:
+    from library_store.database import default_url
+
+    return url or default_url()
+
+
+def _shown(url: str) -> str:
+    from library_store.database import redacted
+
+    return redacted(url)
+
+
+@app.command()
+def upgrade(
+    revision: str = typer.Argument("head", help="Target revision."), database_url: str | None = _URL_OPTION
+) -> None:
+    """Upgrade the database to REVISION (default: head); a no-op when it is there already."""
+    from library_store import migrate
+
+    url = _url(database_url)
+    migrate.upgrade(url, revision)
+    typer.echo(f"{_shown(url)}: at revision {migrate.current(url) or '(empty)'}")
+
+
+@app.command()
+def current(database_url: str | None = _URL_OPTION) -> None:
+    """Show the database's revision and whether it is at head."""
+    from library_store import migrate
+
+    url = _url(database_url)
+    revision = migrate.current(url)
+    head = migrate.head_revision()
+    state = "at head" if revision == head else f"not at head {head}: run `ftc db upgrade`"
+    typer.echo(f"{_shown(url)}: revision {revision or '(empty)'} ({state})")
+
+
+@app.command()
+def downgrade(
+    revision: str = typer.Argument(
+        ..., help='Target revision: "-1" for one step, "base" for an empty schema.'
+    ),
+    database_url: str | None = _URL_OPTION,
+) -> None:
+    """Downgrade the database to REVISION (``base`` drops every table of the library)."""
+    from library_store import migrate
+
+    url = _url(database_url)
+    migrate.downgrade(url, revision)
+    typer.echo(f"{_shown(url)}: at revision {migrate.current(url) or '(empty)'}")
