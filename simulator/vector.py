@@ -1,0 +1,409 @@
+"""Batched environments: many plants per numpy call, for training and experiments.
+
+:class:`PlantBatch` holds N plants (levels, per-plant fault parameters, step counters, one seeded random
+generator per plant) and steps them all with :func:`simulator.plant.step_batch`, resetting the plants
+whose episode ended on the same call. Two faces share it:
+
+* :class:`FuelTanksVecEnv`, a Stable-Baselines3 ``VecEnv`` (autoreset as SB3 expects: the returned
+  observation of a finished plant is its new episode's first one; the last one is in
+  ``infos[i]["terminal_observation"]`` and ``infos[i]["TimeLimit.truncated"]`` tells a time-out);
+* :class:`FuelTanksVectorEnv` (from :func:`make_vector_env`), a Gymnasium ``VectorEnv`` in the
+  ``SAME_STEP`` autoreset mode (``infos["final_obs"]`` and ``infos["_final_obs"]``).
+
+Plant i seeded with s + i follows exactly the episodes of ``FuelTanksEnv`` reset with seed s + i and
+then without seeds, under the same actions (tested), so results carry over between the two forms.
+``faults`` is None (nominal), one fault spec for every plant, or a list with one spec per plant (a
+single fault with several components is then given as ``{"components": [...]}``, a JSON string or a
+:class:`~simulator.faults.Fault`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
+
+from simulator.episode import MAX_EPISODE_STEPS, checked_levels, random_levels, wings_empty
+from simulator.faults import Fault, parse_fault
+from simulator.plant import N_TANKS, BatchParams, step_batch
+from simulator.reward import COMPONENTS, compute_reward
+
+__all__ = ["PlantBatch", "FuelTanksVecEnv", "FuelTanksVectorEnv", "make_vector_env", "resolve_faults"]
+
+
+def resolve_faults(faults: object, n: int) -> list[Fault]:
+    """One :class:`Fault` per plant from ``None``, one spec, or a list of ``n`` specs."""
+    if isinstance(faults, list):
+        if len(faults) != n:
+            raise ValueError(f"faults: a list must hold one fault per plant ({n}), got {len(faults)}")
+        return [parse_fault(spec) for spec in faults]
+    fault = parse_fault(faults)
+    return [fault] * n
+
+
+class PlantBatch:
+    """N plants with episodes: the state and rules both vector environments share.
+
+    :param n: number of plants
+    :param faults: None, one spec, or a list of n specs (each plant's own fault between resets)
+    :param max_episode_steps: truncation horizon
+    """
+
+    def __init__(self, n: int, faults: object = None, max_episode_steps: int = MAX_EPISODE_STEPS) -> None:
+        if n < 1:
+            raise ValueError(f"the number of plants must be >= 1, got {n}")
+        self.n = int(n)
+        self.max_episode_steps = int(max_episode_steps)
+        self.default_faults: list[Fault] = resolve_faults(faults, self.n)
+        self.faults: list[Fault] = list(self.default_faults)
+        unique: dict[str, int] = {}
+        params = []
+        rows = np.empty(self.n, dtype=np.intp)
+        for i, fault in enumerate(self.default_faults):
+            if fault.key not in unique:
+                unique[fault.key] = len(params)
+                params.append(fault.apply())
+            rows[i] = unique[fault.key]
+        self.params: BatchParams = BatchParams.stack(params).take(rows)
+        self.levels = np.repeat(self.params.height[:1], self.n, axis=0)
+        self.elapsed = np.zeros(self.n, dtype=np.int64)
+        self.valves = np.zeros((self.n, N_TANKS), dtype=np.int8)
+        self._overridden = np.zeros(self.n, dtype=bool)  # fault differs from the default this episode
+        self._rngs: list[np.random.Generator | None] = [None] * self.n
+
+    def set_fault(self, row: int, fault: Fault) -> None:
+        """Plant ``row`` runs with ``fault`` from now on (until its next reset)."""
+        self.faults[row] = fault
+        self.params.set_row(row, fault.apply())
+        self._overridden[row] = fault.key != self.default_faults[row].key
+
+    def seed(self, row: int, seed: int | None) -> None:
+        """A fresh generator for plant ``row`` (as ``gymnasium.Env.reset(seed=seed)`` makes one)."""
+        self._rngs[row] = seeding.np_random(seed)[0]
+
+    def reset_rows(self, rows: Iterable[int], options: Sequence[dict[str, Any] | None] | None = None) -> None:
+        """Start a new episode for the given plants; ``options[k]`` as for ``FuelTanksEnv.reset``."""
+        for k, row in enumerate(rows):
+            option = (options[k] if options is not None else None) or {}
+            unknown = set(option) - {"levels", "fault"}
+            if unknown:
+                raise ValueError(f"unknown reset options {sorted(unknown)}; allowed: levels, fault")
+            if option.get("fault") is not None:
+                self.set_fault(row, parse_fault(option["fault"]))
+            elif self._overridden[row]:
+                self.set_fault(row, self.default_faults[row])
+            rng = self._rngs[row]
+            if rng is None:
+                rng = self._rngs[row] = seeding.np_random(None)[0]
+            height = self.params.height[row]
+            if option.get("levels") is not None:
+                self.levels[row] = checked_levels(option["levels"], height)
+            else:
+                self.levels[row] = random_levels(rng, height)
+            self.elapsed[row] = 0
+            self.valves[row] = 0
+
+    def step(self, valves: np.ndarray) -> dict[str, Any]:
+        """One control step of every plant, with autoreset of the finished ones.
+
+        :return: dict with ``obs`` (levels after autoreset), ``reward``, ``terminated``, ``truncated``,
+            ``components`` (dict of arrays), ``supplied``, ``leaked``, ``done_rows`` (indices) and
+            ``final_levels`` (their last levels, ``(len(done_rows), 6)``)
+        """
+        valves = np.asarray(valves)
+        if valves.shape != (self.n, N_TANKS):
+            raise ValueError(f"actions must have shape ({self.n}, {N_TANKS}), got {valves.shape}")
+        result = step_batch(self.levels, valves, self.params)
+        reward, components = compute_reward(result.levels, valves, result.supplied, self.params)
+        self.levels = result.levels
+        self.valves[:] = valves > 0.5
+        self.elapsed += 1
+        terminated = wings_empty(self.levels)
+        truncated = self.elapsed >= self.max_episode_steps
+        done_rows = np.flatnonzero(terminated | truncated)
+        final_levels = self.levels[done_rows].copy()
+        if done_rows.size:
+            self.reset_rows(done_rows.tolist())
+        return {
+            "obs": self.levels.copy(),
+            "reward": reward,
+            "terminated": terminated,
+            "truncated": truncated,
+            "components": components,
+            "supplied": result.supplied,
+            "leaked": result.leaked,
+            "done_rows": done_rows,
+            "final_levels": final_levels,
+        }
+
+    def image(self, row: int) -> np.ndarray:
+        """An RGB picture of plant ``row`` (see :mod:`simulator.render`)."""
+        from simulator.render import draw_plant
+
+        return draw_plant(
+            self.levels[row], self.valves[row], self.params.row(row), fault=self.faults[row],
+            step=int(self.elapsed[row]),
+        )
+
+
+def _observation_space(batch: PlantBatch) -> spaces.Box:
+    return spaces.Box(0.0, batch.params.height[0].copy(), shape=(N_TANKS,), dtype=np.float64)
+
+
+class FuelTanksVecEnv(VecEnv):
+    """A Stable-Baselines3 ``VecEnv`` of N plants backed by one :class:`PlantBatch`.
+
+    :param n_envs: number of plants
+    :param faults: None, one fault spec, or a list of one spec per plant
+    :param seed: plant i's first reset uses seed + i (like ``VecEnv.seed``); None draws fresh entropy
+    :param render_mode: None or ``"rgb_array"``
+    :param max_episode_steps: truncation horizon (300)
+    :param step_infos: put ``components``, ``supplied``, ``leaked`` and ``fault`` in every step's info
+        dict (as ``FuelTanksEnv`` does); turn off for large batches, where building N dicts per step
+        costs more than the plant itself. ``last_components`` always holds the batch arrays.
+    """
+
+    def __init__(
+        self,
+        n_envs: int,
+        faults: object = None,
+        seed: int | None = None,
+        render_mode: str | None = None,
+        max_episode_steps: int = MAX_EPISODE_STEPS,
+        step_infos: bool = True,
+    ) -> None:
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.batch = PlantBatch(n_envs, faults, max_episode_steps)
+        self._render_mode = render_mode
+        self.step_infos = step_infos
+        self.last_components: dict[str, np.ndarray] = {}
+        self._actions: np.ndarray | None = None
+        super().__init__(n_envs, _observation_space(self.batch), spaces.MultiBinary(N_TANKS))
+        if seed is not None:
+            self.seed(seed)
+
+    # -- VecEnv API -------------------------------------------------------------------------------
+
+    def reset(self) -> np.ndarray:
+        """Reset every plant (seeds from :meth:`seed`, options from :meth:`set_options`, used once)."""
+        batch = self.batch
+        for row, seed in enumerate(self._seeds):
+            if seed is not None:
+                batch.seed(row, seed)
+        batch.reset_rows(range(self.num_envs), self._options)
+        self._reset_seeds()
+        self._reset_options()
+        self.reset_infos = [{"fault": fault.name} for fault in batch.faults]
+        return batch.levels.copy()
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = np.asarray(actions)
+
+    def step_wait(self) -> VecEnvStepReturn:
+        if self._actions is None:
+            raise RuntimeError("step_wait() called before step_async()")
+        out = self.batch.step(self._actions.reshape(self.num_envs, N_TANKS))
+        self._actions = None
+        self.last_components = out["components"]
+        terminated, truncated = out["terminated"], out["truncated"]
+        time_limit = (truncated & ~terminated).tolist()
+        if self.step_infos:
+            columns = [out["components"][name].tolist() for name in COMPONENTS]
+            supplied = out["supplied"].tolist()
+            leaked = out["leaked"].tolist()
+            infos: list[dict[str, Any]] = [
+                {
+                    "components": dict(zip(COMPONENTS, values, strict=True)),
+                    "supplied": supplied[i],
+                    "leaked": leaked[i],
+                    "fault": self.batch.faults[i].name,
+                    "TimeLimit.truncated": time_limit[i],
+                }
+                for i, values in enumerate(zip(*columns, strict=True))
+            ]
+        else:
+            infos = [{"TimeLimit.truncated": flag} for flag in time_limit]
+        for k, row in enumerate(out["done_rows"].tolist()):
+            infos[row]["terminal_observation"] = out["final_levels"][k]
+            self.reset_infos[row] = {"fault": self.batch.faults[row].name}
+        dones = terminated | truncated
+        return out["obs"], out["reward"], dones, infos
+
+    def close(self) -> None:
+        """Nothing to release (no subprocesses)."""
+
+    def _indices(self, indices: VecEnvIndices) -> list[int]:
+        return list(self._get_indices(indices))
+
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        """Per-plant ``render_mode``, ``fault``, ``default_fault``, ``levels``, ``params``, ``elapsed_steps``."""
+        rows = self._indices(indices)
+        batch = self.batch
+        getters = {
+            "render_mode": lambda i: self._render_mode,
+            "fault": lambda i: batch.faults[i],
+            "default_fault": lambda i: batch.default_faults[i],
+            "levels": lambda i: batch.levels[i].copy(),
+            "params": lambda i: batch.params.row(i),
+            "elapsed_steps": lambda i: int(batch.elapsed[i]),
+            "max_episode_steps": lambda i: batch.max_episode_steps,
+        }
+        if attr_name not in getters:
+            raise AttributeError(f"FuelTanksVecEnv has no per-plant attribute {attr_name!r}; known: {sorted(getters)}")
+        return [getters[attr_name](i) for i in rows]
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        """Only ``default_fault`` can be set (a spec; it applies from each plant's next reset)."""
+        if attr_name != "default_fault":
+            raise AttributeError(f"FuelTanksVecEnv can only set 'default_fault', not {attr_name!r}")
+        fault = parse_fault(value)
+        for i in self._indices(indices):
+            self.batch.default_faults[i] = fault
+
+    def env_method(
+        self, method_name: str, *method_args: Any, indices: VecEnvIndices = None, **method_kwargs: Any
+    ) -> list[Any]:
+        """``inject_fault(spec)`` (abrupt fault, levels kept) and ``render()`` per plant."""
+        rows = self._indices(indices)
+        if method_name == "inject_fault":
+            return [self.inject_fault(*method_args, indices=[i], **method_kwargs)[0] for i in rows]
+        if method_name == "render":
+            return [self.batch.image(i) for i in rows]
+        raise AttributeError(f"FuelTanksVecEnv has no per-plant method {method_name!r}; known: inject_fault, render")
+
+    def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
+        return [False for _ in self._indices(indices)]
+
+    def get_images(self) -> Sequence[np.ndarray | None]:
+        if self._render_mode != "rgb_array":
+            return [None for _ in range(self.num_envs)]
+        return [self.batch.image(i) for i in range(self.num_envs)]
+
+    # -- faults -----------------------------------------------------------------------------------
+
+    def inject_fault(self, spec: object, indices: VecEnvIndices = None) -> list[Fault]:
+        """An abrupt fault in the given plants (all by default), keeping their levels."""
+        fault = parse_fault(spec)
+        rows = self._indices(indices)
+        for i in rows:
+            self.batch.set_fault(i, fault)
+        return [fault] * len(rows)
+
+
+class FuelTanksVectorEnv(gym.vector.VectorEnv):
+    """A Gymnasium ``VectorEnv`` of N plants (autoreset mode ``SAME_STEP``).
+
+    ``reset(seed=s)`` seeds plant i with s + i (or ``seed[i]`` from a list); ``options`` may hold
+    ``levels`` ((6,) for all or (N, 6)) and ``fault`` (one spec for all, or a list of N).
+    ``step`` returns infos ``components`` (dict of (N,) arrays), ``supplied``, ``leaked`` and, for
+    plants whose episode ended, ``final_obs`` (object array) with the mask ``_final_obs``.
+    """
+
+    metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "autoreset_mode": AutoresetMode.SAME_STEP}
+
+    def __init__(
+        self,
+        num_envs: int,
+        faults: object = None,
+        render_mode: str | None = None,
+        max_episode_steps: int = MAX_EPISODE_STEPS,
+        seed: int | None = None,
+    ) -> None:
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.batch = PlantBatch(num_envs, faults, max_episode_steps)
+        self.num_envs = int(num_envs)
+        self.render_mode = render_mode
+        self.single_observation_space = _observation_space(self.batch)
+        self.single_action_space = spaces.MultiBinary(N_TANKS)
+        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
+        self._pending_seed = seed
+
+    def reset(
+        self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        if seed is None and self._pending_seed is not None:
+            seed = self._pending_seed
+        self._pending_seed = None
+        n = self.num_envs
+        if seed is not None:
+            seeds = [seed + i for i in range(n)] if isinstance(seed, int) else list(seed)
+            if len(seeds) != n:
+                raise ValueError(f"seed: a list must hold {n} seeds, got {len(seeds)}")
+            for row, row_seed in enumerate(seeds):
+                self.batch.seed(row, row_seed)
+        per_row: list[dict[str, Any] | None] = [None] * n
+        if options:
+            unknown = set(options) - {"levels", "fault"}
+            if unknown:
+                raise ValueError(f"unknown reset options {sorted(unknown)}; allowed: levels, fault")
+            faults = resolve_faults(options["fault"], n) if options.get("fault") is not None else [None] * n
+            levels = options.get("levels")
+            if levels is not None:
+                array = np.asarray(levels, dtype=np.float64)
+                levels_rows = [array] * n if array.ndim == 1 else list(array)
+                if len(levels_rows) != n:
+                    raise ValueError(f"reset option 'levels' must be (6,) or ({n}, 6), got {array.shape}")
+            else:
+                levels_rows = [None] * n
+            per_row = [{"fault": faults[i], "levels": levels_rows[i]} for i in range(n)]
+        self.batch.reset_rows(range(n), per_row)
+        return self.batch.levels.copy(), {"fault": np.array([f.name for f in self.batch.faults], dtype=object)}
+
+    def step(
+        self, actions: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        out = self.batch.step(np.asarray(actions).reshape(self.num_envs, N_TANKS))
+        infos: dict[str, Any] = {
+            "components": out["components"],
+            "supplied": out["supplied"],
+            "leaked": out["leaked"],
+        }
+        if out["done_rows"].size:
+            final_obs = np.full(self.num_envs, None, dtype=object)
+            mask = np.zeros(self.num_envs, dtype=bool)
+            for k, row in enumerate(out["done_rows"].tolist()):
+                final_obs[row] = out["final_levels"][k]
+                mask[row] = True
+            infos["final_obs"] = final_obs
+            infos["_final_obs"] = mask
+        return out["obs"], out["reward"], out["terminated"], out["truncated"], infos
+
+    def inject_fault(self, spec: object, indices: Sequence[int] | None = None) -> Fault:
+        """An abrupt fault in the given plants (all by default), keeping their levels."""
+        fault = parse_fault(spec)
+        for i in range(self.num_envs) if indices is None else indices:
+            self.batch.set_fault(int(i), fault)
+        return fault
+
+    def render(self) -> tuple[np.ndarray, ...] | None:
+        if self.render_mode != "rgb_array":
+            return None
+        return tuple(self.batch.image(i) for i in range(self.num_envs))
+
+
+def make_vector_env(
+    num_envs: int,
+    faults: object = None,
+    seed: int | None = None,
+    render_mode: str | None = None,
+    max_episode_steps: int = MAX_EPISODE_STEPS,
+    **kwargs: Any,
+) -> FuelTanksVectorEnv:
+    """A Gymnasium ``VectorEnv`` of ``num_envs`` plants (also ``gymnasium.make_vec("FuelTanks-v0", n)``).
+
+    ``fault=`` (the single-env keyword) is accepted as an alias of ``faults``.
+    """
+    if "fault" in kwargs:
+        faults = kwargs.pop("fault")
+    if kwargs:
+        raise TypeError(f"unexpected arguments {sorted(kwargs)}")
+    return FuelTanksVectorEnv(num_envs, faults, render_mode, max_episode_steps, seed)
