@@ -259,14 +259,16 @@ class WebSocketStepChannel:
 
         headers = {API_KEY_HEADER: self.api_key} if self.api_key else None
         try:
-            return connect(
+            connection = connect(
                 self.url, additional_headers=headers, open_timeout=self.deadline_s, close_timeout=0.5
             )
+            # entered as a context manager (websockets >= 17 warns otherwise); reset() closes it
+            return connection.__enter__()
         except InvalidStatus as exc:
             status = exc.response.status_code
             if 400 <= status < 500:
                 raise ControllerRejectedError(
-                    status, exc.response.body.decode(errors="replace"), "stream"
+                    status, (exc.response.body or b"").decode(errors="replace"), "stream"
                 ) from exc
             raise ControllerUnavailableError(f"stream: HTTP {status}") from exc
         except (OSError, TimeoutError) as exc:
@@ -282,7 +284,9 @@ class WebSocketStepChannel:
             while True:
                 answer = json.loads(self._connection.recv(timeout=self.deadline_s))
                 if "error" in answer and "valves" not in answer:
-                    error = answer["error"] if isinstance(answer["error"], dict) else {"detail": answer["error"]}
+                    error = (
+                        answer["error"] if isinstance(answer["error"], dict) else {"detail": answer["error"]}
+                    )
                     status = int(error.get("status", 400))
                     raise ControllerRejectedError(status, error.get("detail"), f"step {message['seq']}")
                 if answer.get("seq") == message["seq"]:
@@ -448,6 +452,23 @@ class PlantRunner:
                 step,
                 adaptation_id,
             )
+
+    def _adaptation_finished(self) -> bool:
+        """Whether the controller reports the latest adaptation in a final state (completed, failed, ...).
+
+        Covers adaptations whose mode changes the step answers do not show (a known fault's policy reused
+        at once). A controller without the adaptations route (or an unreachable one) just says no.
+        """
+        if not self.result.adaptation_ids or self._adaptations_unsupported:
+            return False
+        try:
+            adaptation = self.client.adaptation(self.result.adaptation_ids[-1])
+        except ControllerRejectedError:
+            self._adaptations_unsupported = True
+            return False
+        except ControllerUnavailableError:
+            return False
+        return str(adaptation.get("status")) in ADAPTATION_FINAL_STATUSES
 
     def _message(
         self,

@@ -107,7 +107,7 @@ class FakeServer:
             host="127.0.0.1",
             port=self.port,
             log_level="warning",
-            ws="websockets",
+            ws="websockets-sansio",
             timeout_graceful_shutdown=1,
         )
         self._server = uvicorn.Server(config)

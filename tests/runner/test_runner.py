@@ -20,7 +20,7 @@ from simulator.runner import (
     run_plants,
 )
 from simulator.scenario import parse_scenario
-from simulator.telemetry import TelemetryWriter, csv_columns, plot_run, read_telemetry
+from simulator.telemetry import StepRecord, TelemetryWriter, csv_columns, plot_run, read_telemetry
 from tests.runner.fake_controller import KEY, VALVES, FakeServer
 
 
@@ -122,8 +122,8 @@ def test_controller_stopped_mid_run_fallback_then_reconnect(server: FakeServer) 
     """The controller goes away at step 60 and comes back later: fallback steps, then control again."""
     restarted = threading.Event()
 
-    def outage(record: object) -> None:
-        if getattr(record, "step") == 60:
+    def outage(record: StepRecord) -> None:
+        if record.step == 60:
             server.stop()  # synchronous: the next step finds nobody listening
             timer = threading.Timer(0.8, lambda: (server.start(), restarted.set()))
             timer.start()
