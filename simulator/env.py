@@ -117,7 +117,9 @@ class FuelTanksEnv(gym.Env[np.ndarray, np.ndarray]):
         max_episode_steps: int = MAX_EPISODE_STEPS,
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+            raise ValueError(
+                f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}"
+            )
         if max_episode_steps < 1:
             raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}")
         self.render_mode = render_mode
@@ -170,7 +172,8 @@ class FuelTanksEnv(gym.Env[np.ndarray, np.ndarray]):
         unknown = set(options) - set(RESET_OPTIONS)
         if unknown:
             raise ValueError(f"unknown reset options {sorted(unknown)}; allowed: {', '.join(RESET_OPTIONS)}")
-        self._set_fault(parse_fault(options["fault"]) if options.get("fault") is not None else self.default_fault)
+        fault_spec = options.get("fault")
+        self._set_fault(parse_fault(fault_spec) if fault_spec is not None else self.default_fault)
         height = self._params.height
         if options.get("levels") is not None:
             levels = checked_levels(options["levels"], height)

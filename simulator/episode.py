@@ -27,7 +27,9 @@ def checked_levels(levels: object, height: np.ndarray) -> np.ndarray:
     try:
         array = np.array(levels, dtype=np.float64)
     except (TypeError, ValueError):
-        raise ValueError(f"reset option 'levels' must be {N_TANKS} numbers in [0, H], got {levels!r}") from None
+        raise ValueError(
+            f"reset option 'levels' must be {N_TANKS} numbers in [0, H], got {levels!r}"
+        ) from None
     if array.shape != (N_TANKS,) or not np.all(np.isfinite(array)):
         raise ValueError(f"reset option 'levels' must be {N_TANKS} finite numbers, got {levels!r}")
     if np.any(array < 0.0) or np.any(array > height):

@@ -309,7 +309,8 @@ def parse_fault(spec: object) -> Fault:
             if isinstance(components, str | bytes | Mapping) or not isinstance(components, Iterable):
                 raise FaultSpecError("components", "a list of dicts {kind, tanks, magnitude}", components)
             name = spec.get("name")
-            return _from_components([_component(c) for c in components], name if isinstance(name, str) else None)
+            parsed = [_component(c) for c in components]
+            return _from_components(parsed, name if isinstance(name, str) else None)
         return _from_components([_component(spec)])
     if isinstance(spec, list | tuple):
         return _from_components([_component(c) for c in spec])

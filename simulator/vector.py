@@ -243,7 +243,8 @@ class FuelTanksVecEnv(VecEnv):
         return list(self._get_indices(indices))
 
     def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
-        """Per-plant ``render_mode``, ``fault``, ``default_fault``, ``levels``, ``params``, ``elapsed_steps``."""
+        """Per-plant ``render_mode``, ``fault``, ``default_fault``, ``levels``, ``params``, ``elapsed_steps``,
+        ``max_episode_steps``."""
         rows = self._indices(indices)
         batch = self.batch
         getters = {
@@ -256,7 +257,9 @@ class FuelTanksVecEnv(VecEnv):
             "max_episode_steps": lambda i: batch.max_episode_steps,
         }
         if attr_name not in getters:
-            raise AttributeError(f"FuelTanksVecEnv has no per-plant attribute {attr_name!r}; known: {sorted(getters)}")
+            raise AttributeError(
+                f"FuelTanksVecEnv has no per-plant attribute {attr_name!r}; known: {sorted(getters)}"
+            )
         return [getters[attr_name](i) for i in rows]
 
     def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
@@ -276,7 +279,9 @@ class FuelTanksVecEnv(VecEnv):
             return [self.inject_fault(*method_args, indices=[i], **method_kwargs)[0] for i in rows]
         if method_name == "render":
             return [self.batch.image(i) for i in rows]
-        raise AttributeError(f"FuelTanksVecEnv has no per-plant method {method_name!r}; known: inject_fault, render")
+        raise AttributeError(
+            f"FuelTanksVecEnv has no per-plant method {method_name!r}; known: inject_fault, render"
+        )
 
     def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
         return [False for _ in self._indices(indices)]
@@ -356,7 +361,8 @@ class FuelTanksVectorEnv(gym.vector.VectorEnv):
                 levels_rows = [None] * n
             per_row = [{"fault": faults[i], "levels": levels_rows[i]} for i in range(n)]
         self.batch.reset_rows(range(n), per_row)
-        return self.batch.levels.copy(), {"fault": np.array([f.name for f in self.batch.faults], dtype=object)}
+        names = np.array([f.name for f in self.batch.faults], dtype=object)
+        return self.batch.levels.copy(), {"fault": names}
 
     def step(
         self, actions: np.ndarray
