@@ -1,0 +1,489 @@
+"""The one PPO configuration, library training and evaluation (method.md, "PPO settings").
+
+Everything that learns a policy -- the library (``ftc train``), online fine-tuning after a fault, the
+experiments -- builds its PPO with :func:`make_ppo` from :data:`PPO_CONFIG`, so there is exactly one
+configuration. What the paper fixes is kept: separate 6-96-96 tanh actor and critic, Adam, gamma 0.99,
+clip 0.2, entropy 0.01, Monte-Carlo returns (``gae_lambda`` 1), 500 environment steps per update and 10
+epochs over them. What it leaves to the implementation was tuned once on the nominal plant
+(benchmarks/tune_ppo.py, figures in the README):
+
+- ``reward_scale``: every reward is multiplied by :data:`REWARD_SCALE` before PPO sees it (in training
+  *and* in online fine-tuning; :func:`scale_reward`). The plant pays about 1.6 per step and an episode
+  about 490, so unscaled discounted returns are ~100: the critic's squared error then dominates the
+  joint loss, and SB3's global gradient-norm clip (0.5) shrinks the actor's gradient to almost nothing.
+  A constant factor changes no optimal policy.
+- ``learning_rate`` and the rollout layout ``n_envs x n_steps`` = 500 (the batched
+  :class:`simulator.env.FuelTanksVecEnv`), ``batch_size``.
+- the budget ``total_steps`` (the paper's 40,000 is the reference; see the README for both).
+
+Evaluation (:func:`evaluate`) is deterministic: a valve is open when the policy's Bernoulli probability
+exceeds 1/2 (SB3's ``deterministic=True``), the same for every fault, over seeded episodes shared by all
+controllers compared (learned policies and the rules of :mod:`service.reuse.rules`).
+
+Library training runs one process per policy (``concurrent.futures`` with the spawn start method,
+``torch.set_num_threads(1)`` in each) or, with a Ray address, one Ray task per policy
+(:func:`train_many`). Workers return the policy as SB3 zip bytes; only the parent writes to the library,
+one transaction per policy, so an interrupted run leaves no half-written policy.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import logging
+import multiprocessing
+import queue
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecMonitor
+from torch import nn
+
+logger = logging.getLogger(__name__)
+
+#: Constant factor applied to every reward PPO learns from (training and online fine-tuning alike).
+REWARD_SCALE = 0.01
+#: Environment steps per PPO update (all parallel environments together), as in the paper.
+ROLLOUT_STEPS = 500
+#: Seeds of the evaluation episodes: episode i is reset with seed EVAL_SEED + i.
+EVAL_SEED = 10_000
+EVAL_EPISODES = 10
+
+PPO_CONFIG: dict[str, Any] = {
+    "learning_rate": 1e-3,
+    "n_envs": 10,
+    "rollout_steps": ROLLOUT_STEPS,
+    "batch_size": 100,
+    "n_epochs": 10,
+    "gamma": 0.99,
+    "gae_lambda": 1.0,
+    "clip_range": 0.2,
+    "ent_coef": 0.01,
+    "vf_coef": 0.5,
+    "max_grad_norm": 0.5,
+    "normalize_advantage": True,
+    "reward_scale": REWARD_SCALE,
+    "net_arch": {"pi": [96, 96], "vf": [96, 96]},
+    "activation": "tanh",
+    "total_steps": 40_000,
+}
+
+_ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU}
+_PPO_KEYS = (
+    "learning_rate",
+    "batch_size",
+    "n_epochs",
+    "gamma",
+    "gae_lambda",
+    "clip_range",
+    "ent_coef",
+    "vf_coef",
+    "max_grad_norm",
+    "normalize_advantage",
+)
+
+
+def scale_reward(reward: float | np.ndarray) -> float | np.ndarray:
+    """The reward as PPO learns from it (``reward * REWARD_SCALE``); online fine-tuning uses this too."""
+    return reward * PPO_CONFIG["reward_scale"]
+
+
+def config_hash(config: dict[str, Any] | None = None, steps: int | None = None) -> str:
+    """Short stable hash of a configuration (and budget): a library policy's identity with fault and seed."""
+    body = dict(config or PPO_CONFIG)
+    if steps is not None:
+        body["total_steps"] = int(steps)
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+class ScaledReward(VecEnvWrapper):
+    """Multiplies the rewards of a VecEnv by a constant (episode statistics below it stay in plant units)."""
+
+    def __init__(self, venv: VecEnv, scale: float) -> None:
+        super().__init__(venv)
+        self.scale = float(scale)
+
+    def reset(self) -> Any:
+        return self.venv.reset()
+
+    def step_wait(self) -> Any:
+        observations, rewards, dones, infos = self.venv.step_wait()
+        return observations, rewards * self.scale, dones, infos
+
+
+def make_ppo(env: Any, seed: int = 0, **overrides: Any) -> PPO:
+    """A PPO with :data:`PPO_CONFIG` (keys of it overridden by ``overrides``) on ``env``.
+
+    ``env`` is a VecEnv (e.g. :class:`simulator.env.FuelTanksVecEnv`) or a gymnasium Env (wrapped in a
+    one-environment VecEnv). Each update uses ``rollout_steps`` environment steps in total, so
+    ``n_steps = rollout_steps // num_envs``. The env is wrapped in a VecMonitor (episode returns in
+    plant units) and then, when ``reward_scale`` is not 1, in :class:`ScaledReward`. ``env``
+    may be None for a model that is only trained by feeding its rollout buffer (online fine-tuning).
+    """
+    config = {**PPO_CONFIG, **overrides}
+    unknown = set(overrides) - set(PPO_CONFIG) - {"n_steps", "device", "verbose"}
+    if unknown:
+        raise ValueError(f"unknown PPO settings {sorted(unknown)}; known: {sorted(PPO_CONFIG)}")
+    if env is not None and not isinstance(env, VecEnv):
+        from stable_baselines3.common.vec_env import DummyVecEnv
+
+        single = env
+        env = DummyVecEnv([lambda: single])
+    n_envs = env.num_envs if env is not None else 1
+    n_steps = int(config.get("n_steps") or max(1, config["rollout_steps"] // n_envs))
+    if env is not None:
+        if not _has_monitor(env):
+            env = VecMonitor(env)
+        if config["reward_scale"] != 1.0:
+            env = ScaledReward(env, config["reward_scale"])
+    kwargs = {key: config[key] for key in _PPO_KEYS}
+    batch = min(int(kwargs["batch_size"]), n_steps * n_envs)
+    kwargs["batch_size"] = batch
+    policy_kwargs = {
+        "net_arch": copy.deepcopy(config["net_arch"]),
+        "activation_fn": _ACTIVATIONS[config["activation"]],
+    }
+    model = PPO(
+        "MlpPolicy",
+        env,
+        n_steps=n_steps,
+        seed=seed,
+        device=config.get("device", "cpu"),
+        verbose=config.get("verbose", 0),
+        policy_kwargs=policy_kwargs,
+        _init_setup_model=env is not None,
+        **kwargs,
+    )
+    return model
+
+
+def _has_monitor(env: VecEnv) -> bool:
+    while isinstance(env, VecEnvWrapper):
+        if isinstance(env, VecMonitor):
+            return True
+        env = env.venv
+    return False
+
+
+# --------------------------------------------------------------------------------------- evaluation
+def _act_batch(controller: Any, levels: np.ndarray, deterministic: bool) -> np.ndarray:
+    if hasattr(controller, "predict"):
+        actions, _ = controller.predict(levels, deterministic=deterministic)
+        return np.asarray(actions, dtype=np.int8).reshape(-1, 6)
+    return np.asarray(controller.act(levels), dtype=np.int8).reshape(-1, 6)
+
+
+def evaluate(
+    policy_or_rule: Any,
+    fault: Any = None,
+    episodes: int = EVAL_EPISODES,
+    seed: int = EVAL_SEED,
+    deterministic: bool = True,
+) -> dict[str, Any]:
+    """Mean return of a PPO model (or a rule from :mod:`service.reuse.rules`) on ``fault``.
+
+    Episode i starts from ``env.reset(seed=seed + i)`` on FuelTanks-v0 with ``fault`` and runs until it
+    terminates or truncates; all episodes advance together (one batched policy call per step). Returns
+    ``mean_return``, ``std_return``, ``returns``, ``lengths``, ``components`` (per-episode sums of each
+    reward component, averaged over episodes), ``episodes``, ``seed``, ``deterministic``.
+    """
+    from simulator.env import FuelTanksEnv
+
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    envs = [FuelTanksEnv() for _ in range(episodes)]
+    options = {"fault": fault} if fault is not None else None
+    levels = np.stack([env.reset(seed=seed + i, options=options)[0] for i, env in enumerate(envs)])
+    alive = np.ones(episodes, dtype=bool)
+    returns = np.zeros(episodes)
+    lengths = np.zeros(episodes, dtype=int)
+    components: dict[str, np.ndarray] = {}
+    while alive.any():
+        valves = _act_batch(policy_or_rule, levels, deterministic)
+        for i in np.flatnonzero(alive):
+            next_levels, reward, terminated, truncated, info = envs[i].step(valves[i])
+            returns[i] += reward
+            lengths[i] += 1
+            for name, value in info.get("components", {}).items():
+                components.setdefault(name, np.zeros(episodes))[i] += value
+            levels[i] = next_levels
+            if terminated or truncated:
+                alive[i] = False
+    return {
+        "mean_return": float(returns.mean()),
+        "std_return": float(returns.std()),
+        "returns": returns.tolist(),
+        "lengths": lengths.tolist(),
+        "components": {name: float(v.mean()) for name, v in components.items()},
+        "episodes": episodes,
+        "seed": seed,
+        "deterministic": deterministic,
+    }
+
+
+# ----------------------------------------------------------------------------------------- training
+class _Progress(BaseCallback):
+    """Records the training curve (mean raw episode return per update) and reports steps done."""
+
+    def __init__(self, report: Callable[[int], None] | None) -> None:
+        super().__init__()
+        self.report = report
+        self.curve: list[tuple[int, float]] = []
+        self._episode_returns: list[float] = []
+
+    def _on_step(self) -> bool:
+        for info in self.locals.get("infos", []):
+            episode = info.get("episode")
+            if episode is not None:
+                self._episode_returns.append(float(episode["r"]))
+        return True
+
+    def _on_rollout_end(self) -> None:
+        if self._episode_returns:
+            self.curve.append((int(self.num_timesteps), float(np.mean(self._episode_returns[-20:]))))
+        if self.report is not None:
+            self.report(int(self.num_timesteps))
+
+
+def _fault_object(fault: Any) -> Any:
+    from simulator.faults import CATALOGUE, parse_fault
+
+    return CATALOGUE[0] if fault is None else parse_fault(fault)
+
+
+def train_policy(
+    fault: Any = None,
+    steps: int | None = None,
+    seed: int = 0,
+    *,
+    config: dict[str, Any] | None = None,
+    progress: Callable[[int], None] | None = None,
+    evaluate_episodes: int = EVAL_EPISODES,
+) -> tuple[PPO, dict[str, Any]]:
+    """Learn a policy for ``fault`` (None = nominal) from scratch with the one PPO configuration.
+
+    :param steps: environment-step budget (default ``PPO_CONFIG["total_steps"]``)
+    :param seed: fixes the environments' resets and PPO's randomness
+    :param config: overrides of :data:`PPO_CONFIG` (the tuning sweep uses this; the library does not)
+    :param progress: called with the steps done after every update
+    :return: the model and a JSON-ready summary (fault, seed, steps, config hash, wall time, env-steps/s,
+        training curve, deterministic evaluation)
+    """
+    from simulator.env import FuelTanksVecEnv
+
+    overrides = dict(config or {})
+    full_config = {**PPO_CONFIG, **overrides}
+    budget = int(steps if steps is not None else full_config["total_steps"])
+    if budget < 1:
+        raise ValueError(f"steps must be >= 1, got {budget}")
+    fault_obj = _fault_object(fault)
+    env = FuelTanksVecEnv(int(full_config["n_envs"]), faults=fault_obj, seed=seed)
+    model = make_ppo(env, seed=seed, **{k: v for k, v in overrides.items() if k != "n_envs"})
+    callback = _Progress(progress)
+    started = time.perf_counter()
+    model.learn(total_timesteps=budget, callback=callback, progress_bar=False)
+    wall = time.perf_counter() - started
+    evaluation = evaluate(model, fault_obj, episodes=evaluate_episodes)
+    summary = {
+        "fault": fault_obj.name,
+        "fault_key": fault_obj.key,
+        "seed": int(seed),
+        "steps": int(model.num_timesteps),
+        "budget": budget,
+        "config_hash": config_hash(full_config, budget),
+        "wall_s": round(wall, 3),
+        "env_steps_per_s": round(model.num_timesteps / wall, 1),
+        "curve": callback.curve,
+        "final_train_return": callback.curve[-1][1] if callback.curve else None,
+        "evaluation": {k: evaluation[k] for k in ("mean_return", "std_return", "episodes", "seed")},
+    }
+    env.close()
+    return model, summary
+
+
+# ---------------------------------------------------------------------------------- many policies
+@dataclass(frozen=True)
+class TrainJob:
+    """One library policy to learn: a fault (catalogue index, name or spec), a seed and a budget."""
+
+    fault: Any
+    seed: int
+    steps: int
+    config: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def name(self) -> str:
+        """Library name of the policy: the fault's name."""
+        return str(_fault_object(self.fault).name)
+
+    @property
+    def fault_key(self) -> str:
+        return str(_fault_object(self.fault).key)
+
+    @property
+    def config_hash(self) -> str:
+        return config_hash({**PPO_CONFIG, **self.config}, self.steps)
+
+    def hyperparameters(self) -> dict[str, Any]:
+        """What the library records as the policy's hyperparameters."""
+        return {**PPO_CONFIG, **self.config, "total_steps": self.steps, "config_hash": self.config_hash}
+
+
+@dataclass
+class TrainedPolicy:
+    """A finished job: the policy as SB3 zip bytes and the training summary."""
+
+    job: TrainJob
+    artifact: bytes
+    summary: dict[str, Any]
+
+
+def _worker_init() -> None:
+    torch.set_num_threads(1)
+    logging.basicConfig(level=logging.WARNING)
+
+
+def run_job(job: TrainJob, index: int = 0, progress_queue: Any = None) -> TrainedPolicy:
+    """Train one job in this process (what each worker runs); reports ``(index, steps)`` on the queue."""
+    from library_store.serialization import model_to_bytes
+
+    torch.set_num_threads(1)
+
+    def report(steps: int) -> None:
+        if progress_queue is not None:
+            progress_queue.put((index, steps))
+
+    model, summary = train_policy(job.fault, job.steps, job.seed, config=job.config, progress=report)
+    return TrainedPolicy(job=job, artifact=model_to_bytes(model), summary=summary)
+
+
+def _drain(progress_queue: Any, on_progress: Callable[[int, int], None], stop: threading.Event) -> None:
+    while not stop.is_set():
+        try:
+            index, steps = progress_queue.get(timeout=0.2)
+        except queue.Empty:
+            continue
+        except (EOFError, OSError):
+            return
+        on_progress(index, steps)
+
+
+def train_many(
+    jobs: Sequence[TrainJob],
+    workers: int = 2,
+    ray_address: str | None = None,
+    on_progress: Callable[[int, int], None] | None = None,
+) -> Iterator[tuple[int, TrainedPolicy]]:
+    """Train ``jobs`` in parallel and yield ``(job index, result)`` as each finishes.
+
+    Local worker processes (spawn) by default; with ``ray_address`` (``auto``, ``local`` for a fresh
+    local instance, or ``ray://host:port`` / ``host:port``) one Ray task per job. ``on_progress(index,
+    steps)`` is called in the parent as local workers finish updates (Ray jobs report on completion).
+    Interrupting the generator cancels the jobs not started and stops the pool.
+    """
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    if ray_address:
+        yield from _train_many_ray(jobs, ray_address, on_progress)
+        return
+    context = multiprocessing.get_context("spawn")
+    manager = context.Manager() if on_progress is not None else None
+    progress_queue = manager.Queue() if manager is not None else None
+    stop = threading.Event()
+    drainer = None
+    if progress_queue is not None and on_progress is not None:
+        drainer = threading.Thread(target=_drain, args=(progress_queue, on_progress, stop), daemon=True)
+        drainer.start()
+    pool = ProcessPoolExecutor(max_workers=min(workers, max(1, len(jobs))), mp_context=context,
+                               initializer=_worker_init)
+    try:
+        pending = {pool.submit(run_job, job, i, progress_queue): i for i, job in enumerate(jobs)}
+        while pending:
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for future in done:
+                index = pending.pop(future)
+                yield index, future.result()
+    finally:
+        for future in list(locals().get("pending", {})):
+            future.cancel()
+        pool.shutdown(wait=True, cancel_futures=True)
+        stop.set()
+        if drainer is not None:
+            drainer.join(timeout=2)
+        if manager is not None:
+            manager.shutdown()
+
+
+def _train_many_ray(
+    jobs: Sequence[TrainJob], address: str, on_progress: Callable[[int, int], None] | None
+) -> Iterator[tuple[int, TrainedPolicy]]:
+    try:
+        import ray
+    except ImportError as exc:  # pragma: no cover - depends on the optional extra
+        raise RuntimeError("Ray is not installed: pip install 'ftc[ray]'") from exc
+    started_here = not ray.is_initialized()
+    if started_here:
+        if address == "local":
+            ray.init(include_dashboard=False, log_to_driver=False)
+        else:
+            ray.init(address=address, log_to_driver=False)
+    remote_job = ray.remote(num_cpus=1)(run_job)
+    try:
+        refs = {remote_job.remote(job, i, None): i for i, job in enumerate(jobs)}
+        while refs:
+            ready, _ = ray.wait(list(refs), num_returns=1)
+            for ref in ready:
+                index = refs.pop(ref)
+                result = ray.get(ref)
+                if on_progress is not None:
+                    on_progress(index, int(result.summary["steps"]))
+                yield index, result
+    finally:
+        for ref in list(locals().get("refs", {})):
+            ray.cancel(ref, force=True)
+        if started_here:
+            ray.shutdown()
+
+
+def library_faults(spec: str) -> list[Any]:
+    """Faults named on the command line: ``all``, a category (``valves50``), indices/names ``0,5,9``.
+
+    The nominal fault is always included (first), because every library starts from it.
+
+    :raises ValueError: naming the accepted forms
+    """
+    from simulator.faults import CATALOGUE, CATEGORIES, FaultSpecError, parse_fault
+
+    spec = spec.strip()
+    if spec == "all":
+        selected = list(CATALOGUE)
+    else:
+        selected = []
+        for part in (p.strip() for p in spec.split(",") if p.strip()):
+            if part in CATEGORIES:
+                selected.extend(CATALOGUE[i] for i in CATEGORIES[part])
+                continue
+            try:
+                selected.append(parse_fault(int(part) if part.isdigit() else part))
+            except FaultSpecError as exc:
+                raise ValueError(
+                    f"--faults: {part!r} is not 'all', a category ({', '.join(CATEGORIES)}), "
+                    f"a catalogue index 0-{len(CATALOGUE) - 1} or a catalogue name ({exc})"
+                ) from None
+        if not selected:
+            raise ValueError("--faults: give 'all', a category or a comma-separated list of faults")
+    faults = [CATALOGUE[0]] + [f for f in selected if not f.is_nominal]
+    unique: dict[str, Any] = {}
+    for fault in faults:
+        unique.setdefault(fault.key, fault)
+    return list(unique.values())
