@@ -445,20 +445,27 @@ class OnlineFineTuner:
         return self._fill
 
     def close(self, wait: bool = True, timeout: float | None = None) -> None:
-        """Stop the learner (after the queued updates, when ``wait``); a partial rollout is discarded."""
+        """Stop the learner; a partial rollout is discarded.
+
+        :param wait: finish the queued updates and join the learner thread; ``False`` discards what is
+            queued and returns at once (an update already running completes in the background, and its
+            ``on_update`` is still called: callers that abandon a tuner should ignore it)
+        :param timeout: longest wait for the join, when ``wait``
+        """
         if self._closed:
             return
         self._closed = True
         if self._thread is None:
             return
         if not wait:
-            # Discard what is queued so the learner stops after its current update.
             while True:
                 try:
                     if self._queue.get_nowait() is not None:
                         with self._idle:
                             self._in_flight -= 1
+                            self._idle.notify_all()
                 except queue.Empty:
                     break
         self._queue.put(None)
-        self._thread.join(timeout=timeout)
+        if wait:
+            self._thread.join(timeout=timeout)

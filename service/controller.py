@@ -1,0 +1,1167 @@
+"""The per-plant controller state machine and the hub that serves many plants (transport-agnostic).
+
+The API (HTTP and WebSocket) and the experiments drive the same objects: :class:`ControllerHub` keeps one
+:class:`PlantController` per ``plant_id``; each answers control steps and takes fault-diagnosis events.
+
+Modes of a plant (:class:`Mode`)::
+
+    NOMINAL --fault event--> BUFFERING --N transitions--> RANKING --chosen, loaded--> ADAPTING
+       ^                                                                                  |
+       +----------------- budget spent: fine-tuned policy consolidated -------------------+
+
+* **nominal** -- the plant's active policy answers every step.
+* **buffering** -- after a fault event, the extant (active) policy keeps control and ``N``
+  (``settings.buffer_steps``) transitions are buffered with its log-probabilities.
+* **ranking** -- a worker thread scores the library's active policies plus the extant one with the
+  configured scorer (``settings.scorer``) on the buffer, records every score in the adaptation, and loads
+  the best; the extant policy keeps answering meanwhile. When the library holds a policy for exactly the
+  diagnosed fault, that policy is reused directly: there is no buffering or ranking (the adaptation's
+  scorer reads ``exact-match``) and the plant is in this mode only while it loads.
+* **adapting** -- the chosen policy controls the plant and is fine-tuned online
+  (:class:`service.reuse.online.OnlineFineTuner`, the one PPO configuration the policy was trained with)
+  for ``settings.finetune_steps`` transitions. Every ``settings.checkpoint_every`` PPO updates its weights
+  are saved to the library with status ``checkpoint`` (not a candidate) and linked from the adaptation.
+  When the budget is spent the fine-tuned policy is consolidated into the library in one transaction
+  (parent = the chosen policy, fault = the diagnosis, or the ``unknown`` fault when the event named none),
+  becomes the plant's active policy, and the plant returns to nominal.
+
+A new fault event while an adaptation runs ends it cleanly: it is recorded as ``superseded``, its learner is
+stopped (an update already running is ignored), and a new adaptation starts from the plant's active policy.
+
+Control never waits: in the default (threaded) mode, steps only run the network of a behaviour copy;
+ranking, loading, PPO updates, checkpoints and consolidation run in worker threads, and every database
+write goes through an :class:`Outbox`. With ``settings.lockstep`` ranking and PPO updates run inside the
+step that triggers them, so a run is bit-reproducible (tests, experiments).
+
+Step protocol (what :meth:`PlantController.step` expects; the runner in :mod:`simulator.runner` does this):
+each step carries the levels measured after the previous command and the fuel supplied over it; the reward
+of that previous command is computed here with :mod:`simulator.reward`, using the diagnosed fault's
+parameters (nominal ones while no fault is diagnosed). The first step of an episode carries the reset
+levels; after the step that ends an episode the simulator sends one more step with the final levels and
+``terminated`` or ``truncated`` set, whose answer is not applied. A transition is only formed between
+consecutive ``seq`` values of the same episode (a gap means the command may not have been applied). The same
+``seq`` again returns the same reply; a lower ``seq`` raises :class:`SeqOutOfOrderError`.
+
+Restart (``ControllerHub`` start-up): every plant in the library resumes its active policy. An adaptation
+left unfinished by a stopped controller **resumes from its last checkpoint** when it was adapting and had
+one (same adaptation id, the checkpoint's weights and optimizer state, the remaining budget); otherwise
+(it was buffering or ranking, or no checkpoint was written yet) it is **restarted from buffering** under
+the same adaptation id (``progress.restarts`` counts restarts). Older unfinished adaptations of the same
+plant are marked ``interrupted``.
+
+Database outages: control goes on from memory. Writes queue in the outbox, are retried with backoff, and
+are flushed in order when the database answers again (``database_ok()``, ``pending_writes()``). While the
+database is unreachable a new fault event gets a provisional (negative) adaptation id, and a newly
+consolidated policy answers with ``policy_id`` None, until the outbox has written them.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Any
+
+import numpy as np
+from sqlalchemy.exc import InterfaceError, OperationalError
+from sqlalchemy.exc import TimeoutError as PoolTimeoutError
+
+from library_store import serialization
+from library_store.records import AdaptationRecord, PolicyRecord
+from library_store.store import LibraryStore
+from service import metrics
+from service.reuse.buffer import TransitionBuffer
+from service.reuse.online import BehaviourPolicy, Decision, OnlineFineTuner, UpdateReport
+from service.reuse.scorers import Candidate, get_scorer
+from service.settings import Settings
+from simulator.plant import NOMINAL_PARAMS, PlantParams
+from simulator.reward import compute_reward_scalar
+
+logger = logging.getLogger(__name__)
+
+#: Errors that mean "the database is not reachable now" (retried by the outbox).
+TRANSIENT_DB_ERRORS: tuple[type[BaseException], ...] = (
+    OperationalError,
+    InterfaceError,
+    PoolTimeoutError,
+    ConnectionError,
+)
+#: How long a fault event waits for the database to record it before answering with a provisional id.
+FAULT_EVENT_WRITE_WAIT_S = 5.0
+RECENT_STEPS = 100
+FINAL_STATUSES = frozenset({"completed", "superseded", "interrupted", "failed"})
+UNKNOWN_FAULT_NAME = "unknown"
+CLOSED_VALVES = [0, 0, 0, 0, 0, 0]
+
+
+class Mode(StrEnum):
+    """What a plant's controller is doing (a ``str``: ``Mode.NOMINAL == "nominal"``)."""
+
+    NOMINAL = "nominal"
+    BUFFERING = "buffering"
+    RANKING = "ranking"
+    ADAPTING = "adapting"
+
+
+@dataclass(frozen=True)
+class StepRequest:
+    """One measurement (already validated: 6 finite levels within [0, H], ``supplied`` finite >= 0)."""
+
+    seq: int
+    episode: int
+    levels: tuple[float, ...]
+    supplied: float
+    terminated: bool = False
+    truncated: bool = False
+
+
+@dataclass(frozen=True)
+class StepReply:
+    """The valve command for a step, the policy that chose it and the plant's mode."""
+
+    seq: int
+    valves: list[int]
+    policy_id: int | None
+    mode: Mode
+
+
+class SeqOutOfOrderError(ValueError):
+    """A step's ``seq`` is lower than the last one answered (the field at fault is ``seq``)."""
+
+    field = "seq"
+
+    def __init__(self, seq: int, last: int) -> None:
+        self.seq = seq
+        self.last = last
+        super().__init__(f"seq {seq} is lower than the last seq answered ({last}); seq must not go backwards")
+
+
+class UnknownPlantError(LookupError):
+    """No controller for that plant id (and the caller asked not to create one)."""
+
+    def __init__(self, plant_id: str) -> None:
+        self.plant_id = plant_id
+        super().__init__(f"plant {plant_id!r} is not known to the controller")
+
+
+# ============================================================================================ outbox
+class IdRef:
+    """An id that the database assigns later: provisional (negative) until the outbox has written it."""
+
+    _provisional = itertools.count(-1, -1)
+    _lock = threading.Lock()
+
+    def __init__(self, value: int | None = None) -> None:
+        with IdRef._lock:
+            self.provisional = next(IdRef._provisional)
+        self.value = value
+
+    @property
+    def id(self) -> int:
+        """The real id when known, else the provisional one."""
+        return self.value if self.value is not None else self.provisional
+
+
+class OutboxTicket:
+    """One queued write; ``done`` is set once it has been applied (or has failed for good)."""
+
+    def __init__(self, label: str, work: Callable[[LibraryStore], Any], key: str | None) -> None:
+        self.label = label
+        self.work = work
+        self.key = key
+        self.done = threading.Event()
+        self.result: Any = None
+        self.error: BaseException | None = None
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """Wait for the write; True if it was applied or failed for good within ``timeout``."""
+        return self.done.wait(timeout)
+
+
+class Outbox:
+    """Ordered, retried writes to the library, applied by one writer thread.
+
+    A write that fails because the database is unreachable (:data:`TRANSIENT_DB_ERRORS`) stays at the head
+    of the queue and is retried with exponential backoff; the writes behind it wait, so their order is
+    kept. Any other error is logged and that write is dropped (it would fail again). Writes submitted with
+    a ``key`` replace a still-queued write with the same key (used for checkpoints and progress, where only
+    the latest matters), which bounds the queue during a long outage.
+
+    :param store: the library
+    :param retry_initial_s: first retry delay
+    :param retry_max_s: longest retry delay
+    """
+
+    def __init__(
+        self, store: LibraryStore, *, retry_initial_s: float = 0.1, retry_max_s: float = 2.0
+    ) -> None:
+        self.store = store
+        self.retry_initial_s = retry_initial_s
+        self.retry_max_s = retry_max_s
+        self._queue: deque[OutboxTicket] = deque()
+        self._current: OutboxTicket | None = None
+        self._cond = threading.Condition()
+        self._ok = True
+        self._stopping = False
+        metrics.DATABASE_UP.set(1)
+        self._thread = threading.Thread(target=self._run, name="ftc-outbox", daemon=True)
+        self._thread.start()
+
+    def submit(
+        self, label: str, work: Callable[[LibraryStore], Any], *, key: str | None = None
+    ) -> OutboxTicket:
+        """Queue ``work(store)``; returns its ticket (a queued write with the same ``key`` is replaced)."""
+        with self._cond:
+            if key is not None:
+                for ticket in self._queue:
+                    if ticket.key == key:
+                        ticket.work, ticket.label = work, label
+                        return ticket
+            ticket = OutboxTicket(label, work, key)
+            self._queue.append(ticket)
+            metrics.PENDING_WRITES.set(self._pending_locked())
+            self._cond.notify_all()
+            return ticket
+
+    def _pending_locked(self) -> int:
+        return len(self._queue) + (1 if self._current is not None else 0)
+
+    def pending(self) -> int:
+        """Writes not yet applied."""
+        with self._cond:
+            return self._pending_locked()
+
+    def database_ok(self) -> bool:
+        """False while the last attempted write failed because the database was unreachable."""
+        return self._ok
+
+    def note_database(self, ok: bool) -> None:
+        """Record what a read found about the database (a failed read marks it down until a write works)."""
+        self._ok = ok
+        metrics.DATABASE_UP.set(1 if ok else 0)
+
+    def flush(self, timeout: float | None = None) -> bool:
+        """Wait until every queued write is applied; True if the queue emptied within ``timeout``."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        with self._cond:
+            while self._pending_locked():
+                remaining = None if deadline is None else deadline - time.monotonic()
+                if remaining is not None and remaining <= 0:
+                    return False
+                self._cond.wait(remaining)
+            return True
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Flush for up to ``timeout`` seconds, then stop the writer (what is left is logged as lost)."""
+        flushed = self.flush(timeout)
+        with self._cond:
+            self._stopping = True
+            self._cond.notify_all()
+        self._thread.join(timeout=max(1.0, self.retry_max_s * 2))
+        if not flushed:
+            logger.error("outbox closed with %d library writes not applied", self.pending())
+
+    def _run(self) -> None:
+        delay = self.retry_initial_s
+        while True:
+            with self._cond:
+                while not self._queue and not self._stopping:
+                    self._cond.wait()
+                if self._stopping:
+                    return
+                ticket = self._queue.popleft()
+                self._current = ticket
+            try:
+                ticket.result = ticket.work(self.store)
+            except TRANSIENT_DB_ERRORS as exc:
+                if self._ok:
+                    logger.warning("library database unreachable (%s): writes are queued", type(exc).__name__)
+                self.note_database(False)
+                with self._cond:
+                    self._queue.appendleft(ticket)
+                    self._current = None
+                    metrics.PENDING_WRITES.set(self._pending_locked())
+                    self._cond.wait(delay)
+                delay = min(delay * 2, self.retry_max_s)
+                continue
+            except Exception as exc:  # noqa: BLE001 - a write that can never succeed is dropped, loudly
+                logger.exception("library write %r failed and is dropped", ticket.label)
+                ticket.error = exc
+            else:
+                if not self._ok:
+                    logger.info("library database reachable again: flushing %d queued writes", self.pending())
+                self.note_database(True)
+                delay = self.retry_initial_s
+            ticket.done.set()
+            with self._cond:
+                self._current = None
+                metrics.PENDING_WRITES.set(self._pending_locked())
+                self._cond.notify_all()
+
+
+# ====================================================================================== plant state
+@dataclass
+class _Pending:
+    """The last command sent, waiting for the measurement that shows its outcome."""
+
+    seq: int
+    episode: int
+    levels: np.ndarray
+    decision: Decision
+    from_tuner: bool
+
+
+@dataclass
+class _Adaptation:
+    """In-memory state of one adaptation (the database row mirrors it through the outbox)."""
+
+    ref: IdRef
+    event_id: str
+    diagnosis: dict[str, Any] | None
+    fault: Any  # simulator.faults.Fault | None
+    reward_params: PlantParams
+    token: int
+    budget: int
+    extant_policy_id: int | None
+    levels: list[np.ndarray] = field(default_factory=list)
+    valves: list[np.ndarray] = field(default_factory=list)
+    rewards: list[float] = field(default_factory=list)
+    next_levels: list[np.ndarray] = field(default_factory=list)
+    dones: list[float] = field(default_factory=list)
+    log_probs: list[float] = field(default_factory=list)
+    scorer: str | None = None
+    ranking: list[dict[str, Any]] | None = None
+    chosen_policy_id: int | None = None
+    tuner: OnlineFineTuner | None = None
+    steps: int = 0
+    steps_offset: int = 0  # fine-tuning steps done before a restart (resumed from a checkpoint)
+    updates_offset: int = 0
+    curve: list[dict[str, float]] = field(default_factory=list)
+    finishing: bool = False
+    restarts: int = 0
+    checkpoint_ref: IdRef | None = None
+
+    @property
+    def buffer_fill(self) -> int:
+        return len(self.rewards)
+
+    def buffer(self) -> TransitionBuffer:
+        return TransitionBuffer.from_arrays(
+            self.levels, self.valves, self.rewards, self.next_levels, self.dones, self.log_probs
+        )
+
+    def progress(self) -> dict[str, Any]:
+        tuner = self.tuner
+        return {
+            "event_id": self.event_id,
+            "diagnosis": self.diagnosis,
+            "extant_policy_id": self.extant_policy_id,
+            "budget": self.budget,
+            "steps": self.steps_offset + self.steps,
+            "updates": self.updates_offset + (tuner.updates if tuner else 0),
+            "weights_version": tuner.version if tuner else 0,
+            "dropped_transitions": tuner.dropped_transitions if tuner else 0,
+            "restarts": self.restarts,
+            "curve": list(self.curve),
+        }
+
+
+@dataclass(frozen=True)
+class UnknownFault:
+    """The library's record of a fault that was never diagnosed: one per fault event.
+
+    Its key (``unknown:<plant_id>:<event_id>``) matches no catalogue or user fault, so a policy adapted to
+    it is never taken for an exact match (nor for the nominal policy); it has no components.
+    """
+
+    plant_id: str
+    event_id: str
+
+    @property
+    def name(self) -> str:
+        return f"{UNKNOWN_FAULT_NAME}-{self.event_id}"
+
+    @property
+    def category(self) -> str:
+        return UNKNOWN_FAULT_NAME
+
+    @property
+    def key(self) -> str:
+        return f"{UNKNOWN_FAULT_NAME}:{self.plant_id}:{self.event_id}"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name, "category": self.category, "index": None, "key": self.key, "components": [],
+        }
+
+
+def _fault_of(diagnosis: dict[str, Any] | None) -> Any:
+    if diagnosis is None:
+        return None
+    from simulator.faults import parse_fault
+
+    return parse_fault(diagnosis)
+
+
+class PlantController:
+    """The controller of one plant: answers steps, takes fault events, adapts. Thread-safe.
+
+    Built by :class:`ControllerHub`; not meant to be constructed directly.
+    """
+
+    def __init__(
+        self,
+        hub: ControllerHub,
+        plant_id: str,
+        active_policy: IdRef,
+        actor: BehaviourPolicy | None,
+    ) -> None:
+        self.hub = hub
+        self.plant_id = plant_id
+        self._lock = threading.RLock()
+        self._events_lock = threading.Lock()
+        self._mode = Mode.NOMINAL
+        self._active_policy = active_policy
+        self._actor = actor
+        self._last_seq: int | None = None
+        self._last_reply: StepReply | None = None
+        self._pending: _Pending | None = None
+        self._recent: deque[dict[str, float]] = deque(maxlen=RECENT_STEPS)
+        self._reward_params: PlantParams = NOMINAL_PARAMS
+        self._adaptation: _Adaptation | None = None
+        self._events: dict[str, IdRef] = {}
+        self._tokens = itertools.count(1)
+        self.steps = 0
+        self._set_mode(Mode.NOMINAL)
+
+    # ----------------------------------------------------------------------------------- reading
+    @property
+    def mode(self) -> Mode:
+        """The current mode."""
+        return self._mode
+
+    @property
+    def active_policy_id(self) -> int | None:
+        """The library id of the plant's active policy (None while a new one awaits the database)."""
+        return self._active_policy.value
+
+    @property
+    def adaptation_id(self) -> int | None:
+        """The running adaptation's id (provisional while the database is away), or None."""
+        adaptation = self._adaptation
+        return adaptation.ref.id if adaptation is not None else None
+
+    def snapshot(self) -> dict[str, Any]:
+        """The plant's state as plain data (for ``GET /v1/plants/{plant_id}``)."""
+        with self._lock:
+            adaptation = self._adaptation
+            recent: dict[str, float] = {}
+            if self._recent:
+                for name in self._recent[0]:
+                    recent[name] = float(np.mean([entry[name] for entry in self._recent]))
+            finetune = None
+            ranking = None
+            buffer_fill = 0
+            if adaptation is not None:
+                buffer_fill = adaptation.buffer_fill
+                ranking = [dict(entry) for entry in adaptation.ranking] if adaptation.ranking else None
+                if adaptation.tuner is not None:
+                    finetune = {
+                        "steps": adaptation.steps_offset + adaptation.steps,
+                        "budget": adaptation.budget,
+                        "updates": adaptation.updates_offset + adaptation.tuner.updates,
+                        "weights_version": adaptation.tuner.version,
+                    }
+            return {
+                "plant_id": self.plant_id,
+                "mode": self._mode.value,
+                "active_policy_id": self._active_policy.value,
+                "buffer_fill": buffer_fill,
+                "buffer_size": self.hub.settings.buffer_steps,
+                "adaptation_id": adaptation.ref.id if adaptation is not None else None,
+                "ranking": ranking,
+                "finetune": finetune,
+                "recent_components": recent,
+                "steps": self.steps,
+            }
+
+    # ------------------------------------------------------------------------------------ stepping
+    def step(self, req: StepRequest) -> StepReply:
+        """Answer one measurement with a valve command (see the module docstring for the protocol)."""
+        started = time.perf_counter()
+        with self._lock:
+            if self._last_seq is not None:
+                if req.seq == self._last_seq and self._last_reply is not None:
+                    return self._last_reply
+                if req.seq < self._last_seq:
+                    raise SeqOutOfOrderError(req.seq, self._last_seq)
+            levels = np.asarray(req.levels, dtype=np.float64)
+            self._complete_transition(req, levels)
+            reply = self._command(req, levels)
+            self._last_seq, self._last_reply = req.seq, reply
+            self.steps += 1
+        metrics.STEPS.inc()
+        metrics.STEP_LATENCY.observe(time.perf_counter() - started)
+        return reply
+
+    def _complete_transition(self, req: StepRequest, levels: np.ndarray) -> None:
+        pending, self._pending = self._pending, None
+        if pending is None or req.seq != pending.seq + 1 or req.episode != pending.episode:
+            return
+        valves = pending.decision.valves
+        reward, components = compute_reward_scalar(
+            req.levels, [int(v) for v in valves], req.supplied, self._reward_params
+        )
+        self._recent.append({"reward": float(reward), **{k: float(v) for k, v in components.items()}})
+        adaptation = self._adaptation
+        if adaptation is None:
+            return
+        done = bool(req.terminated or req.truncated)
+        if self._mode is Mode.BUFFERING:
+            adaptation.levels.append(pending.levels)
+            adaptation.valves.append(valves.astype(np.float64))
+            adaptation.rewards.append(float(reward))
+            adaptation.next_levels.append(levels)
+            adaptation.dones.append(float(done))
+            adaptation.log_probs.append(pending.decision.log_prob)
+            if adaptation.buffer_fill >= self.hub.settings.buffer_steps:
+                self._start_ranking(adaptation)
+        elif self._mode is Mode.ADAPTING and pending.from_tuner and adaptation.tuner is not None:
+            if adaptation.finishing:
+                return
+            adaptation.tuner.observe(
+                pending.levels, pending.decision, reward, levels, bool(req.terminated), bool(req.truncated)
+            )
+            adaptation.steps += 1
+            if adaptation.steps_offset + adaptation.steps >= adaptation.budget:
+                self._start_finish(adaptation)
+
+    def _command(self, req: StepRequest, levels: np.ndarray) -> StepReply:
+        adaptation = self._adaptation
+        tuner = adaptation.tuner if adaptation is not None and self._mode is Mode.ADAPTING else None
+        if tuner is not None and not adaptation.finishing:  # type: ignore[union-attr]
+            decision, from_tuner = tuner.act(levels), True
+            policy_id = adaptation.chosen_policy_id  # type: ignore[union-attr]
+        elif tuner is not None:
+            decision, from_tuner = tuner.act(levels), False
+            policy_id = adaptation.chosen_policy_id  # type: ignore[union-attr]
+        elif self._actor is not None:
+            decision, from_tuner = self._actor.act(levels), False
+            policy_id = self._active_policy.value
+        else:
+            return StepReply(req.seq, list(CLOSED_VALVES), None, self._mode)
+        if not (req.terminated or req.truncated):
+            self._pending = _Pending(req.seq, req.episode, levels, decision, from_tuner)
+        return StepReply(req.seq, [int(v) for v in decision.valves], policy_id, self._mode)
+
+    def _set_mode(self, mode: Mode) -> None:
+        self._mode = mode
+        for each in Mode:
+            metrics.PLANT_MODE.labels(plant_id=self.plant_id, mode=each.value).set(1 if each is mode else 0)
+
+    # ----------------------------------------------------------------------------------- fault events
+    def fault_event(self, event_id: str, diagnosis: dict[str, Any] | None) -> int:
+        """Start an adaptation for a diagnosed (or unknown, ``diagnosis`` None) fault; returns its id.
+
+        The same ``event_id`` again returns the same adaptation id and starts nothing. An adaptation that
+        is running is superseded. Raises ``simulator.faults.FaultSpecError`` for a bad diagnosis.
+        """
+        fault = _fault_of(diagnosis)
+        with self._events_lock:
+            known = self._events.get(event_id)
+            if known is not None:
+                return known.id
+            recorded = self.hub._read(lambda store: store.get_fault_event(self.plant_id, event_id))
+            if recorded is not None and recorded.adaptation_id is not None:
+                self._events[event_id] = IdRef(recorded.adaptation_id)
+                return recorded.adaptation_id
+            exact = self.hub.find_exact_policy(fault) if fault is not None else None
+            with self._lock:
+                ref = IdRef()
+                self._events[event_id] = ref
+                self._supersede()
+                adaptation = _Adaptation(
+                    ref=ref,
+                    event_id=event_id,
+                    diagnosis=diagnosis,
+                    fault=fault,
+                    reward_params=fault.apply() if fault is not None else NOMINAL_PARAMS,
+                    token=next(self._tokens),
+                    budget=self.hub.settings.finetune_steps,
+                    extant_policy_id=self._active_policy.value,
+                )
+                self._reward_params = adaptation.reward_params
+                self._adaptation = adaptation
+                status = "ranking" if exact is not None else "buffering"
+                scorer = "exact-match" if exact is not None else self.hub.settings.scorer
+                adaptation.scorer = scorer
+                ticket = self.hub.outbox.submit(
+                    f"fault event {event_id} of {self.plant_id}",
+                    self._create_adaptation_work(ref, event_id, diagnosis, status, scorer, adaptation),
+                )
+                metrics.ADAPTATIONS.labels(state="started").inc()
+                logger.info(
+                    "plant %s: fault event %s (%s): %s", self.plant_id, event_id,
+                    fault.name if fault is not None else "unknown fault", status,
+                )
+                if exact is not None:
+                    adaptation.ranking = [{"policy_id": exact.id, "name": exact.name, "score": None}]
+                    self._set_mode(Mode.RANKING)
+                    self._launch(adaptation, lambda: self._prepare_tuner(adaptation, exact.id))
+                else:
+                    self._set_mode(Mode.BUFFERING)
+                    metrics.ADAPTATIONS.labels(state="buffering").inc()
+        ticket.wait(FAULT_EVENT_WRITE_WAIT_S)
+        return ref.id
+
+    def _create_adaptation_work(
+        self,
+        ref: IdRef,
+        event_id: str,
+        diagnosis: dict[str, Any] | None,
+        status: str,
+        scorer: str,
+        adaptation: _Adaptation,
+    ) -> Callable[[LibraryStore], int]:
+        plant_id = self.plant_id
+
+        def work(store: LibraryStore) -> int:
+            event, _created = store.record_fault_event(plant_id, event_id, diagnosis)
+            if event.adaptation_id is not None:
+                ref.value = event.adaptation_id
+                return event.adaptation_id
+            record = store.create_adaptation(
+                plant_id, fault_event_id=event.id, status=status, scorer=scorer,
+                progress=adaptation.progress(),
+            )
+            ref.value = record.id
+            return record.id
+
+        return work
+
+    def _supersede(self) -> None:
+        """End the running adaptation (if any) as superseded; the plant's active policy takes over."""
+        adaptation = self._adaptation
+        if adaptation is None:
+            return
+        self._adaptation = None
+        adaptation.token = -1  # workers holding it see it is no longer current
+        if adaptation.tuner is not None:
+            adaptation.tuner.close(wait=False)
+        self._pending = None
+        self._update_adaptation(adaptation, status="superseded", progress=adaptation.progress())
+        metrics.ADAPTATIONS.labels(state="superseded").inc()
+        logger.info("plant %s: adaptation %d superseded", self.plant_id, adaptation.ref.id)
+
+    def _update_adaptation(self, adaptation: _Adaptation, *, key: str | None = None, **fields: Any) -> None:
+        ref = adaptation.ref
+
+        def work(store: LibraryStore) -> AdaptationRecord | None:
+            if ref.value is None:
+                return None  # its creation failed for good; nothing to update
+            return store.update_adaptation(ref.value, **fields)
+
+        self.hub.outbox.submit(f"adaptation {ref.id} of {self.plant_id}", work, key=key)
+
+    # -------------------------------------------------------------------------- ranking and loading
+    def _current(self, adaptation: _Adaptation) -> bool:
+        return self._adaptation is adaptation and adaptation.token > 0
+
+    def _launch(self, adaptation: _Adaptation, job: Callable[[], None]) -> None:
+        """Run ``job`` now (lockstep) or in a worker thread; a failure ends the adaptation as failed."""
+
+        def guarded() -> None:
+            try:
+                job()
+            except Exception as exc:  # noqa: BLE001 - the plant must keep control whatever happens here
+                logger.exception("plant %s: adaptation %d failed", self.plant_id, adaptation.ref.id)
+                with self._lock:
+                    if self._current(adaptation):
+                        self._fail(adaptation, exc)
+
+        if self.hub.settings.lockstep:
+            guarded()
+        else:
+            threading.Thread(target=guarded, name=f"adaptation-{self.plant_id}", daemon=True).start()
+
+    def _fail(self, adaptation: _Adaptation, exc: BaseException) -> None:
+        self._adaptation = None
+        adaptation.token = -1
+        if adaptation.tuner is not None:
+            adaptation.tuner.close(wait=False)
+        self._pending = None
+        self._update_adaptation(adaptation, status="failed", error=f"{type(exc).__name__}: {exc}")
+        metrics.ADAPTATIONS.labels(state="failed").inc()
+        self._set_mode(Mode.NOMINAL)
+
+    def _start_ranking(self, adaptation: _Adaptation) -> None:
+        self._set_mode(Mode.RANKING)
+        metrics.ADAPTATIONS.labels(state="ranking").inc()
+        buffer = adaptation.buffer()
+        summary = {
+            "steps": len(buffer),
+            "mean_reward": float(np.mean(buffer.rewards)),
+            "episode_ends": int(buffer.dones.sum()),
+        }
+        self._update_adaptation(adaptation, status="ranking", buffer_summary=summary)
+        extant = self._actor
+        self._launch(adaptation, lambda: self._rank(adaptation, buffer, extant))
+
+    def _rank(
+        self, adaptation: _Adaptation, buffer: TransitionBuffer, extant: BehaviourPolicy | None
+    ) -> None:
+        """Score the library plus the extant policy on the buffer, record every score, adapt the best."""
+        records = [r for r in self.hub.active_policies() if r.id != adaptation.extant_policy_id]
+        candidates: list[Candidate] = []
+        if extant is not None:
+            extant_record = self.hub.policy_record(adaptation.extant_policy_id)
+            name = extant_record.name if extant_record is not None else "extant"
+            candidates.append(Candidate(adaptation.extant_policy_id, extant.policy, name))
+        for record in records:
+            try:
+                candidates.append(Candidate(record.id, self.hub.scoring_policy(record.id), record.name))
+            except TRANSIENT_DB_ERRORS:
+                logger.warning("plant %s: policy %d unavailable for ranking", self.plant_id, record.id)
+        if not candidates:
+            raise RuntimeError("no policy to adapt: the library is empty and the plant has no active policy")
+        scorer = get_scorer(adaptation.scorer or self.hub.settings.scorer)
+        result = scorer.score(candidates, buffer)
+        ranking = [
+            {"policy_id": c.policy_id, "name": c.name, "score": float(s)}
+            for c, s in zip(candidates, result.scores, strict=True)
+        ]
+        best = candidates[result.best_index()]
+        with self._lock:
+            if not self._current(adaptation):
+                return
+            adaptation.ranking = ranking
+        logger.info(
+            "plant %s: ranked %d candidates with %s, chose %s (policy %s)", self.plant_id, len(candidates),
+            scorer.name, best.name, best.policy_id,
+        )
+        if best.policy_id is None:
+            raise RuntimeError("the chosen (extant) policy is not in the library, so it cannot be fine-tuned")
+        self._prepare_tuner(adaptation, best.policy_id)
+
+    def _prepare_tuner(
+        self, adaptation: _Adaptation, chosen_id: int | None, *, checkpoint_policy_id: int | None = None
+    ) -> None:
+        """Load a fresh copy of the chosen policy (or of a checkpoint), wrap it in a tuner, start ADAPTING."""
+        source_id = checkpoint_policy_id if checkpoint_policy_id is not None else chosen_id
+        if source_id is None:
+            raise RuntimeError("no policy to fine-tune")
+        model = self.hub.fresh_model(source_id)
+        token = adaptation.token
+        tuner = OnlineFineTuner(
+            model,
+            lockstep=self.hub.settings.lockstep,
+            total_timesteps=max(adaptation.budget - adaptation.steps_offset, 1),
+            on_update=lambda report: self._on_update(adaptation, token, report),
+            plant_id=self.plant_id,
+            policy_id=chosen_id,
+        )
+        with self._lock:
+            if not self._current(adaptation):
+                tuner.close(wait=False)
+                return
+            adaptation.chosen_policy_id = chosen_id
+            adaptation.tuner = tuner
+            self._pending = None
+            self._set_mode(Mode.ADAPTING)
+            metrics.ADAPTATIONS.labels(state="adapting").inc()
+            fields: dict[str, Any] = {"status": "adapting", "chosen_policy_id": chosen_id}
+            if adaptation.ranking is not None and adaptation.scorer != "exact-match":
+                fields["scores"] = adaptation.ranking
+            fields["progress"] = adaptation.progress()
+            self._update_adaptation(adaptation, **fields)
+            if adaptation.steps_offset >= adaptation.budget:
+                self._start_finish(adaptation)
+
+    # ------------------------------------------------------------------------------------ fine-tuning
+    def _on_update(self, adaptation: _Adaptation, token: int, report: UpdateReport) -> None:
+        """After each PPO update (learner thread, or the step in lockstep): curve, progress, checkpoints."""
+        if adaptation.token != token:
+            return  # superseded meanwhile: ignore this update
+        adaptation.curve.append(
+            {"steps": adaptation.steps_offset + report.timesteps, "mean_reward": report.rollout_reward}
+        )
+        updates = adaptation.updates_offset + report.updates
+        self._update_adaptation(adaptation, key=f"progress-{id(adaptation)}", progress=adaptation.progress())
+        if updates % self.hub.settings.checkpoint_every == 0 and adaptation.tuner is not None:
+            self._checkpoint(adaptation, adaptation.tuner, updates)
+
+    def _checkpoint(self, adaptation: _Adaptation, tuner: OnlineFineTuner, updates: int) -> None:
+        content = serialization.model_to_bytes(tuner.model)
+        progress = adaptation.progress()
+        progress["checkpoint_steps"] = progress["steps"]
+        progress["checkpoint_updates"] = updates
+        ref, parent, fault = adaptation.ref, adaptation.chosen_policy_id, self._library_fault(adaptation)
+        name = self._policy_name(adaptation) + "-checkpoint"
+        plant_id = self.plant_id
+
+        def work(store: LibraryStore) -> int | None:
+            if ref.value is None:
+                return None
+            record = store.add_policy(
+                content, name=name, fault=fault, parent_id=parent, status="checkpoint",
+                training={"plant_id": plant_id, "adaptation_id": ref.value, **_summary(progress)},
+            )
+            store.update_adaptation(ref.value, checkpoint_policy_id=record.id, progress=progress)
+            return record.id
+
+        self.hub.outbox.submit(f"checkpoint of adaptation {ref.id}", work, key=f"checkpoint-{id(adaptation)}")
+
+    def _library_fault(self, adaptation: _Adaptation) -> Any:
+        if adaptation.fault is not None:
+            return adaptation.fault
+        return UnknownFault(self.plant_id, adaptation.event_id)
+
+    def _policy_name(self, adaptation: _Adaptation) -> str:
+        fault_name = adaptation.fault.name if adaptation.fault is not None else UNKNOWN_FAULT_NAME
+        return f"{self.plant_id}-{fault_name}"
+
+    def _start_finish(self, adaptation: _Adaptation) -> None:
+        adaptation.finishing = True
+        self._launch(adaptation, lambda: self._finish(adaptation))
+
+    def _finish(self, adaptation: _Adaptation) -> None:
+        """Budget spent: wait for the last update, consolidate, make the fine-tuned policy active."""
+        tuner = adaptation.tuner
+        assert tuner is not None
+        tuner.close(wait=True)
+        if tuner.error is not None:
+            raise RuntimeError("the PPO learner failed") from tuner.error
+        final_actor = BehaviourPolicy(tuner.model.policy, version=tuner.version)
+        content = serialization.model_to_bytes(tuner.model)
+        policy_ref = IdRef()
+        ref, parent, fault = adaptation.ref, adaptation.chosen_policy_id, self._library_fault(adaptation)
+        name, plant_id = self._policy_name(adaptation), self.plant_id
+        progress = adaptation.progress()
+        hub = self.hub
+
+        def work(store: LibraryStore) -> int | None:
+            if ref.value is None:
+                return None
+            store.update_adaptation(ref.value, progress=progress)
+            record = store.consolidate(
+                ref.value, content, name=name, fault=fault, parent_id=parent, plant_id=plant_id,
+                training={"plant_id": plant_id, "adaptation_id": ref.value, **_summary(progress)},
+            )
+            policy_ref.value = record.id
+            final_actor.policy_id = record.id
+            hub.remember_actor(record.id, final_actor, content, record)
+            return record.id
+
+        with self._lock:
+            if not self._current(adaptation):
+                return
+            self.hub.outbox.submit(f"consolidation of adaptation {ref.id}", work)
+            self._adaptation = None
+            self._actor = final_actor
+            self._active_policy = policy_ref
+            self._pending = None
+            self._set_mode(Mode.NOMINAL)
+            metrics.ADAPTATIONS.labels(state="completed").inc()
+        logger.info(
+            "plant %s: adaptation %d done after %d steps, %d updates", plant_id, ref.id,
+            progress["steps"], progress["updates"],
+        )
+
+    def wait_idle(self, timeout: float | None = None) -> bool:
+        """Wait until no ranking, loading, update or consolidation is in progress (tests, experiments)."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            with self._lock:
+                adaptation = self._adaptation
+                busy = adaptation is not None and (
+                    self._mode is Mode.RANKING
+                    or adaptation.finishing
+                    or (adaptation.tuner is not None and adaptation.tuner.pending_rollouts > 0)
+                )
+            if not busy:
+                return True
+            if deadline is not None and time.monotonic() > deadline:
+                return False
+            time.sleep(0.01)
+
+    # ------------------------------------------------------------------------------------ restart
+    def _resume(self, record: AdaptationRecord) -> None:
+        """Pick up an adaptation a stopped controller left unfinished (see the module docstring)."""
+        progress = dict(record.progress or {})
+        diagnosis = progress.get("diagnosis")
+        fault = _fault_of(diagnosis)
+        adaptation = _Adaptation(
+            ref=IdRef(record.id),
+            event_id=str(progress.get("event_id", "")),
+            diagnosis=diagnosis,
+            fault=fault,
+            reward_params=fault.apply() if fault is not None else NOMINAL_PARAMS,
+            token=next(self._tokens),
+            budget=int(progress.get("budget", self.hub.settings.finetune_steps)),
+            extant_policy_id=self._active_policy.value,
+            scorer=record.scorer,
+            ranking=record.scores,
+            restarts=int(progress.get("restarts", 0)),
+            curve=list(progress.get("curve", [])),
+        )
+        if adaptation.event_id:
+            self._events[adaptation.event_id] = adaptation.ref
+        self._reward_params = adaptation.reward_params
+        self._adaptation = adaptation
+        if record.status == "adapting" and record.checkpoint_policy_id is not None:
+            adaptation.steps_offset = int(progress.get("checkpoint_steps", 0))
+            adaptation.updates_offset = int(progress.get("checkpoint_updates", 0))
+            adaptation.curve = [p for p in adaptation.curve if p.get("steps", 0) <= adaptation.steps_offset]
+            logger.info(
+                "plant %s: resuming adaptation %d from checkpoint %d (%d of %d steps done)", self.plant_id,
+                record.id, record.checkpoint_policy_id, adaptation.steps_offset, adaptation.budget,
+            )
+            self._set_mode(Mode.RANKING)
+            self._launch(
+                adaptation,
+                lambda: self._prepare_tuner(
+                    adaptation, record.chosen_policy_id, checkpoint_policy_id=record.checkpoint_policy_id
+                ),
+            )
+            return
+        adaptation.restarts += 1
+        adaptation.ranking = None
+        logger.info("plant %s: restarting adaptation %d from buffering", self.plant_id, record.id)
+        self._update_adaptation(adaptation, status="buffering", progress=adaptation.progress())
+        self._set_mode(Mode.BUFFERING)
+
+    def close(self) -> None:
+        """Stop this plant's background work (an adaptation in progress stays unfinished in the library)."""
+        with self._lock:
+            adaptation = self._adaptation
+            if adaptation is not None:
+                adaptation.token = -1
+                if adaptation.tuner is not None:
+                    adaptation.tuner.close(wait=False)
+
+
+def _summary(progress: dict[str, Any]) -> dict[str, Any]:
+    """The fine-tuning figures recorded with a policy (no curve)."""
+    return {k: v for k, v in progress.items() if k in ("steps", "updates", "budget", "event_id", "restarts")}
+
+
+# ============================================================================================== hub
+class ControllerHub:
+    """All the plants one controller process serves, the library they share, and its write outbox.
+
+    :param store: the policy library (its schema at head)
+    :param settings: buffer size N, fine-tuning budget, scorer, checkpoint period K, lockstep
+    """
+
+    def __init__(self, store: LibraryStore, settings: Settings) -> None:
+        self.store = store
+        self.settings = settings
+        self.outbox = Outbox(store)
+        self._lock = threading.RLock()
+        self._plants: dict[str, PlantController] = {}
+        self._actors: dict[int, BehaviourPolicy] = {}
+        self._artifacts: dict[int, bytes] = {}
+        self._scoring: dict[int, Any] = {}
+        self._records: dict[int, PolicyRecord] = {}
+        self._active_records: list[PolicyRecord] = []
+        self._unknown_fault: Any = None
+        self.nominal_policy_id: int | None = self._find_nominal()
+        self._resume_plants()
+
+    # ---------------------------------------------------------------------------------- database
+    def _read(self, query: Callable[[LibraryStore], Any], default: Any = None) -> Any:
+        """Run a read; when the database is unreachable, note it and return ``default``."""
+        try:
+            result = query(self.store)
+        except TRANSIENT_DB_ERRORS as exc:
+            logger.warning("library read failed (%s): going on from memory", type(exc).__name__)
+            self.outbox.note_database(False)
+            return default
+        return result
+
+    def database_ok(self) -> bool:
+        """Whether the library database is reachable (reads and writes are getting through)."""
+        if not self.outbox.database_ok():
+            return False
+        return True
+
+    def pending_writes(self) -> int:
+        """Library writes waiting in the outbox."""
+        return self.outbox.pending()
+
+    def flush(self, timeout: float | None = None) -> bool:
+        """Wait until every queued library write is applied; True if done within ``timeout``."""
+        return self.outbox.flush(timeout)
+
+    # ------------------------------------------------------------------------------------ policies
+    def _find_nominal(self) -> int | None:
+        from library_store.fault_keys import canonical_fault
+
+        nominal = canonical_fault("nominal")
+        record = self._read(lambda store: store.find_policy_for_fault(nominal.key)) if nominal else None
+        if record is None:
+            logger.warning("the library holds no nominal policy: new plants answer with closed valves")
+            return None
+        self._records[record.id] = record
+        try:
+            self.actor_for(record.id)
+        except TRANSIENT_DB_ERRORS:
+            return None
+        return record.id
+
+    def policy_record(self, policy_id: int | None) -> PolicyRecord | None:
+        """The library record of a policy (cached), None if unknown or unreachable."""
+        if policy_id is None:
+            return None
+        if policy_id not in self._records:
+            record = self._read(lambda store: store.get_policy(policy_id))
+            if record is None:
+                return None
+            self._records[policy_id] = record
+        return self._records[policy_id]
+
+    def active_policies(self) -> list[PolicyRecord]:
+        """The library's active policies (the last list read, while the database is away)."""
+        records = self._read(lambda store: store.list_policies(status="active"))
+        if records is not None:
+            with self._lock:
+                self._active_records = list(records)
+                for record in records:
+                    self._records[record.id] = record
+        return list(self._active_records)
+
+    def find_exact_policy(self, fault: Any) -> PolicyRecord | None:
+        """The active policy learned for exactly ``fault`` (cached list while the database is away)."""
+        key = fault.key
+        record = self._read(lambda store: store.find_policy_for_fault(key), default=False)
+        if record is False:
+            matches = [r for r in self._active_records if r.fault_key == key]
+            return matches[-1] if matches else None
+        return record
+
+    def _artifact(self, policy_id: int) -> bytes:
+        with self._lock:
+            content = self._artifacts.get(policy_id)
+        if content is None:
+            content = self.store.load_artifact(policy_id)  # sha256 checked
+            with self._lock:
+                self._artifacts[policy_id] = content
+        return content
+
+    def fresh_model(self, policy_id: int) -> Any:
+        """A new PPO model of the policy (to be fine-tuned: never shared); from the cache when seen before."""
+        content = self._artifact(policy_id)
+        model = serialization.load_ppo(content)
+        serialization.check_spaces(
+            model.observation_space, model.action_space, self.store.expected_spaces, f"policy {policy_id}"
+        )
+        return model
+
+    def scoring_policy(self, policy_id: int) -> Any:
+        """The policy network of a library policy, for scoring (cached, read-only)."""
+        with self._lock:
+            model = self._scoring.get(policy_id)
+        if model is None:
+            model = self.fresh_model(policy_id)
+            with self._lock:
+                self._scoring[policy_id] = model
+        return model.policy
+
+    def actor_for(self, policy_id: int) -> BehaviourPolicy:
+        """The shared behaviour copy answering for a library policy."""
+        with self._lock:
+            actor = self._actors.get(policy_id)
+        if actor is None:
+            actor = BehaviourPolicy(self.scoring_policy(policy_id), policy_id=policy_id)
+            with self._lock:
+                self._actors[policy_id] = actor
+        return actor
+
+    def remember_actor(
+        self, policy_id: int, actor: BehaviourPolicy, content: bytes, record: PolicyRecord
+    ) -> None:
+        """Cache a policy the controller itself consolidated (no need to read it back)."""
+        with self._lock:
+            self._actors[policy_id] = actor
+            self._artifacts[policy_id] = content
+            self._records[policy_id] = record
+
+    # -------------------------------------------------------------------------------------- plants
+    def _resume_plants(self) -> None:
+        plants = self._read(lambda store: store.list_plants(), default=[])
+        for plant in plants:
+            actor = None
+            if plant.active_policy_id is not None:
+                try:
+                    actor = self.actor_for(plant.active_policy_id)
+                except Exception:  # noqa: BLE001 - a broken policy must not stop the other plants
+                    logger.exception(
+                        "plant %s: cannot load its active policy %d", plant.plant_id, plant.active_policy_id
+                    )
+            controller = PlantController(self, plant.plant_id, IdRef(plant.active_policy_id), actor)
+            self._plants[plant.plant_id] = controller
+            unfinished = [
+                a for a in self._read(lambda store, p=plant.plant_id: store.list_adaptations(plant_id=p), [])
+                if a.status not in FINAL_STATUSES
+            ]
+            for stale in unfinished[:-1]:
+                controller._update_adaptation(
+                    _stub_adaptation(stale), status="interrupted", error="left unfinished by a restart"
+                )
+            if unfinished:
+                try:
+                    controller._resume(unfinished[-1])
+                except Exception as exc:  # noqa: BLE001
+                    logger.exception(
+                        "plant %s: cannot resume adaptation %d", plant.plant_id, unfinished[-1].id
+                    )
+                    controller._fail(controller._adaptation or _stub_adaptation(unfinished[-1]), exc)
+
+    def get(self, plant_id: str, create: bool = True) -> PlantController:
+        """The controller of ``plant_id``; a new plant starts on the nominal policy (when ``create``).
+
+        :raises UnknownPlantError: when the plant is unknown and ``create`` is False
+        """
+        with self._lock:
+            controller = self._plants.get(plant_id)
+            if controller is not None:
+                return controller
+            if not create:
+                raise UnknownPlantError(plant_id)
+            nominal = self.nominal_policy_id
+            actor = self._actors.get(nominal) if nominal is not None else None
+            controller = PlantController(self, plant_id, IdRef(nominal), actor)
+            self._plants[plant_id] = controller
+        if nominal is not None:
+            self.outbox.submit(
+                f"new plant {plant_id}",
+                lambda store: store.set_active_policy(plant_id, nominal)
+                if store.get_active_policy(plant_id) is None else None,
+            )
+        return controller
+
+    def plants(self) -> list[str]:
+        """Every plant id this controller serves, sorted."""
+        with self._lock:
+            return sorted(self._plants)
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Stop the plants' background work and flush the outbox (for up to ``timeout`` seconds)."""
+        with self._lock:
+            plants = list(self._plants.values())
+        for controller in plants:
+            controller.close()
+        self.outbox.close(timeout)
+
+
+def _stub_adaptation(record: AdaptationRecord) -> _Adaptation:
+    """A minimal in-memory adaptation standing for a row (to update it through the outbox)."""
+    return _Adaptation(
+        ref=IdRef(record.id), event_id="", diagnosis=None, fault=None, reward_params=NOMINAL_PARAMS,
+        token=-1, budget=0, extant_policy_id=None,
+    )

@@ -1,0 +1,160 @@
+"""Online fine-tuning: streamed transitions give SB3's own PPO update, and control never waits for it."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.vec_env import DummyVecEnv
+from torch import nn
+
+from service import metrics
+from service.reuse.online import BehaviourPolicy, OnlineFineTuner
+from simulator.env import FuelTanksEnv
+
+# A fault that empties both wings in 12-14 steps, and a time limit close to that: the stream holds
+# both terminations (no bootstrap) and time-limit truncations (bootstrap from the terminal levels).
+DRAINING_LEAK = {"kind": "leak", "tanks": [0, 1, 2, 3, 4, 5], "magnitude": 0.1}
+TIME_LIMIT = 13
+
+
+def _env() -> FuelTanksEnv:
+    return FuelTanksEnv(fault=DRAINING_LEAK, max_episode_steps=TIME_LIMIT)
+
+
+def _model(seed: int, n_steps: int = 64) -> PPO:
+    """A small PPO of the library's shape, with a progress-dependent learning rate."""
+    return PPO(
+        "MlpPolicy",
+        DummyVecEnv([_env]),
+        n_steps=n_steps,
+        batch_size=32,
+        n_epochs=3,
+        gae_lambda=1.0,
+        ent_coef=0.01,
+        learning_rate=lambda progress: 1e-3 * progress,
+        seed=seed,
+        device="cpu",
+        policy_kwargs={"net_arch": {"pi": [32, 32], "vf": [32, 32]}, "activation_fn": nn.Tanh},
+    )
+
+
+def _stream(model: PPO, tuner: OnlineFineTuner, steps: int) -> dict[str, int]:
+    """Drive the model's own VecEnv through the tuner, as the controller would from a live plant."""
+    env = model.get_env()
+    obs = env.reset()
+    counts = {"terminated": 0, "truncated": 0}
+    for _ in range(steps):
+        decision = tuner.act(obs[0])
+        new_obs, rewards, dones, infos = env.step(decision.action.reshape(1, 6))
+        truncated = bool(infos[0].get("TimeLimit.truncated", False))
+        terminated = bool(dones[0]) and not truncated
+        next_levels = infos[0]["terminal_observation"] if dones[0] else new_obs[0]
+        tuner.observe(obs[0], decision, rewards[0], next_levels, terminated, truncated)
+        counts["terminated"] += terminated
+        counts["truncated"] += truncated
+        obs = new_obs
+    return counts
+
+
+def _parameters(model: PPO) -> dict[str, torch.Tensor]:
+    return {name: tensor.clone() for name, tensor in model.policy.state_dict().items()}
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> None:
+    torch.set_num_threads(1)
+
+
+def test_lockstep_updates_equal_sb3_learn_bit_for_bit() -> None:
+    """Three rollouts fed one transition at a time give exactly the parameters of ``learn()``."""
+    n_steps, rollouts, seed = 64, 3, 11
+    reference = _model(seed, n_steps)
+    reference.learn(total_timesteps=n_steps * rollouts)
+
+    model = _model(seed, n_steps)
+    before = _parameters(model)
+    tuner = OnlineFineTuner(model, lockstep=True, total_timesteps=n_steps * rollouts)
+    counts = _stream(model, tuner, n_steps * rollouts)
+
+    assert counts["terminated"] > 0 and counts["truncated"] > 0, counts
+    assert tuner.updates == rollouts and tuner.version == rollouts
+    expected, got = _parameters(reference), _parameters(model)
+    assert any(not torch.equal(before[name], got[name]) for name in got), "nothing was learned"
+    for name in expected:
+        assert torch.equal(expected[name], got[name]), name
+    expected_adam = reference.policy.optimizer.state_dict()["state"]
+    got_adam = model.policy.optimizer.state_dict()["state"]
+    for index in expected_adam:
+        assert torch.equal(expected_adam[index]["exp_avg"], got_adam[index]["exp_avg"])
+
+
+def test_each_transition_carries_the_weights_version_that_chose_it() -> None:
+    model = _model(seed=3, n_steps=32)
+    tuner = OnlineFineTuner(model, lockstep=True)
+    first = tuner.behaviour
+    levels = np.full(6, 0.9)
+    assert tuner.act(levels).version == 0
+    reports = []
+    for _ in range(2):
+        for _ in range(32):
+            decision = tuner.act(levels)
+            report = tuner.observe(levels, decision, 1.0, levels - 0.01, False, False)
+        reports.append(report)
+    assert [r.version for r in reports] == [1, 2]
+    assert [r.rollout_versions for r in reports] == [(0, 0), (1, 1)]
+    assert tuner.act(levels).version == 2
+    # a published copy is never changed afterwards: the first one still has the initial weights
+    assert tuner.behaviour is not first
+    with torch.no_grad():
+        obs = torch.as_tensor(levels.reshape(1, 6))
+        old_value = first.policy.predict_values(obs)
+        new_value = tuner.behaviour.policy.predict_values(obs)
+        assert not torch.equal(old_value, new_value)
+        assert torch.equal(old_value, BehaviourPolicy(_model(seed=3, n_steps=32)).policy.predict_values(obs))
+
+
+def test_threaded_learner_publishes_updates_while_control_goes_on() -> None:
+    model = _model(seed=5, n_steps=32)
+    release = threading.Event()
+    tuner = OnlineFineTuner(model, lockstep=False, on_update=lambda _report: release.wait(30))
+    levels = np.full(6, 0.9)
+    for _ in range(32):
+        tuner.observe(levels, tuner.act(levels), 1.0, levels - 0.01, False, False)
+    # the learner is now inside its first update (held by on_update); steps are still answered
+    decisions = [tuner.act(levels) for _ in range(10)]
+    assert {d.version for d in decisions} <= {0, 1}
+    release.set()
+    assert tuner.wait_idle(timeout=60)
+    assert tuner.updates == 1 and tuner.version == 1
+    assert tuner.act(levels).version == 1
+    tuner.close()
+
+
+def test_a_learner_that_falls_behind_drops_rollouts_and_counts_them() -> None:
+    model = _model(seed=6, n_steps=32)
+    release = threading.Event()
+    tuner = OnlineFineTuner(
+        model, lockstep=False, max_pending_rollouts=1, on_update=lambda _report: release.wait(30)
+    )
+    levels = np.full(6, 0.9)
+    dropped_before = metrics.DROPPED_TRANSITIONS._value.get()
+    for rollout in range(4):
+        for _ in range(32):
+            tuner.observe(levels, tuner.act(levels), 1.0, levels - 0.01, False, False)
+        if rollout == 0:
+            # wait until the learner holds rollout 0, so the queue (one slot) is free for rollout 1
+            for _ in range(3000):
+                if tuner._queue.empty():
+                    break
+                threading.Event().wait(0.01)
+    # rollout 0 is being trained on, rollout 1 waits in the queue: rollouts 2 and 3 found it full
+    assert tuner.dropped_transitions == 64
+    assert metrics.DROPPED_TRANSITIONS._value.get() - dropped_before == 64
+    release.set()
+    assert tuner.wait_idle(timeout=60)
+    assert tuner.updates == 2
+    tuner.close()
