@@ -4,13 +4,22 @@
 episodes of FuelTanks-v0 and prints one row per episode (return and the sums of the reward components);
 ``--plot`` writes the first episode's tank levels and reward components over time (the paper's fig. 3).
 The standalone part is :func:`run_standalone`, so that a controller-driven mode can sit beside it.
+
+``ftc simulate --controller URL --plant-id ID --scenario FILE [--transport http|ws] [--realtime F]
+[--api-key K] [--telemetry out.csv] [--plot out.png]`` plays the plant against a running controller
+(:mod:`simulator.runner`): the scenario's faults and diagnoses happen at their steps, each step's
+telemetry goes to the CSV, the figure is drawn at the end, and the return of each episode is printed
+before and after the fault. ``--plant-id`` may be given several times (one thread per plant). The key
+comes from ``--api-key``, else ``FTC_API_KEY``, else the key file ``ftc serve`` generated in the data
+directory. In this mode ``--fault``, ``--episodes``, ``--actions`` and ``--seed`` do not apply: the
+scenario says what happens.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import gymnasium as gym
 import numpy as np
@@ -123,10 +132,42 @@ def simulate(
     actions: Annotated[str, typer.Option(help="Valve rule: closed, open or random.")] = "closed",
     seed: Annotated[int, typer.Option(help="Episode k resets with seed + k; random valves use it too.")] = 0,
     plot: Annotated[
-        Path | None, typer.Option(help="Write a PNG of the first episode's levels and reward components.")
+        Path | None,
+        typer.Option(
+            help="Write a PNG of the first episode's levels and reward components (with --controller: "
+            "of the whole run, faults and controller modes marked)."
+        ),
     ] = None,
+    controller: Annotated[
+        str | None, typer.Option(help="Play against the controller at this URL (e.g. http://127.0.0.1:8000).")
+    ] = None,
+    plant_id: Annotated[
+        list[str] | None, typer.Option(help="Plant id at the controller; repeat for several plants.")
+    ] = None,
+    scenario: Annotated[
+        Path | None, typer.Option(help="Scenario file (YAML or JSON): length, seed, faults and diagnoses.")
+    ] = None,
+    transport: Annotated[
+        str, typer.Option(help="http (keep-alive POSTs) or ws (WebSocket stream).")
+    ] = "http",
+    realtime: Annotated[
+        float | None,
+        typer.Option(min=0.0, help="Pace: 1 = one step per simulated second, 0 = as fast as answered."),
+    ] = None,
+    api_key: Annotated[
+        str | None, typer.Option(envvar="FTC_API_KEY", show_envvar=True, help="The controller's API key.")
+    ] = None,
+    telemetry: Annotated[Path | None, typer.Option(help="Write every step to this CSV file.")] = None,
+    deadline: Annotated[
+        float, typer.Option(min=0.01, help="Seconds a step waits for the controller before the fallback.")
+    ] = 2.0,
 ) -> None:
-    """Run the plant standalone and print per-episode return and component sums."""
+    """Run the plant standalone, or against a controller with --controller and a scenario."""
+    if controller is not None or scenario is not None or plant_id:
+        _run_with_controller(
+            controller, plant_id or [], scenario, transport, realtime, api_key, telemetry, plot, deadline
+        )
+        return
     try:
         fault_obj = parse_fault(_parse_fault_option(fault))
         summaries = run_standalone(fault_obj, episodes, actions, seed)
@@ -148,6 +189,124 @@ def simulate(
             valves=first.valves,
         )
         typer.echo(f"figure written to {path}")
+
+
+def _resolve_api_key(api_key: str | None) -> str | None:
+    """``--api-key`` / ``FTC_API_KEY``, else the key ``ftc serve`` generated in the data directory."""
+    if api_key:
+        return api_key
+    from service.api.auth import key_file_path
+    from service.settings import Settings
+
+    path = key_file_path(Settings())
+    if path.is_file():
+        return path.read_text(encoding="ascii").strip() or None
+    return None
+
+
+def _run_with_controller(
+    controller: str | None,
+    plant_ids: list[str],
+    scenario_path: Path | None,
+    transport: str,
+    realtime: float | None,
+    api_key: str | None,
+    telemetry_path: Path | None,
+    plot_path: Path | None,
+    deadline: float,
+) -> None:
+    """The controller-driven mode: play the scenario, write telemetry and figure, print the summary."""
+    from simulator.runner import ControllerRejectedError, RunnerConfig, RunnerError, run_plants
+    from simulator.scenario import ScenarioError, load_scenario
+    from simulator.telemetry import TelemetryWriter, plot_run
+
+    missing = [
+        name
+        for name, value in (("--controller", controller), ("--scenario", scenario_path))
+        if value is None
+    ]
+    if missing:
+        typer.echo(f"error: playing against a controller needs {' and '.join(missing)}", err=True)
+        raise typer.Exit(2)
+    assert controller is not None and scenario_path is not None
+    try:
+        plan = load_scenario(scenario_path)
+    except ScenarioError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    plants = plant_ids or plan.plants
+    if not plants:
+        typer.echo("error: give --plant-id (or list 'plants' in the scenario)", err=True)
+        raise typer.Exit(2)
+    pace = realtime if realtime is not None else (plan.realtime or 0.0)
+    try:
+        config = RunnerConfig(
+            controller_url=controller,
+            api_key=_resolve_api_key(api_key),
+            transport=transport,  # type: ignore[arg-type]  (checked by RunnerConfig)
+            realtime=pace,
+            deadline_s=deadline,
+        )
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(
+        f"scenario {plan.name}: plants {', '.join(plants)} -> {controller} ({transport}, "
+        f"{'as fast as answered' if pace == 0 else f'realtime x{pace:g}'})"
+    )
+    writer = TelemetryWriter(telemetry_path) if telemetry_path is not None else None
+    try:
+        results = run_plants(plan, list(plants), config, telemetry=writer)
+    except ControllerRejectedError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from None
+    except (RunnerError, ValueError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from None
+    finally:
+        if writer is not None:
+            writer.close()
+    for result in results:
+        typer.echo(format_run_summary(result))
+    if telemetry_path is not None:
+        typer.echo(f"telemetry written to {telemetry_path}")
+    if plot_path is not None:
+        records = [record for result in results for record in result.records]
+        path = plot_run(records, plot_path, title=plan.name)
+        typer.echo(f"figure written to {path}")
+
+
+def format_run_summary(result: Any) -> str:
+    """What a controller-driven run of one plant did: each episode's return and where it lies relative
+    to the fault, then the mean reward per step before the fault, right after it and after adaptation."""
+    from simulator.runner import phase_means
+
+    lines = [
+        f"plant {result.plant_id}: {result.steps} steps, {len(result.episodes)} episodes, "
+        f"{result.fallback_steps} fallback steps, {result.reconnects} reconnections"
+    ]
+    if result.fault_steps:
+        diagnosis = ", ".join(map(str, result.diagnosis_steps)) or "never"
+        done = result.adaptation_done_step
+        lines.append(
+            f"  fault at step {', '.join(map(str, result.fault_steps))}; diagnosis at step {diagnosis}; "
+            f"adaptation {', '.join(map(str, result.adaptation_ids)) or '-'}"
+            + (f", finished at step {done}" if done is not None else "")
+        )
+    header = ["episode", "steps", "phase", "return", "fallback", "mode at end"]
+    rows = [
+        [str(e.episode), str(e.steps), e.phase, f"{e.episode_return:.3f}", str(e.fallback_steps)]
+        + [e.final_mode]
+        for e in result.episodes
+    ]
+    if rows:
+        widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
+        lines.append("  " + "  ".join(h.rjust(w) for h, w in zip(header, widths, strict=True)))
+        lines += ["  " + "  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True)) for r in rows]
+    for phase, mean in phase_means(result).items():
+        if mean is not None:
+            lines.append(f"  mean reward per step {phase}: {mean:.4f}")
+    return "\n".join(lines)
 
 
 def register(app: typer.Typer) -> None:
