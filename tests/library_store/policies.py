@@ -6,7 +6,6 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from gymnasium import spaces
 from stable_baselines3 import A2C, PPO
 
 SMALL_PPO = {"n_steps": 64, "batch_size": 32, "policy_kwargs": {"net_arch": [16]}, "device": "cpu"}
@@ -28,13 +27,9 @@ class SpacesEnv(gym.Env[np.ndarray, np.ndarray]):
 
 
 def fuel_tanks_env() -> gym.Env[Any, Any]:
-    """FuelTanks-v0 when the simulator provides it, else an environment with its declared spaces."""
-    try:
-        import simulator.env  # noqa: F401
-    except ModuleNotFoundError as exc:
-        if exc.name != "simulator.env":
-            raise
-        return SpacesEnv(spaces.Box(0.0, 1.0, (6,), np.float64), spaces.MultiBinary(6))
+    """FuelTanks-v0, from the simulator."""
+    import simulator  # noqa: F401  (registers FuelTanks-v0)
+
     return gym.make("FuelTanks-v0")
 
 
