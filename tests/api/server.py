@@ -112,14 +112,21 @@ class LiveServer:
             self.kill()
 
 
-def nominal_artifact() -> bytes:
-    """The SB3 zip of an (untrained) PPO policy for FuelTanks-v0 with the project's configuration."""
+def nominal_artifact(n_steps: int = 64) -> bytes:
+    """The SB3 zip of an untrained PPO policy for FuelTanks-v0, standing in for the nominal policy.
+
+    A short rollout (``n_steps``) so that online fine-tuning reaches PPO updates and checkpoints within a
+    few hundred steps; the API tests need a real policy, not a good one.
+    """
     import torch
-    from service.reuse.training import make_ppo
+    from stable_baselines3 import PPO
+
     from simulator.env import FuelTanksEnv
 
     torch.set_num_threads(1)
-    model = make_ppo(FuelTanksEnv(), seed=0)
+    model = PPO(
+        "MlpPolicy", FuelTanksEnv(), n_steps=n_steps, batch_size=n_steps, n_epochs=2, seed=0, device="cpu"
+    )
     buffer = io.BytesIO()
     model.save(buffer)
     return buffer.getvalue()

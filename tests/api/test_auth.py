@@ -12,7 +12,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-from fastapi.routing import APIRoute, APIWebSocketRoute
+from fastapi.routing import APIRoute, APIWebSocketRoute, iter_route_contexts
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
@@ -33,13 +33,14 @@ def v1_routes(tmp_path: Path) -> tuple[list[tuple[str, str]], list[str]]:
     app = create_app(Settings(api_key="enumeration-only", data_dir=tmp_path))
     http: list[tuple[str, str]] = []
     websockets: list[str] = []
-    for route in app.routes:
-        if not getattr(route, "path", "").startswith(API_PREFIX + "/"):
+    for context in iter_route_contexts(app.routes):  # flattens included routers, prefixes applied
+        path, route = context.path or "", context.original_route
+        if not path.startswith(API_PREFIX + "/"):
             continue
         if isinstance(route, APIRoute):
-            http.extend((method, concrete(route.path)) for method in sorted(route.methods))
+            http.extend((method, concrete(path)) for method in sorted(context.methods or ()))
         elif isinstance(route, APIWebSocketRoute):
-            websockets.append(concrete(route.path))
+            websockets.append(concrete(path))
         else:
             pytest.fail(f"unexpected route type under /v1: {route!r}")
     return http, websockets

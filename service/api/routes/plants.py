@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter
+import json
+
+from fastapi import APIRouter, Response
 
 from service.api.deps import HubDep, PlantIdPath
 from service.api.schemas import PlantList, PlantOut, StepIn, StepOut
-from service.controller import StepRequest
+from service.controller import StepReply, StepRequest
 
 router = APIRouter(prefix="/plants", tags=["plants"])
 
@@ -23,13 +25,27 @@ def to_step_request(step: StepIn) -> StepRequest:
     )
 
 
+def encode_reply(reply: StepReply) -> str:
+    """The JSON text of a :class:`StepOut` (written directly: this is the hot path of every step)."""
+    return json.dumps(
+        {
+            "seq": reply.seq,
+            "valves": [int(v) for v in reply.valves],
+            "policy_id": reply.policy_id,
+            "mode": reply.mode.value,
+        },
+        separators=(",", ":"),
+    )
+
+
 @router.post("/{plant_id}/step", response_model=StepOut)
-async def step(plant_id: PlantIdPath, body: StepIn, hub: HubDep) -> dict[str, object]:
+async def step(plant_id: PlantIdPath, body: StepIn, hub: HubDep) -> Response:
     """Send a measurement and get the valve command; a repeated seq returns the same answer."""
-    # The controller's step is a short CPU call (actor forward pass, no I/O): run it on the event loop
-    # rather than pay a threadpool hop per step (see benchmarks/bench_control_loop.py).
+    # The controller's step is a short CPU call (actor forward pass, no I/O): it runs on the event loop
+    # rather than paying a threadpool hop per step, and the answer skips response-model re-validation
+    # (see benchmarks/bench_control_loop.py).
     reply = hub.get(plant_id).step(to_step_request(body))
-    return {"seq": reply.seq, "valves": reply.valves, "policy_id": reply.policy_id, "mode": reply.mode.value}
+    return Response(encode_reply(reply), media_type="application/json")
 
 
 @router.get("", response_model=PlantList)

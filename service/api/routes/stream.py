@@ -17,7 +17,7 @@ from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from pydantic import ValidationError
 
 from service.api.auth import API_KEY_HEADER, key_matches
-from service.api.routes.plants import to_step_request
+from service.api.routes.plants import encode_reply, to_step_request
 from service.api.schemas import PLANT_ID_PATTERN, StepIn
 from service.controller import SeqOutOfOrderError
 
@@ -74,17 +74,7 @@ async def stream(websocket: WebSocket, plant_id: str) -> None:
                     )
                 )
                 continue
-            await websocket.send_text(
-                json.dumps(
-                    {
-                        "seq": reply.seq,
-                        "valves": reply.valves,
-                        "policy_id": reply.policy_id,
-                        "mode": reply.mode.value,
-                    },
-                    separators=(",", ":"),
-                )
-            )
+            await websocket.send_text(encode_reply(reply))
     except WebSocketDisconnect:
         logger.debug("stream of plant %s closed", plant_id)
 
