@@ -33,8 +33,8 @@ Choices the spec leaves open (a careful process engineer's reading, written down
 3. "Open" means an effective opening ``w_i > 0``: a valve stuck at s > 0 takes part in transfer even
    when commanded closed. Sources are the open tanks whose potential equals the maximum exactly
    (ties share the draw in proportion to conductance ``w / R``).
-4. After the guarded step the levels are clipped to [0, H]; this only removes rounding residue, so
-   conservation holds to 1e-12.
+4. Levels are finally clipped to [0, H]; the literal step is only kept when it overshoots by less
+   than ``BOUND_TOLERANCE`` = 1e-14 (rounding residue), so conservation holds to 1e-12.
 5. Valve commands are read as ``u_i > 0.5`` so that 0/1 integers, booleans and floats all work.
 6. ``supplied`` and ``leaked`` are volumes (m^3) over the step: dt times the mean of the two
    evaluations' rates, as the spec says for supply; leaked uses the same rule so that
@@ -57,6 +57,11 @@ RIGHT_TANKS = (3, 4, 5)
 FEED_SCHEDULE = ((2, 3), (1, 4), (0, 5))
 #: Lever arm of each tank about the aircraft's centre line (used by the reward).
 LEVER_ARMS = (3.0, 2.0, 1.0, 1.0, 2.0, 3.0)
+
+#: The literal Heun step is kept when it leaves every level within [-tol, H + tol] (the residue is
+#: clipped); beyond, the guarded step is used (choice 2). Far below the 1e-12 conservation budget, far
+#: above rounding (1e-16), so the scalar and batched paths take the same branch.
+BOUND_TOLERANCE = 1e-14
 
 _TANK_FIELDS = ("height", "area", "resistance", "vmin", "vmax", "pump", "leak")
 
@@ -340,7 +345,7 @@ def step_batch(levels: np.ndarray, valves: np.ndarray, params: BatchParams) -> S
         raise ValueError(f"params hold {params.n} plants, levels {levels.shape[0]}")
     opening = np.where(valves > 0.5, params.vmax, params.vmin)
     after, supplied, leaked = _heun_batch(levels, opening, params, limited=False)
-    outside = (after < 0.0) | (after > params.height)
+    outside = (after < -BOUND_TOLERANCE) | (after > params.height + BOUND_TOLERANCE)
     if outside.any():
         # Choice 2: redo the few plants whose literal step left [0, H] with the guarded flows.
         rows = np.flatnonzero(outside.any(axis=1))
@@ -350,7 +355,7 @@ def step_batch(levels: np.ndarray, valves: np.ndarray, params: BatchParams) -> S
         after[rows] = sub_after
         supplied[rows] = sub_supplied
         leaked[rows] = sub_leaked
-        np.clip(after, 0.0, params.height, out=after)  # rounding residue only
+    np.clip(after, 0.0, params.height, out=after)  # rounding residue only
     return StepResult(after, supplied, leaked)
 
 
@@ -407,7 +412,9 @@ def _rates_scalar(
         pumped[right] = supply
         demand_right -= supply
 
-    rates = [-(pumped[i] + leaking[i]) for i in range(N_TANKS)]
+    # rate_i = (inflow_i - outflow_i - pumped_i - leaking_i) / A_i, summed in the batched path's order so
+    # that both paths give the same bits (ties between sources are decided on exact equality).
+    transfer = [0.0] * N_TANKS
     g = p.g
     potentials = [g * x[i] for i in range(N_TANKS)]
     open_potentials = [potentials[i] for i in range(N_TANKS) if is_open[i]]
@@ -441,9 +448,9 @@ def _rates_scalar(
                 if factor < 1.0:
                     inflow = [q * factor for q in inflow]
                     outflow = [q * factor for q in outflow]
-            for i in range(N_TANKS):
-                rates[i] += inflow[i] - outflow[i]
-    return [rates[i] / area[i] for i in range(N_TANKS)], sum(pumped), sum(leaking)
+            transfer = [inflow[i] - outflow[i] for i in range(N_TANKS)]
+    rates = [(transfer[i] - pumped[i] - leaking[i]) / area[i] for i in range(N_TANKS)]
+    return rates, sum(pumped), sum(leaking)
 
 
 def _heun_scalar(
@@ -494,7 +501,11 @@ def step(
             conductance.append(p.conductance_closed[i])
     after, supplied, leaked = _heun_scalar(levels, conductance, is_open, p, False)
     height = p.height
-    if any(after[i] < 0.0 or after[i] > height[i] for i in range(N_TANKS)):
+    low = -BOUND_TOLERANCE
+    if any(v < low for v in after) or any(after[i] > height[i] + BOUND_TOLERANCE for i in range(N_TANKS)):
         after, supplied, leaked = _heun_scalar(levels, conductance, is_open, p, True)
-        after = [min(max(after[i], 0.0), height[i]) for i in range(N_TANKS)]
-    return StepResult(tuple(after), supplied, leaked)
+    return StepResult(
+        tuple(0.0 if v < 0.0 else (height[i] if v > height[i] else v) for i, v in enumerate(after)),
+        supplied,
+        leaked,
+    )
