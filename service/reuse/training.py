@@ -305,6 +305,7 @@ def train_policy(
         "env_steps_per_s": round(model.num_timesteps / wall, 1),
         "curve": callback.curve,
         "final_train_return": callback.curve[-1][1] if callback.curve else None,
+        "mean_return": evaluation["mean_return"],
         "evaluation": {k: evaluation[k] for k in ("mean_return", "std_return", "episodes", "seed")},
     }
     env.close()
