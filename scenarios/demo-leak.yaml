@@ -1,14 +1,15 @@
-# The demonstration `make demo` plays: a nominal flight, an abrupt leak in the outermost left tank half
-# way through the first episode, a diagnosis 5 s later, then buffering, ranking, adaptation (online
-# fine-tuning) and consolidation by the controller; the run ends one whole episode after the controller
-# is back to nominal with the fine-tuned policy.
+# The demonstration `make demo` plays: a nominal flight (episode 0), then an abrupt leak in the outermost
+# left tank from the first step of episode 1, diagnosed 5 s later; the controller buffers, ranks its
+# library, adapts (online fine-tuning) and consolidates the result; the run ends two whole episodes after
+# the controller is back to nominal with the fine-tuned policy. Whole episodes before the fault, under it
+# and after the adaptation are what the printed story compares.
 name: demo-leak
 seed: 7
 after_adaptation:
-  episodes: 1        # whole episodes flown after the adaptation ends
+  episodes: 2        # whole episodes flown after the adaptation ends
   max_steps: 30000   # give up after this many steps in any case
 events:
-  - step: 150
-    fault: leak in tank 0   # catalogue fault 9
+  - episode: 1
+    fault: leak in tank 0   # catalogue fault 9 (leaks-1)
     diagnosis:
       delay: 5              # steps (simulated seconds) between the fault and its diagnosis

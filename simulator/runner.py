@@ -123,11 +123,17 @@ class EpisodeSummary:
     """Return of one episode, and where it lies relative to the fault."""
 
     episode: int
+    first_step: int
     steps: int
     episode_return: float
     phase: Literal["before fault", "fault onset", "after fault"]
     fallback_steps: int
     final_mode: str
+
+    @property
+    def last_step(self) -> int:
+        """Run step of the episode's last step."""
+        return self.first_step + self.steps - 1
 
 
 @dataclass
@@ -506,9 +512,13 @@ class PlantRunner:
         if scenario.initial_levels is not None:
             options["levels"] = list(scenario.initial_levels)
         levels, _ = env.reset(seed=self.seed, options=options or None)
-        events: dict[int, list[tuple[int, FaultEvent]]] = {}
+        at_step: dict[int, list[tuple[int, FaultEvent]]] = {}
+        at_episode: dict[int, list[tuple[int, FaultEvent]]] = {}
         for index, event in enumerate(scenario.events):
-            events.setdefault(event.step, []).append((index, event))
+            if event.step is not None:
+                at_step.setdefault(event.step, []).append((index, event))
+            else:
+                at_episode.setdefault(int(event.episode or 0), []).append((index, event))
         active_fault: Fault | None = None
         diagnosed = False
         episode, t, supplied = 0, 0, 0.0
@@ -532,22 +542,25 @@ class PlantRunner:
         while not self.stop.is_set():
             if limit is not None and step >= limit:
                 break
-            for index, event in events.get(step, []):
+            due_events = at_step.get(step, []) + (at_episode.get(episode, []) if t == 0 else [])
+            for index, event in due_events:
                 active_fault = event.resolved_fault()
                 env.inject_fault(active_fault)
                 self.result.fault_steps.append(step)
                 self.log.info(
                     "plant %s: fault %s injected at step %d", self.plant_id, active_fault.name, step
                 )
-                due = event.diagnosis_step()
-                if due is not None:
+                delay = event.diagnosis_delay()
+                if delay is not None:
                     self._pending.append(
                         _PendingDiagnosis(
-                            step=due,
+                            step=step + delay,
                             event_id=f"{scenario.name}-{self.plant_id}-{index}-{self._run_token}",
                             diagnosis=diagnosis_payload(event.diagnosed_fault()),
                         )
                     )
+            if t == 0:
+                episode_start_fault = active_fault is not None
             if self._pending:
                 before = len(self.result.diagnosis_steps)
                 self._deliver_diagnoses(step)
@@ -621,6 +634,7 @@ class PlantRunner:
                 self.result.episodes.append(
                     EpisodeSummary(
                         episode=episode,
+                        first_step=step - t,
                         steps=t,
                         episode_return=episode_return,
                         phase=phase,
@@ -642,7 +656,6 @@ class PlantRunner:
                     break
                 episode += 1
                 t, supplied, episode_return, episode_fallbacks = 0, 0.0, 0.0, 0
-                episode_start_fault = active_fault is not None
                 levels, _ = env.reset(options={"fault": active_fault} if active_fault is not None else None)
 
             if period > 0:
@@ -727,18 +740,49 @@ def run_plants(
     return [runner.result for runner in runners]
 
 
-def phase_means(result: PlantRunResult, window: int = 300) -> dict[str, float | None]:
-    """Mean reward per step before the fault, right after it (the first ``window`` steps), and after the
-    adaptation finished (None where the run has no such part)."""
-    rewards = [record.reward for record in result.records]
+PHASES = ("before fault", "right after fault", "after adaptation")
+
+
+@dataclass(frozen=True)
+class PhaseSummary:
+    """Whole episodes of one phase of the run: how many, their mean return and mean reward per step."""
+
+    episodes: int
+    steps: int
+    mean_return: float | None
+    mean_reward: float | None
+
+
+def phase_summary(result: PlantRunResult) -> dict[str, PhaseSummary]:
+    """The run's finished episodes in three phases, for the before/after story.
+
+    * ``before fault``: episodes that ended before the first fault;
+    * ``right after fault``: episodes with the fault that ended before the adaptation finished (flown by
+      the extant policy while buffering and ranking, then by the chosen one while it is fine-tuned);
+    * ``after adaptation``: episodes that started after the adaptation finished (the consolidated policy).
+
+    An episode during which the adaptation finished belongs to neither of the last two. Comparing whole
+    episodes matters: the reward falls as the tanks drain, so part-episodes are not comparable.
+    """
     fault = result.fault_steps[0] if result.fault_steps else None
     done = result.adaptation_done_step
-
-    def mean(values: list[float]) -> float | None:
-        return float(np.mean(values)) if values else None
-
-    return {
-        "before fault": mean(rewards[:fault] if fault is not None else rewards),
-        "right after fault": mean(rewards[fault : fault + window]) if fault is not None else None,
-        "after adaptation": mean(rewards[done:]) if done is not None else None,
-    }
+    groups: dict[str, list[EpisodeSummary]] = {phase: [] for phase in PHASES}
+    for episode in result.episodes:
+        if fault is None or episode.last_step < fault:
+            groups["before fault"].append(episode)
+        elif done is None or episode.last_step < done:
+            groups["right after fault"].append(episode)
+        elif episode.first_step >= done:
+            groups["after adaptation"].append(episode)
+    rewards = np.array([record.reward for record in result.records])
+    summary = {}
+    for phase, episodes in groups.items():
+        steps = sum(e.steps for e in episodes)
+        total = sum(float(rewards[e.first_step : e.last_step + 1].sum()) for e in episodes)
+        summary[phase] = PhaseSummary(
+            episodes=len(episodes),
+            steps=steps,
+            mean_return=float(np.mean([e.episode_return for e in episodes])) if episodes else None,
+            mean_reward=total / steps if steps else None,
+        )
+    return summary

@@ -12,12 +12,13 @@ Example (scenarios/demo-leak.yaml)::
     seed: 7
     after_adaptation: {episodes: 2, max_steps: 20000}
     events:
-      - step: 150                 # counted from the first step of the run, over episodes
+      - episode: 1                # from the first step of episode 1 (or step: k, counted over the run)
         fault: leak in tank 0     # catalogue index, catalogue name, description or {kind, tanks, magnitude}
         diagnosis: {delay: 5}     # the true fault, 5 steps later; "never" sends nothing
 
-Steps are counted over the whole run (episode resets do not restart the count) and a fault, once
-injected, stays in the plant across resets: the paper's faults are abrupt and permanent.
+Steps are counted over the whole run (episode resets do not restart the count). A fault, once injected,
+stays in the plant across resets (the paper's faults are abrupt and permanent); a later event's fault
+replaces the earlier one.
 
 Errors name the field: ``load_scenario`` raises :class:`ScenarioError` whose message starts with the
 file name and lists each bad field as a dotted path (``events.0.diagnosis.delay: ...``).
@@ -126,11 +127,19 @@ class Diagnosis(BaseModel):
 
 
 class FaultEvent(BaseModel):
-    """Inject ``fault`` into the plant at ``step``, then (optionally) diagnose it."""
+    """Inject ``fault`` into the plant at ``step`` (or at the start of ``episode``), then diagnose it.
+
+    Give exactly one of ``step`` (counted over the whole run) and ``episode`` (the fault is there from the
+    first step of that episode, counted from 0): the latter makes whole episodes before and after the
+    fault comparable, since episodes end when a wing runs dry and their lengths vary.
+    """
 
     model_config = ConfigDict(extra="forbid")
 
-    step: int = Field(ge=0, description="Run step (counted over episodes) at which the fault appears.")
+    step: int | None = Field(default=None, ge=0, description="Run step (over episodes) of the fault.")
+    episode: int | None = Field(
+        default=None, ge=0, description="Episode from whose first step the fault acts."
+    )
     fault: FaultSpec = Field(description="Catalogue index, name, description, or {kind, tanks, magnitude}.")
     diagnosis: Diagnosis | None = Field(
         default_factory=Diagnosis, description='When and what to diagnose; "never" (or null) sends nothing.'
@@ -155,11 +164,21 @@ class FaultEvent(BaseModel):
         """The injected fault as a :class:`Fault`."""
         return resolve_fault(self.fault)
 
-    def diagnosis_step(self) -> int | None:
-        """The run step at which the diagnosis event is sent, or None when it never is."""
-        if self.diagnosis is None:
-            return None
-        return self.step + self.diagnosis.delay
+    @model_validator(mode="after")
+    def _one_time(self) -> FaultEvent:
+        if (self.step is None) == (self.episode is None):
+            raise ValueError("give exactly one of 'step' and 'episode' (when the fault appears)")
+        diagnosed = self.diagnosed_fault()
+        if diagnosed is not None and len(diagnosed.components) != 1:
+            raise ValueError(
+                f"diagnosis: the diagnosis event names exactly one fault component, and {diagnosed.name!r} "
+                f"has {len(diagnosed.components)}; give diagnosis.fault or 'anonymous: true'"
+            )
+        return self
+
+    def diagnosis_delay(self) -> int | None:
+        """Steps from the injection to the diagnosis event, or None when it is never sent."""
+        return None if self.diagnosis is None else self.diagnosis.delay
 
     def diagnosed_fault(self) -> Fault | None:
         """The fault named in the diagnosis event (None: anonymous or never sent)."""
@@ -224,7 +243,7 @@ class Scenario(BaseModel):
             )
         if self.steps is not None:
             for index, event in enumerate(self.events):
-                if event.step >= self.steps:
+                if event.step is not None and event.step >= self.steps:
                     raise ValueError(
                         f"events.{index}.step: {event.step} is not before the end (steps={self.steps})"
                     )

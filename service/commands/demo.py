@@ -21,8 +21,8 @@ import signal
 import subprocess
 import sys
 import time
-from contextlib import contextmanager
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -84,7 +84,9 @@ def controller_process(
     with log_path.open("wb") as log:
         process = subprocess.Popen(
             [*_ftc_command(), "serve", "--host", "127.0.0.1", "--port", str(port)],
-            env=env, stdout=log, stderr=subprocess.STDOUT,
+            env=env,
+            stdout=log,
+            stderr=subprocess.STDOUT,
         )
         try:
             wait_until_ready(url, process, ready_timeout_s)
@@ -124,9 +126,13 @@ def register(app: typer.Typer) -> None:
         scenario_file: Path = typer.Option(DEFAULT_SCENARIO, "--scenario", help="Scenario to fly."),
         train_steps: int = typer.Option(DEMO_TRAIN_STEPS, min=1000, help="PPO steps per library policy."),
         finetune_steps: int = typer.Option(DEMO_FINETUNE_STEPS, min=0, help="Online fine-tuning budget."),
-        buffer_steps: int = typer.Option(DEMO_BUFFER_STEPS, min=1, help="Transitions buffered after the fault."),
+        buffer_steps: int = typer.Option(
+            DEMO_BUFFER_STEPS, min=1, help="Transitions buffered after the fault."
+        ),
         workers: int = typer.Option(2, min=1, help="Training processes."),
-        out_dir: Path = typer.Option(None, help="Where the telemetry and figure go (default <data dir>/demo)."),
+        out_dir: Path = typer.Option(
+            None, help="Where the telemetry and figure go (default <data dir>/demo)."
+        ),
     ) -> None:
         """Train a small library (once), start the controller, fly a leak scenario and tell the story."""
         from service.settings import Settings
@@ -157,8 +163,16 @@ def register(app: typer.Typer) -> None:
         missing = _library_missing(database_url, DEMO_LIBRARY_FAULTS)
         if missing:
             typer.echo(f"[2/5] training the demo library: faults {missing}, {train_steps} PPO steps each")
-            command = [*_ftc_command(), "train", "--faults", ",".join(map(str, missing)),
-                       "--steps", str(train_steps), "--workers", str(workers)]
+            command = [
+                *_ftc_command(),
+                "train",
+                "--faults",
+                ",".join(map(str, missing)),
+                "--steps",
+                str(train_steps),
+                "--workers",
+                str(workers),
+            ]
             result = subprocess.run(command, env={**os.environ}, check=False)
             if result.returncode != 0:
                 typer.echo(f"ftc demo: training failed (exit code {result.returncode})", err=True)
@@ -181,14 +195,17 @@ def register(app: typer.Typer) -> None:
         typer.echo(f"[3/5] starting the controller on 127.0.0.1:{port} (log: {out_dir / 'controller.log'})")
         with controller_process(port, env, out_dir / "controller.log") as url:
             # 4. the flight
-            typer.echo(f"[4/5] flying scenario {scenario.name!r}: leak at step "
-                       f"{scenario.events[0].step if scenario.events else '-'}")
+            typer.echo(
+                f"[4/5] flying scenario {scenario.name!r}: leak at step "
+                f"{scenario.events[0].step if scenario.events else '-'}"
+            )
             config = RunnerConfig(controller_url=url, api_key=api_key, deadline_s=10.0)
             progress = _Progress()
             telemetry_path = out_dir / f"{scenario.name}.csv"
             with TelemetryWriter(telemetry_path) as telemetry:
-                (result,) = run_plants(scenario, ["demo-plant"], config, telemetry=telemetry,
-                                       on_step=progress.update)
+                (result,) = run_plants(
+                    scenario, ["demo-plant"], config, telemetry=telemetry, on_step=progress.update
+                )
             progress.close()
             adaptation = _adaptation(url, api_key, result.adaptation_ids)
 
@@ -232,28 +249,53 @@ def _adaptation(url: str, api_key: str, adaptation_ids: list[int]) -> dict[str, 
         client.close()
 
 
-def _tell(result: Any, adaptation: dict[str, Any] | None, means: dict[str, float | None]) -> None:
+def _sortable(score: float | None) -> float:
+    return float("-inf") if score is None else float(score)
+
+
+def _score_text(score: float | None) -> str:
+    return "n/a" if score is None else f"{score:.4g}"
+
+
+def _tell(result: Any, adaptation: dict[str, Any] | None, phases: dict[str, Any]) -> None:
+    """Print what happened: the fault, the ranking, the choice, and the reward in each phase."""
     if result.fault_steps:
-        typer.echo(f"  fault injected at step {result.fault_steps[0]}, diagnosis sent at step "
-                   f"{result.diagnosis_steps[0] if result.diagnosis_steps else '-'}")
+        diagnosis = result.diagnosis_steps[0] if result.diagnosis_steps else "-"
+        typer.echo(f"  fault injected at step {result.fault_steps[0]}, diagnosis sent at step {diagnosis}")
     if adaptation is None:
         typer.echo("  no adaptation happened")
     else:
-        typer.echo(f"  adaptation {adaptation['id']}: {adaptation['status']} (scorer {adaptation.get('scorer')})")
+        typer.echo(
+            f"  adaptation {adaptation['id']}: {adaptation['status']}, scorer {adaptation.get('scorer')}"
+        )
         scores = adaptation.get("scores") or []
         if scores:
-            typer.echo("  candidates (best first):")
-            ranked = sorted(scores, key=lambda entry: -(entry.get("score") if entry.get("score") is not None
-                                                          else float("-inf")))
+            typer.echo("  candidates, best first:")
+            ranked = sorted(scores, key=lambda entry: -_sortable(entry.get("score")))
             for entry in ranked:
                 chosen = "  <- chosen" if entry.get("policy_id") == adaptation.get("chosen_policy_id") else ""
-                score = entry.get("score")
-                typer.echo(f"    policy {entry.get('policy_id')!s:>4}  {entry.get('name', '')!s:<28}"
-                           f" score {score if score is None else f'{score:.4g}'}{chosen}")
-        typer.echo(f"  chosen policy: {adaptation.get('chosen_policy_id')}; consolidated as policy "
-                   f"{adaptation.get('resulting_policy_id')}")
-    typer.echo("  mean reward per step:")
-    typer.echo(f"    before the fault        {_format_reward(means['before fault'])}")
-    typer.echo(f"    right after the fault   {_format_reward(means['right after fault'])}")
-    typer.echo(f"    after the adaptation    {_format_reward(means['after adaptation'])}")
-    typer.echo(f"  steps {result.steps}, episodes {len(result.episodes)}, fallback steps {result.fallback_steps}")
+                typer.echo(
+                    f"    policy {entry.get('policy_id')!s:>4}  {entry.get('name', '')!s:<24}"
+                    f" score {_score_text(entry.get('score'))}{chosen}"
+                )
+        progress = adaptation.get("progress") or {}
+        typer.echo(
+            f"  chosen policy {adaptation.get('chosen_policy_id')}, fine-tuned for "
+            f"{progress.get('steps', '?')} steps ({progress.get('updates', '?')} PPO updates), "
+            f"consolidated as policy {adaptation.get('resulting_policy_id')}"
+        )
+    typer.echo("  reward, over whole episodes:            episodes  mean return  mean reward/step")
+    labels = {
+        "before fault": "before the fault (nominal policy)",
+        "right after fault": "right after it (until adapted)",
+        "after adaptation": "after the adaptation",
+    }
+    for phase, label in labels.items():
+        part = phases[phase]
+        typer.echo(
+            f"    {label:<36} {part.episodes:>8}  {_format_reward(part.mean_return):>11}"
+            f"  {_format_reward(part.mean_reward):>16}"
+        )
+    typer.echo(
+        f"  {result.steps} steps, {len(result.episodes)} episodes, {result.fallback_steps} on the fallback"
+    )

@@ -278,8 +278,8 @@ def _run_with_controller(
 
 def format_run_summary(result: Any) -> str:
     """What a controller-driven run of one plant did: each episode's return and where it lies relative
-    to the fault, then the mean reward per step before the fault, right after it and after adaptation."""
-    from simulator.runner import phase_means
+    to the fault, then the whole episodes before the fault, right after it and after the adaptation."""
+    from simulator.runner import phase_summary
 
     lines = [
         f"plant {result.plant_id}: {result.steps} steps, {len(result.episodes)} episodes, "
@@ -303,9 +303,12 @@ def format_run_summary(result: Any) -> str:
         widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
         lines.append("  " + "  ".join(h.rjust(w) for h, w in zip(header, widths, strict=True)))
         lines += ["  " + "  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True)) for r in rows]
-    for phase, mean in phase_means(result).items():
-        if mean is not None:
-            lines.append(f"  mean reward per step {phase}: {mean:.4f}")
+    for phase, part in phase_summary(result).items():
+        if part.episodes:
+            lines.append(
+                f"  {phase:<17}: {part.episodes} whole episode(s), mean return {part.mean_return:.2f}, "
+                f"mean reward per step {part.mean_reward:.4f}"
+            )
     return "\n".join(lines)
 
 

@@ -16,7 +16,7 @@ from simulator.runner import (
     ControllerRejectedError,
     PlantRunner,
     RunnerConfig,
-    phase_means,
+    phase_summary,
     run_plants,
 )
 from simulator.scenario import parse_scenario
@@ -102,8 +102,28 @@ def test_episodes_summary_splits_before_and_after_the_fault(server: FakeServer) 
     result = PlantRunner(scenario, "p1", config(server)).run()
     assert [e.phase for e in result.episodes] == ["fault onset", "after fault", "after fault"]
     assert sum(e.steps for e in result.episodes) == result.steps
-    means = phase_means(result)
-    assert means["before fault"] == pytest.approx(np.mean([r.reward for r in result.records[:100]]))
+    assert [e.first_step for e in result.episodes[1:]] == [e.last_step + 1 for e in result.episodes[:-1]]
+
+
+def test_fault_at_an_episode_start_and_the_phases_of_the_story(server: FakeServer) -> None:
+    """Whole episodes before the fault, under it until the adaptation ends, and after it."""
+    server.state.buffer_steps, server.state.adapt_steps = 30, 100
+    scenario = parse_scenario({"episodes": 5, "seed": 1, "events": [{"episode": 1, "fault": 9}]})
+    result = PlantRunner(scenario, "p1", config(server)).run()
+    onset = result.episodes[1].first_step
+    assert result.fault_steps == [onset] and result.diagnosis_steps == [onset]
+    assert [e.phase for e in result.episodes[:3]] == ["before fault", "after fault", "after fault"]
+    done = result.adaptation_done_step
+    assert done is not None
+    phases = phase_summary(result)
+    before = phases["before fault"]
+    assert before.episodes == 1 and before.mean_return == pytest.approx(result.episodes[0].episode_return)
+    first = result.episodes[0]
+    assert before.mean_reward == pytest.approx(first.episode_return / first.steps)
+    after = [e for e in result.episodes if e.first_step >= done]
+    assert phases["after adaptation"].episodes == len(after) >= 1
+    during = [e for e in result.episodes if e.first_step >= onset and e.last_step < done]
+    assert phases["right after fault"].episodes == len(during)
 
 
 def test_after_adaptation_runs_whole_episodes_past_the_adaptation(server: FakeServer) -> None:

@@ -37,7 +37,7 @@ events:
     event = scenario.events[0]
     assert scenario.episodes == 2 and scenario.seed == 3
     assert event.resolved_fault().name == CATALOGUE[9].name
-    assert event.diagnosis_step() == 127
+    assert event.step == 120 and event.diagnosis_delay() == 7
     assert event.diagnosed_fault() == CATALOGUE[9]
 
 
@@ -56,10 +56,10 @@ def test_json_scenario_with_never_and_wrong_diagnosis(tmp_path: Path) -> None:
     }
     scenario = load_scenario(write(tmp_path, "s.json", json.dumps(document)))
     never, wrong, anonymous = scenario.events
-    assert never.diagnosis_step() is None and never.diagnosed_fault() is None
+    assert never.diagnosis_delay() is None and never.diagnosed_fault() is None
     assert wrong.diagnosed_fault() == CATALOGUE[13]
     assert wrong.resolved_fault().key == CATALOGUE[11].key
-    assert anonymous.diagnosis_step() == 30 and anonymous.diagnosed_fault() is None
+    assert anonymous.diagnosis_delay() == 0 and anonymous.diagnosed_fault() is None
 
 
 @pytest.mark.parametrize(
@@ -101,6 +101,31 @@ def test_bad_fields_are_named(document: dict, field: str) -> None:
     assert message.startswith("bad.yaml")
     assert field in caught.value.fields, message
     assert f"{field}:" in message
+
+
+def test_fault_at_the_start_of_an_episode() -> None:
+    scenario = parse_scenario({"episodes": 3, "events": [{"episode": 1, "fault": "leak in tank 4"}]})
+    (event,) = scenario.events
+    assert event.step is None and event.episode == 1 and event.resolved_fault() == CATALOGUE[11]
+
+
+def test_fault_time_must_be_given_once() -> None:
+    with pytest.raises(ScenarioError, match="exactly one of 'step' and 'episode'") as caught:
+        parse_scenario({"episodes": 3, "events": [{"step": 5, "episode": 1, "fault": 9}]})
+    assert caught.value.fields == ["events.0"]
+    with pytest.raises(ScenarioError, match="exactly one of 'step' and 'episode'"):
+        parse_scenario({"episodes": 3, "events": [{"fault": 9}]})
+
+
+def test_diagnosis_must_name_one_component() -> None:
+    two = [
+        {"kind": "leak", "tanks": [0], "magnitude": 0.005},
+        {"kind": "pump", "tanks": [3], "magnitude": 0.1},
+    ]
+    with pytest.raises(ScenarioError, match="exactly one fault component"):
+        parse_scenario({"episodes": 1, "events": [{"step": 1, "fault": two}]})
+    # the same fault injected, diagnosed anonymously, is fine
+    parse_scenario({"episodes": 1, "events": [{"step": 1, "fault": two, "diagnosis": {"anonymous": True}}]})
 
 
 def test_length_must_be_given_once() -> None:
