@@ -78,6 +78,7 @@ from service import metrics
 from service.reuse.buffer import TransitionBuffer
 from service.reuse.online import BehaviourPolicy, Decision, OnlineFineTuner, UpdateReport
 from service.reuse.scorers import Candidate, get_scorer
+from service.reuse.training import PPO_CONFIG, scale_reward
 from service.settings import Settings
 from simulator.plant import NOMINAL_PARAMS, PlantParams
 from simulator.reward import compute_reward_scalar
@@ -91,8 +92,9 @@ TRANSIENT_DB_ERRORS: tuple[type[BaseException], ...] = (
     PoolTimeoutError,
     ConnectionError,
 )
-#: How long a fault event waits for the database to record it before answering with a provisional id.
-FAULT_EVENT_WRITE_WAIT_S = 5.0
+#: How long a fault event (or a consolidation) waits for the database to record it before going on with
+#: a provisional id (the write stays queued).
+WRITE_WAIT_S = 5.0
 RECENT_STEPS = 100
 FINAL_STATUSES = frozenset({"completed", "superseded", "interrupted", "failed"})
 UNKNOWN_FAULT_NAME = "unknown"
@@ -534,10 +536,11 @@ class PlantController:
         elif self._mode is Mode.ADAPTING and pending.from_tuner and adaptation.tuner is not None:
             if adaptation.finishing:
                 return
+            adaptation.steps += 1  # before observe: an update it triggers sees the step counted
             adaptation.tuner.observe(
-                pending.levels, pending.decision, reward, levels, bool(req.terminated), bool(req.truncated)
+                pending.levels, pending.decision, scale_reward(reward), levels,
+                bool(req.terminated), bool(req.truncated),
             )
-            adaptation.steps += 1
             if adaptation.steps_offset + adaptation.steps >= adaptation.budget:
                 self._start_finish(adaptation)
 
@@ -616,7 +619,7 @@ class PlantController:
                 else:
                     self._set_mode(Mode.BUFFERING)
                     metrics.ADAPTATIONS.labels(state="buffering").inc()
-        ticket.wait(FAULT_EVENT_WRITE_WAIT_S)
+        ticket.wait(self.hub.write_wait_s)
         return ref.id
 
     def _create_adaptation_work(
@@ -764,6 +767,7 @@ class PlantController:
             on_update=lambda report: self._on_update(adaptation, token, report),
             plant_id=self.plant_id,
             policy_id=chosen_id,
+            n_steps=self.hub.rollout_steps,
         )
         with self._lock:
             if not self._current(adaptation):
@@ -793,12 +797,15 @@ class PlantController:
         updates = adaptation.updates_offset + report.updates
         self._update_adaptation(adaptation, key=f"progress-{id(adaptation)}", progress=adaptation.progress())
         if updates % self.hub.settings.checkpoint_every == 0 and adaptation.tuner is not None:
-            self._checkpoint(adaptation, adaptation.tuner, updates)
+            self._checkpoint(adaptation, adaptation.tuner, updates, report.timesteps)
 
-    def _checkpoint(self, adaptation: _Adaptation, tuner: OnlineFineTuner, updates: int) -> None:
+    def _checkpoint(
+        self, adaptation: _Adaptation, tuner: OnlineFineTuner, updates: int, timesteps: int
+    ) -> None:
+        """Save the weights just updated as a ``checkpoint`` policy and link it from the adaptation."""
         content = serialization.model_to_bytes(tuner.model)
         progress = adaptation.progress()
-        progress["checkpoint_steps"] = progress["steps"]
+        progress["checkpoint_steps"] = adaptation.steps_offset + timesteps
         progress["checkpoint_updates"] = updates
         ref, parent, fault = adaptation.ref, adaptation.chosen_policy_id, self._library_fault(adaptation)
         name = self._policy_name(adaptation) + "-checkpoint"
@@ -857,10 +864,14 @@ class PlantController:
             hub.remember_actor(record.id, final_actor, content, record)
             return record.id
 
+        if not self._current(adaptation):
+            return
+        ticket = self.hub.outbox.submit(f"consolidation of adaptation {ref.id}", work)
+        # the new policy answers with its library id when the database is there to give one
+        ticket.wait(self.hub.write_wait_s)
         with self._lock:
             if not self._current(adaptation):
                 return
-            self.hub.outbox.submit(f"consolidation of adaptation {ref.id}", work)
             self._adaptation = None
             self._actor = final_actor
             self._active_policy = policy_ref
@@ -962,6 +973,10 @@ class ControllerHub:
         self.store = store
         self.settings = settings
         self.outbox = Outbox(store)
+        #: longest wait for a write whose id the controller wants to show (then it goes on provisionally)
+        self.write_wait_s = WRITE_WAIT_S
+        #: transitions per PPO update online (the one configuration's rollout size, on one stream)
+        self.rollout_steps = int(PPO_CONFIG["rollout_steps"])
         self._lock = threading.RLock()
         self._plants: dict[str, PlantController] = {}
         self._actors: dict[int, BehaviourPolicy] = {}

@@ -200,6 +200,8 @@ class OnlineFineTuner:
         the model quiescent: a safe point to checkpoint it
     :param plant_id: label for logs
     :param policy_id: library id of the policy being fine-tuned (carried by the behaviour copies)
+    :param n_steps: transitions per rollout (default ``model.n_steps``; a library policy trained on N
+        parallel envs has ``n_steps = rollout_steps / N``, so the controller passes the rollout size)
     """
 
     def __init__(
@@ -212,6 +214,7 @@ class OnlineFineTuner:
         on_update: Callable[[UpdateReport], None] | None = None,
         plant_id: str = "",
         policy_id: int | None = None,
+        n_steps: int | None = None,
     ) -> None:
         if not isinstance(model.action_space, spaces.MultiBinary):
             raise ValueError(f"OnlineFineTuner needs a MultiBinary action space, got {model.action_space}")
@@ -222,7 +225,9 @@ class OnlineFineTuner:
         self.total_timesteps = total_timesteps
         self.on_update = on_update
         self.plant_id = plant_id
-        self.n_steps = int(model.n_steps)
+        self.n_steps = int(n_steps if n_steps is not None else model.n_steps)
+        if self.n_steps < 1:
+            raise ValueError("n_steps must be >= 1")
         self._prepare_model(model)
 
         self._behaviour = BehaviourPolicy(model.policy, version=0, policy_id=policy_id)
@@ -262,6 +267,7 @@ class OnlineFineTuner:
                 n_envs=1,
             )
         model.n_envs = 1
+        model.n_steps = self.n_steps
         if getattr(model, "_logger", None) is None:
             model.set_logger(Logger(folder=None, output_formats=[]))
         model.policy.set_training_mode(False)

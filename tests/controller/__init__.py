@@ -1,0 +1,84 @@
+"""Tests of service.controller and service.reuse.online; helpers shared by them.
+
+:class:`PlantLoop` plays the real plant (FuelTanksEnv) against a controller object with the runner's episode
+protocol (reset levels with ``supplied = 0`` first; one extra message with the final levels and the flag
+after an episode ends, whose answer is not applied), so the tests exercise what a live plant sends.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from service.controller import PlantController, StepReply, StepRequest
+from service.reuse.training import make_ppo
+from simulator.env import FuelTanksEnv
+
+
+def library_model(seed: int) -> Any:
+    """A PPO of the one configuration (untrained, seeded): real weights, cheap to make."""
+    return make_ppo(FuelTanksEnv(), seed=seed)
+
+
+@dataclass
+class PlantLoop:
+    """A FuelTanksEnv driven by a controller, step after step."""
+
+    controller: PlantController
+    seed: int = 0
+    fault: Any = None
+    seq: int = 0
+    episode: int = 0
+    replies: list[StepReply] = field(default_factory=list)
+    rewards: list[float] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.env = FuelTanksEnv(fault=self.fault)
+        self.levels, _ = self.env.reset(seed=self.seed)
+        self.supplied = 0.0
+
+    def _send(self, terminated: bool = False, truncated: bool = False) -> StepReply:
+        reply = self.controller.step(
+            StepRequest(
+                seq=self.seq,
+                episode=self.episode,
+                levels=tuple(float(x) for x in self.levels),
+                supplied=self.supplied,
+                terminated=terminated,
+                truncated=truncated,
+            )
+        )
+        self.seq += 1
+        return reply
+
+    def run(self, steps: int) -> list[StepReply]:
+        """Play ``steps`` plant steps; returns the replies whose valves were applied."""
+        applied = []
+        for _ in range(steps):
+            reply = self._send()
+            applied.append(reply)
+            self.levels, reward, terminated, truncated, info = self.env.step(np.asarray(reply.valves))
+            self.supplied = float(info["supplied"])
+            self.rewards.append(float(reward))
+            if terminated or truncated:
+                self._send(bool(terminated), bool(truncated))
+                self.episode += 1
+                self.levels, _ = self.env.reset()
+                self.supplied = 0.0
+        self.replies.extend(applied)
+        return applied
+
+    def inject(self, spec: Any) -> None:
+        """An abrupt fault in the plant from now on (the controller is told separately)."""
+        self.env.inject_fault(spec)
+
+
+def modes(replies: list[StepReply]) -> list[str]:
+    """The run-length sequence of modes in ``replies`` (e.g. ['nominal', 'buffering', 'adapting'])."""
+    sequence: list[str] = []
+    for reply in replies:
+        if not sequence or sequence[-1] != reply.mode.value:
+            sequence.append(reply.mode.value)
+    return sequence

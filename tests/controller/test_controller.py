@@ -1,0 +1,289 @@
+"""The per-plant controller on the real plant and a real library (SQLite and PostgreSQL).
+
+Lockstep mode throughout (ranking and PPO updates run inside the step that triggers them), so each run is
+deterministic and the tests can assert the exact sequence of modes.
+"""
+
+from __future__ import annotations
+
+import uuid
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+import torch
+
+from library_store import LibraryStore
+from service.controller import ControllerHub, Mode, SeqOutOfOrderError, StepRequest, UnknownPlantError
+from service.reuse.training import PPO_CONFIG
+from service.settings import Settings
+from simulator.faults import CATALOGUE, parse_fault
+from tests.controller import PlantLoop, library_model, modes
+
+ROLLOUT = int(PPO_CONFIG["rollout_steps"])
+LEAK_0 = CATALOGUE[9]  # leak in tank 0
+LEAK_1 = CATALOGUE[10]  # leak in tank 1
+LEAK_4 = CATALOGUE[11]  # leak in tank 4
+PUMP_1 = CATALOGUE[13]
+
+
+@pytest.fixture(autouse=True)
+def _deterministic() -> None:
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    np.random.seed(0)
+
+
+@pytest.fixture
+def library(store: LibraryStore) -> dict[str, int]:
+    """A nominal policy and policies for a leak and a pump fault (fresh ones for every test)."""
+    ids = {}
+    for seed, (name, fault) in enumerate([("nominal", "nominal"), ("leak-0", LEAK_0), ("pump-1", PUMP_1)]):
+        ids[name] = store.add_policy(library_model(seed), name=name, fault=fault, seed=seed).id
+    return ids
+
+
+def _settings(tmp_path, **overrides) -> Settings:
+    values = {
+        "data_dir": tmp_path,
+        "buffer_steps": 100,
+        "finetune_steps": 2 * ROLLOUT,
+        "checkpoint_every": 1,
+        "lockstep": True,
+        "scorer": "seed-return",
+    }
+    values.update(overrides)
+    return Settings(**values)
+
+
+@pytest.fixture
+def hub_factory(store: LibraryStore, tmp_path) -> Iterator:
+    hubs: list[ControllerHub] = []
+
+    def make(**overrides) -> ControllerHub:
+        hub = ControllerHub(store, _settings(tmp_path, **overrides))
+        hubs.append(hub)
+        return hub
+
+    yield make
+    for hub in hubs:
+        hub.close()
+
+
+def _plant_id() -> str:
+    return f"plant-{uuid.uuid4().hex[:8]}"
+
+
+def test_fault_event_buffers_ranks_adapts_and_consolidates(
+    store: LibraryStore, library: dict[str, int], hub_factory
+) -> None:
+    hub = hub_factory()
+    assert hub.nominal_policy_id == library["nominal"]
+    plant_id = _plant_id()
+    controller = hub.get(plant_id)
+    loop = PlantLoop(controller, seed=1)
+    loop.run(20)
+    assert all(r.policy_id == library["nominal"] and r.mode is Mode.NOMINAL for r in loop.replies)
+
+    loop.inject(LEAK_1)
+    adaptation_id = controller.fault_event("leak-1-event", LEAK_1.to_dict())
+    assert adaptation_id > 0
+    assert controller.snapshot()["mode"] == "buffering"
+    loop.run(100 + 2 * ROLLOUT + 20)
+
+    assert modes(loop.replies) == ["nominal", "buffering", "adapting", "nominal"]
+    buffering = [r for r in loop.replies if r.mode is Mode.BUFFERING]
+    adapting = [r for r in loop.replies if r.mode is Mode.ADAPTING]
+    # N = 100 transitions: the first is the command sent just before the event (its outcome arrives in
+    # buffering), the step that completes the 100th already answers from the chosen policy; an episode
+    # end inside the buffer adds one reply that starts no transition
+    assert 99 <= len(buffering) <= 100
+    assert all(r.policy_id == library["nominal"] for r in buffering)
+    assert hub.flush(timeout=60)
+
+    record = store.get_adaptation(adaptation_id)
+    assert record.status == "completed"
+    assert record.scorer == "seed-return"
+    assert record.buffer_summary["steps"] == 100
+    scored = {entry["policy_id"]: entry["score"] for entry in record.scores}
+    assert set(library.values()) <= set(scored)
+    assert all(np.isfinite(score) for score in scored.values())
+    chosen = max(record.scores, key=lambda entry: entry["score"])["policy_id"]
+    assert record.chosen_policy_id == chosen
+    assert all(r.policy_id == chosen for r in adapting)
+
+    result = store.get_policy(record.resulting_policy_id)
+    assert result.parent_id == chosen
+    assert result.fault_key == LEAK_1.key
+    assert result.status == "active"
+    assert store.get_active_policy(plant_id) == result.id
+    assert record.progress["steps"] == 2 * ROLLOUT and record.progress["updates"] == 2
+    assert len(record.progress["curve"]) == 2
+    checkpoint = store.get_policy(record.checkpoint_policy_id)
+    assert checkpoint.status == "checkpoint" and checkpoint.parent_id == chosen
+    assert checkpoint.id not in {p.id for p in store.list_policies(status="active")}
+
+    after = [r for r in loop.replies[-20:] if r.mode is Mode.NOMINAL]
+    assert after and all(r.policy_id == result.id for r in after)
+    snapshot = controller.snapshot()
+    assert snapshot["mode"] == "nominal" and snapshot["active_policy_id"] == result.id
+    components = {"reward", "centre", "activity", "spread", "level", "deficit"}
+    assert set(snapshot["recent_components"]) >= components
+
+
+def test_a_fault_the_library_knows_reuses_its_policy_without_ranking(
+    store: LibraryStore, library: dict[str, int], hub_factory
+) -> None:
+    hub = hub_factory(finetune_steps=ROLLOUT)
+    controller = hub.get(_plant_id())
+    loop = PlantLoop(controller, seed=2)
+    loop.run(5)
+    loop.inject(LEAK_0)
+    adaptation_id = controller.fault_event("known", {"kind": "leak", "tanks": [0], "magnitude": 0.005})
+    loop.run(ROLLOUT + 10)
+
+    assert modes(loop.replies) == ["nominal", "adapting", "nominal"]
+    assert all(r.policy_id == library["leak-0"] for r in loop.replies if r.mode is Mode.ADAPTING)
+    assert hub.flush(timeout=60)
+    record = store.get_adaptation(adaptation_id)
+    assert record.scorer == "exact-match" and record.scores is None
+    assert record.chosen_policy_id == library["leak-0"]
+    assert store.get_policy(record.resulting_policy_id).parent_id == library["leak-0"]
+
+
+def test_an_undiagnosed_fault_is_consolidated_under_an_unknown_fault_record(
+    store: LibraryStore, library: dict[str, int], hub_factory
+) -> None:
+    hub = hub_factory(finetune_steps=ROLLOUT)
+    controller = hub.get(_plant_id())
+    loop = PlantLoop(controller, seed=3)
+    loop.inject(PUMP_1)
+    adaptation_id = controller.fault_event("undiagnosed", None)
+    loop.run(101 + ROLLOUT + 10)
+    assert hub.flush(timeout=60)
+    record = store.get_adaptation(adaptation_id)
+    assert record.status == "completed"
+    result = store.get_policy(record.resulting_policy_id)
+    assert result.fault_name == "unknown-undiagnosed" and result.category == "unknown"
+    assert result.fault_key not in {fault.key for fault in CATALOGUE}
+    assert result.parent_id == record.chosen_policy_id
+
+
+def test_steps_and_fault_events_are_idempotent(
+    store: LibraryStore, library: dict[str, int], hub_factory
+) -> None:
+    hub = hub_factory()
+    plant_id = _plant_id()
+    controller = hub.get(plant_id)
+    request = StepRequest(seq=7, episode=0, levels=(0.9,) * 6, supplied=0.0)
+    first = controller.step(request)
+    assert controller.step(request) == first
+    assert controller.steps == 1
+    with pytest.raises(SeqOutOfOrderError) as raised:
+        controller.step(StepRequest(seq=6, episode=0, levels=(0.9,) * 6, supplied=0.0))
+    assert raised.value.field == "seq" and "seq" in str(raised.value)
+    assert controller.step(StepRequest(seq=8, episode=0, levels=(0.9,) * 6, supplied=0.02)).seq == 8
+
+    one = controller.fault_event("event-1", LEAK_1.to_dict())
+    assert controller.fault_event("event-1", LEAK_1.to_dict()) == one
+    assert hub.flush(timeout=30)
+    assert [a.id for a in store.list_adaptations(plant_id=plant_id)] == [one]
+    # a second controller process (a restart) sees the recorded event too and starts nothing
+    other = hub_factory()
+    assert other.get(plant_id).fault_event("event-1", LEAK_1.to_dict()) == one
+    assert other.flush(timeout=30)
+    assert [a.id for a in store.list_adaptations(plant_id=plant_id)] == [one]
+
+    with pytest.raises(UnknownPlantError):
+        hub.get("never-seen", create=False)
+    assert plant_id in hub.plants()
+
+
+def test_a_new_fault_event_supersedes_the_running_adaptation(
+    store: LibraryStore, library: dict[str, int], hub_factory
+) -> None:
+    hub = hub_factory()
+    plant_id = _plant_id()
+    controller = hub.get(plant_id)
+    loop = PlantLoop(controller, seed=4)
+    loop.inject(LEAK_1)
+    first = controller.fault_event("first", LEAK_1.to_dict())
+    loop.run(150)  # buffered, ranked, now fine-tuning
+    assert controller.mode is Mode.ADAPTING
+    loop.inject(LEAK_4)
+    second = controller.fault_event("second", LEAK_4.to_dict())
+    assert second != first
+    snapshot = controller.snapshot()
+    assert snapshot["mode"] == "buffering" and snapshot["buffer_fill"] == 0
+    assert snapshot["adaptation_id"] == second
+    loop.run(10)
+    assert all(r.policy_id == library["nominal"] for r in loop.replies[-10:])
+    assert hub.flush(timeout=30)
+    superseded = store.get_adaptation(first)
+    assert superseded.status == "superseded" and superseded.finished_at is not None
+    assert superseded.resulting_policy_id is None
+    assert store.get_adaptation(second).status == "buffering"
+    assert store.get_active_policy(plant_id) == library["nominal"]
+
+
+def test_a_restarted_hub_resumes_plants_and_adaptations_from_their_checkpoint(
+    store: LibraryStore, library: dict[str, int], hub_factory
+) -> None:
+    plant_id = _plant_id()
+    first_hub = hub_factory(finetune_steps=3 * ROLLOUT)
+    controller = first_hub.get(plant_id)
+    loop = PlantLoop(controller, seed=5)
+    loop.inject(LEAK_1)
+    adaptation_id = controller.fault_event("to-resume", LEAK_1.to_dict())
+    loop.run(101 + ROLLOUT + 50)  # one update done (and checkpointed), 50 steps into the second rollout
+    assert controller.snapshot()["finetune"]["updates"] == 1
+    first_hub.close()  # the process stops: what it wrote is flushed, the adaptation stays unfinished
+    record = store.get_adaptation(adaptation_id)
+    assert record.status == "adapting" and record.checkpoint_policy_id is not None
+
+    hub = hub_factory(finetune_steps=3 * ROLLOUT)
+    assert plant_id in hub.plants()
+    resumed = hub.get(plant_id, create=False)
+    snapshot = resumed.snapshot()
+    assert snapshot["mode"] == "adapting" and snapshot["adaptation_id"] == adaptation_id
+    assert snapshot["finetune"]["steps"] == ROLLOUT and snapshot["finetune"]["updates"] == 1
+    assert snapshot["active_policy_id"] == library["nominal"]
+    loop.controller = resumed
+    loop.run(2 * ROLLOUT + 10)
+    assert resumed.mode is Mode.NOMINAL
+    assert hub.flush(timeout=60)
+    record = store.get_adaptation(adaptation_id)
+    assert record.status == "completed" and record.progress["updates"] == 3
+    result = store.get_policy(record.resulting_policy_id)
+    assert result.parent_id == record.chosen_policy_id and result.fault_key == LEAK_1.key
+    assert store.get_active_policy(plant_id) == result.id
+
+
+def test_an_adaptation_interrupted_before_its_first_checkpoint_restarts_from_buffering(
+    store: LibraryStore, library: dict[str, int], hub_factory
+) -> None:
+    plant_id = _plant_id()
+    first_hub = hub_factory()
+    controller = first_hub.get(plant_id)
+    loop = PlantLoop(controller, seed=6)
+    adaptation_id = controller.fault_event("early", LEAK_1.to_dict())
+    loop.run(50)
+    first_hub.close()
+
+    hub = hub_factory()
+    resumed = hub.get(plant_id, create=False)
+    assert resumed.mode is Mode.BUFFERING and resumed.adaptation_id == adaptation_id
+    assert resumed.snapshot()["buffer_fill"] == 0
+    assert hub.flush(timeout=30)
+    record = store.get_adaptation(adaptation_id)
+    assert record.status == "buffering" and record.progress["restarts"] == 1
+
+
+def test_parse_of_a_bad_diagnosis_is_refused_before_anything_starts(
+    library: dict[str, int], hub_factory
+) -> None:
+    controller = hub_factory().get(_plant_id())
+    with pytest.raises(ValueError):
+        controller.fault_event("bad", {"kind": "leak", "tanks": [9], "magnitude": 0.005})
+    assert controller.mode is Mode.NOMINAL and controller.adaptation_id is None
+    assert parse_fault(LEAK_1.to_dict()) == LEAK_1
