@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+import uuid
 from typing import Any
 
 import httpx
@@ -45,7 +46,7 @@ def fields_named(response: httpx.Response) -> list[str]:
 @pytest.fixture()
 def plant(client: httpx.Client, request: pytest.FixtureRequest) -> str:
     """A fresh plant that has answered one step (seq 0)."""
-    plant_id = "p-" + request.node.name.replace("[", "-").replace("]", "").replace("/", "-")[:50]
+    plant_id = f"p-{request.node.originalname[5:30]}-{uuid.uuid4().hex[:12]}"
     response = client.post(f"/v1/plants/{plant_id}/step", json=step_message(0))
     assert response.status_code == 200, response.text
     return plant_id
@@ -96,7 +97,7 @@ BAD_STEPS: list[tuple[str, dict[str, Any], str]] = [
 def test_bad_step_is_422_naming_the_field(
     client: httpx.Client, plant: str, case: str, changes: dict[str, Any], field: str
 ) -> None:
-    message = step_message(1, **changes)
+    message = {**step_message(1), **changes}
     message = {key: value for key, value in message.items() if value is not None}
     response = client.post(f"/v1/plants/{plant}/step", json=message)
     assert response.status_code == 422, response.text
