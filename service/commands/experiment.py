@@ -167,7 +167,7 @@ def _command(splits: tuple[str, ...]):
         buffer_steps: BufferOpt = 500,
         database_url: DatabaseOpt = None,
         train_missing: TrainMissingOpt = 0,
-        mpc_horizon: HorizonOpt = 5,
+        mpc_horizon: HorizonOpt = 10,
         progress: ProgressOpt = True,
     ) -> None:
         _run(splits, seeds, steps, scorers, workers, ray_address, out, categories, targets, buffer_steps,

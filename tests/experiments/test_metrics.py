@@ -119,3 +119,13 @@ def test_bootstrap_band_has_the_pointwise_mean():
 
 def test_binned_means():
     assert metrics.binned(np.arange(6.0), 3).tolist() == [0.5, 2.5, 4.5]
+
+
+def test_trapezoid_over_parallel_plants_sums_each_plants_form():
+    # plant 0: episodes with returns 2 and 4 -> 3; plant 1: one unfinished episode of return 3 -> 3
+    curve = np.array([1.0, 1.0, 1.0, 1.0, 4.0, 1.0])
+    ends = np.array([False, False, True, False, True, False])
+    assert metrics.auc_episode_trapezoid_streams(curve, ends, 2) == pytest.approx(6.0)
+    assert metrics.auc_episode_trapezoid_streams(curve, ends, 1) == metrics.auc_episode_trapezoid(curve, ends)
+    with pytest.raises(ValueError):
+        metrics.auc_episode_trapezoid_streams(curve, ends, 4)

@@ -1,7 +1,7 @@
 """The paper's evaluation (tables 2 and 3, figures 4 and 5) with seeds, intervals and extra baselines.
 
 Modules: :mod:`.metrics` (pure functions on per-step curves), :mod:`.protocol` (splits and trials),
-:mod:`.mpc` (model-predictive reference), :mod:`.fmatrix` (the cached fine-tuning runs and their
+:mod:`.fmatrix` (the cached fine-tuning runs and their
 execution on local processes or Ray), :mod:`.evaluation` (methods from the F-matrix and the scorers),
 :mod:`.pipeline` (one experiment end to end) and :mod:`.report` (markdown, figures, JSON).
 """

@@ -71,7 +71,9 @@ def curve_metrics(
     reward = np.asarray(result["reward"], dtype=np.float64)
     out = {
         "auc": metrics.auc_sum(reward),
-        "auc_trapezoid": metrics.auc_episode_trapezoid(reward, result["episode_end"]),
+        "auc_trapezoid": metrics.auc_episode_trapezoid_streams(
+            reward, result["episode_end"], int(result.get("n_envs", 1))
+        ),
         "jump_start": metrics.jump_start(reward, jump_window),
         "asymptote": metrics.asymptote(reward, asymptote_window),
     }
@@ -85,6 +87,7 @@ def _mean_result(results: Sequence[Mapping[str, np.ndarray]]) -> dict[str, np.nd
     out = {key: np.mean([np.asarray(r[key], dtype=np.float64) for r in results], axis=0)
            for key in ("reward", *COMPONENTS)}
     out["episode_end"] = results[0]["episode_end"]
+    out["n_envs"] = results[0].get("n_envs", np.array(1))
     return out
 
 

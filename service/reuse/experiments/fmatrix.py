@@ -57,18 +57,34 @@ ZERO_SHOT_SEED = 10_000
 
 @dataclass(frozen=True)
 class ExperimentConfig:
-    """Everything that determines a run's result besides the run itself and the policies."""
+    """Everything that determines a run's result besides the run itself and the policies.
+
+    ``plants`` is how many plants learn in parallel (the rollout layout of the one PPO configuration,
+    ``PPO_CONFIG["n_envs"]``, when 0); the budget and the buffer are environment steps over all of
+    them together, so both must be multiples of it. ``plants=1`` is one plant, as online.
+    """
 
     budget: int = 40_000
     buffer_steps: int = 500
     zero_shot_episodes: int = 3
-    mpc_horizon: int = 5
+    mpc_horizon: int = 10
+    plants: int = 0
 
     def __post_init__(self) -> None:
-        if self.budget <= self.buffer_steps:
-            raise ValueError(f"budget ({self.budget}) must exceed the buffer ({self.buffer_steps} steps)")
+        if self.plants == 0:
+            from service.reuse.training import PPO_CONFIG
+
+            object.__setattr__(self, "plants", int(PPO_CONFIG["n_envs"]))
+        if self.plants < 1:
+            raise ValueError(f"plants must be >= 1, got {self.plants}")
         if self.buffer_steps < 1:
             raise ValueError("buffer_steps must be >= 1")
+        if self.budget <= self.buffer_steps:
+            raise ValueError(f"budget ({self.budget}) must exceed the buffer ({self.buffer_steps} steps)")
+        for name in ("budget", "buffer_steps"):
+            value = getattr(self, name)
+            if value % self.plants:
+                raise ValueError(f"{name} ({value}) must be a multiple of plants ({self.plants})")
 
     def fingerprint(self) -> dict[str, Any]:
         """What goes into every run's cache hash (includes the PPO configuration)."""
@@ -181,13 +197,11 @@ class RunCache:
 # --------------------------------------------------------------------------------------------------
 
 
-def _make_env(target: str, seed: int) -> Any:
-    """A one-plant SB3 VecEnv on the target fault, seeded (the next reset draws from ``seed``)."""
+def _make_env(target: str, seed: int, n_envs: int) -> Any:
+    """``n_envs`` plants with the target fault, seeded (plant i's first reset draws from seed + i)."""
     from simulator.env import FuelTanksVecEnv
 
-    env = FuelTanksVecEnv(1, faults=target, seed=seed)
-    env.seed(seed)
-    return env
+    return FuelTanksVecEnv(n_envs, faults=target, seed=seed)
 
 
 def load_model(zip_bytes: bytes) -> Any:
@@ -198,31 +212,35 @@ def load_model(zip_bytes: bytes) -> Any:
 
 
 class _Curves:
-    """Accumulates per-step reward, components and episode ends of a one-plant VecEnv."""
+    """Per-step raw reward, components and episode ends of the plants, in environment-step order.
 
-    def __init__(self) -> None:
-        self.reward: list[float] = []
-        self.components: dict[str, list[float]] = {name: [] for name in COMPONENTS}
-        self.episode_end: list[bool] = []
+    Each vector step adds one row per plant; :meth:`arrays` flattens them row-major, so entry k of a
+    curve is the k-th environment step of the budget (plant ``k % n_envs`` at vector step
+    ``k // n_envs``). Rewards are the plant's own (unscaled) equation 4, from the raw environment.
+    """
 
-    def add(self, reward: float, info: Mapping[str, Any], done: bool) -> None:
-        self.reward.append(float(reward))
-        components = info.get("components", {})
+    def __init__(self, raw_env: Any) -> None:
+        self.raw_env = raw_env
+        self.reward: list[np.ndarray] = []
+        self.components: dict[str, list[np.ndarray]] = {name: [] for name in COMPONENTS}
+        self.episode_end: list[np.ndarray] = []
+
+    def record(self, dones: np.ndarray) -> None:
+        """Store the step the raw environment has just taken."""
+        from simulator.reward import total_reward
+
+        components = {k: np.asarray(v, dtype=np.float64) for k, v in self.raw_env.last_components.items()}
+        self.reward.append(np.asarray(total_reward(components), dtype=np.float64))
         for name in COMPONENTS:
-            self.components[name].append(float(components.get(name, np.nan)))
-        self.episode_end.append(bool(done))
+            self.components[name].append(components[name])
+        self.episode_end.append(np.asarray(dones, dtype=bool))
 
-    def extend(self, other: _Curves) -> None:
-        self.reward += other.reward
+    def arrays(self, length: int, n_envs: int) -> dict[str, np.ndarray]:
+        out = {"reward": np.concatenate(self.reward).astype(np.float32)[:length]}
         for name in COMPONENTS:
-            self.components[name] += other.components[name]
-        self.episode_end += other.episode_end
-
-    def arrays(self, length: int) -> dict[str, np.ndarray]:
-        out = {"reward": np.asarray(self.reward[:length], dtype=np.float32)}
-        for name in COMPONENTS:
-            out[name] = np.asarray(self.components[name][:length], dtype=np.float32)
-        out["episode_end"] = np.asarray(self.episode_end[:length], dtype=bool)
+            out[name] = np.concatenate(self.components[name]).astype(np.float32)[:length]
+        out["episode_end"] = np.concatenate(self.episode_end)[:length]
+        out["n_envs"] = np.array(n_envs)
         if out["reward"].size != length:
             raise RuntimeError(f"run produced {out['reward'].size} steps, expected {length}")
         return out
@@ -232,64 +250,74 @@ def _recorder(curves: _Curves) -> Any:
     from stable_baselines3.common.callbacks import BaseCallback
 
     class CurveRecorder(BaseCallback):
-        """Records every environment step PPO takes during learn()."""
+        """Records every vector step PPO takes during learn()."""
 
         def _on_step(self) -> bool:
-            rewards = self.locals["rewards"]
-            infos = self.locals["infos"]
-            dones = self.locals["dones"]
-            curves.add(float(rewards[0]), infos[0], bool(dones[0]))
+            curves.record(self.locals["dones"])
             return True
 
     return CurveRecorder()
 
 
-def _buffer_phase(env: Any, extant: Any, steps: int, seed: int) -> tuple[_Curves, dict[str, np.ndarray], Any]:
-    """The extant policy controls the faulty plant for ``steps`` steps (sampled actions, seeded)."""
+def _buffer_phase(model: Any, extant: Any, steps: int, seed: int, curves: _Curves) -> tuple[dict, Any]:
+    """The extant policy controls the faulty plants for ``steps`` environment steps (sampled, seeded).
+
+    Steps go through ``model.env`` (the PPO's own wrapped environment), so fine-tuning can continue
+    from exactly the plant states the buffer left. The transitions are ordered plant by plant; the
+    last row of each plant's segment is flagged as an end (the buffer stops there), so the buffer's
+    discounted returns never run from one plant into the next.
+    """
     import torch
 
+    env = model.env
+    n = env.num_envs
     torch.manual_seed(seed)
     policy = extant.policy
-    curves = _Curves()
-    keys = ("levels", "valves", "rewards", "next_levels", "dones", "log_probs")
-    rows: dict[str, list] = {k: [] for k in keys}
     obs = env.reset()
-    done = np.ones(1, dtype=bool)
-    for _ in range(steps):
+    dones = np.zeros(n, dtype=bool)
+    keys = ("levels", "valves", "rewards", "next_levels", "dones", "log_probs")
+    per_plant: list[dict[str, list]] = [{k: [] for k in keys} for _ in range(n)]
+    for _ in range(steps // n):
         obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32))
         with torch.no_grad():
             dist = policy.get_distribution(obs_t)
             action = dist.sample()
-            log_prob = dist.log_prob(action)
-        valves = action.cpu().numpy().astype(np.int8)
-        next_obs, rewards, dones, infos = env.step(valves)
-        done = np.asarray(dones, dtype=bool)
-        after = infos[0].get("terminal_observation", next_obs[0]) if done[0] else next_obs[0]
-        rows["levels"].append(np.asarray(obs[0], dtype=np.float64))
-        rows["valves"].append(valves[0].astype(np.float64))
-        rows["rewards"].append(float(rewards[0]))
-        rows["next_levels"].append(np.asarray(after, dtype=np.float64))
-        rows["dones"].append(float(done[0]))
-        rows["log_probs"].append(float(np.asarray(log_prob).reshape(-1)[0]))
-        curves.add(float(rewards[0]), infos[0], bool(done[0]))
+            log_prob = dist.log_prob(action).reshape(n).cpu().numpy()
+        valves = action.cpu().numpy().astype(np.int8).reshape(n, 6)
+        next_obs, _, dones, infos = env.step(valves)
+        curves.record(dones)
+        rewards = curves.reward[-1]
+        for i in range(n):
+            after = infos[i]["terminal_observation"] if dones[i] else next_obs[i]
+            rows = per_plant[i]
+            rows["levels"].append(np.asarray(obs[i], dtype=np.float64))
+            rows["valves"].append(valves[i].astype(np.float64))
+            rows["rewards"].append(float(rewards[i]))
+            rows["next_levels"].append(np.asarray(after, dtype=np.float64))
+            rows["dones"].append(float(dones[i]))
+            rows["log_probs"].append(float(log_prob[i]))
         obs = next_obs
-    buffer = {f"buffer_{k}": np.asarray(v, dtype=np.float64) for k, v in rows.items()}
-    return curves, buffer, (obs, done)
+    for rows in per_plant:
+        if rows["dones"]:
+            rows["dones"][-1] = 1.0
+    buffer = {
+        f"buffer_{key}": np.concatenate([np.asarray(rows[key], dtype=np.float64) for rows in per_plant])
+        for key in per_plant[0]
+    }
+    return buffer, (obs, np.asarray(dones, dtype=bool))
 
 
-def _finetune(model: Any, steps: int, curves: _Curves, continue_from: Any = None) -> None:
-    """PPO learn() for ``steps`` steps, continuing from a given plant state when one is given."""
-    if continue_from is not None:
-        obs, done = continue_from
-        model._last_obs = obs
-        model._last_episode_starts = np.asarray(done, dtype=bool)
-        model.num_timesteps = 0
-        model.learn(total_timesteps=steps, callback=_recorder(curves), reset_num_timesteps=False)
-    else:
-        model.learn(total_timesteps=steps, callback=_recorder(curves))
+def _continue_learning(model: Any, steps: int, curves: _Curves, state: Any) -> None:
+    """PPO learn() for ``steps`` environment steps from the plant states ``state`` = (obs, dones)."""
+    obs, dones = state
+    model._last_obs = obs
+    model._last_episode_starts = dones
+    model.num_timesteps = 0
+    model.learn(total_timesteps=steps, callback=_recorder(curves), reset_num_timesteps=False)
 
 
 def _fresh_model(env: Any, seed: int, weights_from: bytes | None) -> Any:
+    """A PPO with the one configuration on ``env``; the starting policy's weights copied in."""
     from service.reuse.training import make_ppo
 
     model = make_ppo(env, seed=seed)
@@ -298,38 +326,13 @@ def _fresh_model(env: Any, seed: int, weights_from: bytes | None) -> Any:
     return model
 
 
-def _rule_action(rule: str, target: str, config: ExperimentConfig, seed: int) -> Callable[[np.ndarray], Any]:
-    if rule == "closed":
-        return lambda levels: np.zeros(6, dtype=np.int8)
-    if rule == "random":
-        rng = np.random.default_rng(seed)
-        return lambda levels: rng.integers(0, 2, size=6).astype(np.int8)
+def _rule(rule: str, target: str, config: ExperimentConfig, seed: int) -> Any:
+    """The rule baselines of :mod:`service.reuse.rules` (the MPC with the configured horizon)."""
+    from service.reuse.rules import ModelPredictive, make_rule
+
     if rule == "mpc":
-        from simulator.faults import parse_fault
-
-        from service.reuse.experiments.mpc import MpcController
-
-        controller = MpcController(parse_fault(target).apply(), horizon=config.mpc_horizon)
-        return controller.act
-    raise ValueError(f"unknown rule {rule!r}; choose one of {', '.join(RULES)}")
-
-
-def _zero_shot(zip_bytes: bytes, target: str, episodes: int) -> np.ndarray:
-    from simulator.env import FuelTanksEnv
-
-    model = load_model(zip_bytes)
-    env = FuelTanksEnv()
-    returns = []
-    for episode in range(episodes):
-        obs, _ = env.reset(seed=ZERO_SHOT_SEED + episode, options={"fault": target})
-        total, done = 0.0, False
-        while not done:
-            action, _ = model.predict(obs, deterministic=True)
-            obs, reward, terminated, truncated, _ = env.step(action)
-            total += float(reward)
-            done = bool(terminated or truncated)
-        returns.append(total)
-    return np.asarray(returns, dtype=np.float64)
+        return ModelPredictive(target, horizon=config.mpc_horizon)
+    return make_rule(rule, target, seed=seed)
 
 
 def execute_run(run: Run, config: ExperimentConfig, policies: Mapping[str, bytes]) -> dict[str, np.ndarray]:
@@ -338,39 +341,41 @@ def execute_run(run: Run, config: ExperimentConfig, policies: Mapping[str, bytes
 
     torch.set_num_threads(1)
     started = time.perf_counter()
+    out: dict[str, np.ndarray] = {}
     if run.kind == "zero-shot":
-        out = {"returns": _zero_shot(policies[run.start], run.target, config.zero_shot_episodes)}
+        from service.reuse.training import evaluate
+
+        evaluation = evaluate(load_model(policies[run.start]), run.target,
+                              episodes=config.zero_shot_episodes, seed=ZERO_SHOT_SEED)
+        out["returns"] = np.asarray(evaluation["returns"], dtype=np.float64)
         out["seconds"] = np.array(time.perf_counter() - started)
         return out
-    env = _make_env(run.target, run.seed)
-    curves = _Curves()
-    out: dict[str, np.ndarray] = {}
-    if run.kind == "buffer":
-        head, buffer, _ = _buffer_phase(env, load_model(policies[EXTANT]), config.buffer_steps, run.seed)
-        curves.extend(head)
-        out.update(buffer)
-        length = config.buffer_steps
-    elif run.kind == "finetune":
-        head, _, state = _buffer_phase(env, load_model(policies[EXTANT]), config.buffer_steps, run.seed)
-        curves.extend(head)
-        model = _fresh_model(env, run.seed, policies[run.start])
-        _finetune(model, config.budget - config.buffer_steps, curves, continue_from=state)
-        length = config.budget
-    elif run.kind in ("vanilla", "scratch"):
-        weights = policies[EXTANT] if run.kind == "vanilla" else None
+    n_envs = config.plants
+    env = _make_env(run.target, run.seed, n_envs)
+    curves = _Curves(env)
+    length = config.budget
+    if run.kind in ("buffer", "finetune"):
+        weights = policies[run.start] if run.kind == "finetune" else None
         model = _fresh_model(env, run.seed, weights)
-        _finetune(model, config.budget, curves)
-        length = config.budget
+        extant = load_model(policies[EXTANT])
+        buffer, state = _buffer_phase(model, extant, config.buffer_steps, run.seed, curves)
+        if run.kind == "buffer":
+            out.update(buffer)
+            length = config.buffer_steps
+        else:
+            _continue_learning(model, config.budget - config.buffer_steps, curves, state)
+    elif run.kind in ("vanilla", "scratch"):
+        model = _fresh_model(env, run.seed, policies[EXTANT] if run.kind == "vanilla" else None)
+        model.learn(total_timesteps=config.budget, callback=_recorder(curves))
     else:  # rule
-        act = _rule_action(run.start, run.target, config, run.seed)
+        controller = _rule(run.start, run.target, config, run.seed)
         obs = env.reset()
-        for _ in range(config.budget):
-            valves = np.asarray(act(np.asarray(obs[0], dtype=np.float64)), dtype=np.int8).reshape(1, 6)
-            obs, rewards, dones, infos = env.step(valves)
-            curves.add(float(rewards[0]), infos[0], bool(dones[0]))
-        length = config.budget
+        for _ in range(config.budget // n_envs):
+            valves = np.asarray(controller.act(np.asarray(obs, dtype=np.float64)), dtype=np.int8)
+            obs, _, dones, _ = env.step(valves.reshape(n_envs, 6))
+            curves.record(dones)
     env.close()
-    out.update(curves.arrays(length))
+    out.update(curves.arrays(length, n_envs))
     out["seconds"] = np.array(time.perf_counter() - started)
     return out
 

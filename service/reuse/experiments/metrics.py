@@ -65,6 +65,21 @@ def auc_episode_trapezoid(curve: np.ndarray, episode_ends: np.ndarray) -> float:
     return float(np.trapezoid(returns, dx=1.0))
 
 
+def auc_episode_trapezoid_streams(curve: np.ndarray, episode_ends: np.ndarray, streams: int) -> float:
+    """The paper's AuC for ``streams`` plants learning in parallel: the per-plant forms, summed.
+
+    The curves interleave the plants (entry k belongs to plant ``k % streams``); each plant's own
+    sequence of episodes is integrated as in :func:`auc_episode_trapezoid`.
+    """
+    curve = np.asarray(curve, dtype=np.float64)
+    ends = np.asarray(episode_ends, dtype=bool)
+    if streams < 1 or curve.size % streams:
+        raise ValueError(f"a curve of {curve.size} steps does not split into {streams} plants")
+    columns = curve.reshape(-1, streams).T
+    end_columns = ends.reshape(-1, streams).T
+    return float(sum(auc_episode_trapezoid(c, e) for c, e in zip(columns, end_columns, strict=True)))
+
+
 def jump_start(curve: np.ndarray, window: int = JUMP_START_STEPS) -> float:
     """Mean per-step value over the first ``window`` steps (the whole curve if it is shorter)."""
     curve = np.asarray(curve, dtype=np.float64)
