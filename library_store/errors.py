@@ -25,6 +25,14 @@ class SchemaNotAtHeadError(LibraryError):
         )
 
 
+class DatabaseUnavailableError(LibraryError):
+    """The library's database could not be reached."""
+
+    def __init__(self, url: str, reason: object) -> None:
+        self.url = url
+        super().__init__(f"cannot reach the policy library database {url}: {' '.join(str(reason).split())}")
+
+
 class PolicyNotFoundError(LibraryError, LookupError):
     """No policy with that id."""
 

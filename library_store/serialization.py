@@ -96,28 +96,13 @@ def signature_of(observation_space: gym.Space[Any], action_space: gym.Space[Any]
     return SpaceSignature(observation=str(observation_space), action=str(action_space))
 
 
-def declared_spaces() -> tuple[gym.Space[Any], gym.Space[Any]]:
-    """FuelTanks-v0's spaces as the plant specification declares them (H = 1 m for every tank)."""
-    import numpy as np
-    from gymnasium import spaces
-
-    return spaces.Box(0.0, 1.0, (6,), np.float64), spaces.MultiBinary(6)
-
-
 def expected_spaces() -> tuple[gym.Space[Any], gym.Space[Any]]:
-    """FuelTanks-v0's observation and action spaces, from the simulator (imported lazily).
-
-    Until the simulator's environment is importable, the spaces the specification declares are used.
-    """
+    """FuelTanks-v0's observation and action spaces, from the simulator (imported lazily)."""
     import gymnasium as gym
 
-    try:
-        import simulator  # noqa: F401  (registers FuelTanks-v0)
+    import simulator  # noqa: F401  (registers FuelTanks-v0)
 
-        env = gym.make("FuelTanks-v0")
-    except (ImportError, gym.error.Error) as exc:
-        logger.warning("FuelTanks-v0 is not available (%s); checking against the declared spaces", exc)
-        return declared_spaces()
+    env = gym.make("FuelTanks-v0")
     try:
         return env.observation_space, env.action_space
     finally:

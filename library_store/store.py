@@ -24,6 +24,7 @@ from library_store.errors import (
     AdaptationNotFoundError,
     ArtifactIntegrityError,
     ArtifactValidationError,
+    DatabaseUnavailableError,
     LibraryError,
     PolicyNotFoundError,
     SchemaNotAtHeadError,
@@ -118,9 +119,11 @@ class LibraryStore:
         if check_schema:
             try:
                 current = current_revision(engine)
-            except Exception:
+            except OperationalError as exc:
                 engine.dispose()
-                raise
+                raise DatabaseUnavailableError(
+                    engine.url.render_as_string(hide_password=True), exc.orig or exc
+                ) from exc
             head = head_revision()
             if current != head:
                 engine.dispose()
@@ -192,12 +195,14 @@ class LibraryStore:
         """The dialect's INSERT (with ``on_conflict_do_nothing``/``..._update``)."""
         dialect = self.engine.dialect.name
         if dialect == "sqlite":
-            from sqlalchemy.dialects.sqlite import insert
-        elif dialect == "postgresql":
-            from sqlalchemy.dialects.postgresql import insert
-        else:
-            raise LibraryError(f"unsupported database {dialect!r}: use SQLite or PostgreSQL")
-        return insert(table)
+            from sqlalchemy.dialects import sqlite
+
+            return sqlite.insert(table)
+        if dialect == "postgresql":
+            from sqlalchemy.dialects import postgresql
+
+            return postgresql.insert(table)
+        raise LibraryError(f"unsupported database {dialect!r}: use SQLite or PostgreSQL")
 
     # ----------------------------------------------------------------------------------------- policies
     def _prepare_artifact(self, model_or_zip_bytes: PPO | bytes, what: str) -> _PreparedArtifact:
@@ -432,7 +437,7 @@ class LibraryStore:
                 .values(status="retired")
                 .execution_options(synchronize_session=False)
             )
-            if result.rowcount == 0:
+            if _rowcount(result) == 0:
                 raise PolicyNotFoundError(policy_id)
             return self._get_policy(session, policy_id)
 
@@ -575,7 +580,7 @@ class LibraryStore:
             .values(updated_at=now, **fields)
             .execution_options(synchronize_session=False)
         )
-        if result.rowcount == 0:
+        if _rowcount(result) == 0:
             raise AdaptationNotFoundError(adaptation_id)
         row = session.get(AdaptationRow, adaptation_id, populate_existing=True)
         assert row is not None
@@ -666,6 +671,11 @@ def _is_transient(exc: IntegrityError | OperationalError) -> bool:
         return "unique" in message or "duplicate" in message
     message = str(exc.orig).lower()
     return any(word in message for word in ("locked", "busy", "deadlock", "could not serialize"))
+
+
+def _rowcount(result: Any) -> int:
+    """Rows an UPDATE matched (``Session.execute`` types its result as a plain ``Result``)."""
+    return int(result.rowcount)
 
 
 def _check_policy_status(status: str) -> None:

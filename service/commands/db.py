@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 import typer
 
 app = typer.Typer(no_args_is_help=True, help="Database schema migrations of the policy library.")
@@ -15,6 +18,19 @@ def _url(url: str | None) -> str:
     from library_store.database import default_url
 
     return url or default_url()
+
+
+@contextmanager
+def _reported(url: str) -> Iterator[None]:
+    """A database that cannot be reached or migrated ends the command with one line and exit code 1."""
+    from sqlalchemy.exc import SQLAlchemyError
+
+    try:
+        yield
+    except SQLAlchemyError as exc:
+        reason = " ".join(str(getattr(exc, "orig", None) or exc).split())
+        typer.echo(f"error: {_shown(url)}: {reason}", err=True)
+        raise typer.Exit(code=1) from exc
 
 
 def _shown(url: str) -> str:
@@ -31,8 +47,10 @@ def upgrade(
     from library_store import migrate
 
     url = _url(database_url)
-    migrate.upgrade(url, revision)
-    typer.echo(f"{_shown(url)}: at revision {migrate.current(url) or '(empty)'}")
+    with _reported(url):
+        migrate.upgrade(url, revision)
+        revision_now = migrate.current(url)
+    typer.echo(f"{_shown(url)}: at revision {revision_now or '(empty)'}")
 
 
 @app.command()
@@ -41,7 +59,8 @@ def current(database_url: str | None = _URL_OPTION) -> None:
     from library_store import migrate
 
     url = _url(database_url)
-    revision = migrate.current(url)
+    with _reported(url):
+        revision = migrate.current(url)
     head = migrate.head_revision()
     state = "at head" if revision == head else f"not at head {head}: run `ftc db upgrade`"
     typer.echo(f"{_shown(url)}: revision {revision or '(empty)'} ({state})")
@@ -54,9 +73,11 @@ def downgrade(
     ),
     database_url: str | None = _URL_OPTION,
 ) -> None:
-    """Downgrade the database to REVISION (``base`` drops every table of the library)."""
+    """Downgrade the database to REVISION ("base" drops every table of the library)."""
     from library_store import migrate
 
     url = _url(database_url)
-    migrate.downgrade(url, revision)
-    typer.echo(f"{_shown(url)}: at revision {migrate.current(url) or '(empty)'}")
+    with _reported(url):
+        migrate.downgrade(url, revision)
+        revision_now = migrate.current(url)
+    typer.echo(f"{_shown(url)}: at revision {revision_now or '(empty)'}")

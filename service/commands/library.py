@@ -129,7 +129,7 @@ def export(
     policy_id: int = typer.Argument(..., help="Policy id."),
     output: Path = typer.Option(..., "-o", "--output", help="Where to write the SB3 zip."),
 ) -> None:
-    """Write a policy's SB3 zip (checked against its sha256), which ``PPO.load`` opens."""
+    """Write a policy's SB3 zip (checked against its sha256), which PPO.load opens."""
     content = _run(lambda store: store.load_artifact(policy_id))
     output.parent.mkdir(parents=True, exist_ok=True)
     output.write_bytes(content)

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 from sqlalchemy import text
 
-from library_store import LibraryStore
+from library_store import DatabaseUnavailableError, LibraryStore
 from library_store.database import SQLITE_BUSY_TIMEOUT_MS, make_engine
 from library_store.migrate import upgrade
 
@@ -32,3 +32,8 @@ def test_sqlite_connections_use_wal_and_a_busy_timeout(tmp_path: Path) -> None:
             assert connection.execute(text("PRAGMA foreign_keys")).scalar_one() == 1
     finally:
         engine.dispose()
+
+
+def test_an_unreachable_database_is_one_clear_error() -> None:
+    with pytest.raises(DatabaseUnavailableError, match="cannot reach the policy library database"):
+        LibraryStore.open("postgresql+psycopg://postgres@127.0.0.1:1/nowhere")
