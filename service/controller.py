@@ -986,6 +986,7 @@ class ControllerHub:
         self._active_records: list[PolicyRecord] = []
         self._unknown_fault: Any = None
         self.nominal_policy_id: int | None = self._find_nominal()
+        self.active_policies()  # remembered, so ranking and exact matches work while the database is away
         self._resume_plants()
 
     # ---------------------------------------------------------------------------------- database

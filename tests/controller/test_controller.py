@@ -6,18 +6,24 @@ deterministic and the tests can assert the exact sequence of modes.
 
 from __future__ import annotations
 
+import os
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import numpy as np
+import psycopg
 import pytest
 import torch
+from psycopg import sql
+from sqlalchemy.engine import make_url
 
 from library_store import LibraryStore
+from library_store.migrate import upgrade
 from service.controller import ControllerHub, Mode, SeqOutOfOrderError, StepRequest, UnknownPlantError
 from service.reuse.training import PPO_CONFIG
 from service.settings import Settings
 from simulator.faults import CATALOGUE, parse_fault
+from tests.conftest import DEFAULT_ADMIN_URL
 from tests.controller import PlantLoop, library_model, modes
 
 ROLLOUT = int(PPO_CONFIG["rollout_steps"])
@@ -287,3 +293,135 @@ def test_parse_of_a_bad_diagnosis_is_refused_before_anything_starts(
         controller.fault_event("bad", {"kind": "leak", "tanks": [9], "magnitude": 0.005})
     assert controller.mode is Mode.NOMINAL and controller.adaptation_id is None
     assert parse_fault(LEAK_1.to_dict()) == LEAK_1
+
+
+# ------------------------------------------------------------------------------ database outage
+@pytest.fixture
+def outage_database() -> Iterator[tuple[str, Callable[[bool], None]]]:
+    """A PostgreSQL database at head, and a switch that makes it refuse (or accept) connections."""
+    admin_url = os.environ.get("FTC_TEST_POSTGRES_URL", DEFAULT_ADMIN_URL)
+    conninfo = make_url(admin_url).set(drivername="postgresql").render_as_string(hide_password=False)
+    try:
+        admin = psycopg.connect(conninfo, autocommit=True, connect_timeout=5)
+    except psycopg.OperationalError as exc:
+        if os.environ.get("FTC_REQUIRE_POSTGRES") == "1":
+            pytest.fail(f"PostgreSQL unreachable: {exc}")
+        pytest.skip(f"PostgreSQL unreachable: {exc}")
+    name = f"ftc_outage_{uuid.uuid4().hex[:12]}"
+    admin.execute(sql.SQL("CREATE DATABASE {}").format(sql.Identifier(name)))
+    url = make_url(admin_url).set(database=name).render_as_string(hide_password=False)
+
+    def reachable(up: bool) -> None:
+        admin.execute(
+            sql.SQL("ALTER DATABASE {} WITH ALLOW_CONNECTIONS {}").format(
+                sql.Identifier(name), sql.SQL("true" if up else "false")
+            )
+        )
+        if not up:
+            admin.execute(
+                "SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = %s", (name,)
+            )
+
+    try:
+        upgrade(url)
+        yield url, reachable
+    finally:
+        reachable(True)
+        admin.execute(sql.SQL("DROP DATABASE IF EXISTS {} WITH (FORCE)").format(sql.Identifier(name)))
+        admin.close()
+
+
+@pytest.mark.postgres
+def test_control_goes_on_while_the_database_is_away_and_every_write_lands_after(
+    outage_database, tmp_path
+) -> None:
+    url, reachable = outage_database
+    store = LibraryStore.open(url)
+    nominal = store.add_policy(library_model(0), name="nominal", fault="nominal").id
+    hub = ControllerHub(store, _settings(tmp_path, finetune_steps=ROLLOUT))
+    hub.write_wait_s = 0.5
+    try:
+        plant_id = _plant_id()
+        controller = hub.get(plant_id)
+        loop = PlantLoop(controller, seed=7)
+        loop.run(10)
+        assert hub.flush(timeout=30) and hub.database_ok()
+
+        reachable(False)
+        loop.inject(LEAK_1)
+        provisional = controller.fault_event("during-outage", LEAK_1.to_dict())
+        assert provisional < 0  # the database could not give an id yet
+        assert controller.fault_event("during-outage", LEAK_1.to_dict()) == provisional
+        loop.run(101 + ROLLOUT + 10)  # buffer, rank (from memory), fine-tune, consolidate: all offline
+        assert modes(loop.replies) == ["nominal", "buffering", "adapting", "nominal"]
+        assert loop.replies[-1].policy_id is None  # the new policy has no library id yet
+        assert not hub.database_ok()
+        assert hub.pending_writes() >= 2
+
+        reachable(True)
+        assert hub.flush(timeout=60)
+        assert hub.database_ok() and hub.pending_writes() == 0
+        event = store.get_fault_event(plant_id, "during-outage")
+        assert event is not None and event.adaptation_id == controller.fault_event("during-outage", None)
+        record = store.get_adaptation(event.adaptation_id)
+        assert record.status == "completed" and record.chosen_policy_id == nominal
+        assert [entry["policy_id"] for entry in record.scores] == [nominal]
+        result = store.get_policy(record.resulting_policy_id)
+        assert result.parent_id == nominal and result.fault_key == LEAK_1.key
+        assert store.get_active_policy(plant_id) == result.id == controller.active_policy_id
+        loop.run(5)
+        assert loop.replies[-1].policy_id == result.id
+    finally:
+        hub.close()
+        store.close()
+
+
+# ------------------------------------------------------------------------------ threaded mode
+def test_threaded_controller_adapts_in_the_background(
+    store: LibraryStore, library: dict[str, int], hub_factory
+) -> None:
+    hub = hub_factory(lockstep=False, finetune_steps=2 * ROLLOUT)
+    controller = hub.get(_plant_id())
+    loop = PlantLoop(controller, seed=8)
+    loop.inject(LEAK_1)
+    adaptation_id = controller.fault_event("threaded", LEAK_1.to_dict())
+    for _ in range(200):
+        loop.run(50)
+        controller.wait_idle(timeout=60)
+        if controller.mode is Mode.NOMINAL:
+            break
+    assert controller.mode is Mode.NOMINAL
+    loop.run(5)
+    sequence = modes(loop.replies)
+    assert sequence[0] == "buffering" and sequence[-1] == "nominal" and "adapting" in sequence
+    assert hub.flush(timeout=60)
+    record = store.get_adaptation(adaptation_id)
+    assert record.status == "completed" and record.progress["updates"] == 2
+    assert store.get_policy(record.resulting_policy_id).parent_id == record.chosen_policy_id
+
+
+# ------------------------------------------------------------------------------ learning happens
+@pytest.mark.slow
+def test_the_adapted_policy_beats_the_extant_one_on_the_faulty_plant(
+    store: LibraryStore, hub_factory
+) -> None:
+    from service.reuse.training import evaluate, train_policy
+
+    extant, _summary = train_policy(None, steps=20_000, seed=0, evaluate_episodes=1)
+    nominal = store.add_policy(extant, name="nominal-trained", fault="nominal", seed=0).id
+    leak = CATALOGUE[12]  # leak in tank 5
+    hub = hub_factory(buffer_steps=500, finetune_steps=30 * ROLLOUT, checkpoint_every=10)
+    assert hub.nominal_policy_id == nominal
+    controller = hub.get(_plant_id())
+    loop = PlantLoop(controller, seed=9)
+    loop.run(50)
+    loop.inject(leak)
+    adaptation_id = controller.fault_event("leak-5", leak.to_dict())
+    loop.run(500 + 30 * ROLLOUT + 10)
+    assert controller.mode is Mode.NOMINAL
+    assert hub.flush(timeout=60)
+    adapted = store.load_policy(store.get_adaptation(adaptation_id).resulting_policy_id)
+
+    before = evaluate(extant, fault=leak, episodes=10, seed=2024)
+    after = evaluate(adapted, fault=leak, episodes=10, seed=2024)
+    assert after["mean_return"] > before["mean_return"], (before["mean_return"], after["mean_return"])
