@@ -152,6 +152,22 @@ def _spans(values: Sequence[str], steps: Sequence[int]) -> list[tuple[str, int, 
     return spans
 
 
+def _episode_running_mean(rewards: Sequence[float], episodes: Sequence[int], window: int) -> list[float]:
+    """Trailing mean of up to ``window`` rewards of the same episode; NaN at an episode's first step so
+    that the curve breaks between episodes (the reward falls as the tanks drain and jumps at a reset)."""
+    running: list[float] = []
+    total, start = 0.0, 0
+    for i, (reward, episode) in enumerate(zip(rewards, episodes, strict=True)):
+        if i == 0 or episode != episodes[i - 1]:
+            total, start = 0.0, i
+        total += reward
+        if i - start >= window:
+            total -= rewards[i - window]
+        count = min(i - start + 1, window)
+        running.append(float("nan") if i == start else total / count)
+    return running
+
+
 def plot_run(records: Iterable[StepRecord], path: str | Path, title: str | None = None) -> Path:
     """Draw the run's figure (one column per plant): tank levels, and reward with the modes shaded.
 
@@ -187,9 +203,8 @@ def plot_run(records: Iterable[StepRecord], path: str | Path, title: str | None 
         rewards = [r.reward for r in plant_records]
         reward_axis.plot(steps, rewards, lw=0.5, color="#555555", label="reward")
         window = 50
-        if len(rewards) >= window:
-            running = [sum(rewards[i - window + 1 : i + 1]) / window for i in range(window - 1, len(rewards))]
-            reward_axis.plot(steps[window - 1 :], running, lw=1.5, color="black", label=f"mean of {window}")
+        running = _episode_running_mean(rewards, [r.episode for r in plant_records], window)
+        reward_axis.plot(steps, running, lw=1.5, color="black", label=f"mean of last {window} (per episode)")
         reward_axis.set_ylabel("reward")
         reward_axis.set_xlabel("step")
 
