@@ -55,6 +55,8 @@ LEFT_TANKS = (0, 1, 2)
 RIGHT_TANKS = (3, 4, 5)
 #: Engine-feed schedule, inner to outer: row k holds the k-th tank visited by (left, right) wing.
 FEED_SCHEDULE = ((2, 3), (1, 4), (0, 5))
+#: Tanks in the order the schedule visits them (the internal layout of both step implementations).
+FEED_ORDER = tuple(t for pair in FEED_SCHEDULE for t in pair)  # (2, 3, 1, 4, 0, 5)
 #: Lever arm of each tank about the aircraft's centre line (used by the reward).
 LEVER_ARMS = (3.0, 2.0, 1.0, 1.0, 2.0, 3.0)
 
@@ -134,34 +136,42 @@ class PlantParams:
 
     @cached_property
     def scalars(self) -> _ScalarParams:
-        """The parameters as plain Python floats, for the scalar single-plant path."""
+        """The parameters as plain Python floats (tank order, and feed order for the scalar step)."""
+        order = list(FEED_ORDER)
+        g = self.g
         return _ScalarParams(
             height=tuple(self.height.tolist()),
             area=tuple(self.area.tolist()),
-            conductance_open=tuple((self.vmax / self.resistance).tolist()),
-            conductance_closed=tuple((self.vmin / self.resistance).tolist()),
             vmin=tuple(self.vmin.tolist()),
             vmax=tuple(self.vmax.tolist()),
-            pump=tuple(self.pump.tolist()),
-            leak=tuple(self.leak.tolist()),
             engine_demand=tuple(self.engine_demand.tolist()),
-            g=self.g,
             dt=self.dt,
+            height_fed=tuple(self.height[order].tolist()),
+            area_fed=tuple(self.area[order].tolist()),
+            pump_fed=tuple(self.pump[order].tolist()),
+            leak_fed=tuple(self.leak[order].tolist()),
+            conductance_open_fed=tuple((g * (self.vmax / self.resistance))[order].tolist()),
+            conductance_closed_fed=tuple((g * (self.vmin / self.resistance))[order].tolist()),
+            unit_area=bool(np.all(self.area == 1.0)),
+            has_leak=bool(np.any(self.leak > 0.0)),
         )
 
 
 class _ScalarParams(NamedTuple):
     height: tuple[float, ...]
     area: tuple[float, ...]
-    conductance_open: tuple[float, ...]
-    conductance_closed: tuple[float, ...]
     vmin: tuple[float, ...]
     vmax: tuple[float, ...]
-    pump: tuple[float, ...]
-    leak: tuple[float, ...]
     engine_demand: tuple[float, ...]
-    g: float
     dt: float
+    height_fed: tuple[float, ...]
+    area_fed: tuple[float, ...]
+    pump_fed: tuple[float, ...]
+    leak_fed: tuple[float, ...]
+    conductance_open_fed: tuple[float, ...]
+    conductance_closed_fed: tuple[float, ...]
+    unit_area: bool
+    has_leak: bool
 
 
 NOMINAL_PARAMS = PlantParams()
@@ -206,6 +216,11 @@ class BatchParams:
         arrays["engine_demand"] = np.tile(params.engine_demand, (n, 1))
         return cls(**arrays, g=params.g, dt=params.dt)
 
+    @cached_property
+    def kernel(self) -> _Kernel:
+        """Constants of the batched step in its internal layout (rebuilt after :meth:`set_row`)."""
+        return _Kernel(self)
+
     @property
     def n(self) -> int:
         """Number of plants in the batch."""
@@ -231,6 +246,7 @@ class BatchParams:
         """Overwrite plant i's parameters in place (used when a vector env resets with a new fault)."""
         for name in (*_TANK_FIELDS, "engine_demand"):
             getattr(self, name)[i] = getattr(params, name)
+        self.__dict__.pop("kernel", None)
 
 
 class StepResult(NamedTuple):
@@ -247,84 +263,118 @@ class StepResult(NamedTuple):
 
 
 # --------------------------------------------------------------------------------------------------
-# Batched dynamics (numpy)
+# Batched dynamics (numpy). Internally the tank axis comes first and in feed order, so that each stage
+# of the engine-feed schedule is a contiguous (2, N) block: rows 2k and 2k+1 are the k-th tank visited
+# by the left and the right wing.
 # --------------------------------------------------------------------------------------------------
 
-_FEED_INDEX = np.array(FEED_SCHEDULE)  # (3, 2)
+_ORDER = np.array(FEED_ORDER)
+
+
+class _Kernel:
+    """Per-batch constants in the internal layout (6, N), feed order; skips operations that are exact
+    identities (unit area, unit dt, no leak anywhere) so that the arithmetic matches the scalar path."""
+
+    def __init__(self, params: BatchParams) -> None:
+        t = lambda a: np.ascontiguousarray(a.T[_ORDER])  # noqa: E731
+        self.n = params.n
+        self.dt = params.dt
+        self.area = t(params.area)
+        self.unit_cap = bool(np.all(params.area == 1.0)) and params.dt == 1.0
+        self.unit_area = bool(np.all(params.area == 1.0))
+        self.height = t(params.height)
+        self.pump = t(params.pump)
+        self.leak = t(params.leak) if np.any(params.leak > 0.0) else None
+        self.conductance_open = t(params.g * (params.vmax / params.resistance))
+        self.conductance_closed = t(params.g * (params.vmin / params.resistance))
+        self.demand = np.ascontiguousarray(params.engine_demand.T)
+        uniform = bool(np.all(params.height == params.height.flat[0]))
+        self.height_scalar = float(params.height.flat[0]) if uniform else None
+
+    def take(self, columns: np.ndarray) -> _Kernel:
+        sub = object.__new__(_Kernel)
+        sub.__dict__.update(self.__dict__)
+        for name in ("area", "height", "pump", "conductance_open", "conductance_closed", "demand"):
+            setattr(sub, name, getattr(self, name)[:, columns])
+        sub.leak = None if self.leak is None else self.leak[:, columns]
+        sub.n = len(columns)
+        return sub
 
 
 def _rates_batch(
-    levels: np.ndarray, opening: np.ndarray, params: BatchParams, limited: bool = False
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """f(x, u) for a batch: level rates (N, 6), supply rate (N,), leak rate (N,).
+    x: np.ndarray, conductance: np.ndarray, is_open: np.ndarray, k: _Kernel, limited: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """f(x, u) in the internal layout: level rates (6, N), supply rate (N,), leak rate (N,) or None."""
+    cap = x if k.unit_cap else x * k.area / k.dt  # most a tank can give over the step (m^3/s)
+    pumped = np.empty_like(x)
+    leaking = None if k.leak is None else k.leak.copy()
+    demand = k.demand.copy()  # (2, N) still unmet
+    wish = np.empty_like(demand)
+    for stage in range(3):
+        rows = slice(2 * stage, 2 * stage + 2)
+        np.minimum(k.pump[rows], demand, out=wish)
+        np.minimum(wish, cap[rows], out=pumped[rows])
+        if leaking is not None:
+            leak = leaking[rows]
+            c = cap[rows]
+            drawn = wish + leak
+            over = (drawn > c) & (leak > 0.0)
+            if over.any():
+                # Choice 1: pump and leak scaled together so that the tank just empties; a tank with
+                # nothing in it (c <= 0, only at the Heun predictor) leaks nothing.
+                positive = over & (c > 0.0)
+                scale = np.divide(c, drawn, out=np.zeros_like(c), where=positive)
+                supply = np.where(positive, wish * scale, pumped[rows])
+                pumped[rows] = supply
+                leaking[rows] = np.where(positive, c - supply, np.where(over, 0.0, leak))
+        demand -= pumped[rows]
 
-    ``limited`` selects the guarded form of choice 2 (module docstring): the conduit takes from a
-    source no more than its pump and leak leave in it.
-    """
-    dt = params.dt
-    capacity = levels * params.area / dt  # most a tank can give over the step (m^3/s)
-    pumped = np.empty_like(levels)
-    leaking = np.empty_like(levels)
-    demand = params.engine_demand.copy()  # (N, 2) still unmet
-    for tanks in _FEED_INDEX:
-        cap = capacity[:, tanks]
-        leak = params.leak[:, tanks]
-        wish = np.minimum(params.pump[:, tanks], demand)
-        supply = np.minimum(wish, cap)
-        drawn = wish + leak
-        over = (drawn > cap) & (leak > 0.0)
-        if over.any():
-            # Choice 1: scale pump and leak together so that the tank just empties; a tank with nothing
-            # in it (cap <= 0, only possible at the Heun predictor) leaks nothing.
-            positive = over & (cap > 0.0)
-            scale = np.divide(cap, drawn, out=np.zeros_like(cap), where=positive)
-            supply = np.where(positive, wish * scale, supply)
-            leak = np.where(positive, cap - supply, np.where(over, 0.0, leak))
-        pumped[:, tanks] = supply
-        leaking[:, tanks] = leak
-        demand -= supply
-
-    # Transfer through the shared conduit.
-    is_open = opening > 0.0
-    potential = params.g * levels
-    conduit = np.max(np.where(is_open, potential, -np.inf), axis=1, keepdims=True)
-    conduit[~np.isfinite(conduit)] = 0.0  # no open tank: nothing flows (masks below are all False)
-    conductance = opening / params.resistance
-    sinks = is_open & (potential < conduit)
-    sources = is_open & (potential == conduit)
-    inflow = np.where(sinks, (conduit - potential) * conductance, 0.0)
-    total_inflow = inflow.sum(axis=1, keepdims=True)
-    source_conductance = np.where(sources, conductance, 0.0)
-    source_total = source_conductance.sum(axis=1, keepdims=True)
-    share = np.divide(
-        source_conductance, source_total, out=np.zeros_like(source_conductance), where=source_total > 0
-    )
-    outflow = total_inflow * share
+    # Transfer through the shared conduit: sinks get g (x_c - x_j) w_j / R_j (0 for sources, whose
+    # level is x_c), drawn from the sources in proportion to their conductance.
+    conduit = np.where(is_open, x, -np.inf).max(axis=0)
+    if not np.all(np.isfinite(conduit)):
+        conduit[~np.isfinite(conduit)] = 0.0  # no open tank: conductances are all 0
+    inflow = (conduit - x) * conductance
+    total_inflow = inflow.sum(axis=0)
+    source_conductance = np.where(x == conduit, conductance, 0.0)
+    source_total = source_conductance.sum(axis=0)
+    ratio = np.divide(total_inflow, source_total, out=np.zeros_like(total_inflow), where=source_total > 0.0)
+    outflow = source_conductance * ratio
     if limited:
-        room = np.maximum(capacity - pumped - leaking, 0.0)
+        room = cap - pumped
+        if leaking is not None:
+            room -= leaking
+        np.maximum(room, 0.0, out=room)
         short = outflow > room
         if short.any():
-            ratio = np.divide(room, outflow, out=np.ones_like(room), where=short)
-            factor = ratio.min(axis=1, keepdims=True)
-            inflow = inflow * factor
-            outflow = outflow * factor
-
-    rates = (inflow - outflow - pumped - leaking) / params.area
-    return rates, pumped.sum(axis=1), leaking.sum(axis=1)
+            factor = np.divide(room, outflow, out=np.ones_like(room), where=short).min(axis=0)
+            inflow *= factor
+            outflow *= factor
+    rates = inflow
+    rates -= outflow
+    rates -= pumped
+    if leaking is not None:
+        rates -= leaking
+    if not k.unit_area:
+        rates /= k.area
+    return rates, pumped.sum(axis=0), None if leaking is None else leaking.sum(axis=0)
 
 
 def _heun_batch(
-    levels: np.ndarray, opening: np.ndarray, params: BatchParams, limited: bool
+    x: np.ndarray, conductance: np.ndarray, is_open: np.ndarray, k: _Kernel, limited: bool
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    dt = params.dt
-    rates1, supply1, leak1 = _rates_batch(levels, opening, params, limited)
-    predicted = levels + dt * rates1
+    rates1, supply1, leak1 = _rates_batch(x, conductance, is_open, k, limited)
+    predicted = x + rates1 if k.dt == 1.0 else x + k.dt * rates1
     if limited:
         np.maximum(predicted, 0.0, out=predicted)
-    rates2, supply2, leak2 = _rates_batch(predicted, opening, params, limited)
+    rates2, supply2, leak2 = _rates_batch(predicted, conductance, is_open, k, limited)
+    half = k.dt / 2.0
     rates1 += rates2
-    after = levels + (dt / 2.0) * rates1
-    return after, (dt / 2.0) * (supply1 + supply2), (dt / 2.0) * (leak1 + leak2)
+    rates1 *= half
+    rates1 += x
+    supplied = (supply1 + supply2) * half
+    leaked = np.zeros(k.n) if leak1 is None or leak2 is None else (leak1 + leak2) * half
+    return rates1, supplied, leaked
 
 
 def step_batch(levels: np.ndarray, valves: np.ndarray, params: BatchParams) -> StepResult:
@@ -343,132 +393,119 @@ def step_batch(levels: np.ndarray, valves: np.ndarray, params: BatchParams) -> S
         raise ValueError(f"valves must have shape {levels.shape}, got {valves.shape}")
     if params.n != levels.shape[0]:
         raise ValueError(f"params hold {params.n} plants, levels {levels.shape[0]}")
-    opening = np.where(valves > 0.5, params.vmax, params.vmin)
-    after, supplied, leaked = _heun_batch(levels, opening, params, limited=False)
-    outside = (after < -BOUND_TOLERANCE) | (after > params.height + BOUND_TOLERANCE)
-    if outside.any():
+    k = params.kernel
+    x = levels.T[_ORDER]
+    commanded = valves.T[_ORDER] > 0.5
+    conductance = np.where(commanded, k.conductance_open, k.conductance_closed)
+    is_open = conductance > 0.0
+    after, supplied, leaked = _heun_batch(x, conductance, is_open, k, limited=False)
+    if k.height_scalar is not None:
+        outside_any = after.min() < -BOUND_TOLERANCE or after.max() > k.height_scalar + BOUND_TOLERANCE
+    else:
+        outside_any = bool(((after < -BOUND_TOLERANCE) | (after > k.height + BOUND_TOLERANCE)).any())
+    if outside_any:
         # Choice 2: redo the few plants whose literal step left [0, H] with the guarded flows.
-        rows = np.flatnonzero(outside.any(axis=1))
+        outside = (after < -BOUND_TOLERANCE) | (after > k.height + BOUND_TOLERANCE)
+        columns = np.flatnonzero(outside.any(axis=0))
         sub_after, sub_supplied, sub_leaked = _heun_batch(
-            levels[rows], opening[rows], params.take(rows), limited=True
+            x[:, columns], conductance[:, columns], is_open[:, columns], k.take(columns), limited=True
         )
-        after[rows] = sub_after
-        supplied[rows] = sub_supplied
-        leaked[rows] = sub_leaked
-    np.clip(after, 0.0, params.height, out=after)  # rounding residue only
-    return StepResult(after, supplied, leaked)
+        after[:, columns] = sub_after
+        supplied[columns] = sub_supplied
+        leaked[columns] = sub_leaked
+    if k.height_scalar is not None:
+        np.clip(after, 0.0, k.height_scalar, out=after)  # rounding residue only
+    else:
+        np.clip(after, 0.0, k.height, out=after)
+    out = np.empty_like(levels)
+    out[:, _ORDER] = after.T
+    return StepResult(out, supplied, leaked)
 
 
 # --------------------------------------------------------------------------------------------------
-# Scalar dynamics (plain Python floats; same arithmetic as the batched path)
+# Scalar dynamics (plain Python floats in feed order; the same arithmetic, operation for operation, as
+# the batched path, so that both give the same bits -- ties between sources are exact comparisons)
 # --------------------------------------------------------------------------------------------------
 
 
 def _rates_scalar(
-    x: list[float] | tuple[float, ...],
-    conductance: list[float],
-    is_open: list[bool],
-    p: _ScalarParams,
-    limited: bool,
+    x: list[float], conductance: list[float], is_open: list[bool], p: _ScalarParams, limited: bool
 ) -> tuple[list[float], float, float]:
     dt = p.dt
-    area = p.area
-    cap = [x[i] * area[i] / dt for i in range(N_TANKS)]
+    area = p.area_fed
+    unit_cap = p.unit_area and dt == 1.0
+    cap = x if unit_cap else [x[i] * area[i] / dt for i in range(N_TANKS)]
     pumped = [0.0] * N_TANKS
-    leaking = list(p.leak)
-    demand_left, demand_right = p.engine_demand
-    pump_capacity = p.pump
-    for left, right in FEED_SCHEDULE:
-        # left wing
-        pump = pump_capacity[left]
-        wish = pump if pump < demand_left else demand_left
-        c = cap[left]
-        leak = leaking[left]
+    leaking = list(p.leak_fed)
+    pump_capacity = p.pump_fed
+    demand = list(p.engine_demand)
+    for i in range(N_TANKS):
+        wing = i & 1
+        d = demand[wing]
+        pump = pump_capacity[i]
+        wish = pump if pump < d else d
+        c = cap[i]
+        supply = wish if wish < c else c
+        leak = leaking[i]
         if leak > 0.0 and wish + leak > c:
             if c > 0.0:
                 supply = wish * (c / (wish + leak))
-                leaking[left] = c - supply
+                leaking[i] = c - supply
             else:
-                supply = wish if wish < c else c
-                leaking[left] = 0.0
-        else:
-            supply = wish if wish < c else c
-        pumped[left] = supply
-        demand_left -= supply
-        # right wing
-        pump = pump_capacity[right]
-        wish = pump if pump < demand_right else demand_right
-        c = cap[right]
-        leak = leaking[right]
-        if leak > 0.0 and wish + leak > c:
-            if c > 0.0:
-                supply = wish * (c / (wish + leak))
-                leaking[right] = c - supply
-            else:
-                supply = wish if wish < c else c
-                leaking[right] = 0.0
-        else:
-            supply = wish if wish < c else c
-        pumped[right] = supply
-        demand_right -= supply
+                leaking[i] = 0.0
+        pumped[i] = supply
+        demand[wing] = d - supply
 
-    # rate_i = (inflow_i - outflow_i - pumped_i - leaking_i) / A_i, summed in the batched path's order so
-    # that both paths give the same bits (ties between sources are decided on exact equality).
-    transfer = [0.0] * N_TANKS
-    g = p.g
-    potentials = [g * x[i] for i in range(N_TANKS)]
-    open_potentials = [potentials[i] for i in range(N_TANKS) if is_open[i]]
-    if len(open_potentials) >= 2:
-        conduit = max(open_potentials)
-        inflow = [0.0] * N_TANKS
-        source_conductance = [0.0] * N_TANKS
-        total_inflow = 0.0
-        source_total = 0.0
+    conduit = -np.inf
+    for i in range(N_TANKS):
+        if is_open[i] and x[i] > conduit:
+            conduit = x[i]
+    if conduit == -np.inf:
+        conduit = 0.0
+    inflow = [(conduit - x[i]) * conductance[i] for i in range(N_TANKS)]
+    total_inflow = sum(inflow)
+    source_conductance = [conductance[i] if x[i] == conduit else 0.0 for i in range(N_TANKS)]
+    source_total = sum(source_conductance)
+    ratio = total_inflow / source_total if source_total > 0.0 else 0.0
+    outflow = [source_conductance[i] * ratio for i in range(N_TANKS)]
+    if limited:
+        factor = 1.0
         for i in range(N_TANKS):
-            if is_open[i]:
-                if potentials[i] < conduit:
-                    q = (conduit - potentials[i]) * conductance[i]
-                    inflow[i] = q
-                    total_inflow += q
-                else:
-                    source_conductance[i] = conductance[i]
-                    source_total += conductance[i]
-        if total_inflow > 0.0 and source_total > 0.0:
-            outflow = [total_inflow * (source_conductance[i] / source_total) for i in range(N_TANKS)]
-            if limited:
-                factor = 1.0
-                for i in range(N_TANKS):
-                    room = cap[i] - pumped[i] - leaking[i]
-                    if room < 0.0:
-                        room = 0.0
-                    if outflow[i] > room:
-                        ratio = room / outflow[i]
-                        if ratio < factor:
-                            factor = ratio
-                if factor < 1.0:
-                    inflow = [q * factor for q in inflow]
-                    outflow = [q * factor for q in outflow]
-            transfer = [inflow[i] - outflow[i] for i in range(N_TANKS)]
-    rates = [(transfer[i] - pumped[i] - leaking[i]) / area[i] for i in range(N_TANKS)]
-    return rates, sum(pumped), sum(leaking)
+            room = cap[i] - pumped[i]
+            if p.has_leak:
+                room -= leaking[i]
+            if room < 0.0:
+                room = 0.0
+            if outflow[i] > room:
+                r = room / outflow[i]
+                if r < factor:
+                    factor = r
+        inflow = [q * factor for q in inflow]
+        outflow = [q * factor for q in outflow]
+    if p.has_leak:
+        rates = [inflow[i] - outflow[i] - pumped[i] - leaking[i] for i in range(N_TANKS)]
+    else:
+        rates = [inflow[i] - outflow[i] - pumped[i] for i in range(N_TANKS)]
+    if not p.unit_area:
+        rates = [rates[i] / area[i] for i in range(N_TANKS)]
+    return rates, sum(pumped), sum(leaking) if p.has_leak else 0.0
 
 
 def _heun_scalar(
-    levels: list[float] | tuple[float, ...],
-    conductance: list[float],
-    is_open: list[bool],
-    p: _ScalarParams,
-    limited: bool,
+    x: list[float], conductance: list[float], is_open: list[bool], p: _ScalarParams, limited: bool
 ) -> tuple[list[float], float, float]:
     dt = p.dt
-    rates1, supply1, leak1 = _rates_scalar(levels, conductance, is_open, p, limited)
-    predicted = [levels[i] + dt * rates1[i] for i in range(N_TANKS)]
+    rates1, supply1, leak1 = _rates_scalar(x, conductance, is_open, p, limited)
+    if dt == 1.0:
+        predicted = [x[i] + rates1[i] for i in range(N_TANKS)]
+    else:
+        predicted = [x[i] + dt * rates1[i] for i in range(N_TANKS)]
     if limited:
         predicted = [v if v > 0.0 else 0.0 for v in predicted]
     rates2, supply2, leak2 = _rates_scalar(predicted, conductance, is_open, p, limited)
     half = dt / 2.0
-    after = [levels[i] + half * (rates1[i] + rates2[i]) for i in range(N_TANKS)]
-    return after, half * (supply1 + supply2), half * (leak1 + leak2)
+    after = [(rates1[i] + rates2[i]) * half + x[i] for i in range(N_TANKS)]
+    return after, (supply1 + supply2) * half, (leak1 + leak2) * half
 
 
 def step(
@@ -490,22 +527,18 @@ def step(
     if len(levels) != N_TANKS or len(valves) != N_TANKS:
         raise ValueError(f"levels and valves must each hold {N_TANKS} values")
     p = params.scalars
-    is_open = []
-    conductance = []
-    for i in range(N_TANKS):
-        if valves[i] > 0.5:
-            is_open.append(p.vmax[i] > 0.0)
-            conductance.append(p.conductance_open[i])
-        else:
-            is_open.append(p.vmin[i] > 0.0)
-            conductance.append(p.conductance_closed[i])
-    after, supplied, leaked = _heun_scalar(levels, conductance, is_open, p, False)
-    height = p.height
+    x = [levels[2], levels[3], levels[1], levels[4], levels[0], levels[5]]
+    u = (valves[2], valves[3], valves[1], valves[4], valves[0], valves[5])
+    c_open, c_closed = p.conductance_open_fed, p.conductance_closed_fed
+    conductance = [c_open[i] if u[i] > 0.5 else c_closed[i] for i in range(N_TANKS)]
+    is_open = [c > 0.0 for c in conductance]
+    after, supplied, leaked = _heun_scalar(x, conductance, is_open, p, False)
+    height = p.height_fed
     low = -BOUND_TOLERANCE
     if any(v < low for v in after) or any(after[i] > height[i] + BOUND_TOLERANCE for i in range(N_TANKS)):
-        after, supplied, leaked = _heun_scalar(levels, conductance, is_open, p, True)
+        after, supplied, leaked = _heun_scalar(x, conductance, is_open, p, True)
+    clipped = [0.0 if v < 0.0 else (height[i] if v > height[i] else v) for i, v in enumerate(after)]
+    # back from feed order (2, 3, 1, 4, 0, 5) to tank order
     return StepResult(
-        tuple(0.0 if v < 0.0 else (height[i] if v > height[i] else v) for i, v in enumerate(after)),
-        supplied,
-        leaked,
+        (clipped[4], clipped[2], clipped[0], clipped[1], clipped[3], clipped[5]), supplied, leaked
     )
