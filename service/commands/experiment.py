@@ -45,6 +45,10 @@ TrainMissingOpt = Annotated[
         help="Train policies the library lacks for this many steps (kept under OUT/library, not stored).",
     ),
 ]
+PlantsOpt = Annotated[
+    int,
+    typer.Option("--plants", min=0, help="Plants learning in parallel (0: the PPO configuration's n_envs)."),
+]
 HorizonOpt = Annotated[int, typer.Option("--mpc-horizon", min=1, help="MPC look-ahead in steps.")]
 ProgressOpt = Annotated[bool, typer.Option("--progress/--no-progress", help="Show progress bars.")]
 
@@ -117,6 +121,7 @@ def _run(
     database_url: str | None,
     train_missing: int,
     mpc_horizon: int,
+    plants: int,
     progress: bool,
 ) -> None:
     from service.reuse.experiments import ExperimentConfig, ExperimentPlan, run_experiment, write_report
@@ -129,7 +134,8 @@ def _run(
         given = ", ".join(unknown) or "(none given)"
         _fail(f"unknown scorer(s) {given}; known: {', '.join(sorted(SCORERS))}")
     try:
-        config = ExperimentConfig(budget=steps, buffer_steps=buffer_steps, mpc_horizon=mpc_horizon)
+        config = ExperimentConfig(budget=steps, buffer_steps=buffer_steps, mpc_horizon=mpc_horizon,
+                                  plants=plants)
         plan = ExperimentPlan(
             splits=splits,
             seeds=tuple(range(seeds)),
@@ -168,10 +174,11 @@ def _command(splits: tuple[str, ...]):
         database_url: DatabaseOpt = None,
         train_missing: TrainMissingOpt = 0,
         mpc_horizon: HorizonOpt = 10,
+        plants: PlantsOpt = 0,
         progress: ProgressOpt = True,
     ) -> None:
         _run(splits, seeds, steps, scorers, workers, ray_address, out, categories, targets, buffer_steps,
-             database_url, train_missing, mpc_horizon, progress)
+             database_url, train_missing, mpc_horizon, plants, progress)
 
     return command
 

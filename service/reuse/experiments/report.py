@@ -142,23 +142,33 @@ def plot_learning_curves(result: ExperimentResult, directory: Path) -> dict[str,
     stored: dict[str, Any] = {}
     directory.mkdir(parents=True, exist_ok=True)
     for (split, category), units in _groups(result.units).items():
-        fig, ax = plt.subplots(figsize=(7, 4.2))
+        fig, (ax, diff_ax) = plt.subplots(2, 1, figsize=(7, 6.4), sharex=True,
+                                          gridspec_kw={"height_ratios": [3, 2]})
+        vanilla = _binned_curves(units, "Vanilla", bins)
         for method in shown:
-            mean, low, high = metrics.bootstrap_band(_binned_curves(units, method, bins))
+            binned_curves = _binned_curves(units, method, bins)
+            mean, low, high = metrics.bootstrap_band(binned_curves)
             (line,) = ax.plot(x, mean, label=method, lw=1.6)
             ax.fill_between(x, low, high, color=line.get_color(), alpha=0.2, lw=0)
+            d_mean, d_low, d_high = metrics.bootstrap_band(binned_curves - vanilla)
+            diff_ax.plot(x, d_mean, color=line.get_color(), lw=1.4)
+            diff_ax.fill_between(x, d_low, d_high, color=line.get_color(), alpha=0.2, lw=0)
             stored[f"{split}/{category}/{method}"] = {"x": x.tolist(), "mean": mean.tolist(),
-                                                      "low": low.tolist(), "high": high.tolist()}
+                                                      "low": low.tolist(), "high": high.tolist(),
+                                                      "diff_to_vanilla": d_mean.tolist()}
         for method, style in (("MPC", ":"), ("Closed", "--")):
             level = float(np.mean([u.methods[method]["auc"] for u in units])) / budget
             ax.axhline(level, color="grey", ls=style, lw=1, label=f"{method} (mean)")
-        ax.axvline(result.plan.config.buffer_steps, color="black", lw=0.6, alpha=0.5)
-        ax.set_xlabel("steps since the fault (buffer included)")
+        for axis in (ax, diff_ax):
+            axis.axvline(result.plan.config.buffer_steps, color="black", lw=0.6, alpha=0.5)
+        diff_ax.axhline(0.0, color="black", lw=0.6)
+        diff_ax.set_xlabel("environment steps since the fault (buffer included)")
+        diff_ax.set_ylabel("minus Vanilla")
         ax.set_ylabel("reward per step")
         ax.set_title(f"{split}, {category}: {len(units)} target x seed units, 95 % bootstrap band")
-        ax.legend(fontsize=7, loc="lower right")
+        ax.legend(fontsize=7, loc="lower left")
         fig.tight_layout()
-        fig.savefig(directory / f"curves_{split}_{category}.png", dpi=90)
+        fig.savefig(directory / f"curves_{split}_{category}.png", dpi=80)
         plt.close(fig)
     return stored
 
@@ -232,8 +242,10 @@ def _markdown(result: ExperimentResult, summary: dict[str, Any], estimate: dict[
         f"- windows: jump-start = first {jump:,} steps, asymptote = last {asym:,} steps (the paper's 2,000 "
         f"and 4,000 at 40,000 steps, scaled to the budget); learning speed = steps until the "
         f"{jump:,}-step moving average reaches 98 % of Vanilla's asymptote",
-        f"- scorers: {', '.join(plan.scorers)}; MPC horizon {cfg.mpc_horizon} steps over the 64 valve "
-        f"patterns; zero-shot J0 over {cfg.zero_shot_episodes} episodes",
+        f"- {cfg.plants} plant(s) learn in parallel (the rollout layout of the one PPO configuration); "
+        f"budget and buffer count environment steps over all of them",
+        f"- scorers: {', '.join(plan.scorers)}; MPC = service.reuse.rules.ModelPredictive (true fault, "
+        f"64 patterns, horizon {cfg.mpc_horizon}); zero-shot J0 over {cfg.zero_shot_episodes} episodes",
         f"- F-matrix: {int(result.timing['runs'])} runs, {int(result.timing['computed'])} computed in "
         f"this invocation ({int(result.timing['computed_steps']):,} steps in "
         f"{result.timing['seconds']:.0f} s), "
