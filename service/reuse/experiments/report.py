@@ -115,6 +115,7 @@ def aggregate(result: ExperimentResult) -> dict[str, Any]:
                 "picked_extant": float(np.mean([p["pick"] == EXTANT for p in picks])),
                 "picks": counts,
             }
+        group["selection"]["zero-shot J0 (hindsight)"] = _zero_shot_selection(units)
         oracle_picks: dict[str, int] = {}
         for u in units:
             name = next(iter(u.selection.values()))["oracle"] if u.selection else ""
@@ -122,6 +123,31 @@ def aggregate(result: ExperimentResult) -> dict[str, Any]:
         group["oracle_picks"] = oracle_picks
         out[f"{split}/{category}"] = group
     return out
+
+
+def _zero_shot_selection(units: Sequence[UnitOutcome]) -> dict[str, Any]:
+    """How well the candidates' zero-shot returns J0 would select (a reference, not a scorer).
+
+    Picking the candidate with the best unchanged return on the target needs episodes on the faulty
+    plant (far more than the buffer), so this row shows whether J0 even predicts the fine-tuned AuC.
+    """
+    regrets, hits, correlations, counts = [], [], [], {}
+    for unit in units:
+        names = list(unit.trial.candidates)
+        aucs = [unit.candidate_auc[n] for n in names]
+        j0 = [unit.zero_shot[n] for n in names]
+        pick = int(np.argmax(j0))
+        regrets.append(metrics.selection_regret(aucs, pick) / abs(max(aucs)) * 100.0)
+        hits.append(metrics.top1_hit(aucs, pick))
+        correlations.append(metrics.rank_correlation(j0, aucs))
+        counts[names[pick]] = counts.get(names[pick], 0) + 1
+    return {
+        "regret_pct": _ci(np.array(regrets)),
+        "top1": float(np.mean(hits)),
+        "spearman": _ci(np.array(correlations)),
+        "picked_extant": float(counts.get(EXTANT, 0) / max(1, len(units))),
+        "picks": counts,
+    }
 
 
 def _binned_curves(units: Sequence[UnitOutcome], method: str, bins: int) -> np.ndarray:
