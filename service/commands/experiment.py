@@ -25,7 +25,9 @@ StepsOpt = Annotated[
 ]
 ScorersOpt = Annotated[str, typer.Option("--scorers", help="Comma-separated scorer names.")]
 WorkersOpt = Annotated[int, typer.Option("--workers", min=1, help="Local worker processes.")]
-RayOpt = Annotated[str | None, typer.Option("--ray-address", help="Run the F-matrix on this Ray cluster.")]
+RayOpt = Annotated[
+    str | None, typer.Option("--ray-address", help="Ray cluster address, or 'local' for a fresh local instance.")
+]
 OutOpt = Annotated[Path, typer.Option("--out", help="Directory for the cache, report, figures and JSON.")]
 CategoriesOpt = Annotated[
     str, typer.Option("--categories", help="Comma-separated fault categories (targets and novel libraries).")

@@ -121,3 +121,16 @@ def test_budget_must_split_over_the_plants():
         ExperimentConfig(budget=1_005, buffer_steps=100, plants=10)
     with pytest.raises(ValueError, match="exceed the buffer"):
         ExperimentConfig(budget=500, buffer_steps=500)
+
+
+@pytest.mark.slow
+@pytest.mark.ray
+def test_runs_on_ray_match_runs_in_process(tiny_library, tmp_path):
+    from service.reuse.experiments.fmatrix import compute_runs
+
+    runs = [Run("rule", "closed", "leaks-1", 0), Run("buffer", "nominal", "leaks-1", 0)]
+    cache = RunCache(tmp_path / "ray")
+    timing = compute_runs(runs, CONFIG, tiny_library, cache, workers=2, ray_address="local", progress=False)
+    assert timing["computed"] == 2
+    for run, result in load_results(runs, CONFIG, tiny_library, cache).items():
+        np.testing.assert_array_equal(result["reward"], execute_run(run, CONFIG, tiny_library.zips)["reward"])

@@ -444,7 +444,7 @@ def compute_runs(
         if not pending:
             pass
         elif ray_address is not None:
-            _compute_with_ray(pending, config, zips, ray_address, finish)
+            _compute_with_ray(pending, config, zips, ray_address, workers, finish)
         elif workers <= 1:
             _init_worker()
             for run in pending:
@@ -490,20 +490,29 @@ def _compute_with_ray(
     config: ExperimentConfig,
     zips: dict[str, bytes],
     address: str,
+    workers: int,
     finish: Callable[[Run, dict[str, np.ndarray]], None],
 ) -> None:
     try:
         import ray
     except ImportError as exc:  # pragma: no cover - ray is an optional extra
         raise RuntimeError("--ray-address needs Ray: pip install 'ftc[ray]'") from exc
-    ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
-    remote = ray.remote(num_cpus=1)(execute_run)
-    zips_ref = ray.put(zips)
-    refs = {remote.remote(run, config, zips_ref): run for run in pending}
-    while refs:
-        ready, _ = ray.wait(list(refs), num_returns=1)
-        for ref in ready:
-            finish(refs.pop(ref), ray.get(ref))
+    started_here = not ray.is_initialized()
+    if address == "local":  # a fresh single-machine instance, gone when the run ends
+        ray.init(num_cpus=max(1, workers), include_dashboard=False, log_to_driver=False)
+    else:
+        ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
+    try:
+        remote = ray.remote(num_cpus=1)(execute_run)
+        zips_ref = ray.put(zips)
+        refs = {remote.remote(run, config, zips_ref): run for run in pending}
+        while refs:
+            ready, _ = ray.wait(list(refs), num_returns=1)
+            for ref in ready:
+                finish(refs.pop(ref), ray.get(ref))
+    finally:
+        if started_here:
+            ray.shutdown()
 
 
 def load_results(
