@@ -26,7 +26,8 @@ StepsOpt = Annotated[
 ScorersOpt = Annotated[str, typer.Option("--scorers", help="Comma-separated scorer names.")]
 WorkersOpt = Annotated[int, typer.Option("--workers", min=1, help="Local worker processes.")]
 RayOpt = Annotated[
-    str | None, typer.Option("--ray-address", help="Ray cluster address, or 'local' for a fresh local instance.")
+    str | None,
+    typer.Option("--ray-address", help="Ray cluster address, or 'local' for a fresh local instance."),
 ]
 OutOpt = Annotated[Path, typer.Option("--out", help="Directory for the cache, report, figures and JSON.")]
 CategoriesOpt = Annotated[
