@@ -19,8 +19,11 @@ from simulator.plant import N_TANKS, NOMINAL_PARAMS
 #: Tank heights (m) the levels are checked against; faults never change a tank's height.
 TANK_HEIGHTS: tuple[float, ...] = tuple(float(h) for h in NOMINAL_PARAMS.height)
 
-#: Largest integer accepted for seq/episode/ids (fits a signed 64-bit database column).
+#: Largest seq/episode accepted (a signed 64-bit integer).
 MAX_INT = 2**63 - 1
+#: Largest library id (policies, adaptations): their columns are 32-bit integers on PostgreSQL, and a
+#: larger id in a query is a database error there, not "not found".
+MAX_ID = 2**31 - 1
 
 PLANT_ID_PATTERN = r"^[A-Za-z0-9_.:-]{1,64}$"
 

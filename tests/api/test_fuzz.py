@@ -25,17 +25,28 @@ EXAMPLES_PER_OPERATION = 30
 schemathesis.serializer.alias("application/zip", "application/octet-stream")
 
 
-def operation_labels() -> list[str]:
-    """``METHOD /path`` of every operation in the app's schema (read at collection time)."""
+def operation_cases() -> list[tuple[str, GenerationMode]]:
+    """(``METHOD /path``, mode) for every operation in the app's schema (read at collection time).
+
+    Invalid cases only exist for operations that take input (parameters or a body).
+    """
     with tempfile.TemporaryDirectory() as data_dir:
         app = create_app(Settings(api_key="collection-only", data_dir=Path(data_dir)))
         paths = app.openapi()["paths"]
-    return [f"{method.upper()} {path}" for path, item in paths.items() for method in item]
+    cases = []
+    for path, item in paths.items():
+        for method, operation in item.items():
+            label = f"{method.upper()} {path}"
+            cases.append((label, GenerationMode.POSITIVE))
+            if operation.get("parameters") or operation.get("requestBody"):
+                cases.append((label, GenerationMode.NEGATIVE))
+    return cases
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("mode", [GenerationMode.POSITIVE, GenerationMode.NEGATIVE], ids=["valid", "invalid"])
-@pytest.mark.parametrize("label", operation_labels())
+@pytest.mark.parametrize(
+    ("label", "mode"), operation_cases(), ids=lambda value: value if isinstance(value, str) else value.value
+)
 def test_no_input_makes_the_server_fail(server: LiveServer, label: str, mode: GenerationMode) -> None:
     schema = schemathesis.openapi.from_url(server.base_url + "/openapi.json")
     operation = schema.find_operation_by_label(label)

@@ -165,6 +165,13 @@ def test_unknown_plant_reads_are_404(client: httpx.Client) -> None:
     assert client.get("/v1/policies/987654/artifact").status_code == 404
 
 
+def test_ids_beyond_the_library_range_are_422_not_a_database_error(client: httpx.Client) -> None:
+    for path in ("/v1/policies/3000000000", "/v1/policies/3000000000/artifact", "/v1/adaptations/3000000000"):
+        response = client.get(path)
+        assert response.status_code == 422, path
+    assert client.get("/v1/policies", params={"parent_id": 3_000_000_000}).status_code == 422
+
+
 def test_bad_plant_id_is_422(client: httpx.Client) -> None:
     response = client.post("/v1/plants/has%20space/step", json=step_message(0))
     assert response.status_code == 422

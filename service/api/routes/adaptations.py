@@ -7,7 +7,7 @@ from typing import Annotated
 from fastapi import APIRouter, Path, Query
 
 from service.api.deps import StoreDep
-from service.api.schemas import MAX_INT, PLANT_ID_PATTERN, AdaptationList, AdaptationOut
+from service.api.schemas import MAX_ID, PLANT_ID_PATTERN, AdaptationList, AdaptationOut
 
 router = APIRouter(prefix="/adaptations", tags=["adaptations"])
 
@@ -24,6 +24,6 @@ def list_adaptations(
 
 
 @router.get("/{adaptation_id}", response_model=AdaptationOut)
-def get_adaptation(adaptation_id: Annotated[int, Path(ge=1, le=MAX_INT)], store: StoreDep) -> AdaptationOut:
+def get_adaptation(adaptation_id: Annotated[int, Path(ge=1, le=MAX_ID)], store: StoreDep) -> AdaptationOut:
     """Show one adaptation: scores of every candidate, the choice, the fine-tuning curve, the outcome."""
     return AdaptationOut.model_validate(store.get_adaptation(adaptation_id))

@@ -5,15 +5,15 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Path, Query, Request, Response, status
-from simulator.faults import parse_fault
 from starlette.concurrency import run_in_threadpool
 
 from service.api.deps import StoreDep
-from service.api.schemas import MAX_INT, PolicyList, PolicyOut
+from service.api.schemas import MAX_ID, PolicyList, PolicyOut
+from simulator.faults import parse_fault
 
 router = APIRouter(prefix="/policies", tags=["policies"])
 
-PolicyId = Annotated[int, Path(ge=1, le=MAX_INT, description="The policy's library id.")]
+PolicyId = Annotated[int, Path(ge=1, le=MAX_ID, description="The policy's library id.")]
 PolicyStatus = Literal["active", "retired", "checkpoint"]
 
 
@@ -23,7 +23,7 @@ def list_policies(
     fault_key: Annotated[str | None, Query(max_length=512)] = None,
     category: Annotated[str | None, Query(max_length=64)] = None,
     status: PolicyStatus | None = None,
-    parent_id: Annotated[int | None, Query(ge=1, le=MAX_INT)] = None,
+    parent_id: Annotated[int | None, Query(ge=1, le=MAX_ID)] = None,
 ) -> PolicyList:
     """List the library's policies, optionally filtered by fault, category, status or parent."""
     records = store.list_policies(fault_key=fault_key, category=category, status=status, parent_id=parent_id)
@@ -50,7 +50,7 @@ async def upload_policy(
         str | None,
         Query(max_length=4096, description="Fault it was trained for: catalogue name or JSON spec."),
     ] = None,
-    parent_id: Annotated[int | None, Query(ge=1, le=MAX_INT)] = None,
+    parent_id: Annotated[int | None, Query(ge=1, le=MAX_ID)] = None,
 ) -> PolicyOut:
     """Upload an SB3 PPO zip with its fault; the library validates it before it becomes a candidate."""
     artifact = await request.body()
