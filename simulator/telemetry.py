@@ -186,10 +186,12 @@ def plot_run(records: Iterable[StepRecord], path: str | Path, title: str | None 
     if not by_plant:
         raise ValueError("no steps to plot")
     columns = len(by_plant)
-    figure, axes = plt.subplots(2, columns, figsize=(11 * columns, 7), sharex="col", squeeze=False)
+    figure, axes = plt.subplots(
+        3, columns, figsize=(11 * columns, 9), sharex="col", squeeze=False, height_ratios=(3, 3, 2)
+    )
     for column, (plant_id, plant_records) in enumerate(sorted(by_plant.items())):
         steps = [r.step for r in plant_records]
-        levels_axis, reward_axis = axes[0][column], axes[1][column]
+        levels_axis, reward_axis, return_axis = axes[0][column], axes[1][column], axes[2][column]
         for tank in range(N_TANKS):
             levels_axis.plot(steps, [r.levels[tank] for r in plant_records], lw=0.8, label=f"tank {tank}")
         levels_axis.set_ylabel("level (m)")
@@ -206,7 +208,18 @@ def plot_run(records: Iterable[StepRecord], path: str | Path, title: str | None 
         running = _episode_running_mean(rewards, [r.episode for r in plant_records], window)
         reward_axis.plot(steps, running, lw=1.5, color="black", label=f"mean of last {window} (per episode)")
         reward_axis.set_ylabel("reward")
-        reward_axis.set_xlabel("step")
+        ends = [r for r in plant_records if r.terminated or r.truncated]
+        returns, total = [], 0.0
+        for record in plant_records:
+            total += record.reward
+            if record.terminated or record.truncated:
+                returns.append(total)
+                total = 0.0
+        colours = [MODE_COLOURS.get(FALLBACK_MODE if r.fallback else r.mode, "#ffffff") for r in ends]
+        return_axis.plot([r.step for r in ends], returns, color="#555555", lw=0.8)
+        return_axis.scatter([r.step for r in ends], returns, c=colours, edgecolors="black", s=28, zorder=3)
+        return_axis.set_ylabel("episode return")
+        return_axis.set_xlabel("step (episode returns at each episode's end, coloured by mode)")
 
         injected = [
             r.step
@@ -220,7 +233,7 @@ def plot_run(records: Iterable[StepRecord], path: str | Path, title: str | None 
             for prev, r in zip(plant_records, plant_records[1:], strict=False)
             if r.diagnosed and not prev.diagnosed
         ]
-        for axis in (levels_axis, reward_axis):
+        for axis in (levels_axis, reward_axis, return_axis):
             for step in injected:
                 axis.axvline(step, color="red", lw=1.2)
             for step in diagnosed:

@@ -136,7 +136,7 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Train a small library (once), start the controller, fly a leak scenario and tell the story."""
         from service.settings import Settings
-        from simulator.runner import RunnerConfig, phase_means, run_plants
+        from simulator.runner import RunnerConfig, phase_summary, run_plants
         from simulator.scenario import ScenarioError, load_scenario
         from simulator.telemetry import TelemetryWriter, plot_run
 
@@ -146,6 +146,9 @@ def register(app: typer.Typer) -> None:
         data_dir.mkdir(parents=True, exist_ok=True)
         out_dir = out_dir or data_dir / "demo"
         out_dir.mkdir(parents=True, exist_ok=True)
+        if not scenario_file.exists() and not scenario_file.is_absolute():
+            shipped = Path(__file__).resolve().parents[2] / scenario_file  # run from outside the checkout
+            scenario_file = shipped if shipped.exists() else scenario_file
         try:
             scenario = load_scenario(scenario_file)
         except ScenarioError as exc:
@@ -212,7 +215,7 @@ def register(app: typer.Typer) -> None:
         # 5. the story
         figure = plot_run(result.records, out_dir / f"{scenario.name}.png", title=scenario.name)
         typer.echo("[5/5] the story")
-        _tell(result, adaptation, phase_means(result))
+        _tell(result, adaptation, phase_summary(result))
         typer.echo(f"telemetry: {telemetry_path}")
         typer.echo(f"figure:    {figure}")
         typer.echo(f"demo finished in {time.monotonic() - started:.0f} s")
