@@ -108,7 +108,17 @@ class _StackedMLP:
         for step in self.steps:
             if isinstance(step, tuple):
                 weight, bias = step
-                x = torch.baddbmm(bias, x, weight) if x.dim() == 3 else torch.matmul(x, weight) + bias
+                if x.dim() == 3:
+                    x = torch.baddbmm(bias, x, weight)
+                else:
+                    # shared input: one (T, in) x (in, C * out) product instead of C small ones
+                    c, n_in, n_out = weight.shape
+                    flat = weight.permute(1, 0, 2).reshape(n_in, c * n_out)
+                    x = (x @ flat).reshape(-1, c, n_out).transpose(0, 1) + bias
+            elif isinstance(step, nn.Tanh):
+                x = x.tanh_()  # in place: the activations are the largest tensors here
+            elif isinstance(step, nn.ReLU):
+                x = x.relu_()
             else:
                 x = step(x)
         return x
