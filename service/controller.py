@@ -612,15 +612,22 @@ class PlantController:
                     "plant %s: fault event %s (%s): %s", self.plant_id, event_id,
                     fault.name if fault is not None else "unknown fault", status,
                 )
-                if exact is not None:
-                    adaptation.ranking = [{"policy_id": exact.id, "name": exact.name, "score": None}]
-                    self._set_mode(Mode.RANKING)
-                    self._launch(adaptation, lambda: self._prepare_tuner(adaptation, exact.id))
-                else:
-                    self._set_mode(Mode.BUFFERING)
-                    metrics.ADAPTATIONS.labels(state="buffering").inc()
+                self._begin(adaptation, exact)
         ticket.wait(self.hub.write_wait_s)
         return ref.id
+
+    def _begin(self, adaptation: _Adaptation, exact: PolicyRecord | None) -> None:
+        """Reuse the policy of exactly the diagnosed fault (load it), or start buffering for a ranking."""
+        if exact is not None:
+            adaptation.scorer = "exact-match"
+            adaptation.ranking = [{"policy_id": exact.id, "name": exact.name, "score": None}]
+            self._set_mode(Mode.RANKING)
+            self._launch(adaptation, lambda: self._prepare_tuner(adaptation, exact.id))
+        else:
+            adaptation.scorer = self.hub.settings.scorer
+            adaptation.ranking = None
+            self._set_mode(Mode.BUFFERING)
+            metrics.ADAPTATIONS.labels(state="buffering").inc()
 
     def _create_adaptation_work(
         self,
@@ -941,10 +948,12 @@ class PlantController:
             )
             return
         adaptation.restarts += 1
-        adaptation.ranking = None
-        logger.info("plant %s: restarting adaptation %d from buffering", self.plant_id, record.id)
-        self._update_adaptation(adaptation, status="buffering", progress=adaptation.progress())
-        self._set_mode(Mode.BUFFERING)
+        exact = self.hub.find_exact_policy(fault) if fault is not None else None
+        status = "ranking" if exact is not None else "buffering"
+        logger.info("plant %s: restarting adaptation %d (%s)", self.plant_id, record.id, status)
+        scorer = "exact-match" if exact is not None else self.hub.settings.scorer
+        self._update_adaptation(adaptation, status=status, scorer=scorer, progress=adaptation.progress())
+        self._begin(adaptation, exact)
 
     def close(self) -> None:
         """Stop this plant's background work (an adaptation in progress stays unfinished in the library)."""

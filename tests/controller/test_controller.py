@@ -42,7 +42,12 @@ def _deterministic() -> None:
 
 @pytest.fixture
 def library(store: LibraryStore) -> dict[str, int]:
-    """A nominal policy and policies for a leak and a pump fault (fresh ones for every test)."""
+    """Exactly three active policies: nominal, a leak and a pump fault (fresh ones for every test).
+
+    The database is shared by the tests of the module, so what earlier tests consolidated is retired.
+    """
+    for record in store.list_policies(status="active"):
+        store.retire_policy(record.id)
     ids = {}
     for seed, (name, fault) in enumerate([("nominal", "nominal"), ("leak-0", LEAK_0), ("pump-1", PUMP_1)]):
         ids[name] = store.add_policy(library_model(seed), name=name, fault=fault, seed=seed).id
@@ -402,25 +407,38 @@ def test_threaded_controller_adapts_in_the_background(
 
 # ------------------------------------------------------------------------------ learning happens
 @pytest.mark.slow
-def test_the_adapted_policy_beats_the_extant_one_on_the_faulty_plant(
-    store: LibraryStore, hub_factory
-) -> None:
+def test_the_adapted_policy_beats_the_extant_one_on_the_faulty_plant(tmp_path) -> None:
+    """Fine-tuning online on a leaking plant improves on the nominal policy there (same seeds).
+
+    A library of its own (only the extant nominal policy, trained briefly), so the adaptation fine-tunes
+    the extant policy: what is measured is that online learning happened, not what the scorer picked.
+    """
     from service.reuse.training import evaluate, train_policy
 
+    url = f"sqlite:///{tmp_path / 'learning.db'}"
+    upgrade(url)
+    store = LibraryStore.open(url)
     extant, _summary = train_policy(None, steps=20_000, seed=0, evaluate_episodes=1)
     nominal = store.add_policy(extant, name="nominal-trained", fault="nominal", seed=0).id
-    leak = CATALOGUE[12]  # leak in tank 5
-    hub = hub_factory(buffer_steps=500, finetune_steps=30 * ROLLOUT, checkpoint_every=10)
-    assert hub.nominal_policy_id == nominal
-    controller = hub.get(_plant_id())
-    loop = PlantLoop(controller, seed=9)
-    loop.run(50)
-    loop.inject(leak)
-    adaptation_id = controller.fault_event("leak-5", leak.to_dict())
-    loop.run(500 + 30 * ROLLOUT + 10)
-    assert controller.mode is Mode.NOMINAL
-    assert hub.flush(timeout=60)
-    adapted = store.load_policy(store.get_adaptation(adaptation_id).resulting_policy_id)
+    leak = CATALOGUE[12]
+    budget = 30 * ROLLOUT
+    settings = _settings(tmp_path, buffer_steps=500, finetune_steps=budget, checkpoint_every=10)
+    hub = ControllerHub(store, settings)
+    try:
+        controller = hub.get(_plant_id())
+        loop = PlantLoop(controller, seed=9)
+        loop.run(50)
+        loop.inject(leak)
+        adaptation_id = controller.fault_event("leak", leak.to_dict())
+        loop.run(501 + budget + 10)
+        assert controller.mode is Mode.NOMINAL
+        assert hub.flush(timeout=60)
+        record = store.get_adaptation(adaptation_id)
+        assert record.chosen_policy_id == nominal
+        adapted = store.load_policy(record.resulting_policy_id)
+    finally:
+        hub.close()
+        store.close()
 
     before = evaluate(extant, fault=leak, episodes=10, seed=2024)
     after = evaluate(adapted, fault=leak, episodes=10, seed=2024)
