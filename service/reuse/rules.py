@@ -21,9 +21,6 @@ import numpy as np
 
 from service.reuse.distances import VALVE_PATTERNS
 
-#: A wing whose summed level falls below this can no longer feed its engine (plant.md, Episodes).
-WING_EMPTY_LEVEL = 0.01
-
 
 class ValveRule(Protocol):
     """A non-learning controller."""
@@ -91,7 +88,8 @@ class ModelPredictive:
 
     def predicted_returns(self, levels: np.ndarray) -> np.ndarray:
         """Discounted predicted reward of each pattern from each state, (N, 64) in sorted pattern order."""
-        from simulator.plant import LEFT_TANKS, RIGHT_TANKS, step_batch
+        from simulator.episode import wings_empty
+        from simulator.plant import step_batch
         from simulator.reward import compute_reward
 
         x = np.repeat(np.asarray(levels, dtype=np.float64).reshape(-1, 6), len(_PATTERNS), axis=0)
@@ -107,9 +105,7 @@ class ModelPredictive:
             reward, _ = compute_reward(result.levels, valves, result.supplied, params)
             total += np.where(alive, reward, 0.0) * self.gamma**k
             x = np.asarray(result.levels)
-            alive &= (x[:, list(LEFT_TANKS)].sum(axis=1) >= WING_EMPTY_LEVEL) & (
-                x[:, list(RIGHT_TANKS)].sum(axis=1) >= WING_EMPTY_LEVEL
-            )
+            alive &= ~wings_empty(x)
         return total.reshape(n, len(_PATTERNS))
 
     def act(self, levels: np.ndarray) -> np.ndarray:
