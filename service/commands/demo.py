@@ -35,6 +35,7 @@ DEMO_TRAIN_STEPS = 20_000
 DEMO_FINETUNE_STEPS = 4_000
 DEMO_BUFFER_STEPS = 500
 DEFAULT_SCENARIO = Path("scenarios/demo-leak.yaml")
+DEMO_PLANT_ID = "demo-plant"
 
 
 def _free_port() -> int:
@@ -114,6 +115,34 @@ def _library_missing(url: str, faults: tuple[int, ...]) -> list[int]:
         return missing
 
 
+def _start_on_nominal(database_url: str, plant_id: str) -> None:
+    """Make the nominal policy the demo plant's active policy again, so that every run tells the same
+    story from a nominal flight (the controller resumes a known plant with whatever it last consolidated).
+    """
+    from library_store.store import LibraryStore
+    from simulator.faults import NOMINAL
+
+    with LibraryStore.open(database_url) as store:
+        nominal = store.find_policy_for_fault(NOMINAL.key)
+        if nominal is not None:
+            store.set_active_policy(plant_id, nominal.id)
+
+
+def _describe_events(scenario: Any) -> str:
+    parts = []
+    for event in scenario.events:
+        fault = event.resolved_fault()
+        when = (
+            f"at step {event.step}"
+            if event.step is not None
+            else f"from the start of episode {event.episode}"
+        )
+        delay = event.diagnosis_delay()
+        told = "never diagnosed" if delay is None else f"diagnosed {delay} steps later"
+        parts.append(f"{fault.describe()} ({fault.name}) {when}, {told}")
+    return "; ".join(parts) or "no faults"
+
+
 def _format_reward(value: float | None) -> str:
     return "   n/a" if value is None else f"{value:6.3f}"
 
@@ -183,6 +212,8 @@ def register(app: typer.Typer) -> None:
         else:
             typer.echo("[2/5] demo library already trained (delete the data directory to train again)")
 
+        _start_on_nominal(database_url, DEMO_PLANT_ID)
+
         # 3. the controller, with a generated key and a demo-sized fine-tuning budget
         api_key = secrets.token_urlsafe(24)
         env = {
@@ -198,16 +229,13 @@ def register(app: typer.Typer) -> None:
         typer.echo(f"[3/5] starting the controller on 127.0.0.1:{port} (log: {out_dir / 'controller.log'})")
         with controller_process(port, env, out_dir / "controller.log") as url:
             # 4. the flight
-            typer.echo(
-                f"[4/5] flying scenario {scenario.name!r}: leak at step "
-                f"{scenario.events[0].step if scenario.events else '-'}"
-            )
+            typer.echo(f"[4/5] flying scenario {scenario.name!r}: {_describe_events(scenario)}")
             config = RunnerConfig(controller_url=url, api_key=api_key, deadline_s=10.0)
             progress = _Progress()
             telemetry_path = out_dir / f"{scenario.name}.csv"
             with TelemetryWriter(telemetry_path) as telemetry:
                 (result,) = run_plants(
-                    scenario, ["demo-plant"], config, telemetry=telemetry, on_step=progress.update
+                    scenario, [DEMO_PLANT_ID], config, telemetry=telemetry, on_step=progress.update
                 )
             progress.close()
             adaptation = _adaptation(url, api_key, result.adaptation_ids)
@@ -272,6 +300,11 @@ def _tell(result: Any, adaptation: dict[str, Any] | None, phases: dict[str, Any]
             f"  adaptation {adaptation['id']}: {adaptation['status']}, scorer {adaptation.get('scorer')}"
         )
         scores = adaptation.get("scores") or []
+        if adaptation.get("scorer") == "exact-match":
+            typer.echo(
+                "  the library already holds a policy for exactly this fault (consolidated by an earlier"
+                " run): reused without buffering or ranking, then fine-tuned"
+            )
         if scores:
             typer.echo("  candidates, best first:")
             ranked = sorted(scores, key=lambda entry: -_sortable(entry.get("score")))
@@ -289,7 +322,7 @@ def _tell(result: Any, adaptation: dict[str, Any] | None, phases: dict[str, Any]
         )
     typer.echo("  reward, over whole episodes:            episodes  mean return  mean reward/step")
     labels = {
-        "before fault": "before the fault (nominal policy)",
+        "before fault": "before the fault",
         "right after fault": "right after it (until adapted)",
         "after adaptation": "after the adaptation",
     }
@@ -300,5 +333,15 @@ def _tell(result: Any, adaptation: dict[str, Any] | None, phases: dict[str, Any]
             f"  {_format_reward(part.mean_reward):>16}"
         )
     typer.echo(
-        f"  {result.steps} steps, {len(result.episodes)} episodes, {result.fallback_steps} on the fallback"
+        f"  {result.steps} steps, {len(result.episodes)} episodes, {result.fallback_steps} on the fallback;"
+        f" policies in control: {_policies_in_control(result)}"
     )
+
+
+def _policies_in_control(result: Any) -> str:
+    """The sequence of policy ids that answered, in order (e.g. ``1 -> 7``)."""
+    sequence: list[str] = []
+    for record in result.records:
+        if record.policy_id is not None and (not sequence or sequence[-1] != str(record.policy_id)):
+            sequence.append(str(record.policy_id))
+    return " -> ".join(sequence) or "-"
