@@ -154,3 +154,21 @@ def test_shipped_scenarios_are_valid() -> None:
     assert files, "scenarios/ should hold example scenarios"
     for path in files:
         load_scenario(path)
+
+
+def test_simulate_command_names_the_bad_field(tmp_path: Path) -> None:
+    """``ftc simulate --controller ... --scenario bad.yaml`` exits 2 with the field in its message."""
+    from typer.testing import CliRunner
+
+    from service import cli
+
+    if not any(command.name == "simulate" for command in cli.app.registered_commands):
+        cli._build()
+    bad = write(
+        tmp_path, "bad.yaml", "episodes: 2\nevents:\n  - step: 5\n    fault: 9\n    diagnosis: {delay: -1}\n"
+    )
+    result = CliRunner().invoke(
+        cli.app, ["simulate", "--controller", "http://127.0.0.1:9", "--plant-id", "p", "--scenario", str(bad)]
+    )
+    assert result.exit_code == 2
+    assert "events.0.diagnosis.delay" in result.output
