@@ -19,6 +19,7 @@ from sqlalchemy.engine import make_url
 
 from library_store import LibraryStore
 from library_store.migrate import upgrade
+from service import metrics
 from service.controller import ControllerHub, Mode, SeqOutOfOrderError, StepRequest, UnknownPlantError
 from service.reuse.training import PPO_CONFIG
 from service.settings import Settings
@@ -81,6 +82,16 @@ def hub_factory(store: LibraryStore, tmp_path) -> Iterator:
         hub.close()
 
 
+_COUNTERS = ("ftc_steps_total", "ftc_ppo_updates_total", "ftc_adaptations_total")
+
+
+def _metric(name: str, **labels: str) -> float:
+    """A sample of the controller's Prometheus registry (0 when absent)."""
+    if name == "ftc_adaptations_total":
+        labels = {"state": "completed"}
+    return metrics.REGISTRY.get_sample_value(name, labels) or 0.0
+
+
 def _plant_id() -> str:
     return f"plant-{uuid.uuid4().hex[:8]}"
 
@@ -92,6 +103,7 @@ def test_fault_event_buffers_ranks_adapts_and_consolidates(
     assert hub.nominal_policy_id == library["nominal"]
     plant_id = _plant_id()
     controller = hub.get(plant_id)
+    counters_before = {name: _metric(name) for name in _COUNTERS}
     loop = PlantLoop(controller, seed=1)
     loop.run(20)
     assert all(r.policy_id == library["nominal"] and r.mode is Mode.NOMINAL for r in loop.replies)
@@ -138,6 +150,13 @@ def test_fault_event_buffers_ranks_adapts_and_consolidates(
     assert after and all(r.policy_id == result.id for r in after)
     snapshot = controller.snapshot()
     assert snapshot["mode"] == "nominal" and snapshot["active_policy_id"] == result.id
+    grew = {name: _metric(name) - counters_before[name] for name in _COUNTERS}
+    assert grew["ftc_steps_total"] >= len(loop.replies)
+    assert grew["ftc_ppo_updates_total"] == 2
+    assert grew["ftc_adaptations_total"] == 1
+    assert _metric("ftc_plant_mode", plant_id=plant_id, mode="nominal") == 1
+    assert _metric("ftc_plant_mode", plant_id=plant_id, mode="adapting") == 0
+    assert _metric("ftc_step_latency_seconds_count") >= len(loop.replies)
     components = {"reward", "centre", "activity", "spread", "level", "deficit"}
     assert set(snapshot["recent_components"]) >= components
 
