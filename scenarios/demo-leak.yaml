@@ -7,7 +7,7 @@ name: demo-leak
 seed: 7
 after_adaptation:
   episodes: 2        # whole episodes flown after the adaptation ends
-  max_steps: 30000   # give up after this many steps in any case
+  max_steps: 60000   # give up after this many steps in any case (the default budget is 40,000)
 events:
   - episode: 1
     fault: leak in tank 0   # catalogue fault 9 (leaks-1)

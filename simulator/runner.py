@@ -659,9 +659,9 @@ class PlantRunner:
                 levels, _ = env.reset(options={"fault": active_fault} if active_fault is not None else None)
 
             if period > 0:
-                delay = started + step * period - time.monotonic()
-                if delay > 0:
-                    self.stop.wait(delay)
+                pause = started + step * period - time.monotonic()
+                if pause > 0:
+                    self.stop.wait(pause)
         if self._pending and not self.stop.is_set():
             self._deliver_diagnoses(step)
         self.log.info(

@@ -238,7 +238,9 @@ def plot_run(records: Iterable[StepRecord], path: str | Path, title: str | None 
                 axis.axvline(step, color="red", lw=1.2)
             for step in diagnosed:
                 axis.axvline(step, color="red", lw=1.0, ls="--")
-        handles = [Patch(color=colour, label=mode) for mode, colour in MODE_COLOURS.items() if mode in modes]
+        handles: list[Any] = [
+            Patch(color=colour, label=mode) for mode, colour in MODE_COLOURS.items() if mode in modes
+        ]
         handles += [
             plt.Line2D([], [], color="red", lw=1.2, label="fault injected"),
             plt.Line2D([], [], color="red", lw=1.0, ls="--", label="diagnosis sent"),

@@ -205,9 +205,9 @@ def register(app: typer.Typer) -> None:
                 "--workers",
                 str(workers),
             ]
-            result = subprocess.run(command, env={**os.environ}, check=False)
-            if result.returncode != 0:
-                typer.echo(f"ftc demo: training failed (exit code {result.returncode})", err=True)
+            training = subprocess.run(command, env={**os.environ}, check=False)
+            if training.returncode != 0:
+                typer.echo(f"ftc demo: training failed (exit code {training.returncode})", err=True)
                 raise typer.Exit(code=1)
         else:
             typer.echo("[2/5] demo library already trained (delete the data directory to train again)")

@@ -243,7 +243,7 @@ def _run_with_controller(
         config = RunnerConfig(
             controller_url=controller,
             api_key=_resolve_api_key(api_key),
-            transport=transport,  # type: ignore[arg-type]  (checked by RunnerConfig)
+            transport=transport,  # type: ignore[arg-type]  # RunnerConfig checks it
             realtime=pace,
             deadline_s=deadline,
         )
