@@ -43,6 +43,7 @@ Choices the spec leaves open (a careful process engineer's reading, written down
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field, fields
 from functools import cached_property
 from typing import NamedTuple
@@ -269,6 +270,7 @@ class StepResult(NamedTuple):
 # --------------------------------------------------------------------------------------------------
 
 _ORDER = np.array(FEED_ORDER)
+_CLOSED_OFFSET = 1e6  # far above any level (m), predictor included
 
 
 class _Kernel:
@@ -285,43 +287,90 @@ class _Kernel:
         self.height = t(params.height)
         self.pump = t(params.pump)
         self.leak = t(params.leak) if np.any(params.leak > 0.0) else None
+        self.leak_mask = t(params.leak > 0.0)
+        self.stage_leaks = [bool(self.leak_mask[2 * s : 2 * s + 2].any()) for s in range(3)]
         self.conductance_open = t(params.g * (params.vmax / params.resistance))
         self.conductance_closed = t(params.g * (params.vmin / params.resistance))
         self.demand = np.ascontiguousarray(params.engine_demand.T)
+        self.local = threading.local()  # per-thread scratch arrays (_Workspace)
         uniform = bool(np.all(params.height == params.height.flat[0]))
         self.height_scalar = float(params.height.flat[0]) if uniform else None
 
     def take(self, columns: np.ndarray) -> _Kernel:
         sub = object.__new__(_Kernel)
         sub.__dict__.update(self.__dict__)
-        for name in ("area", "height", "pump", "conductance_open", "conductance_closed", "demand"):
+        names = ("area", "height", "pump", "conductance_open", "conductance_closed", "demand", "leak_mask")
+        for name in names:
             setattr(sub, name, getattr(self, name)[:, columns])
         sub.leak = None if self.leak is None else self.leak[:, columns]
         sub.n = len(columns)
+        sub.local = threading.local()
         return sub
 
 
+class _Workspace:
+    """Scratch arrays of one batch size, reused across steps: fresh (6, N) temporaries cost page faults
+    that dominate the arithmetic at large N. One per thread (see :meth:`_Kernel.workspace`)."""
+
+    def __init__(self, n: int) -> None:
+        shape = (N_TANKS, n)
+        for name in ("x", "conductance", "offset", "scratch", "pumped", "leaking", "head", "outflow",
+                     "rates1", "rates2", "predicted"):
+            setattr(self, name, np.empty(shape))
+        self.mask = np.empty(shape, dtype=bool)
+        self.demand = np.empty((N_WINGS, n))
+        self.wish = np.empty((N_WINGS, n))
+        for name in ("conduit", "total_inflow", "source_total", "denominator"):
+            setattr(self, name, np.empty(n))
+        self.no_source = np.empty(n, dtype=bool)
+
+
+def _workspace(k: _Kernel) -> _Workspace:
+    ws = getattr(k.local, "workspace", None)
+    if ws is None:
+        ws = k.local.workspace = _Workspace(k.n)
+    return ws
+
+
 def _rates_batch(
-    x: np.ndarray, conductance: np.ndarray, is_open: np.ndarray, k: _Kernel, limited: bool
+    x: np.ndarray,
+    conductance: np.ndarray,
+    closed_offset: np.ndarray,
+    k: _Kernel,
+    limited: bool,
+    ws: _Workspace,
+    rates: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """f(x, u) in the internal layout: level rates (6, N), supply rate (N,), leak rate (N,) or None."""
-    cap = x if k.unit_cap else x * k.area / k.dt  # most a tank can give over the step (m^3/s)
-    pumped = np.empty_like(x)
-    leaking = None if k.leak is None else k.leak.copy()
-    demand = k.demand.copy()  # (2, N) still unmet
-    wish = np.empty_like(demand)
+    """f(x, u) in the internal layout, into ``rates`` (6, N); also supply rate (N,), leak rate (N,) or None.
+
+    ``limited`` selects the guarded form of choice 2 (module docstring).
+    """
+    if k.unit_cap:
+        cap = x  # most a tank can give over the step (m^3/s)
+    else:
+        cap = np.multiply(x, k.area, out=ws.scratch)
+        cap /= k.dt
+    pumped = ws.pumped
+    demand = ws.demand
+    demand[...] = k.demand  # (2, N) still unmet
+    wish = ws.wish
+    leaking = None
+    if k.leak is not None:
+        leaking = ws.leaking
+        leaking[...] = k.leak
     for stage in range(3):
         rows = slice(2 * stage, 2 * stage + 2)
         np.minimum(k.pump[rows], demand, out=wish)
         np.minimum(wish, cap[rows], out=pumped[rows])
-        if leaking is not None:
+        if leaking is not None and k.stage_leaks[stage]:
             leak = leaking[rows]
             c = cap[rows]
-            drawn = wish + leak
-            over = (drawn > c) & (leak > 0.0)
+            over = wish + leak > c
+            over &= k.leak_mask[rows]
             if over.any():
                 # Choice 1: pump and leak scaled together so that the tank just empties; a tank with
                 # nothing in it (c <= 0, only at the Heun predictor) leaks nothing.
+                drawn = wish + leak
                 positive = over & (c > 0.0)
                 scale = np.divide(c, drawn, out=np.zeros_like(c), where=positive)
                 supply = np.where(positive, wish * scale, pumped[rows])
@@ -329,17 +378,20 @@ def _rates_batch(
                 leaking[rows] = np.where(positive, c - supply, np.where(over, 0.0, leak))
         demand -= pumped[rows]
 
-    # Transfer through the shared conduit: sinks get g (x_c - x_j) w_j / R_j (0 for sources, whose
-    # level is x_c), drawn from the sources in proportion to their conductance.
-    conduit = np.where(is_open, x, -np.inf).max(axis=0)
-    if not np.all(np.isfinite(conduit)):
-        conduit[~np.isfinite(conduit)] = 0.0  # no open tank: conductances are all 0
-    inflow = (conduit - x) * conductance
-    total_inflow = inflow.sum(axis=0)
-    source_conductance = np.where(x == conduit, conductance, 0.0)
-    source_total = source_conductance.sum(axis=0)
-    ratio = np.divide(total_inflow, source_total, out=np.zeros_like(total_inflow), where=source_total > 0.0)
-    outflow = source_conductance * ratio
+    # Transfer through the shared conduit: sinks get g (x_c - x_j) w_j / R_j, drawn from the sources
+    # (open tanks at the conduit's level, where x_c - x_j == 0 exactly) in proportion to conductance.
+    # closed_offset is 0 for open tanks (x - 0 == x exactly) and 1e6 for closed ones, which keeps them
+    # out of the max; a plant with no open tank gets a meaningless conduit level, but all its
+    # conductances are 0, so nothing flows (a masked reduction would be 20x slower).
+    conduit = np.max(np.subtract(x, closed_offset, out=ws.head), axis=0, out=ws.conduit)
+    head = np.subtract(conduit, x, out=ws.head)
+    inflow = np.multiply(head, conductance, out=rates)
+    total_inflow = np.sum(inflow, axis=0, out=ws.total_inflow)
+    outflow = np.multiply(np.equal(head, 0.0, out=ws.mask), conductance, out=ws.outflow)
+    source_total = np.sum(outflow, axis=0, out=ws.source_total)
+    # no source means no open tank, hence no inflow either: 0 / 1
+    denominator = np.add(source_total, np.equal(source_total, 0.0, out=ws.no_source), out=ws.denominator)
+    outflow *= np.divide(total_inflow, denominator, out=ws.denominator)
     if limited:
         room = cap - pumped
         if leaking is not None:
@@ -350,7 +402,6 @@ def _rates_batch(
             factor = np.divide(room, outflow, out=np.ones_like(room), where=short).min(axis=0)
             inflow *= factor
             outflow *= factor
-    rates = inflow
     rates -= outflow
     rates -= pumped
     if leaking is not None:
@@ -361,13 +412,20 @@ def _rates_batch(
 
 
 def _heun_batch(
-    x: np.ndarray, conductance: np.ndarray, is_open: np.ndarray, k: _Kernel, limited: bool
+    x: np.ndarray, conductance: np.ndarray, closed_offset: np.ndarray, k: _Kernel, limited: bool,
+    ws: _Workspace,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    rates1, supply1, leak1 = _rates_batch(x, conductance, is_open, k, limited)
-    predicted = x + rates1 if k.dt == 1.0 else x + k.dt * rates1
+    """One Heun step; the new levels are left in ``ws.rates1``."""
+    rates1, supply1, leak1 = _rates_batch(x, conductance, closed_offset, k, limited, ws, ws.rates1)
+    predicted = ws.predicted
+    if k.dt == 1.0:
+        np.add(x, rates1, out=predicted)
+    else:
+        np.multiply(rates1, k.dt, out=predicted)
+        predicted += x
     if limited:
         np.maximum(predicted, 0.0, out=predicted)
-    rates2, supply2, leak2 = _rates_batch(predicted, conductance, is_open, k, limited)
+    rates2, supply2, leak2 = _rates_batch(predicted, conductance, closed_offset, k, limited, ws, ws.rates2)
     half = k.dt / 2.0
     rates1 += rates2
     rates1 *= half
@@ -379,6 +437,8 @@ def _heun_batch(
 
 def step_batch(levels: np.ndarray, valves: np.ndarray, params: BatchParams) -> StepResult:
     """Advance N plants by one control step (one Heun step of length dt, valves held).
+
+    In-place numpy on per-thread scratch arrays, no Python loop over the batch.
 
     :param levels: (N, 6) levels before the step (m), within [0, H]
     :param valves: (N, 6) commanded valve states (1 = open)
@@ -394,29 +454,34 @@ def step_batch(levels: np.ndarray, valves: np.ndarray, params: BatchParams) -> S
     if params.n != levels.shape[0]:
         raise ValueError(f"params hold {params.n} plants, levels {levels.shape[0]}")
     k = params.kernel
-    x = levels.T[_ORDER]
+    ws = _workspace(k)
+    x = np.take(levels.T, _ORDER, axis=0, out=ws.x)
     commanded = valves.T[_ORDER] > 0.5
-    conductance = np.where(commanded, k.conductance_open, k.conductance_closed)
-    is_open = conductance > 0.0
-    after, supplied, leaked = _heun_batch(x, conductance, is_open, k, limited=False)
+    # g w / R per tank; bool * float selects exactly (1 * c == c, 0 * c == 0), faster than np.where
+    conductance = np.multiply(commanded, k.conductance_open, out=ws.conductance)
+    conductance += np.multiply(~commanded, k.conductance_closed, out=ws.scratch)
+    closed_offset = np.multiply(np.less_equal(conductance, 0.0, out=ws.mask), _CLOSED_OFFSET, out=ws.offset)
+    after, supplied, leaked = _heun_batch(x, conductance, closed_offset, k, False, ws)
     if k.height_scalar is not None:
-        outside_any = after.min() < -BOUND_TOLERANCE or after.max() > k.height_scalar + BOUND_TOLERANCE
+        low, high = after.min(), after.max()
+        outside_any = low < -BOUND_TOLERANCE or high > k.height_scalar + BOUND_TOLERANCE
+        needs_clip = low < 0.0 or high > k.height_scalar
     else:
         outside_any = bool(((after < -BOUND_TOLERANCE) | (after > k.height + BOUND_TOLERANCE)).any())
+        needs_clip = True
     if outside_any:
         # Choice 2: redo the few plants whose literal step left [0, H] with the guarded flows.
         outside = (after < -BOUND_TOLERANCE) | (after > k.height + BOUND_TOLERANCE)
         columns = np.flatnonzero(outside.any(axis=0))
+        sub = k.take(columns)
         sub_after, sub_supplied, sub_leaked = _heun_batch(
-            x[:, columns], conductance[:, columns], is_open[:, columns], k.take(columns), limited=True
+            x[:, columns], conductance[:, columns], closed_offset[:, columns], sub, True, _Workspace(sub.n)
         )
         after[:, columns] = sub_after
         supplied[columns] = sub_supplied
         leaked[columns] = sub_leaked
-    if k.height_scalar is not None:
-        np.clip(after, 0.0, k.height_scalar, out=after)  # rounding residue only
-    else:
-        np.clip(after, 0.0, k.height, out=after)
+    if outside_any or needs_clip:  # rounding residue only (the guarded step keeps within bounds)
+        np.clip(after, 0.0, k.height_scalar if k.height_scalar is not None else k.height, out=after)
     out = np.empty_like(levels)
     out[:, _ORDER] = after.T
     return StepResult(out, supplied, leaked)
