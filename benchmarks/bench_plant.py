@@ -3,7 +3,8 @@
 Prints figures (median of repeats); asserts nothing. Each figure is given twice: from wall-clock time
 and from this process's CPU time (``time.process_time``), which stays meaningful on a shared machine
 where other processes hold the cores (the wall figure is then lower by the load factor).
-Targets (issue 2): >= 25,000 env.step/s single, >= 5,000,000 plant-steps/s at batch 16384. Run: ``.venv/bin/python benchmarks/bench_plant.py``.
+Targets (issue 2): >= 25,000 env.step/s single, >= 5,000,000 plant-steps/s at batch 16384.
+Run: ``.venv/bin/python benchmarks/bench_plant.py`` (``--quick`` for a smoke run).
 """
 
 from __future__ import annotations
