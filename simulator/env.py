@@ -192,7 +192,7 @@ class FuelTanksEnv(gym.Env[np.ndarray, np.ndarray]):
             raise ValueError(f"action must hold {N_TANKS} valve states, got {action!r}")
         params = self._params
         levels, supplied, leaked = step(self._levels, valves, params)
-        reward, components = compute_reward_scalar(levels, valves, supplied, params)
+        reward, components = compute_reward_scalar(levels, valves, supplied, params)  # type: ignore[arg-type]
         self._levels = levels  # type: ignore[assignment]
         self._elapsed += 1
         self._last_valves = tuple(valves)

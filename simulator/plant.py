@@ -319,14 +319,24 @@ class _Workspace:
 
     def __init__(self, n: int) -> None:
         shape = (N_TANKS, n)
-        for name in ("x", "conductance", "offset", "scratch", "pumped", "leaking", "head", "outflow",
-                     "rates1", "rates2", "predicted"):
-            setattr(self, name, np.empty(shape))
+        self.x = np.empty(shape)
+        self.conductance = np.empty(shape)
+        self.offset = np.empty(shape)
+        self.scratch = np.empty(shape)
+        self.pumped = np.empty(shape)
+        self.leaking = np.empty(shape)
+        self.head = np.empty(shape)
+        self.outflow = np.empty(shape)
+        self.rates1 = np.empty(shape)
+        self.rates2 = np.empty(shape)
+        self.predicted = np.empty(shape)
         self.mask = np.empty(shape, dtype=bool)
         self.demand = np.empty((N_WINGS, n))
         self.wish = np.empty((N_WINGS, n))
-        for name in ("conduit", "total_inflow", "source_total", "denominator"):
-            setattr(self, name, np.empty(n))
+        self.conduit = np.empty(n)
+        self.total_inflow = np.empty(n)
+        self.source_total = np.empty(n)
+        self.denominator = np.empty(n)
         self.no_source = np.empty(n, dtype=bool)
 
 

@@ -31,7 +31,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices,
 
 from simulator.episode import MAX_EPISODE_STEPS, checked_levels, random_levels, wings_empty
 from simulator.faults import Fault, parse_fault
-from simulator.plant import N_TANKS, BatchParams, step_batch
+from simulator.plant import N_TANKS, BatchParams, PlantParams, step_batch
 from simulator.reward import COMPONENTS, compute_reward
 
 __all__ = ["PlantBatch", "FuelTanksVecEnv", "FuelTanksVectorEnv", "make_vector_env", "resolve_faults"]
@@ -63,7 +63,7 @@ class PlantBatch:
         self.default_faults: list[Fault] = resolve_faults(faults, self.n)
         self.faults: list[Fault] = list(self.default_faults)
         unique: dict[str, int] = {}
-        params = []
+        params: list[PlantParams] = []
         rows = np.empty(self.n, dtype=np.intp)
         for i, fault in enumerate(self.default_faults):
             if fault.key not in unique:
@@ -120,8 +120,9 @@ class PlantBatch:
         if valves.shape != (self.n, N_TANKS):
             raise ValueError(f"actions must have shape ({self.n}, {N_TANKS}), got {valves.shape}")
         result = step_batch(self.levels, valves, self.params)
-        reward, components = compute_reward(result.levels, valves, result.supplied, self.params)
-        self.levels = result.levels
+        after = np.asarray(result.levels)
+        reward, components = compute_reward(after, valves, result.supplied, self.params)
+        self.levels = after
         self.valves[:] = valves > 0.5
         self.elapsed += 1
         terminated = wings_empty(self.levels)
@@ -276,7 +277,8 @@ class FuelTanksVecEnv(VecEnv):
         """``inject_fault(spec)`` (abrupt fault, levels kept) and ``render()`` per plant."""
         rows = self._indices(indices)
         if method_name == "inject_fault":
-            return [self.inject_fault(*method_args, indices=[i], **method_kwargs)[0] for i in rows]
+            spec = method_args[0] if method_args else method_kwargs["spec"]
+            return [self.inject_fault(spec, [i])[0] for i in rows]
         if method_name == "render":
             return [self.batch.image(i) for i in rows]
         raise AttributeError(
@@ -390,7 +392,7 @@ class FuelTanksVectorEnv(gym.vector.VectorEnv):
             self.batch.set_fault(int(i), fault)
         return fault
 
-    def render(self) -> tuple[np.ndarray, ...] | None:
+    def render(self) -> tuple[Any, ...] | None:
         if self.render_mode != "rgb_array":
             return None
         return tuple(self.batch.image(i) for i in range(self.num_envs))
