@@ -23,13 +23,14 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Serve the controller API: streaming control, fault events, the policy library."""
         import uvicorn
-        from library_store.store import LibraryStore
 
         from library_store.errors import SchemaNotAtHeadError
+        from library_store.store import LibraryStore
         from service.api.main import create_app
 
         settings = get_settings()
         logging.getLogger().setLevel(settings.log_level.upper())
+        logging.getLogger("alembic").setLevel(logging.WARNING)  # its revision check is not news
         url = settings.resolved_database_url()
         try:
             LibraryStore.open(url).close()  # refuse now, with one line, rather than from the lifespan
