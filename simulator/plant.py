@@ -160,6 +160,7 @@ class PlantParams:
             conductance_closed_fed=tuple((g * (self.vmin / self.resistance))[order].tolist()),
             unit_area=bool(np.all(self.area == 1.0)),
             has_leak=bool(np.any(self.leak > 0.0)),
+            height_min=float(self.height.min()),
         )
 
 
@@ -178,6 +179,7 @@ class _ScalarParams(NamedTuple):
     conductance_closed_fed: tuple[float, ...]
     unit_area: bool
     has_leak: bool
+    height_min: float
 
 
 NOMINAL_PARAMS = PlantParams()
@@ -513,28 +515,31 @@ def _rates_scalar(
 ) -> tuple[list[float], float, float]:
     dt = p.dt
     area = p.area_fed
-    unit_cap = p.unit_area and dt == 1.0
-    cap = x if unit_cap else [x[i] * area[i] / dt for i in range(N_TANKS)]
+    cap = x if p.unit_area and dt == 1.0 else [x[i] * area[i] / dt for i in range(N_TANKS)]
     pumped = [0.0] * N_TANKS
-    leaking = list(p.leak_fed)
+    has_leak = p.has_leak
+    leaking = list(p.leak_fed) if has_leak else pumped  # never written when there is no leak
     pump_capacity = p.pump_fed
-    demand = list(p.engine_demand)
+    demand_left, demand_right = p.engine_demand
     for i in range(N_TANKS):
-        wing = i & 1
-        d = demand[wing]
+        d = demand_right if i & 1 else demand_left
         pump = pump_capacity[i]
         wish = pump if pump < d else d
         c = cap[i]
         supply = wish if wish < c else c
-        leak = leaking[i]
-        if leak > 0.0 and wish + leak > c:
-            if c > 0.0:
-                supply = wish * (c / (wish + leak))
-                leaking[i] = c - supply
-            else:
-                leaking[i] = 0.0
+        if has_leak:
+            leak = leaking[i]
+            if leak > 0.0 and wish + leak > c:
+                if c > 0.0:
+                    supply = wish * (c / (wish + leak))
+                    leaking[i] = c - supply
+                else:
+                    leaking[i] = 0.0
         pumped[i] = supply
-        demand[wing] = d - supply
+        if i & 1:
+            demand_right = d - supply
+        else:
+            demand_left = d - supply
 
     conduit = -np.inf
     for i in range(N_TANKS):
@@ -542,17 +547,25 @@ def _rates_scalar(
             conduit = x[i]
     if conduit == -np.inf:
         conduit = 0.0
-    inflow = [(conduit - x[i]) * conductance[i] for i in range(N_TANKS)]
-    total_inflow = sum(inflow)
-    source_conductance = [conductance[i] if x[i] == conduit else 0.0 for i in range(N_TANKS)]
-    source_total = sum(source_conductance)
+    inflow = [0.0] * N_TANKS
+    source_conductance = [0.0] * N_TANKS
+    total_inflow = 0.0
+    source_total = 0.0
+    for i in range(N_TANKS):
+        head = conduit - x[i]
+        q = head * conductance[i]
+        inflow[i] = q
+        total_inflow += q
+        if head == 0.0:  # a source (or a closed tank, whose conductance is 0)
+            source_conductance[i] = conductance[i]
+            source_total += conductance[i]
     ratio = total_inflow / source_total if source_total > 0.0 else 0.0
-    outflow = [source_conductance[i] * ratio for i in range(N_TANKS)]
+    outflow = [c * ratio for c in source_conductance]
     if limited:
         factor = 1.0
         for i in range(N_TANKS):
             room = cap[i] - pumped[i]
-            if p.has_leak:
+            if has_leak:
                 room -= leaking[i]
             if room < 0.0:
                 room = 0.0
@@ -562,13 +575,13 @@ def _rates_scalar(
                     factor = r
         inflow = [q * factor for q in inflow]
         outflow = [q * factor for q in outflow]
-    if p.has_leak:
+    if has_leak:
         rates = [inflow[i] - outflow[i] - pumped[i] - leaking[i] for i in range(N_TANKS)]
     else:
         rates = [inflow[i] - outflow[i] - pumped[i] for i in range(N_TANKS)]
     if not p.unit_area:
         rates = [rates[i] / area[i] for i in range(N_TANKS)]
-    return rates, sum(pumped), sum(leaking) if p.has_leak else 0.0
+    return rates, sum(pumped), sum(leaking) if has_leak else 0.0
 
 
 def _heun_scalar(
@@ -614,10 +627,15 @@ def step(
     is_open = [c > 0.0 for c in conductance]
     after, supplied, leaked = _heun_scalar(x, conductance, is_open, p, False)
     height = p.height_fed
-    low = -BOUND_TOLERANCE
-    if any(v < low for v in after) or any(after[i] > height[i] + BOUND_TOLERANCE for i in range(N_TANKS)):
+    low, high = min(after), max(after)
+    if high > p.height_min and any(after[i] > height[i] + BOUND_TOLERANCE for i in range(N_TANKS)):
+        low = -np.inf
+    if low < -BOUND_TOLERANCE:
         after, supplied, leaked = _heun_scalar(x, conductance, is_open, p, True)
-    clipped = [0.0 if v < 0.0 else (height[i] if v > height[i] else v) for i, v in enumerate(after)]
+        low, high = min(after), max(after)
+    if low < 0.0 or high > p.height_min:
+        after = [0.0 if v < 0.0 else (height[i] if v > height[i] else v) for i, v in enumerate(after)]
+    clipped = after
     # back from feed order (2, 3, 1, 4, 0, 5) to tank order
     return StepResult(
         (clipped[4], clipped[2], clipped[0], clipped[1], clipped[3], clipped[5]), supplied, leaked
