@@ -103,11 +103,11 @@ class _StackedMLP:
             else:
                 self.steps.append(module)
 
-    def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        """``x`` (T, in) shared by all, or (C, T, in) per candidate -> (C, T, out)."""
+    def __call__(self, x: torch.Tensor, rows: slice = slice(None)) -> torch.Tensor:
+        """``x`` (T, in) shared, or (C, T, in) per candidate -> (C, T, out) for the candidates ``rows``."""
         for step in self.steps:
             if isinstance(step, tuple):
-                weight, bias = step
+                weight, bias = step[0][rows], step[1][rows]
                 if x.dim() == 3:
                     x = torch.baddbmm(bias, x, weight)
                 else:
@@ -126,6 +126,8 @@ class _StackedMLP:
 
 class PolicyStack:
     """Batched evaluation of C policies' valve probabilities, action log-probabilities and values."""
+
+    CHUNK = 32
 
     def __init__(self, policies: Sequence[Any]) -> None:
         if not policies:
@@ -155,6 +157,10 @@ class PolicyStack:
     def __len__(self) -> int:
         return len(self.policies)
 
+    def _chunks(self) -> list[slice]:
+        # Candidates in groups of CHUNK keep the (group, T, 96) activations in cache.
+        return [slice(i, i + self.CHUNK) for i in range(0, len(self.policies), self.CHUNK)]
+
     @staticmethod
     def _obs(levels: np.ndarray) -> torch.Tensor:
         return torch.as_tensor(np.asarray(levels, dtype=np.float32).reshape(-1, 6))
@@ -164,7 +170,7 @@ class PolicyStack:
         """Bernoulli logits of opening each valve, (C, T, 6)."""
         obs = self._obs(levels)
         if self.batched:
-            return self._action(self._actor(obs))
+            return torch.cat([self._action(self._actor(obs, rows), rows) for rows in self._chunks()])
         out = []
         for policy in self.policies:
             latent = policy.mlp_extractor.forward_actor(policy.extract_features(obs))
@@ -189,7 +195,8 @@ class PolicyStack:
         """Each candidate's own critic V_c(x_t), (C, T)."""
         obs = self._obs(levels)
         if self.batched:
-            return self._value(self._critic(obs)).squeeze(-1).double().numpy()
+            values = [self._value(self._critic(obs, rows), rows) for rows in self._chunks()]
+            return torch.cat(values).squeeze(-1).double().numpy()
         out = [policy.predict_values(obs).squeeze(-1) for policy in self.policies]
         return torch.stack(out).double().numpy()
 
