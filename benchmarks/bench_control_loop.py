@@ -23,6 +23,7 @@ import json
 import multiprocessing
 import re
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -32,7 +33,8 @@ import httpx
 import numpy as np
 from websockets.sync.client import connect
 
-from tests.api.server import API_KEY_HEADER, LiveServer, nominal_artifact, seed_library
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository root: tests.api.server
+from tests.api.server import API_KEY_HEADER, LiveServer, nominal_artifact, seed_library  # noqa: E402
 
 LEVELS = [0.95, 0.9, 0.85, 0.85, 0.9, 0.95]
 

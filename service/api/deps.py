@@ -3,6 +3,9 @@
 The hub, the store and the settings live on ``app.state`` (set by :func:`service.api.main.create_app`);
 :func:`require_api_key` guards every /v1 HTTP route (the WebSocket checks the same key itself, before it
 accepts the connection).
+
+The dependencies are ``async def`` although they never await: FastAPI runs a plain ``def`` dependency in
+its threadpool, and two thread hops per request were most of the step route's cost.
 """
 
 from __future__ import annotations
@@ -11,8 +14,8 @@ from typing import Annotated
 
 from fastapi import Depends, HTTPException, Path, Request, Security, status
 from fastapi.security import APIKeyHeader
-from library_store.store import LibraryStore
 
+from library_store.store import LibraryStore
 from service.api.auth import API_KEY_HEADER, key_matches
 from service.api.schemas import PLANT_ID_PATTERN
 from service.controller import ControllerHub
@@ -25,7 +28,7 @@ api_key_header = APIKeyHeader(
 )
 
 
-def require_api_key(request: Request, api_key: Annotated[str | None, Security(api_key_header)]) -> None:
+async def require_api_key(request: Request, api_key: Annotated[str | None, Security(api_key_header)]) -> None:
     """Refuse the request (401) unless it carries the service's key."""
     if not key_matches(request.app.state.api_key, api_key):
         raise HTTPException(
@@ -35,17 +38,17 @@ def require_api_key(request: Request, api_key: Annotated[str | None, Security(ap
         )
 
 
-def get_hub(request: Request) -> ControllerHub:
+async def get_hub(request: Request) -> ControllerHub:
     """The process's controller hub."""
     return request.app.state.hub
 
 
-def get_store(request: Request) -> LibraryStore:
+async def get_store(request: Request) -> LibraryStore:
     """The policy library the hub uses."""
     return request.app.state.store
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     """The settings the app was built with."""
     return request.app.state.settings
 
