@@ -95,3 +95,36 @@ def test_normalised_matrix_and_mds_reproduce_a_known_geometry(tmp_path) -> None:
     names, categories = ["nominal", "a", "b", "c"], ["nominal", "leaks", "leaks", "pumps"]
     assert plot_heatmap(scaled, names, categories, tmp_path / "fig4.png").stat().st_size > 1000
     assert plot_mds(coords, names, categories, tmp_path / "fig5.png").stat().st_size > 1000
+
+
+def test_ftc_library_distances_writes_figures_and_json(tmp_path, monkeypatch) -> None:
+    import json
+
+    from typer.testing import CliRunner
+
+    from library_store import LibraryStore
+    from library_store.migrate import upgrade
+    from service.cli import _build, app
+
+    url = f"sqlite:///{tmp_path / 'library.db'}"
+    upgrade(url)
+    with LibraryStore.open(url) as store:
+        store.add_policy(make_model(seed=0), name="nominal", fault=0, seed=0)
+        store.add_policy(make_model(seed=1), name="leaks-1", fault="leaks-1", seed=0)
+        store.add_policy(make_model(seed=2), name="pumps-1", fault="pumps-1", seed=0)
+    monkeypatch.setenv("FTC_DATABASE_URL", url)
+    _build()
+    result = CliRunner().invoke(app, [
+        "library", "distances", "--metric", "all", "--steps", "60", "--json",
+        "--heatmap", str(tmp_path / "fig4.png"), "--mds", str(tmp_path / "fig5.png"),
+    ])
+    assert result.exit_code == 0, result.output
+    payload = json.loads(result.stdout[result.stdout.index("{"):])
+    assert [p["category"] for p in payload["policies"]] == ["nominal", "leaks", "pumps"]
+    for metric in METRICS:
+        matrix = np.array(payload["metrics"][metric]["matrix"])
+        np.testing.assert_allclose(matrix, matrix.T)
+        assert matrix.max() == pytest.approx(1.0) and np.diag(matrix).max() == 0.0
+        assert (tmp_path / f"fig4-{metric}.png").exists() and (tmp_path / f"fig5-{metric}.png").exists()
+    bad = CliRunner().invoke(app, ["library", "distances", "--metric", "hamming"])
+    assert bad.exit_code == 2
