@@ -65,14 +65,16 @@ class PlantLoop:
             if terminated or truncated:
                 self._send(bool(terminated), bool(truncated))
                 self.episode += 1
-                self.levels, _ = self.env.reset()
+                # a fault, once injected, stays in the plant across resets (as in simulator.runner)
+                options = {"fault": self.fault} if self.fault is not None else None
+                self.levels, _ = self.env.reset(options=options)
                 self.supplied = 0.0
         self.replies.extend(applied)
         return applied
 
     def inject(self, spec: Any) -> None:
         """An abrupt fault in the plant from now on (the controller is told separately)."""
-        self.env.inject_fault(spec)
+        self.fault = self.env.inject_fault(spec)
 
 
 def modes(replies: list[StepReply]) -> list[str]:
