@@ -7,6 +7,7 @@ deterministic and the tests can assert the exact sequence of modes.
 from __future__ import annotations
 
 import os
+import threading
 import uuid
 from collections.abc import Callable, Iterator
 
@@ -21,6 +22,7 @@ from library_store import LibraryStore
 from library_store.migrate import upgrade
 from service import metrics
 from service.controller import ControllerHub, Mode, SeqOutOfOrderError, StepRequest, UnknownPlantError
+from service.reuse.scorers import SCORERS, SeedReturnScorer, register_scorer
 from service.reuse.training import PPO_CONFIG
 from service.settings import Settings
 from simulator.faults import CATALOGUE, parse_fault
@@ -462,3 +464,43 @@ def test_the_adapted_policy_beats_the_extant_one_on_the_faulty_plant(tmp_path) -
     before = evaluate(extant, fault=leak, episodes=10, seed=2024)
     after = evaluate(adapted, fault=leak, episodes=10, seed=2024)
     assert after["mean_return"] > before["mean_return"], (before["mean_return"], after["mean_return"])
+
+
+@pytest.fixture
+def held_scorer() -> Iterator[threading.Event]:
+    """The seed-return scorer behind a gate the test opens: a ranking that takes as long as the test likes."""
+    gate = threading.Event()
+
+    class HeldSeedReturn(SeedReturnScorer):
+        name = "held-seed-return"
+
+        def score(self, candidates, buffer):  # type: ignore[no-untyped-def]
+            assert gate.wait(60), "the test never opened the gate"
+            return super().score(candidates, buffer)
+
+    register_scorer(HeldSeedReturn)
+    try:
+        yield gate
+    finally:
+        gate.set()
+        SCORERS.pop(HeldSeedReturn.name, None)
+
+
+def test_the_extant_policy_keeps_answering_while_the_ranking_runs(
+    store: LibraryStore, library: dict[str, int], hub_factory, held_scorer: threading.Event
+) -> None:
+    hub = hub_factory(lockstep=False, scorer="held-seed-return", finetune_steps=ROLLOUT)
+    controller = hub.get(_plant_id())
+    loop = PlantLoop(controller, seed=10)
+    loop.inject(LEAK_1)
+    adaptation_id = controller.fault_event("slow-ranking", LEAK_1.to_dict())
+    loop.run(101)
+    assert controller.mode is Mode.RANKING
+    during = loop.run(30)  # the ranking is held: every step is still answered, by the extant policy
+    assert all(r.mode is Mode.RANKING and r.policy_id == library["nominal"] for r in during)
+    held_scorer.set()
+    assert controller.wait_idle(timeout=60)
+    assert controller.mode is Mode.ADAPTING
+    assert hub.flush(timeout=30)
+    record = store.get_adaptation(adaptation_id)
+    assert record.scorer == "held-seed-return" and len(record.scores) == 3
