@@ -49,6 +49,9 @@ one (same adaptation id, the checkpoint's weights and optimizer state, the remai
 the same adaptation id (``progress.restarts`` counts restarts). Older unfinished adaptations of the same
 plant are marked ``interrupted``.
 
+A plant with no policy at all (an empty library) answers with all valves closed, the runner's safe
+command, and a fault event for it fails at once with an error that says to train a nominal policy.
+
 Database outages: control goes on from memory. Writes queue in the outbox, are retried with backoff, and
 are flushed in order when the database answers again (``database_ok()``, ``pending_writes()``). While the
 database is unreachable a new fault event gets a provisional (negative) adaptation id, and a newly
@@ -623,6 +626,14 @@ class PlantController:
             adaptation.ranking = [{"policy_id": exact.id, "name": exact.name, "score": None}]
             self._set_mode(Mode.RANKING)
             self._launch(adaptation, lambda: self._prepare_tuner(adaptation, exact.id))
+        elif self._actor is None:
+            self._fail(
+                adaptation,
+                RuntimeError(
+                    "the plant has no active policy to buffer transitions with and the library holds no "
+                    "policy for this fault: train or import a nominal policy (`ftc train`)"
+                ),
+            )
         else:
             adaptation.scorer = self.hub.settings.scorer
             adaptation.ranking = None

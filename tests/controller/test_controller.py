@@ -311,6 +311,24 @@ def test_an_adaptation_interrupted_before_its_first_checkpoint_restarts_from_buf
     assert record.status == "buffering" and record.progress["restarts"] == 1
 
 
+def test_without_any_policy_a_plant_answers_closed_valves_and_an_adaptation_fails_clearly(
+    store: LibraryStore, hub_factory
+) -> None:
+    for record in store.list_policies(status="active"):
+        store.retire_policy(record.id)
+    hub = hub_factory()
+    assert hub.nominal_policy_id is None
+    plant_id = _plant_id()
+    controller = hub.get(plant_id)
+    reply = controller.step(StepRequest(seq=0, episode=0, levels=(0.9,) * 6, supplied=0.0))
+    assert reply.valves == [0] * 6 and reply.policy_id is None
+    adaptation_id = controller.fault_event("nothing-to-adapt", LEAK_1.to_dict())
+    assert controller.mode is Mode.NOMINAL and controller.adaptation_id is None
+    assert hub.flush(timeout=30)
+    record = store.get_adaptation(adaptation_id)
+    assert record.status == "failed" and "nominal policy" in record.error
+
+
 def test_parse_of_a_bad_diagnosis_is_refused_before_anything_starts(
     library: dict[str, int], hub_factory
 ) -> None:

@@ -141,7 +141,7 @@ def test_a_learner_that_falls_behind_drops_rollouts_and_counts_them() -> None:
         model, lockstep=False, max_pending_rollouts=1, on_update=lambda _report: release.wait(30)
     )
     levels = np.full(6, 0.9)
-    dropped_before = metrics.DROPPED_TRANSITIONS._value.get()
+    dropped_before = metrics.REGISTRY.get_sample_value("ftc_dropped_transitions_total")
     for rollout in range(4):
         for _ in range(32):
             tuner.observe(levels, tuner.act(levels), 1.0, levels - 0.01, False, False)
@@ -153,7 +153,7 @@ def test_a_learner_that_falls_behind_drops_rollouts_and_counts_them() -> None:
                 threading.Event().wait(0.01)
     # rollout 0 is being trained on, rollout 1 waits in the queue: rollouts 2 and 3 found it full
     assert tuner.dropped_transitions == 64
-    assert metrics.DROPPED_TRANSITIONS._value.get() - dropped_before == 64
+    assert metrics.REGISTRY.get_sample_value("ftc_dropped_transitions_total") - dropped_before == 64
     release.set()
     assert tuner.wait_idle(timeout=60)
     assert tuner.updates == 2
