@@ -76,7 +76,7 @@ def http_run(server: LiveServer, plant_id: str, steps: int, first_seq: int) -> l
 def ws_run(server: LiveServer, plant_id: str, steps: int, first_seq: int) -> tuple[list[float], float]:
     latencies: list[float] = []
     url = f"{server.ws_url}/v1/plants/{plant_id}/stream"
-    with connect(url, additional_headers={API_KEY_HEADER: server.api_key}) as websocket:
+    with connect(url, additional_headers=server.headers) as websocket:
         websocket.send(json.dumps(message(first_seq)))
         websocket.recv()
         began = time.perf_counter()

@@ -28,7 +28,7 @@ def set_connections(database_url: str, allowed: bool) -> None:
     with psycopg.connect(admin, autocommit=True) as connection:
         connection.execute(
             sql.SQL("ALTER DATABASE {} WITH ALLOW_CONNECTIONS {}").format(
-                sql.Identifier(url.database), sql.SQL("true" if allowed else "false")
+                sql.Identifier(str(url.database)), sql.SQL("true" if allowed else "false")
             )
         )
         if not allowed:

@@ -14,7 +14,7 @@ import httpx
 import pytest
 from websockets.sync.client import connect
 
-from tests.api.server import API_KEY_HEADER, LiveServer
+from tests.api.server import LiveServer
 
 NOMINAL_LEVELS = [0.95, 0.9, 0.85, 0.85, 0.9, 0.95]
 
@@ -221,7 +221,7 @@ def test_bad_diagnosis_is_422(
 
 def test_stream_answers_steps_and_survives_bad_messages(server: LiveServer) -> None:
     url = f"{server.ws_url}/v1/plants/streamer/stream"
-    with connect(url, additional_headers={API_KEY_HEADER: server.api_key}) as websocket:
+    with connect(url, additional_headers=server.headers) as websocket:
         for seq in range(20):
             websocket.send(json.dumps(step_message(seq)))
             assert_valid_reply(json.loads(websocket.recv(timeout=10)), seq)

@@ -5,10 +5,11 @@ from __future__ import annotations
 import json
 
 from fastapi import APIRouter, Response
+from starlette.concurrency import run_in_threadpool
 
 from service.api.deps import HubDep, PlantIdPath
 from service.api.schemas import PlantList, PlantOut, StepIn, StepOut
-from service.controller import StepReply, StepRequest
+from service.controller import ControllerHub, StepReply, StepRequest
 
 router = APIRouter(prefix="/plants", tags=["plants"])
 
@@ -38,13 +39,24 @@ def encode_reply(reply: StepReply) -> str:
     )
 
 
+async def answer_step(hub: ControllerHub, plant_id: str, request: StepRequest) -> StepReply:
+    """Run the controller's step for ``plant_id``.
+
+    The step is a short CPU call (the actor's forward pass, no I/O), so it runs on the event loop rather
+    than paying a threadpool hop per step (see benchmarks/bench_control_loop.py). In lockstep mode the
+    step may run a whole PPO update, so it goes to the threadpool instead, where it cannot stall the
+    other plants.
+    """
+    controller = hub.get(plant_id)
+    if hub.settings.lockstep:
+        return await run_in_threadpool(controller.step, request)
+    return controller.step(request)
+
+
 @router.post("/{plant_id}/step", response_model=StepOut)
 async def step(plant_id: PlantIdPath, body: StepIn, hub: HubDep) -> Response:
     """Send a measurement and get the valve command; a repeated seq returns the same answer."""
-    # The controller's step is a short CPU call (actor forward pass, no I/O): it runs on the event loop
-    # rather than paying a threadpool hop per step, and the answer skips response-model re-validation
-    # (see benchmarks/bench_control_loop.py).
-    reply = hub.get(plant_id).step(to_step_request(body))
+    reply = await answer_step(hub, plant_id, to_step_request(body))
     return Response(encode_reply(reply), media_type="application/json")
 
 
@@ -52,7 +64,9 @@ async def step(plant_id: PlantIdPath, body: StepIn, hub: HubDep) -> Response:
 def list_plants(hub: HubDep) -> PlantList:
     """List every plant the controller knows, with its state."""
     return PlantList(
-        plants=[PlantOut.model_validate(hub.get(plant_id).snapshot()) for plant_id in hub.plants()]
+        plants=[
+            PlantOut.model_validate(hub.get(plant_id, create=False).snapshot()) for plant_id in hub.plants()
+        ]
     )
 
 

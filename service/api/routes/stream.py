@@ -17,7 +17,7 @@ from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from pydantic import ValidationError
 
 from service.api.auth import API_KEY_HEADER, key_matches
-from service.api.routes.plants import encode_reply, to_step_request
+from service.api.routes.plants import answer_step, encode_reply, to_step_request
 from service.api.schemas import PLANT_ID_PATTERN, StepIn
 from service.controller import SeqOutOfOrderError
 
@@ -41,7 +41,8 @@ async def stream(websocket: WebSocket, plant_id: str) -> None:
         await websocket.close(code=POLICY_VIOLATION, reason="plant_id must match " + PLANT_ID_PATTERN)
         return
     await websocket.accept()
-    controller = app.state.hub.get(plant_id)
+    hub = app.state.hub
+    hub.get(plant_id)  # a plant seen for the first time starts on the nominal policy now
     max_bytes: int = app.state.settings.max_body_bytes
     try:
         while True:
@@ -66,7 +67,7 @@ async def stream(websocket: WebSocket, plant_id: str) -> None:
                 await websocket.send_text(_error(422, _errors(exc), _seq_of(message)))
                 continue
             try:
-                reply = controller.step(to_step_request(step))
+                reply = await answer_step(hub, plant_id, to_step_request(step))
             except SeqOutOfOrderError as exc:
                 await websocket.send_text(
                     _error(
