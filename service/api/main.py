@@ -11,15 +11,17 @@ from __future__ import annotations
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from typing import Any
 
 from fastapi import Depends, FastAPI
-from library_store.store import LibraryStore
 
+from library_store.store import LibraryStore
 from service.api.auth import resolve_api_key
 from service.api.deps import require_api_key
 from service.api.errors import install_error_handlers
 from service.api.limits import BodySizeLimit
 from service.api.routes import adaptations, faults, health, plants, policies, stream
+from service.api.schemas import Problem
 from service.controller import ControllerHub
 from service.settings import Settings
 
@@ -66,8 +68,11 @@ def create_app(settings: Settings, hub: ControllerHub | None = None) -> FastAPI:
     app.state.api_key = resolve_api_key(settings)
     install_error_handlers(app)
     guarded = [Depends(require_api_key)]
+    refused: dict[int | str, dict[str, Any]] = {
+        401: {"model": Problem, "description": "Missing or wrong key."}
+    }
     for module in (plants, faults, adaptations, policies):
-        app.include_router(module.router, prefix=API_PREFIX, dependencies=guarded)
+        app.include_router(module.router, prefix=API_PREFIX, dependencies=guarded, responses=refused)
     app.include_router(stream.router, prefix=API_PREFIX)  # checks the key itself, before accepting
     app.include_router(health.router)
     app.add_middleware(BodySizeLimit, max_body_bytes=settings.max_body_bytes)

@@ -232,6 +232,7 @@ def test_stream_answers_steps_and_survives_bad_messages(server: LiveServer) -> N
             (json.dumps([1, 2, 3]), "body"),
             (json.dumps(step_message(4)), "body.seq"),  # backwards
             ("{" * (server_max_body_bytes(server) + 10), "body"),
+            (b"\xff\xfe not utf-8", "body"),  # a binary frame that is not JSON
         ]
         for message, field in bad:
             websocket.send(message)
@@ -242,6 +243,8 @@ def test_stream_answers_steps_and_survives_bad_messages(server: LiveServer) -> N
             assert any(name.startswith(field) for name in names), answer
         websocket.send(json.dumps(step_message(20)))
         assert_valid_reply(json.loads(websocket.recv(timeout=10)), 20)
+        websocket.send(json.dumps(step_message(21)).encode())  # the same step in a binary frame
+        assert_valid_reply(json.loads(websocket.recv(timeout=10)), 21)
     # The stream and HTTP are the same plant.
     assert_valid_reply(
         server_client(server).post("/v1/plants/streamer/step", json=step_message(21)).json(), 21

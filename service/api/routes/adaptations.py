@@ -7,7 +7,7 @@ from typing import Annotated
 from fastapi import APIRouter, Path, Query
 
 from service.api.deps import StoreDep
-from service.api.schemas import MAX_ID, PLANT_ID_PATTERN, AdaptationList, AdaptationOut
+from service.api.schemas import MAX_ID, PLANT_ID_PATTERN, AdaptationList, AdaptationOut, Problem
 
 router = APIRouter(prefix="/adaptations", tags=["adaptations"])
 
@@ -23,7 +23,11 @@ def list_adaptations(
     return AdaptationList(adaptations=[AdaptationOut.model_validate(record) for record in records])
 
 
-@router.get("/{adaptation_id}", response_model=AdaptationOut)
+@router.get(
+    "/{adaptation_id}",
+    response_model=AdaptationOut,
+    responses={404: {"model": Problem, "description": "No such id."}},
+)
 def get_adaptation(adaptation_id: Annotated[int, Path(ge=1, le=MAX_ID)], store: StoreDep) -> AdaptationOut:
     """Show one adaptation: scores of every candidate, the choice, the fine-tuning curve, the outcome."""
     return AdaptationOut.model_validate(store.get_adaptation(adaptation_id))

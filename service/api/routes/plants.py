@@ -8,7 +8,7 @@ from fastapi import APIRouter, Response
 from starlette.concurrency import run_in_threadpool
 
 from service.api.deps import HubDep, PlantIdPath
-from service.api.schemas import PlantList, PlantOut, StepIn, StepOut
+from service.api.schemas import PlantList, PlantOut, Problem, StepIn, StepOut
 from service.controller import ControllerHub, StepReply, StepRequest
 
 router = APIRouter(prefix="/plants", tags=["plants"])
@@ -53,7 +53,14 @@ async def answer_step(hub: ControllerHub, plant_id: str, request: StepRequest) -
     return controller.step(request)
 
 
-@router.post("/{plant_id}/step", response_model=StepOut)
+@router.post(
+    "/{plant_id}/step",
+    response_model=StepOut,
+    responses={
+        409: {"model": Problem, "description": "seq went backwards."},
+        413: {"model": Problem, "description": "Body over the size limit."},
+    },
+)
 async def step(plant_id: PlantIdPath, body: StepIn, hub: HubDep) -> Response:
     """Send a measurement and get the valve command; a repeated seq returns the same answer."""
     reply = await answer_step(hub, plant_id, to_step_request(body))
@@ -70,7 +77,11 @@ def list_plants(hub: HubDep) -> PlantList:
     )
 
 
-@router.get("/{plant_id}", response_model=PlantOut)
+@router.get(
+    "/{plant_id}",
+    response_model=PlantOut,
+    responses={404: {"model": Problem, "description": "Unknown plant."}},
+)
 def get_plant(plant_id: PlantIdPath, hub: HubDep) -> PlantOut:
     """Show one plant: mode, active policy, buffer fill, ranking, fine-tuning progress, recent rewards."""
     return PlantOut.model_validate(hub.get(plant_id, create=False).snapshot())

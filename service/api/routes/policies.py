@@ -8,7 +8,7 @@ from fastapi import APIRouter, Path, Query, Request, Response, status
 from starlette.concurrency import run_in_threadpool
 
 from service.api.deps import StoreDep
-from service.api.schemas import MAX_ID, PolicyList, PolicyOut
+from service.api.schemas import MAX_ID, PolicyList, PolicyOut, Problem
 from simulator.faults import parse_fault
 
 router = APIRouter(prefix="/policies", tags=["policies"])
@@ -34,6 +34,11 @@ def list_policies(
     "",
     status_code=status.HTTP_201_CREATED,
     response_model=PolicyOut,
+    responses={
+        404: {"model": Problem, "description": "parent_id names no policy."},
+        413: {"model": Problem, "description": "Upload over the size limit."},
+        422: {"model": Problem, "description": "Not an SB3 PPO zip for FuelTanks-v0, or a bad fault."},
+    },
     openapi_extra={
         "requestBody": {
             "required": True,
@@ -61,7 +66,11 @@ async def upload_policy(
     return PolicyOut.model_validate(record)
 
 
-@router.get("/{policy_id}", response_model=PolicyOut)
+@router.get(
+    "/{policy_id}",
+    response_model=PolicyOut,
+    responses={404: {"model": Problem, "description": "No such id."}},
+)
 def get_policy(policy_id: PolicyId, store: StoreDep) -> PolicyOut:
     """Show one policy's metadata: fault, lineage, hyperparameters, versions, sha256."""
     return PolicyOut.model_validate(store.get_policy(policy_id))
@@ -70,7 +79,10 @@ def get_policy(policy_id: PolicyId, store: StoreDep) -> PolicyOut:
 @router.get(
     "/{policy_id}/artifact",
     response_class=Response,
-    responses={200: {"content": {"application/zip": {}}, "description": "The SB3 zip."}},
+    responses={
+        200: {"content": {"application/zip": {}}, "description": "The SB3 zip."},
+        404: {"model": Problem, "description": "No such id."},
+    },
 )
 def get_artifact(policy_id: PolicyId, store: StoreDep) -> Response:
     """Download the policy's SB3 zip (its sha256 is checked first)."""

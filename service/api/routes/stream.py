@@ -44,22 +44,20 @@ async def stream(websocket: WebSocket, plant_id: str) -> None:
     hub = app.state.hub
     hub.get(plant_id)  # a plant seen for the first time starts on the nominal policy now
     max_bytes: int = app.state.settings.max_body_bytes
+    too_large = [
+        {"loc": ["body"], "type": "body_too_large", "msg": f"message is larger than {max_bytes} bytes"}
+    ]
     try:
         while True:
-            message = await websocket.receive_text()
+            frame = await websocket.receive()
+            if frame["type"] == "websocket.disconnect":
+                break
+            # Text frames are the protocol; a binary frame is read as UTF-8 JSON rather than refused.
+            message: str | bytes = (
+                frame.get("text") if frame.get("text") is not None else frame.get("bytes", b"")
+            )
             if len(message) > max_bytes:
-                await websocket.send_text(
-                    _error(
-                        413,
-                        [
-                            {
-                                "loc": ["body"],
-                                "type": "body_too_large",
-                                "msg": f"message is larger than {max_bytes} bytes",
-                            }
-                        ],
-                    )
-                )
+                await websocket.send_text(_error(413, too_large))
                 continue
             try:
                 step = StepIn.model_validate_json(message)
@@ -87,7 +85,7 @@ def _errors(exc: ValidationError) -> list[dict[str, Any]]:
     ]
 
 
-def _seq_of(message: str) -> int | None:
+def _seq_of(message: str | bytes) -> int | None:
     try:
         seq = json.loads(message).get("seq")
     except (ValueError, AttributeError):
