@@ -21,7 +21,7 @@ from library_store.errors import (
     FaultSpecInvalidError,
     PolicyNotFoundError,
 )
-from service.controller import SeqOutOfOrderError, UnknownPlantError
+from service.controller import TRANSIENT_DB_ERRORS, SeqOutOfOrderError, UnknownPlantError
 from simulator.faults import FaultSpecError
 
 logger = logging.getLogger(__name__)
@@ -71,6 +71,16 @@ async def _artifact_integrity(_: Request, exc: Exception) -> JSONResponse:
     return JSONResponse({"detail": str(exc)}, status.HTTP_500_INTERNAL_SERVER_ERROR)
 
 
+async def _database_unreachable(_: Request, exc: Exception) -> JSONResponse:
+    # Library reads and uploads need the database; control does not (the controller goes on from memory).
+    logger.warning("library request failed, database unreachable: %s", type(exc).__name__)
+    return JSONResponse(
+        {"detail": "the policy library database is unreachable; retry later (control goes on)"},
+        status.HTTP_503_SERVICE_UNAVAILABLE,
+        headers={"Retry-After": "5"},
+    )
+
+
 def install_error_handlers(app: FastAPI) -> None:
     """Register the domain-error handlers on ``app``."""
     app.add_exception_handler(RequestValidationError, _invalid_request)
@@ -82,3 +92,5 @@ def install_error_handlers(app: FastAPI) -> None:
     app.add_exception_handler(FaultSpecInvalidError, _fault_spec)
     app.add_exception_handler(ArtifactValidationError, _artifact_invalid)
     app.add_exception_handler(ArtifactIntegrityError, _artifact_integrity)
+    for error in TRANSIENT_DB_ERRORS:
+        app.add_exception_handler(error, _database_unreachable)

@@ -78,6 +78,9 @@ def test_control_goes_on_while_the_database_is_away(
         assert newcomer.status_code == 200 and newcomer.json()["policy_id"] == nominal_policy_id
         ready = httpx.get(server.base_url + "/readyz")
         assert ready.status_code == 503
+        # Library reads need the database: a clear 503 to retry, not a crash.
+        listing = client.get("/v1/policies")
+        assert listing.status_code == 503 and "Retry-After" in listing.headers
         assert any("database unreachable" in reason for reason in ready.json()["reasons"])
 
         set_connections(server.database_url, True)
