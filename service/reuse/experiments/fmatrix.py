@@ -179,7 +179,7 @@ class RunCache:
         path = self.path(run, digest)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(f".tmp{os.getpid()}.npz")
-        np.savez_compressed(tmp, **arrays)
+        np.savez_compressed(tmp, **dict(arrays))  # type: ignore[arg-type]
         os.replace(tmp, path)
         return path
 
@@ -505,7 +505,7 @@ def _compute_with_ray(
     try:
         remote = ray.remote(num_cpus=1)(execute_run)
         zips_ref = ray.put(zips)
-        refs = {remote.remote(run, config, zips_ref): run for run in pending}
+        refs = {remote.remote(run, config, zips_ref): run for run in pending}  # type: ignore[arg-type]
         while refs:
             ready, _ = ray.wait(list(refs), num_returns=1)
             for ref in ready:

@@ -12,9 +12,13 @@ asymptote window. Reduced budgets keep the same *fractions* (5 % and 10 % of the
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import TypeAlias
 
 import numpy as np
 from scipy import stats
+
+#: A sequence of numbers or a numpy array of them.
+Values: TypeAlias = Sequence[float] | np.ndarray
 
 PAPER_BUDGET = 40_000
 JUMP_START_STEPS = 2_000
@@ -140,19 +144,19 @@ def relative_difference(value: float, reference: float) -> float:
     return float((value - reference) / abs(reference) * 100.0)
 
 
-def selection_regret(outcomes: Sequence[float], pick: int) -> float:
+def selection_regret(outcomes: Values, pick: int) -> float:
     """Oracle's outcome minus the outcome of the picked candidate (>= 0; 0 when the pick is best)."""
     values = np.asarray(outcomes, dtype=np.float64)
     return float(values.max() - values[pick])
 
 
-def top1_hit(outcomes: Sequence[float], pick: int) -> bool:
+def top1_hit(outcomes: Values, pick: int) -> bool:
     """Whether the pick has the best outcome (ties count as a hit)."""
     values = np.asarray(outcomes, dtype=np.float64)
     return bool(values[pick] >= values.max())
 
 
-def rank_correlation(scores: Sequence[float], outcomes: Sequence[float]) -> float:
+def rank_correlation(scores: Values, outcomes: Values) -> float:
     """Spearman's rank correlation between a scorer's scores and the candidates' outcomes.
 
     ``nan`` when either side is constant or there are fewer than two candidates.
@@ -165,7 +169,7 @@ def rank_correlation(scores: Sequence[float], outcomes: Sequence[float]) -> floa
 
 
 def bootstrap_ci(
-    values: Sequence[float],
+    values: Values,
     level: float = 0.95,
     n_resamples: int = 10_000,
     seed: int = 0,

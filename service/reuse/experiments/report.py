@@ -131,7 +131,10 @@ def _zero_shot_selection(units: Sequence[UnitOutcome]) -> dict[str, Any]:
     Picking the candidate with the best unchanged return on the target needs episodes on the faulty
     plant (far more than the buffer), so this row shows whether J0 even predicts the fine-tuned AuC.
     """
-    regrets, hits, correlations, counts = [], [], [], {}
+    regrets: list[float] = []
+    hits: list[bool] = []
+    correlations: list[float] = []
+    counts: dict[str, int] = {}
     for unit in units:
         names = list(unit.trial.candidates)
         aucs = [unit.candidate_auc[n] for n in names]
@@ -214,7 +217,7 @@ def plot_distances(result: ExperimentResult, directory: Path) -> list[str]:
            for k in ("levels", "valves", "rewards", "next_levels", "dones", "log_probs")}
     )
     names = list(result.policies.zips)
-    category_of = {EXTANT: None}
+    category_of: dict[str, str | None] = {EXTANT: None}
     for trial in result.trials:
         category_of[trial.target] = trial.category
         for name in trial.library:
