@@ -31,6 +31,8 @@ from typing import Any
 
 import httpx
 import numpy as np
+from websockets.asyncio.client import connect as ws_connect
+from websockets.exceptions import WebSocketException
 from websockets.sync.client import connect
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository root: tests.api.server
@@ -74,21 +76,25 @@ def http_run(server: LiveServer, plant_id: str, steps: int, first_seq: int) -> l
 
 
 def ws_run(server: LiveServer, plant_id: str, steps: int, first_seq: int) -> tuple[list[float], float]:
-    latencies: list[float] = []
-    url = f"{server.ws_url}/v1/plants/{plant_id}/stream"
-    with connect(url, additional_headers=server.headers) as websocket:
-        websocket.send(json.dumps(message(first_seq)))
-        websocket.recv()
-        began = time.perf_counter()
-        for seq in range(first_seq + 1, first_seq + 1 + steps):
-            start = time.perf_counter()
-            websocket.send(json.dumps(message(seq, wobble(seq))))
-            answer = websocket.recv()
-            latencies.append(time.perf_counter() - start)
-            if '"valves"' not in answer:
-                raise RuntimeError(answer)
-        rate = steps / (time.perf_counter() - began)
-    return latencies, rate
+    """Sequential steps over one stream (asyncio client: the sync client's reader thread adds latency)."""
+
+    async def run() -> tuple[list[float], float]:
+        latencies: list[float] = []
+        url = f"{server.ws_url}/v1/plants/{plant_id}/stream"
+        async with ws_connect(url, additional_headers=server.headers) as websocket:
+            await websocket.send(json.dumps(message(first_seq)))
+            await websocket.recv()
+            began = time.perf_counter()
+            for seq in range(first_seq + 1, first_seq + 1 + steps):
+                start = time.perf_counter()
+                await websocket.send(json.dumps(message(seq, wobble(seq))))
+                answer = await websocket.recv()
+                latencies.append(time.perf_counter() - start)
+                if '"valves"' not in str(answer):
+                    raise RuntimeError(answer)
+            return latencies, steps / (time.perf_counter() - began)
+
+    return asyncio.run(run())
 
 
 def measure(server: LiveServer, label: str, steps: int, repeats: int, plant_prefix: str) -> None:
@@ -146,8 +152,8 @@ def start_adaptation(server: LiveServer, plant_id: str) -> None:
                 seq += 1
 
 
-async def fleet(server: LiveServer, plants: int, rate_hz: float, duration_s: float) -> None:
-    """``plants`` plants each stepping at ``rate_hz`` over HTTP for ``duration_s`` seconds."""
+async def fleet(server: LiveServer, plants: int, rate_hz: float, duration_s: float, transport: str) -> None:
+    """``plants`` plants each stepping at ``rate_hz`` for ``duration_s`` s, over HTTP or one stream each."""
     latencies: list[float] = []
     errors = 0
     limits = httpx.Limits(max_connections=plants, max_keepalive_connections=plants)
@@ -157,6 +163,11 @@ async def fleet(server: LiveServer, plants: int, rate_hz: float, duration_s: flo
 
         async def plant(index: int) -> None:
             nonlocal errors
+            name = f"fleet-{transport}-{index}"
+            websocket = None
+            if transport == "ws":
+                url = f"{server.ws_url}/v1/plants/{name}/stream"
+                websocket = await ws_connect(url, additional_headers=server.headers)
             period = 1.0 / rate_hz
             began = time.perf_counter() + index * period / plants  # spread the plants over the period
             seq = 0
@@ -164,30 +175,37 @@ async def fleet(server: LiveServer, plants: int, rate_hz: float, duration_s: flo
                 tick = began + seq * period
                 now = time.perf_counter()
                 if tick - began > duration_s:
-                    return
+                    break
                 if tick > now:
                     await asyncio.sleep(tick - now)
                 start = time.perf_counter()
+                body = message(seq, wobble(seq))
                 try:
-                    response = await client.post(
-                        f"/v1/plants/fleet-{index}/step", json=message(seq, wobble(seq))
-                    )
-                    if response.status_code != 200:
-                        errors += 1
-                except httpx.HTTPError:
+                    if websocket is not None:
+                        await websocket.send(json.dumps(body))
+                        if '"valves"' not in str(await websocket.recv()):
+                            errors += 1
+                    else:
+                        response = await client.post(f"/v1/plants/{name}/step", json=body)
+                        if response.status_code != 200:
+                            errors += 1
+                except (httpx.HTTPError, OSError, WebSocketException):
                     errors += 1
                 latencies.append(time.perf_counter() - start)
                 seq += 1
+            if websocket is not None:
+                await websocket.close()
 
         began = time.perf_counter()
         await asyncio.gather(*(plant(index) for index in range(plants)))
         elapsed = time.perf_counter() - began
     values = np.asarray(latencies) * 1e3
     print(
-        f"[fleet] {plants} plants at {rate_hz:g} Hz for {duration_s:g} s: {len(latencies)} steps "
-        f"({len(latencies) / elapsed:.0f}/s), {errors} errors, "
-        f"latency p50 {np.percentile(values, 50):.3f} ms "
-        f"p99 {np.percentile(values, 99):.3f} ms max {values.max():.3f} ms"
+        f"[fleet, {transport}] {plants} plants at {rate_hz:g} Hz for {duration_s:g} s: "
+        f"{len(latencies)} steps "
+        f"({len(latencies) / elapsed:.0f}/s, target {plants * rate_hz:.0f}/s), {errors} errors, "
+        f"latency p50 {np.percentile(values, 50):.3f} ms p99 {np.percentile(values, 99):.3f} ms "
+        f"max {values.max():.3f} ms"
     )
 
 
@@ -199,6 +217,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=2000, help="steps per latency run")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--database-url", default=None)
+    parser.add_argument("--fleet-transport", choices=("http", "ws", "both"), default="both")
     args = parser.parse_args()
 
     with tempfile.TemporaryDirectory(prefix="ftc-bench-") as workdir:
@@ -230,7 +249,9 @@ def main() -> None:
                 feeder.join()
             print(f"[during PPO updates] {ppo_updates(server) - before:.0f} PPO updates ran in the window")
 
-            asyncio.run(fleet(server, args.plants, args.rate, args.duration))
+            transports = ("http", "ws") if args.fleet_transport == "both" else (args.fleet_transport,)
+            for transport in transports:
+                asyncio.run(fleet(server, args.plants, args.rate, args.duration, transport))
         finally:
             server.stop()
 
