@@ -74,7 +74,7 @@ PPO_CONFIG: dict[str, Any] = {
     "reward_scale": REWARD_SCALE,
     "net_arch": {"pi": [96, 96], "vf": [96, 96]},
     "activation": "tanh",
-    "total_steps": 40_000,
+    "total_steps": 100_000,
 }
 
 _ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU}
