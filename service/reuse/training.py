@@ -2,19 +2,28 @@
 
 Everything that learns a policy -- the library (``ftc train``), online fine-tuning after a fault, the
 experiments -- builds its PPO with :func:`make_ppo` from :data:`PPO_CONFIG`, so there is exactly one
-configuration. What the paper fixes is kept: separate 6-96-96 tanh actor and critic, Adam, gamma 0.99,
-clip 0.2, entropy 0.01, Monte-Carlo returns (``gae_lambda`` 1), 500 environment steps per update and 10
-epochs over them. What it leaves to the implementation was tuned once on the nominal plant
-(benchmarks/tune_ppo.py, figures in the README):
+configuration. What the paper fixes is kept: separate 6-96-96 tanh actor and
+critic, Adam, gamma 0.99, clip 0.2, entropy 0.01, Monte-Carlo returns (``gae_lambda`` 1), 500 environment
+steps per update and 10 epochs over them. What it leaves to the implementation was tuned once on the
+nominal plant (benchmarks/tune_ppo.py; figures in the README), and explains why the paper's settings at
+40,000 steps do not beat all-valves-closed:
 
 - ``reward_scale``: every reward is multiplied by :data:`REWARD_SCALE` before PPO sees it (in training
-  *and* in online fine-tuning; :func:`scale_reward`). The plant pays about 1.6 per step and an episode
-  about 490, so unscaled discounted returns are ~100: the critic's squared error then dominates the
-  joint loss, and SB3's global gradient-norm clip (0.5) shrinks the actor's gradient to almost nothing.
-  A constant factor changes no optimal policy.
-- ``learning_rate`` and the rollout layout ``n_envs x n_steps`` = 500 (the batched
-  :class:`simulator.env.FuelTanksVecEnv`), ``batch_size``.
-- the budget ``total_steps`` (the paper's 40,000 is the reference; see the README for both).
+  *and* in online fine-tuning: :func:`scale_reward`). The plant pays about 1.6 per step, so unscaled
+  discounted returns are ~100: the critic's squared error then dominates the joint loss and SB3's global
+  gradient-norm clip (0.5) shrinks the actor's share of the gradient to almost nothing (one seed of the
+  sweep at lr 3e-4 collapsed to 344; lifting the clip instead returned 380-440). A constant factor changes no
+  optimal policy, and advantages are normalised per minibatch anyway.
+- the rollout layout ``n_envs x n_steps`` = 10 x 50 = 500 (the batched FuelTanksVecEnv): ten plants per
+  update see ten initial states instead of two, the returns are bootstrapped after 50 steps (less
+  variance than whole-episode returns), and it runs about twice as many env-steps/s as one env.
+- the budget ``total_steps`` = 100,000. The gain over closed valves comes from rare, coordinated pairs
+  of open valves (one transfer needs two open valves; the model-predictive reference opens valves on
+  about 1 % of the steps), whose benefit -- wings that run dry together, a centred load -- shows tens of
+  steps later. Six independent Bernoulli valves first learn "closed" (every single opening only costs
+  activity) and only then the pairs: at 40,000 steps 8 of the 17 library policies were still below a
+  rule baseline, at 80,000-120,000 the failing ones beat both.
+- entropy: 0.01 is kept; 0.05-0.1 kept the valves random for longer and ended below closed valves.
 
 Evaluation (:func:`evaluate`) is deterministic: a valve is open when the policy's Bernoulli probability
 exceeds 1/2 (SB3's ``deterministic=True``), the same for every fault, over seeded episodes shared by all
