@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from typing import Annotated
 
 import typer
 
@@ -18,8 +19,12 @@ def register(app: typer.Typer) -> None:
 
     @app.command("serve")
     def serve(
-        host: str = typer.Option(None, help="Interface to listen on (default FTC_HOST, 127.0.0.1)."),
-        port: int = typer.Option(None, min=1, max=65535, help="TCP port (default FTC_PORT, 8000)."),
+        host: Annotated[
+            str | None, typer.Option(help="Interface to listen on (default FTC_HOST, 127.0.0.1).")
+        ] = None,
+        port: Annotated[
+            int | None, typer.Option(min=1, max=65535, help="TCP port (default FTC_PORT, 8000).")
+        ] = None,
     ) -> None:
         """Serve the controller API: streaming control, fault events, the policy library."""
         import uvicorn
