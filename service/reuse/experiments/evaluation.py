@@ -13,8 +13,9 @@ Methods (method.md, Experiments), all on the same target, seed and step budget:
 
 Metrics per method and unit: AuC (sum over the budget) of the total reward and of every component,
 the paper's per-episode trapezoid AuC, jump-start, asymptote, learning speed (against this unit's
-Vanilla asymptote), the normalised score against Closed and MPC, and the difference to Vanilla
-(absolute and in percent). ``Average``'s learning speed is computed on its mean curve.
+Vanilla final level, see :func:`learning_speed_window`), the normalised score against Closed and
+MPC, and the difference to Vanilla (absolute and in percent). ``Average``'s learning speed is
+computed on its mean curve.
 """
 
 from __future__ import annotations
@@ -91,6 +92,20 @@ def _mean_result(results: Sequence[Mapping[str, np.ndarray]]) -> dict[str, np.nd
     return out
 
 
+def learning_speed_window(budget: int, plants: int) -> int:
+    """Moving-average window of the learning speed: the jump-start window, or longer.
+
+    The window covers at least one whole episode of every plant (300 steps each), so the reward's
+    fall within an episode (the level term drops as fuel burns) averages out. Otherwise every curve
+    "reaches" its final level on its first fresh episode. Vanilla's final level is its moving average
+    over the same window at the end of the budget.
+    """
+    from simulator.episode import MAX_EPISODE_STEPS
+
+    jump_window, _ = metrics.windows_for_budget(budget)
+    return int(min(budget, max(jump_window, MAX_EPISODE_STEPS * plants)))
+
+
 def evaluate_unit(
     trial: Trial,
     seed: int,
@@ -124,10 +139,12 @@ def evaluate_unit(
     methods = {name: curve_metrics(run, jump_window, asymptote_window) for name, run in chosen.items()}
     vanilla = methods["Vanilla"]
     closed, mpc = methods["Closed"]["auc"], methods["MPC"]["auc"]
+    speed_window = learning_speed_window(budget, int(vanilla_run.get("n_envs", 1)))
+    vanilla_final = float(metrics.moving_average(vanilla_run["reward"], speed_window)[-1])
     for name, run in chosen.items():
         row = methods[name]
         row["learning_speed"] = metrics.learning_speed(
-            np.asarray(run["reward"], dtype=np.float64), vanilla["asymptote"], window=jump_window
+            np.asarray(run["reward"], dtype=np.float64), vanilla_final, window=speed_window
         )
         row["normalised"] = metrics.normalised_score(row["auc"], closed, mpc)
         row["diff_auc"] = row["auc"] - vanilla["auc"]

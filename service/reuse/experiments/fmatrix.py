@@ -51,6 +51,8 @@ CACHE_SCHEMA = 1
 RULES = ("closed", "random", "mpc")
 RUN_KINDS = ("buffer", "finetune", "vanilla", "scratch", "rule", "zero-shot")
 COMPONENTS = ("centre", "activity", "spread", "level", "deficit")
+#: PPO_CONFIG keys that do not affect any run of the F-matrix.
+NOT_IN_FINGERPRINT = frozenset({"total_steps"})
 #: Seed of the zero-shot evaluation episodes (independent of the fine-tuning seeds).
 ZERO_SHOT_SEED = 10_000
 
@@ -87,10 +89,15 @@ class ExperimentConfig:
                 raise ValueError(f"{name} ({value}) must be a multiple of plants ({self.plants})")
 
     def fingerprint(self) -> dict[str, Any]:
-        """What goes into every run's cache hash (includes the PPO configuration)."""
+        """What goes into every run's cache hash: this configuration and the PPO configuration.
+
+        ``total_steps`` is left out of the PPO part: it is the library's training budget, which no
+        run here uses (a run's budget is :attr:`budget`), so changing it must not void the cache.
+        """
         from service.reuse.training import PPO_CONFIG
 
-        return {"schema": CACHE_SCHEMA, **asdict(self), "ppo": _jsonable(PPO_CONFIG)}
+        ppo = {k: v for k, v in PPO_CONFIG.items() if k not in NOT_IN_FINGERPRINT}
+        return {"schema": CACHE_SCHEMA, **asdict(self), "ppo": _jsonable(ppo)}
 
 
 @dataclass(frozen=True)

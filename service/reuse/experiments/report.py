@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from service.reuse.experiments import metrics
-from service.reuse.experiments.evaluation import RULE_METHODS, UnitOutcome, ours
+from service.reuse.experiments.evaluation import RULE_METHODS, UnitOutcome, learning_speed_window, ours
 from service.reuse.experiments.fmatrix import COMPONENTS
 from service.reuse.experiments.pipeline import ExperimentResult, estimate_seconds, full_protocol_runs
 from service.reuse.experiments.protocol import EXTANT
@@ -253,6 +253,7 @@ def _markdown(result: ExperimentResult, summary: dict[str, Any], estimate: dict[
               figures: list[str]) -> str:
     plan, cfg = result.plan, result.plan.config
     jump, asym = metrics.windows_for_budget(cfg.budget)
+    speed = learning_speed_window(cfg.budget, cfg.plants)
     methods = method_order(plan.scorers)
     lines = [
         "# Policy reuse on the six-tank plant: the paper's tables 2 and 3, with intervals",
@@ -270,7 +271,8 @@ def _markdown(result: ExperimentResult, summary: dict[str, Any], estimate: dict[
         f"fault onset, of which the buffer's N = {cfg.buffer_steps} steps under the extant policy",
         f"- windows: jump-start = first {jump:,} steps, asymptote = last {asym:,} steps (the paper's 2,000 "
         f"and 4,000 at 40,000 steps, scaled to the budget); learning speed = steps until the "
-        f"{jump:,}-step moving average reaches 98 % of Vanilla's asymptote",
+        f"{speed:,}-step moving average (at least one episode of every plant) reaches 98 % of "
+        f"Vanilla's final moving average",
         f"- {cfg.plants} plant(s) learn in parallel (the rollout layout of the one PPO configuration); "
         f"budget and buffer count environment steps over all of them",
         f"- scorers: {', '.join(plan.scorers)}; MPC = service.reuse.rules.ModelPredictive (true fault, "
