@@ -57,6 +57,14 @@ def wobble(seq: int) -> list[float]:
     return [round(0.5 + 0.4 * np.sin(seq * 0.01 + tank), 6) for tank in range(6)]
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time a process has used (Linux /proc)."""
+    import os
+
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def percentiles(latencies_s: list[float]) -> tuple[float, float]:
     values = np.asarray(latencies_s) * 1e3
     return float(np.percentile(values, 50)), float(np.percentile(values, 99))
@@ -196,16 +204,21 @@ async def fleet(server: LiveServer, plants: int, rate_hz: float, duration_s: flo
             if websocket is not None:
                 await websocket.close()
 
+        assert server.process is not None
+        server_cpu, client_cpu = cpu_seconds(server.process.pid), time.process_time()
         began = time.perf_counter()
         await asyncio.gather(*(plant(index) for index in range(plants)))
         elapsed = time.perf_counter() - began
+        server_cpu = cpu_seconds(server.process.pid) - server_cpu
+        client_cpu = time.process_time() - client_cpu
     values = np.asarray(latencies) * 1e3
     print(
         f"[fleet, {transport}] {plants} plants at {rate_hz:g} Hz for {duration_s:g} s: "
         f"{len(latencies)} steps "
         f"({len(latencies) / elapsed:.0f}/s, target {plants * rate_hz:.0f}/s), {errors} errors, "
         f"latency p50 {np.percentile(values, 50):.3f} ms p99 {np.percentile(values, 99):.3f} ms "
-        f"max {values.max():.3f} ms"
+        f"max {values.max():.3f} ms; CPU: server {server_cpu / elapsed:.0%} of a core, "
+        f"client {client_cpu / elapsed:.0%}"
     )
 
 

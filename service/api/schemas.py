@@ -8,7 +8,6 @@ a well-formed :class:`service.controller.StepRequest`.
 
 from __future__ import annotations
 
-import math
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
@@ -139,14 +138,6 @@ class Problem(BaseModel):
     """An error answer (HTTP body, or the ``error`` of a WebSocket message)."""
 
     detail: Any
-
-
-def finite_or_none(value: Any) -> float | None:
-    """A score as JSON can carry it: NaN and infinities become null."""
-    if value is None:
-        return None
-    number = float(value)
-    return number if math.isfinite(number) else None
 
 
 class PolicyOut(BaseModel):

@@ -305,6 +305,7 @@ def test_policy_upload_is_validated_by_the_library(client: httpx.Client, nominal
         headers={"Content-Type": "application/zip"},
     )
     assert bad_fault.status_code == 422, bad_fault.text
+    assert fields_named(bad_fault)[0].startswith("query.fault")
     assert "garbage" not in [p["name"] for p in client.get("/v1/policies").json()["policies"]]
 
 

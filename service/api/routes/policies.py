@@ -4,12 +4,12 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Path, Query, Request, Response, status
+from fastapi import APIRouter, HTTPException, Path, Query, Request, Response, status
 from starlette.concurrency import run_in_threadpool
 
 from service.api.deps import StoreDep
 from service.api.schemas import MAX_ID, PolicyList, PolicyOut, Problem
-from simulator.faults import parse_fault
+from simulator.faults import FaultSpecError, parse_fault
 
 router = APIRouter(prefix="/policies", tags=["policies"])
 
@@ -59,7 +59,11 @@ async def upload_policy(
 ) -> PolicyOut:
     """Upload an SB3 PPO zip with its fault; the library validates it before it becomes a candidate."""
     artifact = await request.body()
-    fault_spec = parse_fault(fault) if fault is not None else None  # FaultSpecError -> 422
+    try:
+        fault_spec = parse_fault(fault) if fault is not None else None
+    except FaultSpecError as exc:
+        loc = ["query", "fault", *([exc.field] if getattr(exc, "field", None) else [])]
+        raise HTTPException(422, detail=[{"loc": loc, "msg": str(exc), "type": "fault_spec"}]) from exc
     record = await run_in_threadpool(
         store.add_policy, artifact, name=name, fault=fault_spec, parent_id=parent_id
     )
