@@ -93,4 +93,5 @@ def install_error_handlers(app: FastAPI) -> None:
     app.add_exception_handler(ArtifactValidationError, _artifact_invalid)
     app.add_exception_handler(ArtifactIntegrityError, _artifact_integrity)
     for error in TRANSIENT_DB_ERRORS:
-        app.add_exception_handler(error, _database_unreachable)
+        if issubclass(error, Exception):
+            app.add_exception_handler(error, _database_unreachable)

@@ -225,7 +225,7 @@ def test_stream_answers_steps_and_survives_bad_messages(server: LiveServer) -> N
         for seq in range(20):
             websocket.send(json.dumps(step_message(seq)))
             assert_valid_reply(json.loads(websocket.recv(timeout=10)), seq)
-        bad = [
+        bad: list[tuple[str | bytes, str]] = [
             ("not json", "body"),
             (json.dumps(step_message(20, levels=[0.5] * 3)), "body.levels"),
             (json.dumps(step_message(20, supplied="lots")), "body.supplied"),

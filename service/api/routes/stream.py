@@ -53,9 +53,8 @@ async def stream(websocket: WebSocket, plant_id: str) -> None:
             if frame["type"] == "websocket.disconnect":
                 break
             # Text frames are the protocol; a binary frame is read as UTF-8 JSON rather than refused.
-            message: str | bytes = (
-                frame.get("text") if frame.get("text") is not None else frame.get("bytes", b"")
-            )
+            text: str | None = frame.get("text")
+            message: str | bytes = text if text is not None else (frame.get("bytes") or b"")
             if len(message) > max_bytes:
                 await websocket.send_text(_error(413, too_large))
                 continue
