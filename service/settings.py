@@ -18,7 +18,9 @@ class Settings(BaseSettings):
 
     model_config = SettingsConfigDict(env_prefix="FTC_", env_file=None, extra="ignore")
 
-    data_dir: Path = Field(default=Path(".ftc"), description="Where the embedded database, keys and logs live.")
+    data_dir: Path = Field(
+        default=Path(".ftc"), description="Where the embedded database, keys and logs live."
+    )
     database_url: str | None = Field(
         default=None, description="SQLAlchemy URL; default is SQLite at <data_dir>/library.db."
     )
