@@ -32,7 +32,7 @@ import typer
 #: leak in tank 0, is left out so that the controller must rank), a pump and a valve fault.
 DEMO_LIBRARY_FAULTS = (0, 10, 11, 13, 5)
 DEMO_TRAIN_STEPS = 20_000
-DEMO_FINETUNE_STEPS = 4_000
+DEMO_FINETUNE_STEPS = 15_000
 DEMO_BUFFER_STEPS = 500
 DEFAULT_SCENARIO = Path("scenarios/demo-leak.yaml")
 DEMO_PLANT_ID = "demo-plant"
