@@ -35,6 +35,10 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_plant.py
+	$(PY) benchmarks/bench_library.py
+	$(PY) benchmarks/bench_scoring.py
+	$(PY) benchmarks/bench_training.py --skip-library
+	$(PY) benchmarks/bench_control_loop.py --duration 60
 
 clean:
 	rm -rf $(VENV) .ftc results
