@@ -62,6 +62,7 @@ from __future__ import annotations
 
 import itertools
 import logging
+import sys
 import threading
 import time
 from collections import deque
@@ -99,6 +100,11 @@ TRANSIENT_DB_ERRORS: tuple[type[BaseException], ...] = (
 #: a provisional id (the write stays queued).
 WRITE_WAIT_S = 5.0
 RECENT_STEPS = 100
+#: Interpreter switch interval of a process serving steps while learners run (Python's default is 5 ms).
+#: A PPO update holds the GIL between its torch kernels; with the default a step can wait a whole interval
+#: for it, which sets the latency tail during an update. Lowering it is process-wide and costs the learner
+#: a little throughput (more GIL hand-offs).
+SWITCH_INTERVAL_S = 0.0005
 FINAL_STATUSES = frozenset({"completed", "superseded", "interrupted", "failed"})
 UNKNOWN_FAULT_NAME = "unknown"
 CLOSED_VALVES = [0, 0, 0, 0, 0, 0]
@@ -861,7 +867,9 @@ class PlantController:
         tuner.close(wait=True)
         if tuner.error is not None:
             raise RuntimeError("the PPO learner failed") from tuner.error
-        final_actor = BehaviourPolicy(tuner.model.policy, version=tuner.version)
+        final_actor = BehaviourPolicy(
+            tuner.model.policy, version=tuner.version, exact=self.hub.settings.lockstep
+        )
         content = serialization.model_to_bytes(tuner.model)
         policy_ref = IdRef()
         ref, parent, fault = adaptation.ref, adaptation.chosen_policy_id, self._library_fault(adaptation)
@@ -992,6 +1000,8 @@ class ControllerHub:
     def __init__(self, store: LibraryStore, settings: Settings) -> None:
         self.store = store
         self.settings = settings
+        if not settings.lockstep and sys.getswitchinterval() > SWITCH_INTERVAL_S:
+            sys.setswitchinterval(SWITCH_INTERVAL_S)
         self.outbox = Outbox(store)
         #: longest wait for a write whose id the controller wants to show (then it goes on provisionally)
         self.write_wait_s = WRITE_WAIT_S
@@ -1113,7 +1123,9 @@ class ControllerHub:
         with self._lock:
             actor = self._actors.get(policy_id)
         if actor is None:
-            actor = BehaviourPolicy(self.scoring_policy(policy_id), policy_id=policy_id)
+            actor = BehaviourPolicy(
+                self.scoring_policy(policy_id), policy_id=policy_id, exact=self.settings.lockstep
+            )
             with self._lock:
                 self._actors[policy_id] = actor
         return actor

@@ -47,7 +47,9 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.policies import ActorCriticPolicy
-from torch.distributions import Bernoulli
+from stable_baselines3.common.torch_layers import FlattenExtractor, MlpExtractor
+from torch import nn
+from torch.nn import functional as F
 
 from service import metrics
 
@@ -128,22 +130,142 @@ def _frozen_copy(policy: ActorCriticPolicy) -> ActorCriticPolicy:
     return behaviour
 
 
+_TorchFn = Callable[[th.Tensor], th.Tensor]
+_NumpyFn = Callable[[np.ndarray], np.ndarray]
+#: activations a plain MLP may use: (the torch function ``nn.<X>.forward`` calls, its numpy counterpart)
+_ACTIVATIONS: dict[type[nn.Module], tuple[_TorchFn, _NumpyFn]] = {
+    nn.Tanh: (th.tanh, np.tanh),
+    nn.ReLU: (th.relu, lambda x: np.maximum(x, 0.0)),
+    nn.Identity: (lambda x: x, lambda x: x),
+}
+
+
+@dataclass(frozen=True)
+class _Chain:
+    """A ``Linear``/activation stack read out of a policy: torch tensors and numpy float32 copies.
+
+    The torch ops are the ones ``nn.Linear`` and ``nn.Tanh`` run (``F.linear``, ``torch.tanh``) on the very
+    same parameter tensors, so their results are bit-identical to calling the modules, without the module
+    call overhead; the numpy copies (read-only) serve the fast sampling path.
+    """
+
+    torch_ops: tuple[tuple[str, Any, Any], ...]
+    numpy_ops: tuple[tuple[str, Any, Any], ...]
+
+    @staticmethod
+    def of(*modules: nn.Module) -> _Chain | None:
+        """The chain of ``modules`` (``Sequential`` flattened); None unless all are Linear or activations."""
+        flat: list[nn.Module] = []
+        for module in modules:
+            flat.extend(module if isinstance(module, nn.Sequential) else [module])
+        torch_ops: list[tuple[str, Any, Any]] = []
+        numpy_ops: list[tuple[str, Any, Any]] = []
+        for module in flat:
+            if isinstance(module, nn.Linear):
+                weight = module.weight.detach()
+                bias = module.bias.detach() if module.bias is not None else None
+                torch_ops.append(("linear", weight, bias))
+                weight_t = np.array(weight.numpy().T, dtype=np.float32)  # (in, out): row @ weight_t
+                bias_np = (
+                    np.array(bias.numpy(), dtype=np.float32) if bias is not None
+                    else np.zeros(weight_t.shape[1], dtype=np.float32)
+                )
+                weight_t.flags.writeable = False
+                bias_np.flags.writeable = False
+                numpy_ops.append(("linear", weight_t, bias_np))
+            elif type(module) in _ACTIVATIONS:
+                torch_fn, numpy_fn = _ACTIVATIONS[type(module)]
+                torch_ops.append(("activation", torch_fn, None))
+                numpy_ops.append(("activation", numpy_fn, None))
+            else:
+                return None
+        return _Chain(tuple(torch_ops), tuple(numpy_ops))
+
+    def torch(self, x: th.Tensor) -> th.Tensor:
+        for kind, a, b in self.torch_ops:
+            x = F.linear(x, a, b) if kind == "linear" else a(x)
+        return x
+
+    def numpy(self, x: np.ndarray) -> np.ndarray:
+        for kind, a, b in self.numpy_ops:
+            x = x @ a + b if kind == "linear" else a(x)
+        return x
+
+
+def _plain_mlp(policy: ActorCriticPolicy) -> tuple[_Chain, _Chain] | None:
+    """(actor -> logits, critic -> value) chains when the policy is a plain MLP on the flat observation."""
+    extractors = [policy.features_extractor]
+    if not policy.share_features_extractor:
+        extractors = [policy.pi_features_extractor, policy.vf_features_extractor]
+    if not all(type(e) is FlattenExtractor for e in extractors):
+        return None
+    mlp = policy.mlp_extractor
+    if not isinstance(mlp, MlpExtractor):
+        return None
+    actor = _Chain.of(mlp.policy_net, policy.action_net)
+    critic = _Chain.of(mlp.value_net, policy.value_net)
+    if actor is None or critic is None:
+        return None
+    return actor, critic
+
+
+def _torch_outputs(
+    policy: ActorCriticPolicy, obs: th.Tensor, chains: tuple[_Chain, _Chain] | None
+) -> tuple[th.Tensor, th.Tensor]:
+    """(Bernoulli logits, values) of a float32 observation batch, as ``policy.forward`` computes them."""
+    if chains is not None:
+        return chains[0].torch(obs), chains[1].torch(obs)
+    features = policy.extract_features(obs)
+    if policy.share_features_extractor:
+        latent_pi, latent_vf = policy.mlp_extractor(features)
+    else:
+        pi_features, vf_features = features
+        latent_pi = policy.mlp_extractor.forward_actor(pi_features)
+        latent_vf = policy.mlp_extractor.forward_critic(vf_features)
+    return policy.action_net(latent_pi), policy.value_net(latent_vf)
+
+
+def _bernoulli_log_prob(logits: th.Tensor, actions: th.Tensor) -> th.Tensor:
+    """Summed log-probability of ``actions``, as ``Bernoulli(logits=l).log_prob(a).sum(dim=1)`` gives it."""
+    return -F.binary_cross_entropy_with_logits(logits, actions, reduction="none").sum(dim=1)
+
+
 class BehaviourPolicy:
-    """A frozen copy of a PPO policy that samples valves for measurements; safe to share between threads.
+    """A frozen copy of a PPO policy that chooses valves for measurements; safe to share between threads.
 
     SB3's ``policy.forward`` stores the action distribution on the policy object, so two threads using one
-    policy could sample from each other's distribution. This class computes the same operations
-    (features -> actor/critic latents -> Bernoulli logits -> sample -> summed log-probability) without
-    mutating anything, so the numbers and the draws from the global torch generator are the ones
-    ``forward`` would give.
+    policy could sample from each other's distribution; it also builds a ``torch.distributions.Bernoulli``
+    and runs a dozen module calls per step, which costs far more than the arithmetic of a 6-96-96-6 MLP. This
+    class mutates nothing and has two paths:
+
+    * ``exact=True`` (lockstep runs): the same torch operations as ``forward`` on the same tensors
+      (``F.linear`` / ``torch.tanh`` / ``torch.sigmoid`` / ``torch.bernoulli`` on the global torch generator,
+      the log-probability as ``Bernoulli.log_prob`` computes it), under ``torch.inference_mode``; actions,
+      values and log-probabilities are bit-identical to ``forward``'s, and the generator draws are the ones
+      SB3's ``learn()`` would make.
+    * ``exact=False`` (the service): the same network on read-only numpy float32 copies of the weights,
+      valves drawn from this copy's own ``numpy.random.Generator`` (``seed``). Values and log-probabilities
+      agree with torch's to float32 rounding; the learner recomputes them with the torch policy before they
+      enter SB3's rollout buffer (:meth:`OnlineFineTuner._update`).
+
+    A policy that is not a plain MLP on the flat observation (another features extractor or layer type)
+    always takes a torch path through its own modules.
 
     :param policy: the policy (or PPO model) to copy
     :param version: the weights version this copy carries
     :param policy_id: the library id of the policy, if stored (for replies and logs)
+    :param exact: use the torch path (bit-identical to SB3, global torch generator)
+    :param seed: seed of the numpy generator of the fast path (None: fresh entropy)
     """
 
     def __init__(
-        self, policy: ActorCriticPolicy | PPO, version: int = 0, policy_id: int | None = None
+        self,
+        policy: ActorCriticPolicy | PPO,
+        version: int = 0,
+        policy_id: int | None = None,
+        *,
+        exact: bool = True,
+        seed: int | None = None,
     ) -> None:
         source = policy.policy if isinstance(policy, PPO) else policy
         if not isinstance(source.action_space, spaces.MultiBinary):
@@ -151,26 +273,32 @@ class BehaviourPolicy:
         self.policy = _frozen_copy(source)
         self.version = version
         self.policy_id = policy_id
+        self.exact = exact
+        self._chains = _plain_mlp(self.policy) if self.policy.device.type == "cpu" else None
+        self._rng = np.random.default_rng(None if seed is None else [seed, version])
 
-    def _latents(self, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        policy = self.policy
-        features = policy.extract_features(obs)
-        if policy.share_features_extractor:
-            return policy.mlp_extractor(features)
-        pi_features, vf_features = features
-        extractor = policy.mlp_extractor
-        return extractor.forward_actor(pi_features), extractor.forward_critic(vf_features)
+    def act(
+        self, levels: np.ndarray | list[float] | tuple[float, ...], deterministic: bool = False
+    ) -> Decision:
+        """Choose valves for one measurement.
 
-    def act(self, levels: np.ndarray | list[float] | tuple[float, ...]) -> Decision:
-        """Sample valves for one measurement (stochastic, as PPO collects its rollouts)."""
-        levels_row = np.asarray(levels, dtype=np.float64).reshape(1, N_VALVES)
-        obs = th.as_tensor(levels_row, device=self.policy.device)
-        with th.no_grad():
-            latent_pi, latent_vf = self._latents(obs)
-            values = self.policy.value_net(latent_vf)
-            distribution = Bernoulli(logits=self.policy.action_net(latent_pi))
-            actions = distribution.sample()
-            log_probs = distribution.log_prob(actions).sum(dim=1)
+        :param levels: the six measured levels
+        :param deterministic: take the mode of each valve's Bernoulli (open when its probability is over one
+            half, as SB3's ``predict(deterministic=True)``) instead of sampling; the log-probability recorded
+            is still that of the action taken
+        """
+        row = np.asarray(levels, dtype=np.float32).reshape(1, N_VALVES)
+        if self.exact or self._chains is None:
+            return self._act_torch(row, deterministic)
+        return self._act_numpy(row[0], deterministic)
+
+    def _act_torch(self, row: np.ndarray, deterministic: bool) -> Decision:
+        obs = th.from_numpy(row).to(self.policy.device)
+        with th.inference_mode():
+            logits, values = _torch_outputs(self.policy, obs, self._chains)
+            probs = th.sigmoid(logits)
+            actions = th.round(probs) if deterministic else th.bernoulli(probs)
+            log_probs = _bernoulli_log_prob(logits, actions)
         action = actions.cpu().numpy().reshape(N_VALVES)
         return Decision(
             valves=action.astype(np.int8),
@@ -179,6 +307,37 @@ class BehaviourPolicy:
             value=float(values[0, 0]),
             version=self.version,
         )
+
+    def _act_numpy(self, obs: np.ndarray, deterministic: bool) -> Decision:
+        assert self._chains is not None
+        actor, critic = self._chains
+        logits = actor.numpy(obs)
+        value = critic.numpy(obs)
+        probs = 1.0 / (1.0 + np.exp(-logits))
+        opened = probs > 0.5 if deterministic else self._rng.random(N_VALVES) < probs
+        # log p(a) = -softplus(-l) for an open valve, -softplus(l) for a closed one
+        log_prob = -float(np.logaddexp(0.0, np.where(opened, -logits, logits)).sum())
+        return Decision(
+            valves=opened.astype(np.int8),
+            action=opened.astype(np.float32),
+            log_prob=log_prob,
+            value=float(value[0]),
+            version=self.version,
+        )
+
+    def evaluate(self, levels: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(values, summed log-probabilities) of a batch of measurements and actions, with the torch policy.
+
+        :param levels: (n, 6) measurements
+        :param actions: (n, 6) actions taken
+        :return: float32 arrays of shape (n,)
+        """
+        obs = th.as_tensor(np.asarray(levels, dtype=np.float32), device=self.policy.device)
+        taken = th.as_tensor(np.asarray(actions, dtype=np.float32), device=self.policy.device)
+        with th.inference_mode():
+            logits, values = _torch_outputs(self.policy, obs, self._chains)
+            log_probs = _bernoulli_log_prob(logits, taken)
+        return values.cpu().numpy().reshape(-1), log_probs.cpu().numpy().reshape(-1)
 
     def value(self, levels: np.ndarray | list[float] | tuple[float, ...]) -> th.Tensor:
         """The critic's value of one measurement, shaped as SB3's ``predict_values(...)[0]`` (1,)."""
@@ -230,7 +389,11 @@ class OnlineFineTuner:
             raise ValueError("n_steps must be >= 1")
         self._prepare_model(model)
 
-        self._behaviour = BehaviourPolicy(model.policy, version=0, policy_id=policy_id)
+        self._seed = model.seed if isinstance(model.seed, int) else None
+        self._behaviour = self._publishable(model, 0, policy_id)
+        #: recent published copies by version, for the learner to re-evaluate the rollouts they chose
+        self._published: dict[int, BehaviourPolicy] = {0: self._behaviour}
+        self._keep_versions = max_pending_rollouts + 2
         self._lock = threading.Lock()  # guards the collection state below
         self._rollout = self._new_rollout()
         self._fill = 0
@@ -295,9 +458,14 @@ class OnlineFineTuner:
         """The published (frozen) copy answering steps now; replaced, never mutated, by each update."""
         return self._behaviour
 
-    def act(self, levels: np.ndarray | list[float] | tuple[float, ...]) -> Decision:
-        """Sample valves for one measurement with the behaviour copy (never waits for the learner)."""
-        return self._behaviour.act(levels)
+    def act(
+        self, levels: np.ndarray | list[float] | tuple[float, ...], deterministic: bool = False
+    ) -> Decision:
+        """Choose valves for one measurement with the behaviour copy (never waits for the learner).
+
+        Sampled unless ``deterministic``: a transition that PPO learns from must carry a sampled action.
+        """
+        return self._behaviour.act(levels, deterministic)
 
     def observe(
         self,
@@ -371,6 +539,9 @@ class OnlineFineTuner:
 
     # ------------------------------------------------------------------ learner
     def _learn_forever(self) -> None:
+        # One intra-op thread: a PPO update on minibatches of 64 gains little from more, and the control
+        # steps served by the same process then keep the other core (this setting is process-wide).
+        th.set_num_threads(1)
         while True:
             rollout = self._queue.get()
             if rollout is None:
@@ -386,9 +557,31 @@ class OnlineFineTuner:
                     self._in_flight -= 1
                     self._idle.notify_all()
 
+    def _publishable(self, model: PPO, version: int, policy_id: int | None) -> BehaviourPolicy:
+        """A behaviour copy of ``model``'s current weights: exact torch in lockstep, numpy otherwise."""
+        return BehaviourPolicy(model.policy, version, policy_id, exact=self.lockstep, seed=self._seed)
+
+    def _reevaluate(self, rollout: _Rollout) -> None:
+        """Replace the fast path's values and log-probabilities by the torch policy's, one batch per version.
+
+        Each transition is re-evaluated with the copy that chose it (its weights version), so PPO's ratio is
+        still taken against the behaviour policy; a version no longer kept (a learner far behind) keeps
+        the values the fast path recorded, which agree to float32 rounding.
+        """
+        for version in np.unique(rollout.versions):
+            behaviour = self._published.get(int(version))
+            if behaviour is None:
+                continue
+            rows = rollout.versions == version
+            values, log_probs = behaviour.evaluate(rollout.levels[rows], rollout.actions[rows])
+            rollout.values[rows] = values
+            rollout.log_probs[rows] = log_probs
+
     def _update(self, rollout: _Rollout) -> UpdateReport:
         """Fill SB3's rollout buffer from ``rollout``, run ``model.train()`` and publish the new weights."""
         model = self.model
+        if not self.lockstep:
+            self._reevaluate(rollout)
         buffer = model.rollout_buffer
         buffer.reset()
         for i in range(self.n_steps):
@@ -415,8 +608,11 @@ class OnlineFineTuner:
 
         new_version = self._behaviour.version + 1
         # atomic publish: one reference assignment; the old copy is never mutated
-        policy_id = self._behaviour.policy_id
-        self._behaviour = BehaviourPolicy(model.policy, version=new_version, policy_id=policy_id)
+        behaviour = self._publishable(model, new_version, self._behaviour.policy_id)
+        self._published[new_version] = behaviour
+        for old in [v for v in self._published if v <= new_version - self._keep_versions]:
+            del self._published[old]
+        self._behaviour = behaviour
         self.updates += 1
         metrics.PPO_UPDATES.inc()
         values = model.logger.name_to_value

@@ -158,3 +158,58 @@ def test_a_learner_that_falls_behind_drops_rollouts_and_counts_them() -> None:
     assert tuner.wait_idle(timeout=60)
     assert tuner.updates == 2
     tuner.close()
+
+
+def test_the_exact_behaviour_copy_gives_sb3_forward_bit_for_bit() -> None:
+    """Same seed, same measurements: the lean torch path samples, values and scores as ``policy.forward``."""
+    model = _model(seed=8)
+    behaviour = BehaviourPolicy(model, exact=True)
+    levels = np.random.default_rng(0).uniform(0.0, 1.0, size=(50, 6))
+    torch.manual_seed(123)
+    ours = [behaviour.act(row) for row in levels]
+    torch.manual_seed(123)
+    for row, decision in zip(levels, ours, strict=True):
+        with torch.no_grad():
+            actions, values, log_probs = model.policy(torch.as_tensor(row.reshape(1, 6)))
+        assert np.array_equal(decision.action, actions.numpy().reshape(6))
+        assert decision.value == float(values[0, 0]) and decision.log_prob == float(log_probs[0])
+    deterministic = [behaviour.act(row, deterministic=True).valves for row in levels]
+    expected, _ = model.predict(levels, deterministic=True)
+    assert np.array_equal(np.asarray(deterministic), expected.astype(np.int8))
+
+
+def test_the_fast_behaviour_copy_agrees_with_torch_and_its_seed_reproduces_it() -> None:
+    model = _model(seed=9)
+    exact = BehaviourPolicy(model, exact=True)
+    levels = np.random.default_rng(1).uniform(0.0, 1.0, size=(200, 6))
+    fast = [BehaviourPolicy(model, exact=False, seed=4) for _ in range(2)]
+    first = [fast[0].act(row) for row in levels]
+    second = [fast[1].act(row) for row in levels]
+    assert [d.valves.tolist() for d in first] == [d.valves.tolist() for d in second]
+    actions = np.asarray([d.action for d in first])
+    values, log_probs = exact.evaluate(levels, actions)
+    np.testing.assert_allclose([d.value for d in first], values, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose([d.log_prob for d in first], log_probs, rtol=1e-5, atol=1e-6)
+    # the open frequency follows the policy's probabilities (a sampler, not a fixed answer)
+    assert 0 < actions.sum() < actions.size
+    expected, _ = model.predict(levels, deterministic=True)
+    got = np.asarray([fast[0].act(row, deterministic=True).valves for row in levels])
+    assert np.array_equal(got, expected.astype(np.int8))
+
+
+def test_the_threaded_learner_stores_the_torch_policys_values_and_log_probs() -> None:
+    """Fast-path steps reach SB3's rollout buffer with what the torch policy computes for them."""
+    model = _model(seed=10, n_steps=32)
+    reference = BehaviourPolicy(model, exact=True)
+    tuner = OnlineFineTuner(model, lockstep=False)
+    rng = np.random.default_rng(2)
+    for _ in range(32):
+        levels = rng.uniform(0.0, 1.0, size=6)
+        tuner.observe(levels, tuner.act(levels), 1.0, levels - 0.01, False, False)
+    assert tuner.wait_idle(timeout=60) and tuner.updates == 1
+    buffer = model.rollout_buffer
+    obs, actions = buffer.observations.reshape(32, 6), buffer.actions.reshape(32, 6)
+    values, log_probs = reference.evaluate(obs, actions)
+    assert np.array_equal(buffer.values.reshape(32), values)
+    assert np.array_equal(buffer.log_probs.reshape(32), log_probs)
+    tuner.close()
