@@ -47,7 +47,9 @@ left unfinished by a stopped controller **resumes from its last checkpoint** whe
 one (same adaptation id, the checkpoint's weights and optimizer state, the remaining budget); otherwise
 (it was buffering or ranking, or no checkpoint was written yet) it is **restarted from buffering** under
 the same adaptation id (``progress.restarts`` counts restarts). Older unfinished adaptations of the same
-plant are marked ``interrupted``.
+plant are marked ``interrupted``. The checkpoint's figures (``progress.checkpoint_steps`` and
+``checkpoint_updates``) are kept in memory and carried by every later progress write, so a second stop before
+the next checkpoint resumes from the same checkpoint with the same remaining budget.
 
 A plant with no policy at all (an empty library) answers with all valves closed, the runner's safe
 command, and a fault event for it fails at once with an error that says to train a nominal policy.
@@ -356,6 +358,10 @@ class _Adaptation:
     finishing: bool = False
     restarts: int = 0
     checkpoint_ref: IdRef | None = None
+    #: fine-tuning steps and updates of the checkpoint the library row links to (None: no checkpoint yet);
+    #: set by the outbox's writer once that checkpoint is written, and carried by every progress write
+    checkpoint_steps: int | None = None
+    checkpoint_updates: int | None = None
 
     @property
     def buffer_fill(self) -> int:
@@ -367,8 +373,9 @@ class _Adaptation:
         )
 
     def progress(self) -> dict[str, Any]:
+        """The adaptation's ``progress`` JSON (what a restart resumes from: budget, checkpoint figures)."""
         tuner = self.tuner
-        return {
+        progress = {
             "event_id": self.event_id,
             "diagnosis": self.diagnosis,
             "extant_policy_id": self.extant_policy_id,
@@ -380,6 +387,10 @@ class _Adaptation:
             "restarts": self.restarts,
             "curve": list(self.curve),
         }
+        if self.checkpoint_steps is not None:
+            progress["checkpoint_steps"] = self.checkpoint_steps
+            progress["checkpoint_updates"] = self.checkpoint_updates
+        return progress
 
 
 @dataclass(frozen=True)
@@ -819,9 +830,27 @@ class PlantController:
             {"steps": adaptation.steps_offset + report.timesteps, "mean_reward": report.rollout_reward}
         )
         updates = adaptation.updates_offset + report.updates
-        self._update_adaptation(adaptation, key=f"progress-{id(adaptation)}", progress=adaptation.progress())
+        self._write_progress(adaptation)
         if updates % self.hub.settings.checkpoint_every == 0 and adaptation.tuner is not None:
             self._checkpoint(adaptation, adaptation.tuner, updates, report.timesteps)
+
+    def _write_progress(self, adaptation: _Adaptation) -> None:
+        """Queue a progress write built when the writer applies it (so it names the latest checkpoint).
+
+        Queued progress writes replace one another (only the latest matters). Building the JSON at apply
+        time keeps ``checkpoint_steps``/``checkpoint_updates`` consistent with the row's
+        ``checkpoint_policy_id``: both are written by the one writer thread, in order.
+        """
+        ref = adaptation.ref
+
+        def work(store: LibraryStore) -> AdaptationRecord | None:
+            if ref.value is None:
+                return None
+            return store.update_adaptation(ref.value, progress=adaptation.progress())
+
+        self.hub.outbox.submit(
+            f"progress of adaptation {ref.id} of {self.plant_id}", work, key=f"progress-{id(adaptation)}"
+        )
 
     def _checkpoint(
         self, adaptation: _Adaptation, tuner: OnlineFineTuner, updates: int, timesteps: int
@@ -829,7 +858,8 @@ class PlantController:
         """Save the weights just updated as a ``checkpoint`` policy and link it from the adaptation."""
         content = serialization.model_to_bytes(tuner.model)
         progress = adaptation.progress()
-        progress["checkpoint_steps"] = adaptation.steps_offset + timesteps
+        checkpoint_steps = adaptation.steps_offset + timesteps
+        progress["checkpoint_steps"] = checkpoint_steps
         progress["checkpoint_updates"] = updates
         ref, parent, fault = adaptation.ref, adaptation.chosen_policy_id, self._library_fault(adaptation)
         name = self._policy_name(adaptation) + "-checkpoint"
@@ -843,6 +873,8 @@ class PlantController:
                 training={"plant_id": plant_id, "adaptation_id": ref.value, **_summary(progress)},
             )
             store.update_adaptation(ref.value, checkpoint_policy_id=record.id, progress=progress)
+            # from now on every progress write names this checkpoint (the writer applies them in order)
+            adaptation.checkpoint_steps, adaptation.checkpoint_updates = checkpoint_steps, updates
             return record.id
 
         self.hub.outbox.submit(f"checkpoint of adaptation {ref.id}", work, key=f"checkpoint-{id(adaptation)}")
@@ -953,6 +985,8 @@ class PlantController:
         if record.status == "adapting" and record.checkpoint_policy_id is not None:
             adaptation.steps_offset = int(progress.get("checkpoint_steps", 0))
             adaptation.updates_offset = int(progress.get("checkpoint_updates", 0))
+            adaptation.checkpoint_steps = adaptation.steps_offset
+            adaptation.checkpoint_updates = adaptation.updates_offset
             adaptation.curve = [p for p in adaptation.curve if p.get("steps", 0) <= adaptation.steps_offset]
             logger.info(
                 "plant %s: resuming adaptation %d from checkpoint %d (%d of %d steps done)", self.plant_id,

@@ -291,6 +291,59 @@ def test_a_restarted_hub_resumes_plants_and_adaptations_from_their_checkpoint(
     assert store.get_active_policy(plant_id) == result.id
 
 
+@pytest.mark.parametrize(
+    ("checkpoint_every", "updates_before_crash", "checkpointed_updates"),
+    [(1, 1, 1), (2, 3, 2)],
+    ids=["crash-again-right-after-resuming", "update-after-the-checkpoint"],
+)
+def test_a_second_crash_before_the_next_checkpoint_resumes_with_the_right_budget(
+    store: LibraryStore, library: dict[str, int], hub_factory, checkpoint_every: int,
+    updates_before_crash: int, checkpointed_updates: int,
+) -> None:
+    """The checkpoint's step and update counts survive the progress writes that follow it.
+
+    A resumed adaptation writes its progress as it starts, and every PPO update writes progress; neither
+    may lose which steps the checkpoint had done, or a second crash would resume with the wrong budget.
+    """
+    plant_id = _plant_id()
+    budget = 5 * ROLLOUT
+    first_hub = hub_factory(finetune_steps=budget, checkpoint_every=checkpoint_every)
+    controller = first_hub.get(plant_id)
+    loop = PlantLoop(controller, seed=7)
+    loop.inject(LEAK_1)
+    adaptation_id = controller.fault_event("crash-twice", LEAK_1.to_dict())
+    loop.run(101 + updates_before_crash * ROLLOUT + 50)
+    assert controller.snapshot()["finetune"]["updates"] == updates_before_crash
+    first_hub.close()
+
+    second_hub = hub_factory(finetune_steps=budget, checkpoint_every=checkpoint_every)
+    resumed = second_hub.get(plant_id, create=False)
+    assert resumed.snapshot()["finetune"]["steps"] == checkpointed_updates * ROLLOUT
+    loop.controller = resumed
+    loop.run(ROLLOUT // 2)  # no update, so no new checkpoint, before the second crash
+    second_hub.close()
+    progress = store.get_adaptation(adaptation_id).progress
+    assert progress["checkpoint_steps"] == checkpointed_updates * ROLLOUT
+    assert progress["checkpoint_updates"] == checkpointed_updates
+
+    third_hub = hub_factory(finetune_steps=budget, checkpoint_every=checkpoint_every)
+    again = third_hub.get(plant_id, create=False)
+    finetune = again.snapshot()["finetune"]
+    assert again.mode is Mode.ADAPTING and again.adaptation_id == adaptation_id
+    assert finetune["steps"] == checkpointed_updates * ROLLOUT
+    assert finetune["updates"] == checkpointed_updates
+    loop.controller = again
+    remaining = budget - checkpointed_updates * ROLLOUT
+    loop.run(remaining - 1)
+    assert again.mode is Mode.ADAPTING  # one step of the budget is left
+    loop.run(20)
+    assert again.mode is Mode.NOMINAL
+    assert third_hub.flush(timeout=60)
+    record = store.get_adaptation(adaptation_id)
+    assert record.status == "completed" and record.progress["steps"] == budget
+    assert record.progress["updates"] == budget // ROLLOUT
+
+
 def test_an_adaptation_interrupted_before_its_first_checkpoint_restarts_from_buffering(
     store: LibraryStore, library: dict[str, int], hub_factory
 ) -> None:
