@@ -9,18 +9,25 @@ Modes of a plant (:class:`Mode`)::
        ^                                                                                  |
        +----------------- budget spent: fine-tuned policy consolidated -------------------+
 
-* **nominal** -- the plant's active policy answers every step.
-* **buffering** -- after a fault event, the extant (active) policy keeps control and ``N``
-  (``settings.buffer_steps``) transitions are buffered with its log-probabilities.
+* **nominal** -- the plant's active policy answers every step with its *deterministic* action: each
+  valve takes the mode of its Bernoulli (open when its probability is over one half, as SB3's
+  ``predict(deterministic=True)``). A deployed controller flies the plant with the policy's best guess;
+  exploration noise is only worth its cost while something learns from it.
+* **buffering** -- after a fault event, the extant (active) policy keeps control, now *sampling* its
+  actions, and ``N`` (``settings.buffer_steps``) transitions are buffered with the log-probabilities of the
+  actions taken (the scorers weigh the buffer by them, so they must be those of a sampled action).
 * **ranking** -- a worker thread scores the library's active policies plus the extant one with the
   configured scorer (``settings.scorer``) on the buffer, records every score in the adaptation, and loads
   the best; the extant policy keeps answering meanwhile. When the library holds a policy for exactly the
   diagnosed fault, that policy is reused directly: there is no buffering or ranking (the adaptation's
   scorer reads ``exact-match``) and the plant is in this mode only while it loads.
-* **adapting** -- the chosen policy controls the plant and is fine-tuned online
+* **adapting** -- the chosen policy controls the plant, sampling its actions (PPO is on-policy: the rollout
+  must hold actions drawn from the policy whose log-probabilities it stores), and is fine-tuned online
   (:class:`service.reuse.online.OnlineFineTuner`, the one PPO configuration the policy was trained with)
-  for ``settings.finetune_steps`` transitions. Every ``settings.checkpoint_every`` PPO updates its weights
-  are saved to the library with status ``checkpoint`` (not a candidate) and linked from the adaptation.
+  for ``settings.finetune_steps`` transitions. Ranking, and the last steps of an adaptation while it is
+  consolidated (whose transitions feed nothing), answer with the deterministic action, as nominal does.
+  Every ``settings.checkpoint_every`` PPO updates its weights are saved to the library with status
+  ``checkpoint`` (not a candidate) and linked from the adaptation.
   When the budget is spent the fine-tuned policy is consolidated into the library in one transaction
   (parent = the chosen policy, fault = the diagnosis, or the ``unknown`` fault when the event named none),
   becomes the plant's active policy, and the plant returns to nominal.
@@ -327,6 +334,7 @@ class _Pending:
     levels: np.ndarray
     decision: Decision
     from_tuner: bool
+    sampled: bool = True  # drawn from the policy's distribution (not its deterministic action)
 
 
 @dataclass
@@ -544,7 +552,8 @@ class PlantController:
         if adaptation is None:
             return
         done = bool(req.terminated or req.truncated)
-        if self._mode is Mode.BUFFERING:
+        if self._mode is Mode.BUFFERING and pending.sampled:
+            # (a command given in nominal mode, just before the fault event, was not sampled: left out)
             adaptation.levels.append(pending.levels)
             adaptation.valves.append(valves.astype(np.float64))
             adaptation.rewards.append(float(reward))
@@ -568,18 +577,20 @@ class PlantController:
         adaptation = self._adaptation
         tuner = adaptation.tuner if adaptation is not None and self._mode is Mode.ADAPTING else None
         if tuner is not None and not adaptation.finishing:  # type: ignore[union-attr]
-            decision, from_tuner = tuner.act(levels), True
+            decision, from_tuner, sampled = tuner.act(levels), True, True  # PPO learns from it
             policy_id = adaptation.chosen_policy_id  # type: ignore[union-attr]
         elif tuner is not None:
-            decision, from_tuner = tuner.act(levels), False
+            decision, from_tuner, sampled = tuner.act(levels, deterministic=True), False, False
             policy_id = adaptation.chosen_policy_id  # type: ignore[union-attr]
         elif self._actor is not None:
-            decision, from_tuner = self._actor.act(levels), False
+            # sampled only while buffering (the scorers need the log-probabilities of sampled actions)
+            sampled = self._mode is Mode.BUFFERING
+            decision, from_tuner = self._actor.act(levels, deterministic=not sampled), False
             policy_id = self._active_policy.value
         else:
             return StepReply(req.seq, list(CLOSED_VALVES), None, self._mode)
         if not (req.terminated or req.truncated):
-            self._pending = _Pending(req.seq, req.episode, levels, decision, from_tuner)
+            self._pending = _Pending(req.seq, req.episode, levels, decision, from_tuner, sampled)
         return StepReply(req.seq, [int(v) for v in decision.valves], policy_id, self._mode)
 
     def _set_mode(self, mode: Mode) -> None:

@@ -7,11 +7,17 @@ own ``RolloutBuffer`` + ``compute_returns_and_advantage`` + ``PPO.train()``.
 
 Two roles, two threads:
 
-* **behaviour copy** -- a frozen copy of the policy network that answers every control step under
-  ``torch.no_grad()`` (the actor samples the valves; the critic's value and the action's log-probability are
-  kept with the transition, as PPO needs them). It is replaced, never mutated: the learner builds a new copy
-  and publishes it with a single reference assignment, together with its *weights version*, so a step
-  always sees one consistent set of weights. Every transition carries the version that chose it.
+* **behaviour copy** -- a frozen copy of the policy network that answers every control step
+  (:class:`BehaviourPolicy`: the actor samples the valves, or takes their mode when asked for the
+  deterministic action; the critic's value and the action's log-probability are kept with the transition,
+  as PPO needs them). In lockstep it runs SB3's torch operations; otherwise a numpy copy of the small MLP
+  answers in a few tens of microseconds and the learner re-evaluates each rollout's values and
+  log-probabilities with the torch copy of the version that chose them, in one batch per version, before
+  they enter SB3's rollout buffer. A copy is replaced, never mutated: the learner builds a new one
+  (torch and numpy weights together) and publishes it with a single reference assignment, with its
+  *weights version*, so a step always sees one consistent set of weights. Every transition carries the
+  version that chose it. The learner thread sets torch to one intra-op thread (process-wide), so an
+  update leaves a core to the control steps.
 * **learner** -- when ``n_steps`` transitions have been observed, the rollout goes through a bounded queue
   to a learner thread that fills SB3's rollout buffer, bootstraps from the value of the last observation,
   runs ``model.train()`` and publishes the new weights (version + 1). The control thread never waits: if
@@ -20,11 +26,12 @@ Two roles, two threads:
 
 ``lockstep=True`` runs the update in the calling thread at the moment the rollout completes. With the same
 seed and the same data this reproduces SB3's ``learn()`` bit for bit (see tests/controller/test_online.py):
-actions are sampled through the same ``policy.forward`` on the global torch generator, the rollout buffer's
-minibatch permutation draws from the global numpy generator at the same moments, a time-limit truncation adds
-``gamma * V(terminal observation)`` to the reward exactly as SB3 does (its issue #633), the first transition
-and every transition after an episode end are marked as episode starts, and the learning-rate / clip-range
-progress is advanced from the step count and the budget (``total_timesteps``) the same way.
+actions are sampled with the same torch operations as ``policy.forward`` on the global torch generator, the
+rollout buffer's minibatch permutation draws from the global numpy generator at the same moments, a
+time-limit truncation adds ``gamma * V(terminal observation)`` to the reward exactly as SB3 does (its issue
+#633), the first transition and every transition after an episode end are marked as episode starts, and the
+learning-rate / clip-range progress is advanced from the step count and the budget (``total_timesteps``) the
+same way.
 
 Transitions must be contiguous: ``observe`` is called once per step, in order, with the ``next_levels`` of
 one call being the ``levels`` of the next unless that transition ended the episode.

@@ -344,6 +344,43 @@ def test_a_second_crash_before_the_next_checkpoint_resumes_with_the_right_budget
     assert record.progress["updates"] == budget // ROLLOUT
 
 
+def test_nominal_flies_the_deterministic_action_and_buffering_samples(
+    store: LibraryStore, library: dict[str, int], hub_factory
+) -> None:
+    """Nominal answers are the policy's mode (SB3's deterministic predict); buffered actions are sampled."""
+    hub = hub_factory(buffer_steps=400)
+    controller = hub.get(_plant_id())
+    policy = store.load_policy(library["nominal"])
+    rng = np.random.default_rng(3)
+    levels = rng.uniform(0.05, 0.95, size=(200, 6))
+    seq = 0
+    nominal = []
+    for row in levels:
+        nominal.append(controller.step(StepRequest(seq, 0, tuple(row), 0.0)).valves)
+        seq += 1
+    expected, _ = policy.predict(levels, deterministic=True)
+    assert nominal == expected.astype(int).tolist()
+
+    controller.fault_event("sampling", LEAK_1.to_dict())
+    assert controller.mode is Mode.BUFFERING
+    buffered = []
+    for row in levels:
+        reply = controller.step(StepRequest(seq, 0, tuple(row), 0.0))
+        assert reply.mode is Mode.BUFFERING
+        buffered.append(reply.valves)
+        seq += 1
+    assert buffered != nominal  # drawn from each valve's Bernoulli, not its mode
+    # the buffer holds the sampled transitions only (not the one the last nominal command began; the last
+    # buffering command is still pending), with the log-probabilities of the actions taken
+    adaptation = controller._adaptation
+    assert adaptation is not None and adaptation.buffer_fill == len(levels) - 1
+    with torch.no_grad():
+        obs = torch.as_tensor(levels[:-1])
+        taken = torch.as_tensor(np.asarray(buffered[:-1], dtype=np.float32))
+        expected_log_probs = policy.policy.get_distribution(obs).log_prob(taken).numpy()
+    np.testing.assert_allclose(adaptation.log_probs, expected_log_probs, rtol=1e-5, atol=1e-6)
+
+
 def test_an_adaptation_interrupted_before_its_first_checkpoint_restarts_from_buffering(
     store: LibraryStore, library: dict[str, int], hub_factory
 ) -> None:
