@@ -29,7 +29,9 @@ def _trained(faults, steps: int, seed: int, workers: int):
     models = {}
     for index, result in train_many(jobs, workers=workers):
         models[faults[index].key] = (load_ppo(result.artifact), steps)
-        print(f"  trained {faults[index].name} in {result.summary['wall_s']:.0f} s", flush=True)
+        selection = result.summary.get("selection")
+        chosen = f", checkpoint at step {selection['step']}" if selection else ""
+        print(f"  trained {faults[index].name} in {result.summary['wall_s']:.0f} s{chosen}", flush=True)
     return models
 
 

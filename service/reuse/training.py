@@ -24,6 +24,24 @@ nominal plant (benchmarks/tune_ppo.py; figures in the README), and explains why 
   activity) and only then the pairs: at 40,000 steps 8 of the 17 library policies were still below a
   rule baseline, at 80,000-120,000 the failing ones beat both.
 - entropy: 0.01 is kept; 0.05-0.1 kept the valves random for longer and ended below closed valves.
+- ``initial_open_probability`` = 0.08, "closed by default": SB3 starts each Bernoulli valve at p = 1/2
+  (random valves, which pay activity), so PPO first spends updates unlearning "open".
+  :func:`closed_by_default` sets the actor's output bias to logit(0.08) (its weights keep SB3's
+  orthogonal gain 0.01), so the untrained policy's deterministic action is all valves closed and
+  exploration is occasional openings. Only freshly built policies get it; loaded weights replace it.
+  The entropy bonus pulls p back towards 1/2 (the mean open probability was 0.1-0.35 after 100,000
+  steps); with ``ent_coef`` 0 or a lower learning rate (5e-4) the policies collapsed to closed valves
+  (leaks-1 stayed at 297.6, closed), so 0.01 stays. On its own the prior fixed 1 of the 5 faults that
+  failed at 100,000 steps (valves25-1: 489.1 against closed 485.4; nominal 481.4, valves25-4 475.3,
+  valves50-2 452.3, valves50-4 470.4 still failed).
+- checkpoint selection, ``select_every`` = 5,000 steps: the return of a policy wanders by +-10 between
+  updates (valves50-2: 471.8 at 60,000 steps, 452.3 at 100,000), so training keeps the weights with the
+  best deterministic return on ``select_episodes`` = 10 validation episodes (seeds from
+  :data:`VALIDATION_SEED`, disjoint from the evaluation episodes; the untrained policy is not a
+  candidate). With the prior, it fixed valves25-4 (486.5), valves50-2 (479.7) and valves50-4 (475.6).
+  Nominal and valves25-1 remain within a few points of closed valves and seed-sensitive (nominal
+  483.6 / 485.0 / 487.8 for seeds 0 / 1 / 2, against 485.0 closed): on them closed valves are
+  near-optimal and the gain is a few rare openings.
 
 Evaluation (:func:`evaluate`) is deterministic: a valve is open when the policy's Bernoulli probability
 exceeds 1/2 (SB3's ``deterministic=True``), the same for every fault, over seeded episodes shared by all
@@ -53,7 +71,7 @@ from typing import Any
 import numpy as np
 import torch
 from stable_baselines3 import PPO
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecMonitor
 from torch import nn
 
@@ -66,6 +84,8 @@ ROLLOUT_STEPS = 500
 #: Seeds of the evaluation episodes: episode i is reset with seed EVAL_SEED + i.
 EVAL_SEED = 10_000
 EVAL_EPISODES = 10
+#: Seeds of the validation episodes that pick a training checkpoint (disjoint from the EVAL_SEED ones).
+VALIDATION_SEED = 20_000
 
 PPO_CONFIG: dict[str, Any] = {
     "learning_rate": 1e-3,
@@ -84,6 +104,9 @@ PPO_CONFIG: dict[str, Any] = {
     "net_arch": {"pi": [96, 96], "vf": [96, 96]},
     "activation": "tanh",
     "total_steps": 100_000,
+    "initial_open_probability": 0.08,
+    "select_every": 5_000,
+    "select_episodes": 10,
 }
 
 _ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU}
@@ -173,7 +196,31 @@ def make_ppo(env: Any, seed: int = 0, **overrides: Any) -> PPO:
         _init_setup_model=env is not None,
         **kwargs,
     )
+    if env is not None and config["initial_open_probability"] is not None:
+        closed_by_default(model, float(config["initial_open_probability"]))
     return model
+
+
+def closed_by_default(model: PPO, open_probability: float) -> None:
+    """Start ``model``'s valves closed: every valve's Bernoulli opens with ``open_probability``.
+
+    Sets the bias of the actor's output layer (``action_net``, one logit per valve) to
+    ``log(p / (1 - p))``. Its weights stay SB3's orthogonal initialisation with gain 0.01, so the logits
+    hardly depend on the levels and every valve starts open with about ``p`` whatever the state: the
+    untrained policy's deterministic action is all valves closed, and exploration is occasional openings.
+    :func:`make_ppo` calls this only for a freshly initialised policy; weights loaded afterwards (a
+    library policy, fine-tuning) replace it.
+
+    :raises ValueError: unless 0 < ``open_probability`` < 1
+    """
+    if not 0.0 < open_probability < 1.0:
+        raise ValueError(f"initial_open_probability must be in (0, 1), got {open_probability}")
+    action_net = model.policy.action_net
+    if not isinstance(action_net, nn.Linear):  # pragma: no cover - SB3's MultiBinary head is Linear
+        raise TypeError(f"expected a linear action head, got {type(action_net).__name__}")
+    logit = float(np.log(open_probability / (1.0 - open_probability)))
+    with torch.no_grad():
+        action_net.bias.fill_(logit)
 
 
 def _has_monitor(env: VecEnv) -> bool:
@@ -264,6 +311,50 @@ class _Progress(BaseCallback):
             self.report(int(self.num_timesteps))
 
 
+class _BestCheckpoint(BaseCallback):
+    """Keeps the policy weights with the best deterministic return on the validation episodes.
+
+    Every ``every`` environment steps (and once more after the last update, :meth:`finish`) the policy
+    is evaluated on ``episodes`` episodes seeded from :data:`VALIDATION_SEED`; the best weights so far
+    are kept. The untrained policy is not a candidate: what is selected has learned.
+    """
+
+    def __init__(self, fault: Any, every: int, episodes: int) -> None:
+        super().__init__()
+        self.fault = fault
+        self.every = int(every)
+        self.episodes = int(episodes)
+        self.next_at = self.every
+        self.best_return = -np.inf
+        self.best_step = 0
+        self.best_state: dict[str, Any] | None = None
+        self.history: list[tuple[int, float]] = []
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        if self.num_timesteps >= self.next_at:
+            self._consider()
+            while self.next_at <= self.num_timesteps:
+                self.next_at += self.every
+
+    def _consider(self) -> None:
+        value = evaluate(self.model, self.fault, episodes=self.episodes, seed=VALIDATION_SEED)["mean_return"]
+        self.history.append((int(self.model.num_timesteps), float(value)))
+        if value > self.best_return:
+            self.best_return = float(value)
+            self.best_step = int(self.model.num_timesteps)
+            self.best_state = copy.deepcopy(self.model.policy.state_dict())
+
+    def finish(self) -> None:
+        """Evaluate the final weights too, then load the best weights into the model."""
+        if not self.history or self.history[-1][0] != self.model.num_timesteps:
+            self._consider()
+        if self.best_state is not None:
+            self.model.policy.load_state_dict(self.best_state)
+
+
 def _fault_object(fault: Any) -> Any:
     from simulator.faults import CATALOGUE, parse_fault
 
@@ -299,8 +390,16 @@ def train_policy(
     env = FuelTanksVecEnv(int(full_config["n_envs"]), faults=fault_obj, seed=seed)
     model = make_ppo(env, seed=seed, **{k: v for k, v in overrides.items() if k != "n_envs"})
     callback = _Progress(progress)
+    callbacks: list[BaseCallback] = [callback]
+    selector = None
+    if full_config["select_every"]:
+        selector = _BestCheckpoint(fault_obj, int(full_config["select_every"]),
+                                   int(full_config["select_episodes"]))
+        callbacks.append(selector)
     started = time.perf_counter()
-    model.learn(total_timesteps=budget, callback=callback, progress_bar=False)
+    model.learn(total_timesteps=budget, callback=CallbackList(callbacks), progress_bar=False)
+    if selector is not None:
+        selector.finish()
     wall = time.perf_counter() - started
     evaluation = evaluate(model, fault_obj, episodes=evaluate_episodes)
     summary = {
@@ -317,6 +416,9 @@ def train_policy(
         "mean_return": evaluation["mean_return"],
         "evaluation": {k: evaluation[k] for k in ("mean_return", "std_return", "episodes", "seed")},
     }
+    if selector is not None:
+        summary["selection"] = {"step": selector.best_step, "validation_return": selector.best_return,
+                                "validation_seed": VALIDATION_SEED, "history": selector.history}
     env.close()
     return model, summary
 

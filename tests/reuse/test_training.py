@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 from stable_baselines3.common.vec_env import VecMonitor
 from typer.testing import CliRunner
 
@@ -11,6 +12,7 @@ from service.reuse.rules import ClosedValves, ModelPredictive, RandomValves, mak
 from service.reuse.training import (
     PPO_CONFIG,
     REWARD_SCALE,
+    VALIDATION_SEED,
     ScaledReward,
     TrainJob,
     config_hash,
@@ -37,6 +39,32 @@ def test_make_ppo_builds_the_one_configuration() -> None:
     assert make_ppo(FuelTanksVecEnv(1, seed=0), seed=0).n_steps == 500
     with pytest.raises(ValueError, match="unknown PPO settings"):
         make_ppo(FuelTanksVecEnv(1, seed=0), seed=0, learning_rat=1e-3)
+
+
+def test_a_fresh_policy_starts_with_its_valves_closed() -> None:
+    env = FuelTanksVecEnv(PPO_CONFIG["n_envs"], seed=0)
+    model = make_ppo(env, seed=0)
+    levels = env.reset()
+    with torch.no_grad():
+        probs = model.policy.get_distribution(model.policy.obs_to_tensor(levels)[0]).distribution.probs
+    np.testing.assert_allclose(probs.numpy(), PPO_CONFIG["initial_open_probability"], atol=0.01)
+    actions, _ = model.predict(levels, deterministic=True)
+    assert not actions.any()
+    # without the prior SB3's initialisation opens each valve with probability 1/2
+    plain = make_ppo(env, seed=0, initial_open_probability=None)
+    with torch.no_grad():
+        plain_probs = plain.policy.get_distribution(plain.policy.obs_to_tensor(levels)[0]).distribution.probs
+    np.testing.assert_allclose(plain_probs.numpy(), 0.5, atol=0.01)
+    with pytest.raises(ValueError, match="initial_open_probability"):
+        make_ppo(env, seed=0, initial_open_probability=1.0)
+
+
+def test_a_stored_policy_keeps_its_weights_when_loaded() -> None:
+    from library_store.serialization import load_ppo, model_to_bytes
+
+    trained = make_ppo(FuelTanksVecEnv(2, seed=0), seed=0, initial_open_probability=0.5)
+    loaded = load_ppo(model_to_bytes(trained))
+    np.testing.assert_array_equal(loaded.policy.action_net.bias.detach().numpy(), 0.0)
 
 
 def test_rewards_reach_ppo_scaled_while_episode_returns_stay_in_plant_units() -> None:
@@ -94,14 +122,21 @@ def test_config_hash_depends_on_configuration_and_budget() -> None:
 
 @pytest.mark.slow
 def test_short_training_improves_on_the_untrained_policy() -> None:
-    untrained = make_ppo(FuelTanksVecEnv(PPO_CONFIG["n_envs"], seed=0), seed=0)
-    before = evaluate(untrained, None, episodes=5)
-    model, summary = train_policy(None, steps=15_000, seed=0, evaluate_episodes=5)
-    after = evaluate(model, None, episodes=5)
+    # on a leak, where closed valves (the untrained policy's deterministic action) lose a lot
+    untrained = make_ppo(FuelTanksVecEnv(PPO_CONFIG["n_envs"], faults="leaks-1", seed=0), seed=0)
+    before = evaluate(untrained, "leaks-1", episodes=5)
+    model, summary = train_policy("leaks-1", steps=20_000, seed=0, evaluate_episodes=5)
+    after = evaluate(model, "leaks-1", episodes=5)
     assert after["mean_return"] > before["mean_return"] + 5
     assert summary["evaluation"]["mean_return"] == pytest.approx(after["mean_return"])
-    assert summary["steps"] >= 15_000 and summary["curve"]
-    assert summary["fault_key"] == "nominal"
+    assert summary["steps"] >= 20_000 and summary["curve"]
+    assert summary["fault_key"] == "leaks-1"
+    # the model holds the checkpoint that was best on the validation episodes
+    selection = summary["selection"]
+    assert 0 < selection["step"] <= summary["steps"]
+    assert selection["validation_return"] == max(v for _, v in selection["history"])
+    validation = evaluate(model, "leaks-1", episodes=PPO_CONFIG["select_episodes"], seed=VALIDATION_SEED)
+    assert validation["mean_return"] == pytest.approx(selection["validation_return"])
 
 
 @pytest.mark.slow
