@@ -131,13 +131,20 @@ def ppo_updates(server: LiveServer) -> float:
     return float(match.group(1)) if match else 0.0
 
 
-def feed_adapting_plant(base_url: str, api_key: str, plant_id: str, stop_after_s: float) -> None:
-    """Keep an adapting plant stepping as fast as it answers, so PPO updates keep running."""
+def feed_adapting_plant(
+    base_url: str, api_key: str, plant_id: str, stop_after_s: float, rate_hz: float = 0.0
+) -> None:
+    """Keep an adapting plant stepping (as fast as it answers, or at ``rate_hz``), so PPO updates run."""
     ws_url = base_url.replace("http://", "ws://") + f"/v1/plants/{plant_id}/stream"
-    deadline = time.monotonic() + stop_after_s
+    began = time.monotonic()
+    deadline = began + stop_after_s
     seq = 1_000_000
     with connect(ws_url, additional_headers={API_KEY_HEADER: api_key}) as websocket:
         while time.monotonic() < deadline:
+            if rate_hz > 0:
+                tick = began + (seq - 1_000_000) / rate_hz
+                if tick > time.monotonic():
+                    time.sleep(tick - time.monotonic())
             websocket.send(json.dumps(message(seq, wobble(seq))))
             websocket.recv()
             seq += 1
@@ -231,6 +238,11 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--database-url", default=None)
     parser.add_argument("--fleet-transport", choices=("http", "ws", "both"), default="both")
+    parser.add_argument(
+        "--feed-rate", type=float, default=0.0,
+        help="steps/s fed to the adapting plant during the update runs (0: as fast as it answers, which "
+        "also loads the event loop; e.g. 1000 isolates the interference of the PPO updates)",
+    )
     args = parser.parse_args()
 
     with tempfile.TemporaryDirectory(prefix="ftc-bench-") as workdir:
@@ -250,7 +262,7 @@ def main() -> None:
             before = ppo_updates(server)
             feeder = multiprocessing.get_context("spawn").Process(
                 target=feed_adapting_plant,
-                args=(server.base_url, server.api_key, "learner", 3600.0),
+                args=(server.base_url, server.api_key, "learner", 3600.0, args.feed_rate),
                 daemon=True,
             )
             feeder.start()
@@ -260,7 +272,11 @@ def main() -> None:
             finally:
                 feeder.terminate()
                 feeder.join()
-            print(f"[during PPO updates] {ppo_updates(server) - before:.0f} PPO updates ran in the window")
+            feed = f"fed at {args.feed_rate:.0f} steps/s" if args.feed_rate else "fed as fast as it answers"
+            print(
+                f"[during PPO updates] {ppo_updates(server) - before:.0f} PPO updates ran in the window "
+                f"(adapting plant {feed})"
+            )
 
             transports = ("http", "ws") if args.fleet_transport == "both" else (args.fleet_transport,)
             for transport in transports:

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import copy
 import logging
+import os
 import queue
 import threading
 from collections.abc import Callable
@@ -63,6 +64,18 @@ from service import metrics
 logger = logging.getLogger(__name__)
 
 N_VALVES = 6
+#: Nice increment of a learner thread (Linux applies it per thread): under CPU contention the kernel
+#: favours the threads answering control steps over a PPO update, which only has to finish in time.
+LEARNER_NICE = 5
+
+
+def _lower_thread_priority(increment: int) -> None:
+    """Raise the calling thread's nice value by ``increment`` (Linux; a no-op where unsupported)."""
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + increment)
+    except (AttributeError, OSError):  # not Linux, or not permitted: keep the default priority
+        logger.debug("could not lower the learner thread's priority")
 
 
 @dataclass(frozen=True)
@@ -549,6 +562,7 @@ class OnlineFineTuner:
         # One intra-op thread: a PPO update on minibatches of 64 gains little from more, and the control
         # steps served by the same process then keep the other core (this setting is process-wide).
         th.set_num_threads(1)
+        _lower_thread_priority(LEARNER_NICE)
         while True:
             rollout = self._queue.get()
             if rollout is None:
