@@ -130,7 +130,7 @@ def test_short_training_improves_on_the_untrained_policy() -> None:
     assert after["mean_return"] > before["mean_return"] + 5
     assert summary["evaluation"]["mean_return"] == pytest.approx(after["mean_return"])
     assert summary["steps"] >= 20_000 and summary["curve"]
-    assert summary["fault_key"] == "leaks-1"
+    assert summary["fault"] == "leaks-1"
     # the model holds the checkpoint that was best on the validation episodes
     selection = summary["selection"]
     assert 0 < selection["step"] <= summary["steps"]
