@@ -114,6 +114,8 @@ RECENT_STEPS = 100
 #: for it, which sets the latency tail during an update. Lowering it is process-wide and costs the learner
 #: a little throughput (more GIL hand-offs).
 SWITCH_INTERVAL_S = 0.0005
+#: Longest wait, at shutdown, for the PPO updates still running (all plants together).
+LEARNER_JOIN_S = 10.0
 FINAL_STATUSES = frozenset({"completed", "superseded", "interrupted", "failed"})
 UNKNOWN_FAULT_NAME = "unknown"
 CLOSED_VALVES = [0, 0, 0, 0, 0, 0]
@@ -1019,14 +1021,19 @@ class PlantController:
         self._update_adaptation(adaptation, status=status, scorer=scorer, progress=adaptation.progress())
         self._begin(adaptation, exact)
 
-    def close(self) -> None:
-        """Stop this plant's background work (an adaptation in progress stays unfinished in the library)."""
+    def close(self) -> OnlineFineTuner | None:
+        """Stop this plant's background work (an adaptation in progress stays unfinished in the library).
+
+        :return: the stopped tuner, whose learner may still be finishing an update (join it before exit)
+        """
         with self._lock:
             adaptation = self._adaptation
             if adaptation is not None:
                 adaptation.token = -1
                 if adaptation.tuner is not None:
                     adaptation.tuner.close(wait=False)
+                    return adaptation.tuner
+        return None
 
 
 def _summary(progress: dict[str, Any]) -> dict[str, Any]:
@@ -1247,8 +1254,12 @@ class ControllerHub:
         """Stop the plants' background work and flush the outbox (for up to ``timeout`` seconds)."""
         with self._lock:
             plants = list(self._plants.values())
-        for controller in plants:
-            controller.close()
+        tuners = [tuner for tuner in (controller.close() for controller in plants) if tuner is not None]
+        # an update already running finishes (and is ignored): exiting under it can abort the process
+        deadline = time.monotonic() + LEARNER_JOIN_S
+        for tuner in tuners:
+            if not tuner.join(max(0.0, deadline - time.monotonic())):
+                logger.warning("plant %s: a PPO update was still running at shutdown", tuner.plant_id)
         self.outbox.close(timeout)
 
 

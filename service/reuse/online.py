@@ -657,6 +657,18 @@ class OnlineFineTuner:
         with self._idle:
             return self._idle.wait_for(lambda: self._in_flight == 0, timeout=timeout)
 
+    def join(self, timeout: float | None = None) -> bool:
+        """Wait for a closed tuner's learner thread to end; True if it has (always, in lockstep).
+
+        After ``close(wait=False)`` an update already running completes in the background; a process that
+        exits meanwhile can be aborted by torch (a daemon thread inside a kernel at interpreter shutdown),
+        so a controller shutting down joins its learners first.
+        """
+        if self._thread is None:
+            return True
+        self._thread.join(timeout)
+        return not self._thread.is_alive()
+
     @property
     def pending_rollouts(self) -> int:
         """Rollouts submitted to the learner and not yet trained on."""

@@ -534,6 +534,31 @@ def test_threaded_controller_adapts_in_the_background(
     assert store.get_policy(record.resulting_policy_id).parent_id == record.chosen_policy_id
 
 
+def test_closing_the_hub_waits_for_a_running_ppo_update(
+    store: LibraryStore, library: dict[str, int], hub_factory
+) -> None:
+    """Shutdown lets an update in flight finish (a process exiting under it can be aborted by torch)."""
+    hub = hub_factory(lockstep=False, finetune_steps=10 * ROLLOUT)
+    controller = hub.get(_plant_id())
+    loop = PlantLoop(controller, seed=4)
+    controller.fault_event("shutdown", LEAK_1.to_dict())
+    for _ in range(200):
+        loop.run(20)
+        if controller.mode is Mode.ADAPTING:
+            break
+        controller.wait_idle(timeout=60)
+    assert controller.mode is Mode.ADAPTING
+    tuner = controller._adaptation.tuner
+    loop.run(ROLLOUT)  # completes a rollout: the learner starts an update
+    for _ in range(1000):  # until the learner has taken it from its queue (it is then being trained on)
+        if tuner.pending_rollouts == 1 and tuner._queue.empty():
+            break
+        threading.Event().wait(0.005)
+    assert tuner.pending_rollouts == 1
+    hub.close()
+    assert tuner._thread is not None and not tuner._thread.is_alive()
+
+
 # ------------------------------------------------------------------------------ learning happens
 @pytest.mark.slow
 def test_the_adapted_policy_beats_the_extant_one_on_the_faulty_plant(tmp_path) -> None:
