@@ -7,12 +7,13 @@ seed EVAL_SEED + i, deterministic actions for the learned policy). Policies are 
 Prints a table; asserts nothing.
 
     .venv/bin/python benchmarks/library_quality.py [--faults all] [--steps 40000] [--workers 2]
-        [--episodes 10] [--mpc] [--from-library]
+        [--episodes 10] [--mpc] [--from-library] [--set ent_coef=0.005 ...]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import time
 
@@ -22,10 +23,21 @@ from service.reuse.rules import make_rule
 from service.reuse.training import PPO_CONFIG, TrainJob, evaluate, library_faults, train_many
 
 
-def _trained(faults, steps: int, seed: int, workers: int):
+def _overrides(pairs: list[str]) -> dict:
+    """``KEY=VALUE`` overrides of PPO_CONFIG (values parsed as JSON, ``none`` as None)."""
+    config = {}
+    for pair in pairs:
+        key, _, value = pair.partition("=")
+        if key not in PPO_CONFIG:
+            raise SystemExit(f"--set {pair}: {key!r} is not a PPO_CONFIG key ({', '.join(PPO_CONFIG)})")
+        config[key] = None if value.lower() == "none" else json.loads(value)
+    return config
+
+
+def _trained(faults, steps: int, seed: int, workers: int, config: dict):
     from library_store.serialization import load_ppo
 
-    jobs = [TrainJob(fault=f.to_dict(), seed=seed, steps=steps) for f in faults]
+    jobs = [TrainJob(fault=f.to_dict(), seed=seed, steps=steps, config=config) for f in faults]
     models = {}
     for index, result in train_many(jobs, workers=workers):
         models[faults[index].key] = (load_ppo(result.artifact), steps)
@@ -57,6 +69,8 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--mpc", action="store_true", help="also evaluate the model-predictive reference")
     parser.add_argument("--from-library", action="store_true")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a PPO_CONFIG entry for this run, e.g. --set ent_coef=0.005")
     args = parser.parse_args()
     torch.set_num_threads(1)
     faults = library_faults(args.faults)
@@ -65,7 +79,7 @@ def main() -> None:
     if args.from_library:
         models = _from_library(faults)
     else:
-        models = _trained(faults, args.steps, args.seed, args.workers)
+        models = _trained(faults, args.steps, args.seed, args.workers, _overrides(args.set))
     header = f"{'fault':<12}{'budget':>8}{'learned':>9}{'closed':>9}{'random':>9}"
     print(header + (f"{'mpc':>9}" if args.mpc else "") + "  beats both")
     wins = 0
