@@ -42,6 +42,11 @@ nominal plant (benchmarks/tune_ppo.py; figures in the README), and explains why 
   Nominal and valves25-1 remain within a few points of closed valves and seed-sensitive (nominal
   483.6 / 485.0 / 487.8 for seeds 0 / 1 / 2, against 485.0 closed): on them closed valves are
   near-optimal and the gain is a few rare openings.
+- the whole library (benchmarks/library_quality.py, seed 0, 10 evaluation episodes, --workers 2):
+  15 of 17 policies beat both rules with this configuration (was 12 of 17 without the prior and the
+  selection); the two misses are nominal (483.6 against closed 485.0) and valves25-1 (484.4 / 485.4).
+  With ``--set ent_coef=0.005`` it was 16 of 17 (nominal 485.2, valves25-1 495.6, but valves25-4
+  479.2 against 479.4), margins too small for one seed to decide, so the paper's 0.01 stays.
 
 Evaluation (:func:`evaluate`) is deterministic: a valve is open when the policy's Bernoulli probability
 exceeds 1/2 (SB3's ``deterministic=True``), the same for every fault, over seeded episodes shared by all
