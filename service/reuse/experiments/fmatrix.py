@@ -51,8 +51,9 @@ CACHE_SCHEMA = 1
 RULES = ("closed", "random", "mpc")
 RUN_KINDS = ("buffer", "finetune", "vanilla", "scratch", "rule", "zero-shot")
 COMPONENTS = ("centre", "activity", "spread", "level", "deficit")
-#: PPO_CONFIG keys that do not affect any run of the F-matrix.
-NOT_IN_FINGERPRINT = frozenset({"total_steps"})
+#: PPO_CONFIG keys that do not affect any run of the F-matrix (library training only; it never calls
+#: train_policy).
+NOT_IN_FINGERPRINT = frozenset({"total_steps", "select_every", "select_episodes"})
 #: Seed of the zero-shot evaluation episodes (independent of the fine-tuning seeds).
 ZERO_SHOT_SEED = 10_000
 
