@@ -175,6 +175,13 @@ def plot_heatmap(matrix: np.ndarray, names: Sequence[str], categories: Sequence[
             label.set_color(_colour(category))
     fig.colorbar(image, ax=ax, label="normalised distance")
     ax.set_title(title)
+    return _save_figure(fig, path)
+
+
+def _save_figure(fig, path: Path) -> Path:
+    """Lay out, write (creating the folder) and close a figure; return where it went."""
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -202,9 +209,4 @@ def plot_mds(coords: np.ndarray, names: Sequence[str], categories: Sequence[str 
     ax.set_xlabel("MDS 1")
     ax.set_ylabel("MDS 2")
     ax.set_title(title)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save_figure(fig, path)
