@@ -128,6 +128,7 @@ def collect_buffer(model: Any, fault: Any = None, steps: int = 500, seed: int = 
     so the same call gives the same buffer.
     """
     import torch
+
     from simulator.env import FuelTanksEnv
 
     env = FuelTanksEnv()
