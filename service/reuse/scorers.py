@@ -251,6 +251,15 @@ def _diagnostics(
     }
 
 
+def _stack_and_buffered_action_probs(
+    candidates: Sequence[Candidate], buffer: TransitionBuffer
+) -> tuple[PolicyStack, np.ndarray]:
+    """The candidates' stacked networks and pi_l(u_t | x_t), shape (candidates, T): what every
+    equation-3 scorer weighs."""
+    stack = PolicyStack([c.policy for c in candidates])
+    return stack, np.exp(stack.action_log_probs(buffer.levels, buffer.valves))
+
+
 @register_scorer
 class SeedCriticScorer(Scorer):
     """Equation 3 as the paper writes it: ``S_l = sum_t V_l(x_t) * pi_l(u_t | x_t)``.
@@ -265,8 +274,7 @@ class SeedCriticScorer(Scorer):
     def score(self, candidates: Sequence[Candidate], buffer: TransitionBuffer) -> ScoreResult:
         self._check(candidates, buffer)
         started = time.perf_counter()
-        stack = PolicyStack([c.policy for c in candidates])
-        probs = np.exp(stack.action_log_probs(buffer.levels, buffer.valves))
+        stack, probs = _stack_and_buffered_action_probs(candidates, buffer)
         values = stack.values(buffer.levels)
         scores = (values * probs).sum(axis=1)
         return ScoreResult(
@@ -294,8 +302,7 @@ class SeedReturnScorer(Scorer):
     def score(self, candidates: Sequence[Candidate], buffer: TransitionBuffer) -> ScoreResult:
         self._check(candidates, buffer)
         started = time.perf_counter()
-        stack = PolicyStack([c.policy for c in candidates])
-        probs = np.exp(stack.action_log_probs(buffer.levels, buffer.valves))
+        _, probs = _stack_and_buffered_action_probs(candidates, buffer)
         returns = buffer.discounted_returns(self.gamma)
         scores = probs @ returns
         diagnostics = _diagnostics(candidates, started, mean_action_prob=probs.mean(axis=1))
