@@ -7,7 +7,7 @@ seed EVAL_SEED + i, deterministic actions for the learned policy). Policies are 
 Prints a table; asserts nothing.
 
     .venv/bin/python benchmarks/library_quality.py [--faults all] [--steps 40000] [--workers 2]
-        [--episodes 10] [--mpc] [--from-library] [--set ent_coef=0.005 ...]
+        [--episodes 10] [--mpc] [--from-library] [--engine cohort|sb3] [--set ent_coef=0.005 ...]
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import time
 import torch
 
 from service.reuse.rules import make_rule
-from service.reuse.training import PPO_CONFIG, TrainJob, evaluate, library_faults, train_many
+from service.reuse.training import ENGINES, PPO_CONFIG, TrainJob, evaluate, library_faults, train_many
 
 
 def _overrides(pairs: list[str]) -> dict:
@@ -34,10 +34,10 @@ def _overrides(pairs: list[str]) -> dict:
     return config
 
 
-def _trained(faults, steps: int, seed: int, workers: int, config: dict):
+def _trained(faults, steps: int, seed: int, workers: int, config: dict, engine: str):
     from library_store.serialization import load_ppo
 
-    jobs = [TrainJob(fault=f.to_dict(), seed=seed, steps=steps, config=config) for f in faults]
+    jobs = [TrainJob(fault=f.to_dict(), seed=seed, steps=steps, config=config, engine=engine) for f in faults]
     models = {}
     for index, result in train_many(jobs, workers=workers):
         models[faults[index].key] = (load_ppo(result.artifact), steps)
@@ -69,6 +69,8 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--mpc", action="store_true", help="also evaluate the model-predictive reference")
     parser.add_argument("--from-library", action="store_true")
+    parser.add_argument("--engine", choices=ENGINES, default="cohort",
+                        help="cohort: all runs in lockstep (default); sb3: one SB3 learn() per run")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a PPO_CONFIG entry for this run, e.g. --set ent_coef=0.005")
     args = parser.parse_args()
@@ -79,7 +81,7 @@ def main() -> None:
     if args.from_library:
         models = _from_library(faults)
     else:
-        models = _trained(faults, args.steps, args.seed, args.workers, _overrides(args.set))
+        models = _trained(faults, args.steps, args.seed, args.workers, _overrides(args.set), args.engine)
     header = f"{'fault':<12}{'budget':>8}{'learned':>9}{'closed':>9}{'random':>9}"
     print(header + (f"{'mpc':>9}" if args.mpc else "") + "  beats both")
     wins = 0

@@ -91,6 +91,9 @@ EVAL_SEED = 10_000
 EVAL_EPISODES = 10
 #: Seeds of the validation episodes that pick a training checkpoint (disjoint from the EVAL_SEED ones).
 VALIDATION_SEED = 20_000
+#: How library runs are computed: ``cohort`` trains many runs in lockstep (service/reuse/cohort.py, the
+#: default: several times the throughput), ``sb3`` one Stable-Baselines3 ``learn()`` per run.
+ENGINES = ("cohort", "sb3")
 
 PPO_CONFIG: dict[str, Any] = {
     "learning_rate": 1e-3,
@@ -112,6 +115,7 @@ PPO_CONFIG: dict[str, Any] = {
     "initial_open_probability": 0.08,
     "select_every": 5_000,
     "select_episodes": 10,
+    "restarts": 1,
 }
 
 _ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU}
@@ -391,6 +395,18 @@ def train_policy(
     budget = int(steps if steps is not None else full_config["total_steps"])
     if budget < 1:
         raise ValueError(f"steps must be >= 1, got {budget}")
+    restarts = int(full_config.get("restarts") or 1)
+    if restarts > 1:  # K runs, keep the best on the validation episodes (as train_cohort does)
+        single = {**overrides, "restarts": 1}
+        tried = [train_policy(fault, budget, restart_seed(seed, k), config=single, progress=progress,
+                              evaluate_episodes=evaluate_episodes) for k in range(restarts)]
+        best = max(range(restarts), key=lambda k: (tried[k][1].get("selection", {}).get("validation_return",
+                                                                                         0.0), -k))
+        model, summary = tried[best]
+        summary.update(seed=int(seed), config_hash=config_hash(full_config, budget), restarts=[
+            {"run_seed": restart_seed(seed, k), "validation_return": t[1].get("selection", {}).get(
+                "validation_return"), "chosen": k == best} for k, t in enumerate(tried)])
+        return model, summary
     fault_obj = _fault_object(fault)
     env = FuelTanksVecEnv(int(full_config["n_envs"]), faults=fault_obj, seed=seed)
     model = make_ppo(env, seed=seed, **{k: v for k, v in overrides.items() if k != "n_envs"})
@@ -428,6 +444,122 @@ def train_policy(
     return model, summary
 
 
+def restart_seed(seed: int, restart: int) -> int:
+    """Seed of restart ``restart`` of a job seeded ``seed`` (restart 0 is the job's own seed)."""
+    return int(seed) + 1_000_003 * int(restart)
+
+
+def train_cohort(
+    runs: Sequence[tuple[Any, int]],
+    steps: int | None = None,
+    *,
+    config: dict[str, Any] | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    evaluate_episodes: int = EVAL_EPISODES,
+) -> list[tuple[PPO, dict[str, Any]]]:
+    """:func:`train_policy` for several (fault, seed) runs at once, as one cohort
+    (:class:`~service.reuse.cohort.PPOCohort`).
+
+    Same configuration, budget, checkpoint selection (every ``select_every`` steps, on the validation
+    episodes, the best weights of each run kept) and final evaluation (:func:`evaluate` of the SB3
+    model) as :func:`train_policy`; the summaries have the same fields plus ``engine`` and
+    ``cohort_size``. With ``restarts`` = K > 1 in the configuration each job is K runs (seeds
+    :func:`restart_seed`) and keeps the one whose selected checkpoint did best on the validation
+    episodes (``restarts`` in the summary lists them all). ``progress(member index, steps done)`` is
+    called after every update for every member of the cohort.
+    """
+    from service.reuse.cohort import CohortRun, PPOCohort
+
+    overrides = dict(config or {})
+    full_config = {**PPO_CONFIG, **overrides}
+    budget = int(steps if steps is not None else full_config["total_steps"])
+    if budget < 1:
+        raise ValueError(f"steps must be >= 1, got {budget}")
+    faults = [_fault_object(fault) for fault, _ in runs]
+    restarts = int(full_config.get("restarts") or 1)
+    if restarts < 1:
+        raise ValueError(f"restarts must be >= 1, got {restarts}")
+    members = [CohortRun(fault, restart_seed(int(seed), k))
+               for fault, (_, seed) in zip(faults, runs, strict=True) for k in range(restarts)]
+    cohort = PPOCohort(members, config={k: v for k, v in overrides.items() if k != "restarts"})
+    R, E = cohort.n_runs, cohort.n_envs
+    running = np.zeros(R * E)
+    episodes: list[list[float]] = [[] for _ in range(R)]
+    curves: list[list[tuple[int, float]]] = [[] for _ in range(R)]
+
+    def on_step(out: dict[str, Any]) -> None:
+        running[:] += out["reward"]
+        for row in out["done_rows"].tolist():
+            episodes[row // E].append(float(running[row]))
+            running[row] = 0.0
+
+    select_every = int(full_config["select_every"] or 0)
+    best_return = np.full(R, -np.inf)
+    best_step = np.zeros(R, dtype=int)
+    best_state: list[dict[str, torch.Tensor] | None] = [None] * R
+    history: list[list[tuple[int, float]]] = [[] for _ in range(R)]
+    next_at = [select_every]
+
+    def consider() -> None:
+        values = cohort.evaluate(int(full_config["select_episodes"]), VALIDATION_SEED)
+        for r, value in enumerate(values.tolist()):
+            history[r].append((int(cohort.num_timesteps), float(value)))
+            if value > best_return[r]:
+                best_return[r], best_step[r] = value, cohort.num_timesteps
+                best_state[r] = cohort.state_dict(r)
+
+    def on_update(_: Any) -> None:
+        for r in range(R):
+            if episodes[r]:
+                curves[r].append((int(cohort.num_timesteps), float(np.mean(episodes[r][-20:]))))
+            if progress is not None:
+                progress(r, int(cohort.num_timesteps))
+        if select_every and cohort.num_timesteps >= next_at[0]:
+            consider()
+            while next_at[0] <= cohort.num_timesteps:
+                next_at[0] += select_every
+
+    started = time.perf_counter()
+    cohort.learn(budget, on_step=on_step, on_update=on_update)
+    if select_every:
+        if not history[0] or history[0][-1][0] != cohort.num_timesteps:
+            consider()
+        for r, state in enumerate(best_state):
+            if state is not None:
+                cohort.load_state(r, state)
+    wall = time.perf_counter() - started
+    results = []
+    for job, (fault_obj, (_, seed)) in enumerate(zip(faults, runs, strict=True)):
+        group = range(job * restarts, (job + 1) * restarts)
+        r = max(group, key=lambda k: (best_return[k] if select_every else k == group[0], -k))
+        model = cohort.to_sb3(r, seed=int(seed))
+        evaluation = evaluate(model, fault_obj, episodes=evaluate_episodes)
+        summary = {
+            "fault": fault_obj.name,
+            "fault_key": fault_obj.key,
+            "seed": int(seed),
+            "steps": int(cohort.num_timesteps),
+            "budget": budget,
+            "config_hash": config_hash({**full_config, "engine": "cohort"}, budget),
+            "engine": "cohort",
+            "cohort_size": R,
+            "wall_s": round(wall, 3),
+            "env_steps_per_s": round(R * cohort.num_timesteps / wall, 1),
+            "curve": curves[r],
+            "final_train_return": curves[r][-1][1] if curves[r] else None,
+            "mean_return": evaluation["mean_return"],
+            "evaluation": {k: evaluation[k] for k in ("mean_return", "std_return", "episodes", "seed")},
+        }
+        if select_every:
+            summary["selection"] = {"step": int(best_step[r]), "validation_return": float(best_return[r]),
+                                    "validation_seed": VALIDATION_SEED, "history": history[r]}
+        if restarts > 1:
+            summary["restarts"] = [{"run_seed": members[k].seed, "validation_return": float(best_return[k]),
+                                    "step": int(best_step[k]), "chosen": k == r} for k in group]
+        results.append((model, summary))
+    return results
+
+
 # ---------------------------------------------------------------------------------- many policies
 @dataclass(frozen=True)
 class TrainJob:
@@ -437,6 +569,11 @@ class TrainJob:
     seed: int
     steps: int
     config: dict[str, Any] = field(default_factory=dict)
+    engine: str = "cohort"
+
+    def __post_init__(self) -> None:
+        if self.engine not in ENGINES:
+            raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {self.engine!r}")
 
     @property
     def name(self) -> str:
@@ -449,11 +586,16 @@ class TrainJob:
 
     @property
     def config_hash(self) -> str:
-        return config_hash({**PPO_CONFIG, **self.config}, self.steps)
+        """Identity of the configuration, budget and engine (SB3 runs keep the hash they always had)."""
+        body = {**PPO_CONFIG, **self.config}
+        if self.engine != "sb3":
+            body["engine"] = self.engine
+        return config_hash(body, self.steps)
 
     def hyperparameters(self) -> dict[str, Any]:
         """What the library records as the policy's hyperparameters."""
-        return {**PPO_CONFIG, **self.config, "total_steps": self.steps, "config_hash": self.config_hash}
+        return {**PPO_CONFIG, **self.config, "total_steps": self.steps, "engine": self.engine,
+                "config_hash": self.config_hash}
 
 
 @dataclass
@@ -471,7 +613,7 @@ def _worker_init() -> None:
 
 
 def run_job(job: TrainJob, index: int = 0, progress_queue: Any = None) -> TrainedPolicy:
-    """Train one job in this process (what each worker runs); reports ``(index, steps)`` on the queue."""
+    """Train one job in this process with SB3 (what each worker runs); reports ``(index, steps)``."""
     from library_store.serialization import model_to_bytes
 
     torch.set_num_threads(1)
@@ -482,6 +624,64 @@ def run_job(job: TrainJob, index: int = 0, progress_queue: Any = None) -> Traine
 
     model, summary = train_policy(job.fault, job.steps, job.seed, config=job.config, progress=report)
     return TrainedPolicy(job=job, artifact=model_to_bytes(model), summary=summary)
+
+
+def run_cohort_jobs(jobs: Sequence[TrainJob], indices: Sequence[int], progress_queue: Any = None
+                    ) -> list[TrainedPolicy]:
+    """Train ``jobs`` (same configuration and budget) as one cohort in this process; reports
+    ``(indices[k], steps)`` for each job after every update."""
+    from library_store.serialization import model_to_bytes
+
+    torch.set_num_threads(1)
+    last = [0]
+
+    def report(run: int, steps: int) -> None:
+        # one message per update for the whole cohort (the steps are the same for every run)
+        if progress_queue is not None and run == 0 and steps != last[0]:
+            last[0] = steps
+            for index in indices:
+                progress_queue.put((index, steps))
+
+    first = jobs[0]
+    trained = train_cohort([(job.fault, job.seed) for job in jobs], first.steps, config=first.config,
+                           progress=report)
+    return [TrainedPolicy(job=job, artifact=model_to_bytes(model), summary=summary)
+            for job, (model, summary) in zip(jobs, trained, strict=True)]
+
+
+@dataclass(frozen=True)
+class _Task:
+    """What one worker computes: one SB3 job, or several cohort jobs together."""
+
+    indices: tuple[int, ...]
+    jobs: tuple[TrainJob, ...]
+
+    def run(self, progress_queue: Any = None) -> list[tuple[int, TrainedPolicy]]:
+        if self.jobs[0].engine == "sb3":
+            return [(self.indices[0], run_job(self.jobs[0], self.indices[0], progress_queue))]
+        return list(zip(self.indices, run_cohort_jobs(self.jobs, self.indices, progress_queue), strict=True))
+
+
+def _run_task(task: _Task, progress_queue: Any = None) -> list[tuple[int, TrainedPolicy]]:
+    return task.run(progress_queue)
+
+
+def plan_tasks(jobs: Sequence[TrainJob], workers: int) -> list[_Task]:
+    """SB3 jobs one per task; cohort jobs grouped by configuration and budget, each group split into
+    ``workers`` cohorts of near-equal size (so the workers finish together)."""
+    tasks: list[_Task] = []
+    groups: dict[str, list[int]] = {}
+    for index, job in enumerate(jobs):
+        if job.engine == "sb3":
+            tasks.append(_Task((index,), (job,)))
+        else:
+            groups.setdefault(job.config_hash, []).append(index)
+    for indices in groups.values():
+        parts = min(max(1, workers), len(indices))
+        for k in range(parts):
+            chunk = indices[k::parts]
+            tasks.append(_Task(tuple(chunk), tuple(jobs[i] for i in chunk)))
+    return tasks
 
 
 def _drain(progress_queue: Any, on_progress: Callable[[int, int], None], stop: threading.Event) -> None:
@@ -503,15 +703,17 @@ def train_many(
 ) -> Iterator[tuple[int, TrainedPolicy]]:
     """Train ``jobs`` in parallel and yield ``(job index, result)`` as each finishes.
 
-    Local worker processes (spawn) by default; with ``ray_address`` (``auto``, ``local`` for a fresh
-    local instance, or ``ray://host:port`` / ``host:port``) one Ray task per job. ``on_progress(index,
-    steps)`` is called in the parent as local workers finish updates (Ray jobs report on completion).
-    Interrupting the generator cancels the jobs not started and stops the pool.
+    Jobs are grouped into tasks (:func:`plan_tasks`: a cohort of jobs per worker, or one SB3 job per
+    task). Local worker processes (spawn) by default; with ``ray_address`` (``auto``, ``local`` for a
+    fresh local instance, or ``ray://host:port`` / ``host:port``) one Ray task per task.
+    ``on_progress(index, steps)`` is called in the parent as local workers finish updates (Ray jobs
+    report on completion). Interrupting the generator cancels the tasks not started and stops the pool.
     """
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
+    tasks = plan_tasks(jobs, workers)
     if ray_address:
-        yield from _train_many_ray(jobs, ray_address, on_progress)
+        yield from _train_many_ray(tasks, ray_address, on_progress)
         return
     context = multiprocessing.get_context("spawn")
     manager = context.Manager() if on_progress is not None else None
@@ -521,15 +723,15 @@ def train_many(
     if progress_queue is not None and on_progress is not None:
         drainer = threading.Thread(target=_drain, args=(progress_queue, on_progress, stop), daemon=True)
         drainer.start()
-    pool = ProcessPoolExecutor(max_workers=min(workers, max(1, len(jobs))), mp_context=context,
+    pool = ProcessPoolExecutor(max_workers=min(workers, max(1, len(tasks))), mp_context=context,
                                initializer=_worker_init)
     try:
-        pending = {pool.submit(run_job, job, i, progress_queue): i for i, job in enumerate(jobs)}
+        pending = {pool.submit(_run_task, task, progress_queue): task for task in tasks}
         while pending:
             done, _ = wait(pending, return_when=FIRST_COMPLETED)
             for future in done:
-                index = pending.pop(future)
-                yield index, future.result()
+                pending.pop(future)
+                yield from future.result()
     finally:
         for future in list(locals().get("pending", {})):
             future.cancel()
@@ -542,7 +744,7 @@ def train_many(
 
 
 def _train_many_ray(
-    jobs: Sequence[TrainJob], address: str, on_progress: Callable[[int, int], None] | None
+    tasks: Sequence[_Task], address: str, on_progress: Callable[[int, int], None] | None
 ) -> Iterator[tuple[int, TrainedPolicy]]:
     try:
         import ray
@@ -554,17 +756,17 @@ def _train_many_ray(
             ray.init(include_dashboard=False, log_to_driver=False)
         else:
             ray.init(address=address, log_to_driver=False)
-    remote_job = ray.remote(num_cpus=1)(run_job)
+    remote_task = ray.remote(num_cpus=1)(_run_task)
     try:
-        refs = {remote_job.remote(job, i, None): i for i, job in enumerate(jobs)}
+        refs = {remote_task.remote(task, None): task for task in tasks}
         while refs:
             ready, _ = ray.wait(list(refs), num_returns=1)
             for ref in ready:
-                index = refs.pop(ref)
-                result = ray.get(ref)
-                if on_progress is not None:
-                    on_progress(index, int(result.summary["steps"]))
-                yield index, result
+                refs.pop(ref)
+                for index, result in ray.get(ref):
+                    if on_progress is not None:
+                        on_progress(index, int(result.summary["steps"]))
+                    yield index, result
     finally:
         for ref in list(locals().get("refs", {})):
             ray.cancel(ref, force=True)
