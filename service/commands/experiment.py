@@ -53,6 +53,11 @@ PlantsOpt = Annotated[
     typer.Option("--plants", min=0, help="Plants learning in parallel (0: the PPO configuration's n_envs)."),
 ]
 HorizonOpt = Annotated[int, typer.Option("--mpc-horizon", min=1, help="MPC look-ahead in steps.")]
+EngineOpt = Annotated[
+    str,
+    typer.Option("--engine", help="Learning runs: 'cohort' (many at once) or 'sb3' (one learn() each)."),
+]
+CohortOpt = Annotated[int, typer.Option("--cohort-size", min=1, help="Runs per cohort (cohort engine).")]
 ProgressOpt = Annotated[bool, typer.Option("--progress/--no-progress", help="Show progress bars.")]
 
 
@@ -126,6 +131,8 @@ def _run(
     mpc_horizon: int,
     plants: int,
     progress: bool,
+    engine: str = "cohort",
+    cohort_size: int = 32,
 ) -> None:
     from service.reuse.experiments import ExperimentConfig, ExperimentPlan, run_experiment, write_report
     from service.reuse.experiments.pipeline import needed_policies
@@ -138,7 +145,7 @@ def _run(
         _fail(f"unknown scorer(s) {given}; known: {', '.join(sorted(SCORERS))}")
     try:
         config = ExperimentConfig(budget=steps, buffer_steps=buffer_steps, mpc_horizon=mpc_horizon,
-                                  plants=plants)
+                                  plants=plants, engine=engine)
         plan = ExperimentPlan(
             splits=splits,
             seeds=tuple(range(seeds)),
@@ -155,7 +162,7 @@ def _run(
     policies = _policies(needed_policies(trials), database_url, out, train_missing, progress)
     command = "ftc experiment " + " ".join(shlex.quote(a) for a in sys.argv[2:])
     result = run_experiment(plan, policies, out, workers=workers, ray_address=ray_address,
-                            progress=progress, command=command)
+                            progress=progress, command=command, cohort_size=cohort_size)
     paths = write_report(result, out)
     typer.echo(f"report: {paths['report']}")
     typer.echo(f"raw results: {paths['results']}")
@@ -179,9 +186,11 @@ def _command(splits: tuple[str, ...]):
         mpc_horizon: HorizonOpt = 10,
         plants: PlantsOpt = 0,
         progress: ProgressOpt = True,
+        engine: EngineOpt = "cohort",
+        cohort_size: CohortOpt = 32,
     ) -> None:
         _run(splits, seeds, steps, scorers, workers, ray_address, out, categories, targets, buffer_steps,
-             database_url, train_missing, mpc_horizon, plants, progress)
+             database_url, train_missing, mpc_horizon, plants, progress, engine, cohort_size)
 
     return command
 

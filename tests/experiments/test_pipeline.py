@@ -19,7 +19,7 @@ from service.reuse.experiments import (
     write_report,
 )
 from service.reuse.experiments.evaluation import ours, runs_for
-from service.reuse.experiments.fmatrix import Run, RunCache, execute_run, load_results, run_hash
+from service.reuse.experiments.fmatrix import Run, RunCache, execute_run, execute_task, load_results, run_hash
 
 TABLE = {"leaks": ["leaks-1", "leaks-2"], "pumps": ["pumps-1", "pumps-2"]}
 TARGETS = ("leaks-1", "pumps-1")
@@ -98,8 +98,9 @@ def test_tiny_experiment_produces_every_output_and_resumes(tiny_library, tmp_pat
 @pytest.mark.slow
 def test_a_run_is_reproducible_from_its_seed(tiny_library):
     run = Run("finetune", "leaks-2", "leaks-1", 3)
-    first = execute_run(run, CONFIG, tiny_library.zips)
-    second = execute_run(run, CONFIG, tiny_library.zips)
+    sb3 = ExperimentConfig(budget=1_000, buffer_steps=100, zero_shot_episodes=1, engine="sb3")
+    first = execute_run(run, sb3, tiny_library.zips)
+    second = execute_run(run, sb3, tiny_library.zips)
     for key in ("reward", "centre", "activity", "spread", "level", "deficit", "episode_end"):
         np.testing.assert_array_equal(first[key], second[key])
 
@@ -133,4 +134,5 @@ def test_runs_on_ray_match_runs_in_process(tiny_library, tmp_path):
     timing = compute_runs(runs, CONFIG, tiny_library, cache, workers=2, ray_address="local", progress=False)
     assert timing["computed"] == 2
     for run, result in load_results(runs, CONFIG, tiny_library, cache).items():
-        np.testing.assert_array_equal(result["reward"], execute_run(run, CONFIG, tiny_library.zips)["reward"])
+        [(_, expected)] = execute_task([run], CONFIG, tiny_library.zips)
+        np.testing.assert_array_equal(result["reward"], expected["reward"])

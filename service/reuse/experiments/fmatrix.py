@@ -48,6 +48,7 @@ from service.reuse.experiments.protocol import EXTANT
 logger = logging.getLogger(__name__)
 
 CACHE_SCHEMA = 1
+ENGINES = ("cohort", "sb3")
 RULES = ("closed", "random", "mpc")
 RUN_KINDS = ("buffer", "finetune", "vanilla", "scratch", "rule", "zero-shot")
 COMPONENTS = ("centre", "activity", "spread", "level", "deficit")
@@ -65,6 +66,9 @@ class ExperimentConfig:
     ``plants`` is how many plants learn in parallel (the rollout layout of the one PPO configuration,
     ``PPO_CONFIG["n_envs"]``, when 0); the budget and the buffer are environment steps over all of
     them together, so both must be multiples of it. ``plants=1`` is one plant, as online.
+    ``engine`` says how learning runs are computed: ``cohort`` (many runs at once,
+    :mod:`service.reuse.experiments.cohort_runs`) or ``sb3`` (one SB3 ``learn()`` per run, in
+    :func:`execute_run`); the two draw their random numbers differently, so each has its own cache.
     """
 
     budget: int = 40_000
@@ -72,8 +76,11 @@ class ExperimentConfig:
     zero_shot_episodes: int = 3
     mpc_horizon: int = 10
     plants: int = 0
+    engine: str = "cohort"
 
     def __post_init__(self) -> None:
+        if self.engine not in ENGINES:
+            raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {self.engine!r}")
         if self.plants == 0:
             from service.reuse.training import PPO_CONFIG
 
@@ -415,6 +422,28 @@ def _progress(total: int, initial: int, enabled: bool) -> Any:
     )
 
 
+def _tasks(pending: Sequence[Run], config: ExperimentConfig, cohort_size: int) -> list[list[Run]]:
+    """What the workers compute: cohorts of learning runs (cohort engine) and single runs, longest first
+    so that the workers finish together."""
+    if config.engine == "cohort":
+        from service.reuse.experiments.cohort_runs import COHORT_KINDS, plan_cohorts
+
+        tasks = plan_cohorts(pending, cohort_size) + [[r] for r in pending if r.kind not in COHORT_KINDS]
+    else:
+        tasks = [[r] for r in pending]
+    return sorted(tasks, key=lambda task: -sum(r.steps(config) for r in task))
+
+
+def execute_task(task: Sequence[Run], config: ExperimentConfig, policies: Mapping[str, bytes]
+                 ) -> list[tuple[Run, dict[str, np.ndarray]]]:
+    """One worker's job: a cohort of runs (cohort engine) or a single run."""
+    from service.reuse.experiments.cohort_runs import COHORT_KINDS, execute_cohort
+
+    if config.engine == "cohort" and task[0].kind in COHORT_KINDS:
+        return list(zip(task, execute_cohort(task, config, policies), strict=True))
+    return [(run, execute_run(run, config, policies)) for run in task]
+
+
 def compute_runs(
     runs: Sequence[Run],
     config: ExperimentConfig,
@@ -423,18 +452,21 @@ def compute_runs(
     workers: int = 2,
     ray_address: str | None = None,
     progress: bool = True,
+    cohort_size: int = 32,
 ) -> dict[str, float]:
     """Compute every run whose result is not cached yet; returns timing figures.
 
     The progress bar counts environment steps, so its remaining-time estimate is steps left over the
-    measured step rate. Longest runs go first so that workers finish together.
+    measured step rate. With the cohort engine, learning runs of one kind are computed ``cohort_size``
+    at a time; each run's result is cached as soon as its task ends.
     """
     digests = {run: run_hash(run, config, policies) for run in runs}
-    pending = sorted((r for r in runs if not cache.has(r, digests[r])), key=lambda r: -r.steps(config))
+    pending = [r for r in runs if not cache.has(r, digests[r])]
+    tasks = _tasks(pending, config, cohort_size)
     total_steps = sum(r.steps(config) for r in runs)
     pending_steps = sum(r.steps(config) for r in pending)
-    logger.info("F-matrix: %d runs, %d cached, %d to compute (%d steps)",
-                len(runs), len(runs) - len(pending), len(pending), pending_steps)
+    logger.info("F-matrix: %d runs, %d cached, %d to compute (%d steps) in %d tasks",
+                len(runs), len(runs) - len(pending), len(pending), pending_steps, len(tasks))
     started = time.perf_counter()
     bar = _progress(total_steps, total_steps - pending_steps, progress)
     bar.set_postfix_str(f"{len(pending)} runs left")
@@ -449,16 +481,17 @@ def compute_runs(
         bar.set_postfix_str(f"{len(pending) - done_runs} runs left")
 
     try:
-        if not pending:
+        if not tasks:
             pass
         elif ray_address is not None:
-            _compute_with_ray(pending, config, zips, ray_address, workers, finish)
+            _compute_with_ray(tasks, config, zips, ray_address, workers, finish)
         elif workers <= 1:
             _init_worker()
-            for run in pending:
-                finish(run, execute_run(run, config, zips))
+            for task in tasks:
+                for run, result in execute_task(task, config, zips):
+                    finish(run, result)
         else:
-            _compute_with_processes(pending, config, zips, workers, finish)
+            _compute_with_processes(tasks, config, zips, workers, finish)
     finally:
         bar.close()
     seconds = time.perf_counter() - started
@@ -472,7 +505,7 @@ def compute_runs(
 
 
 def _compute_with_processes(
-    pending: Sequence[Run],
+    tasks: Sequence[Sequence[Run]],
     config: ExperimentConfig,
     zips: dict[str, bytes],
     workers: int,
@@ -480,21 +513,22 @@ def _compute_with_processes(
 ) -> None:
     context = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_init_worker) as pool:
-        queue = list(pending)
-        running: dict[Future, Run] = {}
+        queue = list(tasks)
+        running: dict[Future, Sequence[Run]] = {}
         # Keep a bounded number in flight so that a Ctrl-C loses little and memory stays flat.
         while queue or running:
             while queue and len(running) < 2 * workers:
-                run = queue.pop(0)
-                running[pool.submit(execute_run, run, config, zips)] = run
+                task = queue.pop(0)
+                running[pool.submit(execute_task, task, config, zips)] = task
             finished, _ = wait(list(running), return_when=FIRST_COMPLETED)
             for future in finished:
-                run = running.pop(future)
-                finish(run, future.result())
+                running.pop(future)
+                for run, result in future.result():
+                    finish(run, result)
 
 
 def _compute_with_ray(
-    pending: Sequence[Run],
+    tasks: Sequence[Sequence[Run]],
     config: ExperimentConfig,
     zips: dict[str, bytes],
     address: str,
@@ -511,13 +545,15 @@ def _compute_with_ray(
     else:
         ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
     try:
-        remote = ray.remote(num_cpus=1)(execute_run)
+        remote = ray.remote(num_cpus=1)(execute_task)
         zips_ref = ray.put(zips)
-        refs = {remote.remote(run, config, zips_ref): run for run in pending}  # type: ignore[arg-type]
+        refs = {remote.remote(task, config, zips_ref): task for task in tasks}  # type: ignore[arg-type]
         while refs:
             ready, _ = ray.wait(list(refs), num_returns=1)
             for ref in ready:
-                finish(refs.pop(ref), ray.get(ref))
+                refs.pop(ref)
+                for run, result in ray.get(ref):
+                    finish(run, result)
     finally:
         if started_here:
             ray.shutdown()

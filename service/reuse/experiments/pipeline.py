@@ -122,6 +122,7 @@ def run_experiment(
     progress: bool = True,
     faults_by_category: Mapping[str, Sequence[str]] | None = None,
     command: str = "",
+    cohort_size: int = 32,
 ) -> ExperimentResult:
     """Compute what is missing of the F-matrix, then every unit's outcome.
 
@@ -141,7 +142,7 @@ def run_experiment(
 
     runs = runs_for(trials, plan.seeds)
     cache = RunCache(Path(out) / "cache")
-    timing = compute_runs(runs, plan.config, policies, cache, workers, ray_address, progress)
+    timing = compute_runs(runs, plan.config, policies, cache, workers, ray_address, progress, cohort_size)
     results = load_results(runs, plan.config, policies, cache)
 
     loaded = {name: load_model(policies.zips[name]).policy for name in needed_policies(trials)}

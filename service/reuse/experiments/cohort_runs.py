@@ -1,0 +1,191 @@
+"""F-matrix runs computed as PPO cohorts: the default engine of the experiments.
+
+:func:`service.reuse.experiments.fmatrix.execute_run` computes one run with SB3's ``learn()``. Here the
+learning runs (``buffer``, ``finetune``, ``vanilla``, ``scratch``) of one kind are computed many at a
+time by one :class:`~service.reuse.cohort.PPOCohort`, which runs SB3's algorithm with a run axis, so
+the full protocol fits one machine. Each run's result has exactly the fields and layout of
+``execute_run``'s (per-step curves in environment-step order, the buffer's transitions), and each
+run's randomness comes from its own seed only, so a result does not depend on which runs shared its
+cohort (up to float rounding of batched products) and the cache stays valid across cohort sizes.
+
+Per run (target fault f, seed s):
+
+- the plants are ``n_envs`` plants with f, plant i seeded ``s + i`` (as ``FuelTanksVecEnv``);
+- ``buffer`` / ``finetune``: first the extant policy controls the plants for the buffer's steps,
+  valves sampled from the run's own buffer stream (seeded by s alone), its actor evaluated run by run
+  so the buffer is the same bits in the ``buffer`` run and in every ``finetune`` run of (f, s); then
+  (finetune) the candidate's weights learn, with a fresh optimiser, from the plant states the buffer
+  left, for the rest of the budget;
+- ``vanilla``: the extant policy's weights learn from fault onset for the whole budget;
+- ``scratch``: a fresh policy (the configuration's initialisation, valves closed by default) learns
+  for the whole budget.
+"""
+
+from __future__ import annotations
+
+import io
+import time
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from service.reuse.cohort import ACTOR_LAYERS, N_VALVES, CohortRun, PPOCohort
+from service.reuse.experiments.fmatrix import COMPONENTS, EXTANT, ExperimentConfig, Run
+
+#: Run kinds this engine computes (the rest -- rules and zero-shot -- run one by one).
+COHORT_KINDS = ("buffer", "finetune", "vanilla", "scratch")
+#: Label of the buffer phase's random stream (distinct from the cohort's own streams).
+_BUFFER_STREAM = 17
+
+
+def _state_dict(zip_bytes: bytes) -> dict[str, torch.Tensor]:
+    from stable_baselines3 import PPO
+
+    return PPO.load(io.BytesIO(zip_bytes), device="cpu").policy.state_dict()
+
+
+def _actor_logits(weights: Mapping[str, torch.Tensor], levels: torch.Tensor) -> torch.Tensor:
+    x = levels
+    for k, layer in enumerate(ACTOR_LAYERS):
+        x = F.linear(x, weights[f"{layer}.weight"], weights[f"{layer}.bias"])
+        if k < len(ACTOR_LAYERS) - 1:
+            x = torch.tanh(x)
+    return x
+
+
+class _Recorder:
+    """Per-step raw reward, components and episode ends of every plant of the cohort."""
+
+    def __init__(self) -> None:
+        self.reward: list[np.ndarray] = []
+        self.components: dict[str, list[np.ndarray]] = {name: [] for name in COMPONENTS}
+        self.episode_end: list[np.ndarray] = []
+
+    def __call__(self, out: dict[str, Any]) -> None:
+        self.reward.append(np.asarray(out["reward"], dtype=np.float32))
+        for name in COMPONENTS:
+            self.components[name].append(np.asarray(out["components"][name], dtype=np.float32))
+        self.episode_end.append(np.asarray(out["terminated"] | out["truncated"], dtype=bool))
+
+    def arrays(self, run: int, n_envs: int, length: int) -> dict[str, np.ndarray]:
+        """Run ``run``'s curves: entry k is plant ``k % n_envs`` at vector step ``k // n_envs``."""
+        rows = slice(run * n_envs, (run + 1) * n_envs)
+
+        def curve(steps: list[np.ndarray]) -> np.ndarray:
+            return np.stack([step[rows] for step in steps]).reshape(-1)[:length]
+
+        out = {"reward": curve(self.reward)}
+        for name in COMPONENTS:
+            out[name] = curve(self.components[name])
+        out["episode_end"] = curve(self.episode_end)
+        out["n_envs"] = np.array(n_envs)
+        if out["reward"].size != length:
+            raise RuntimeError(f"run produced {out['reward'].size} steps, expected {length}")
+        return out
+
+
+def _buffer_phase(cohort: PPOCohort, extant: Mapping[str, torch.Tensor], steps: int, recorder: _Recorder
+                  ) -> list[dict[str, np.ndarray]]:
+    """The extant policy samples the valves of every run's plants for ``steps`` environment steps.
+
+    Returns each run's transitions ordered plant by plant, the last row of each plant's segment flagged
+    as an end (as :func:`service.reuse.experiments.fmatrix._buffer_phase` stores them).
+    """
+    from service.reuse.cohort import _stream
+
+    R, E = cohort.n_runs, cohort.n_envs
+    streams = [_stream(run.seed, _BUFFER_STREAM) for run in cohort.runs]
+    cohort.reset()
+    keys = ("levels", "valves", "rewards", "next_levels", "dones", "log_probs")
+    rows: dict[str, list[np.ndarray]] = {k: [] for k in keys}
+    with torch.no_grad():
+        for _ in range(steps // E):
+            levels, _ = cohort.state()
+            by_run = torch.as_tensor(levels.reshape(R, E, N_VALVES), dtype=torch.float32)
+            logits = torch.stack([_actor_logits(extant, by_run[r]) for r in range(R)])
+            probabilities = torch.sigmoid(logits).numpy()
+            valves = np.stack([(stream.random((E, N_VALVES)) < probabilities[r]) for r, stream in
+                               enumerate(streams)]).astype(np.float32)
+            log_prob = -F.binary_cross_entropy_with_logits(logits, torch.from_numpy(valves),
+                                                           reduction="none").sum(-1).numpy()
+            out = cohort.step_plants(valves)
+            recorder(out)
+            after = out["obs"].copy()
+            after[out["done_rows"]] = out["final_levels"]
+            rows["levels"].append(levels)
+            rows["valves"].append(valves.reshape(R * E, N_VALVES).astype(np.float64))
+            rows["rewards"].append(np.asarray(out["reward"], dtype=np.float64))
+            rows["next_levels"].append(after)
+            rows["dones"].append((out["terminated"] | out["truncated"]).astype(np.float64))
+            rows["log_probs"].append(log_prob.reshape(R * E).astype(np.float64))
+    stacked = {k: np.stack(v, axis=1) for k, v in rows.items()}  # (R*E, T, ...)
+    stacked["dones"][:, -1] = 1.0
+    buffers = []
+    for r in range(R):
+        plants = slice(r * E, (r + 1) * E)
+        buffers.append({f"buffer_{k}": v[plants].reshape(E * v.shape[1], *v.shape[2:]).astype(np.float64)
+                        for k, v in stacked.items()})
+    return buffers
+
+
+def execute_cohort(runs: Sequence[Run], config: ExperimentConfig, policies: Mapping[str, bytes]
+                   ) -> list[dict[str, np.ndarray]]:
+    """Results of ``runs`` (all of one kind), computed as one cohort, in the order given."""
+    torch.set_num_threads(1)
+    kinds = {run.kind for run in runs}
+    if len(kinds) != 1 or not kinds <= set(COHORT_KINDS):
+        raise ValueError(f"a cohort computes runs of one kind of {COHORT_KINDS}, got {sorted(kinds)}")
+    kind = kinds.pop()
+    started = time.perf_counter()
+    extant = _state_dict(policies[EXTANT])
+    starts: dict[str, dict[str, torch.Tensor]] = {}
+    members = []
+    for run in runs:
+        if kind == "finetune":
+            weights = starts.setdefault(run.start, _state_dict(policies[run.start]))
+        elif kind == "vanilla":
+            weights = extant
+        else:
+            weights = None
+        members.append(CohortRun(run.target, run.seed, weights))
+    cohort = PPOCohort(members, n_envs=config.plants)
+    recorder = _Recorder()
+    results: list[dict[str, np.ndarray]] = [{} for _ in runs]
+    length = config.budget
+    if kind in ("buffer", "finetune"):
+        buffers = _buffer_phase(cohort, extant, config.buffer_steps, recorder)
+        if kind == "buffer":
+            length = config.buffer_steps
+            for result, buffer in zip(results, buffers, strict=True):
+                result.update(buffer)
+        else:
+            cohort.reset(cohort.state())
+            cohort.learn(config.budget - config.buffer_steps, on_step=recorder)
+    else:
+        cohort.reset()
+        cohort.learn(config.budget, on_step=recorder)
+    seconds = (time.perf_counter() - started) / len(runs)
+    for r, result in enumerate(results):
+        result.update(recorder.arrays(r, cohort.n_envs, length))
+        result["seconds"] = np.array(seconds)
+        result["cohort_size"] = np.array(len(runs))
+    return results
+
+
+def plan_cohorts(runs: Sequence[Run], size: int) -> list[list[Run]]:
+    """The cohort-engine runs grouped by kind into cohorts of at most ``size`` runs."""
+    if size < 1:
+        raise ValueError(f"the cohort size must be >= 1, got {size}")
+    by_kind: dict[str, list[Run]] = {}
+    for run in runs:
+        if run.kind in COHORT_KINDS:
+            by_kind.setdefault(run.kind, []).append(run)
+    cohorts = []
+    for kind in COHORT_KINDS:
+        group = by_kind.get(kind, [])
+        for start in range(0, len(group), size):
+            cohorts.append(group[start:start + size])
+    return cohorts
