@@ -5,24 +5,28 @@ Stable-Baselines3's ``learn()`` loop. This module splits PPO the way SB3's maint
 situation: *collection* (answer each step, store the transition) is done here, and the *update* is SB3's
 own ``RolloutBuffer`` + ``compute_returns_and_advantage`` + ``PPO.train()``.
 
-Two roles, two threads:
+Two roles:
 
 * **behaviour copy** -- a frozen copy of the policy network that answers every control step
   (:class:`BehaviourPolicy`: the actor samples the valves, or takes their mode when asked for the
   deterministic action; the critic's value and the action's log-probability are kept with the transition,
   as PPO needs them). In lockstep it runs SB3's torch operations; otherwise a numpy copy of the small MLP
-  answers in a few tens of microseconds and the learner re-evaluates each rollout's values and
-  log-probabilities with the torch copy of the version that chose them, in one batch per version, before
-  they enter SB3's rollout buffer. A copy is replaced, never mutated: the learner builds a new one
-  (torch and numpy weights together) and publishes it with a single reference assignment, with its
-  *weights version*, so a step always sees one consistent set of weights. Every transition carries the
-  version that chose it. The learner thread sets torch to one intra-op thread (process-wide), so an
-  update leaves a core to the control steps.
-* **learner** -- when ``n_steps`` transitions have been observed, the rollout goes through a bounded queue
-  to a learner thread that fills SB3's rollout buffer, bootstraps from the value of the last observation,
-  runs ``model.train()`` and publishes the new weights (version + 1). The control thread never waits: if
-  the learner has fallen behind by more than ``max_pending_rollouts`` rollouts, the newest rollout is
-  dropped and counted (``dropped_transitions``, and ``ftc_dropped_transitions_total``).
+  answers in a few tens of microseconds. A copy is replaced, never mutated: each update gives a new one,
+  published with a single reference assignment with its *weights version*, so a step always sees one
+  consistent set of weights. Every transition carries the version that chose it.
+* **learner** (:class:`_Learner`) -- when ``n_steps`` transitions have been observed, the rollout is
+  trained on: the learner re-evaluates each rollout's values and log-probabilities with the torch copy of
+  the version that chose them (one batch per version; the fast path's agree only to float32 rounding),
+  fills SB3's rollout buffer, bootstraps from the value of the last observation, runs ``model.train()``
+  and makes the next version. Outside lockstep it runs in a separate process
+  (:mod:`service.reuse.learner_process`, nice +5, one torch thread), so an update shares no interpreter
+  lock with the steps: the rollout is sent to it, and it sends back the new weights, the optimizer state
+  and the update's report; a receiver thread in the serving process builds and publishes the new
+  behaviour copy and keeps the state, which :attr:`OnlineFineTuner.model` loads when read (checkpoints,
+  consolidation). The control thread never waits: if the learner has fallen behind by more than
+  ``max_pending_rollouts`` rollouts, the newest rollout is dropped and counted (``dropped_transitions``,
+  and ``ftc_dropped_transitions_total``). A failed update, or a learner process that died, sets
+  :attr:`OnlineFineTuner.error`; the next ``observe`` raises it.
 
 ``lockstep=True`` runs the update in the calling thread at the moment the rollout completes. With the same
 seed and the same data this reproduces SB3's ``learn()`` bit for bit (see tests/controller/test_online.py):
@@ -41,12 +45,10 @@ from __future__ import annotations
 
 import copy
 import logging
-import os
-import queue
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch as th
@@ -59,23 +61,18 @@ from stable_baselines3.common.torch_layers import FlattenExtractor, MlpExtractor
 from torch import nn
 from torch.nn import functional as F
 
+from library_store import serialization
 from service import metrics
+
+if TYPE_CHECKING:
+    from service.reuse.learner_process import LearnerProcess
 
 logger = logging.getLogger(__name__)
 
 N_VALVES = 6
-#: Nice increment of a learner thread (Linux applies it per thread): under CPU contention the kernel
-#: favours the threads answering control steps over a PPO update, which only has to finish in time.
+#: Nice increment of the learner process: under CPU contention the kernel favours the process answering
+#: control steps over a PPO update, which only has to finish in time.
 LEARNER_NICE = 5
-
-
-def _lower_thread_priority(increment: int) -> None:
-    """Raise the calling thread's nice value by ``increment`` (Linux; a no-op where unsupported)."""
-    try:
-        tid = threading.get_native_id()
-        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + increment)
-    except (AttributeError, OSError):  # not Linux, or not permitted: keep the default priority
-        logger.debug("could not lower the learner thread's priority")
 
 
 @dataclass(frozen=True)
@@ -266,7 +263,7 @@ class BehaviourPolicy:
     * ``exact=False`` (the service): the same network on read-only numpy float32 copies of the weights,
       valves drawn from this copy's own ``numpy.random.Generator`` (``seed``). Values and log-probabilities
       agree with torch's to float32 rounding; the learner recomputes them with the torch policy before they
-      enter SB3's rollout buffer (:meth:`OnlineFineTuner._update`).
+      enter SB3's rollout buffer (:meth:`_Learner.reevaluate`).
 
     A policy that is not a plain MLP on the flat observation (another features extractor or layer type)
     always takes a torch path through its own modules.
@@ -290,12 +287,33 @@ class BehaviourPolicy:
         source = policy.policy if isinstance(policy, PPO) else policy
         if not isinstance(source.action_space, spaces.MultiBinary):
             raise ValueError(f"a valve policy needs a MultiBinary action space, got {source.action_space}")
-        self.policy = _frozen_copy(source)
+        self._adopt(_frozen_copy(source), version, policy_id, exact, seed)
+
+    def _adopt(
+        self, frozen: ActorCriticPolicy, version: int, policy_id: int | None, exact: bool, seed: int | None
+    ) -> None:
+        """Take ``frozen`` (a copy nobody else holds) as this copy's network."""
+        self.policy = frozen
         self.version = version
         self.policy_id = policy_id
         self.exact = exact
+        self._seed = seed
         self._chains = _plain_mlp(self.policy) if self.policy.device.type == "cpu" else None
         self._rng = np.random.default_rng(None if seed is None else [seed, version])
+
+    def with_weights(self, weights: dict[str, np.ndarray], version: int) -> BehaviourPolicy:
+        """A new copy of the same network carrying ``weights`` (a policy ``state_dict`` as numpy arrays).
+
+        What the serving process builds from the weights a learner process sends back: this copy is left
+        as it is (steps may be using it), the new one is published in its place.
+        """
+        frozen = copy.deepcopy(self.policy)
+        with th.no_grad():
+            for name, tensor in frozen.state_dict().items():
+                tensor.copy_(th.as_tensor(weights[name]))
+        fresh = BehaviourPolicy.__new__(BehaviourPolicy)
+        fresh._adopt(frozen, version, self.policy_id, self.exact, self._seed)
+        return fresh
 
     def act(
         self, levels: np.ndarray | list[float] | tuple[float, ...], deterministic: bool = False
@@ -366,21 +384,193 @@ class BehaviourPolicy:
             return self.policy.predict_values(obs)[0]  # type: ignore[arg-type]
 
 
+def _prepare_model(model: PPO, n_steps: int) -> None:
+    """Make ``model`` trainable outside ``learn()``: a one-stream rollout buffer, a silent logger."""
+    buffer = getattr(model, "rollout_buffer", None)
+    if buffer is None or buffer.n_envs != 1 or buffer.buffer_size != n_steps:
+        model.rollout_buffer = RolloutBuffer(
+            n_steps,
+            model.observation_space,
+            model.action_space,
+            device=model.device,
+            gamma=model.gamma,
+            gae_lambda=model.gae_lambda,
+            n_envs=1,
+        )
+    model.n_envs = 1
+    model.n_steps = n_steps
+    if getattr(model, "_logger", None) is None:
+        model.set_logger(Logger(folder=None, output_formats=[]))
+    model.policy.set_training_mode(False)
+
+
+#: The model attributes besides the network and the optimizer that an update changes and a saved archive
+#: records (what a serving process copies back from the learner process).
+_COUNTERS = ("num_timesteps", "_n_updates", "_current_progress_remaining")
+
+
+def _tree_to_numpy(value: Any) -> Any:
+    """A nested state (dicts, lists, tensors) with every tensor as a numpy array (picklable, no torch IPC)."""
+    if isinstance(value, th.Tensor):
+        return value.detach().cpu().numpy()
+    if isinstance(value, dict):
+        return {key: _tree_to_numpy(item) for key, item in value.items()}
+    if isinstance(value, list | tuple):
+        return type(value)(_tree_to_numpy(item) for item in value)
+    return value
+
+
+def _tree_to_torch(value: Any) -> Any:
+    """The inverse of :func:`_tree_to_numpy` (numpy arrays back to tensors; 0-d arrays too)."""
+    if isinstance(value, np.ndarray):
+        return th.from_numpy(np.array(value))
+    if isinstance(value, dict):
+        return {key: _tree_to_torch(item) for key, item in value.items()}
+    if isinstance(value, list | tuple):
+        return type(value)(_tree_to_torch(item) for item in value)
+    return value
+
+
+def model_state(model: PPO) -> dict[str, Any]:
+    """What an update changed in ``model``, as numpy: policy weights, optimizer state, counters."""
+    return {
+        "policy": _tree_to_numpy(model.policy.state_dict()),
+        "optimizer": _tree_to_numpy(model.policy.optimizer.state_dict()),
+        "counters": {name: getattr(model, name) for name in _COUNTERS},
+    }
+
+
+def load_model_state(model: PPO, state: dict[str, Any]) -> None:
+    """Give ``model`` the weights, optimizer state and counters of :func:`model_state` (bit for bit)."""
+    model.policy.load_state_dict(_tree_to_torch(state["policy"]))
+    model.policy.optimizer.load_state_dict(_tree_to_torch(state["optimizer"]))
+    for name, value in state["counters"].items():
+        setattr(model, name, value)
+
+
+class _Learner:
+    """The update half of online PPO: the model and the behaviour copies of the versions it published.
+
+    Used in the control thread in lockstep, and inside the learner process otherwise (see
+    :mod:`service.reuse.learner_process`), so both run the very same update.
+
+    :param model: the PPO model it trains in place
+    :param n_steps: transitions per rollout
+    :param total_timesteps: the budget for SB3's progress-dependent schedules (None: progress stays 1)
+    :param exact: the behaviour copies take the torch path (lockstep) rather than the numpy one
+    :param seed: seed of the copies' numpy samplers
+    :param keep_versions: how many recent copies to keep for re-evaluating rollouts
+    :param policy_id: library id carried by the copies
+    """
+
+    def __init__(
+        self,
+        model: PPO,
+        n_steps: int,
+        *,
+        total_timesteps: int | None,
+        exact: bool,
+        seed: int | None,
+        keep_versions: int,
+        policy_id: int | None,
+    ) -> None:
+        self.model = model
+        self.n_steps = n_steps
+        self.total_timesteps = total_timesteps
+        self.exact = exact
+        self.seed = seed
+        self.keep_versions = keep_versions
+        _prepare_model(model, n_steps)
+        self.behaviour = BehaviourPolicy(model.policy, 0, policy_id, exact=exact, seed=seed)
+        #: recent published copies by version, to re-evaluate the rollouts they chose
+        self.published: dict[int, BehaviourPolicy] = {0: self.behaviour}
+        self.updates = 0
+
+    def reevaluate(self, rollout: _Rollout) -> None:
+        """Replace the fast path's values and log-probabilities by the torch policy's, one batch per version.
+
+        Each transition is re-evaluated with the copy that chose it (its weights version), so PPO's ratio is
+        still taken against the behaviour policy; a version no longer kept (a learner far behind) keeps
+        the values the fast path recorded, which agree to float32 rounding.
+        """
+        for version in np.unique(rollout.versions):
+            behaviour = self.published.get(int(version))
+            if behaviour is None:
+                continue
+            rows = rollout.versions == version
+            values, log_probs = behaviour.evaluate(rollout.levels[rows], rollout.actions[rows])
+            rollout.values[rows] = values
+            rollout.log_probs[rows] = log_probs
+
+    def update(self, rollout: _Rollout, *, reevaluate: bool) -> UpdateReport:
+        """Fill SB3's rollout buffer from ``rollout``, run ``model.train()``, make the next behaviour copy."""
+        model = self.model
+        if reevaluate:
+            self.reevaluate(rollout)
+        buffer = model.rollout_buffer
+        buffer.reset()
+        for i in range(self.n_steps):
+            buffer.add(
+                rollout.levels[i : i + 1],
+                rollout.actions[i : i + 1],
+                rollout.rewards[i : i + 1],
+                rollout.episode_starts[i : i + 1],
+                th.as_tensor(rollout.values[i : i + 1].reshape(1, 1)),
+                th.as_tensor(rollout.log_probs[i : i + 1]),
+            )
+        assert rollout.last_levels is not None
+        with th.no_grad():
+            last_values = model.policy.predict_values(
+                th.as_tensor(rollout.last_levels.reshape(1, N_VALVES), device=model.device)
+            )
+        buffer.compute_returns_and_advantage(last_values=last_values, dones=np.array([rollout.last_done]))
+
+        model.num_timesteps = rollout.timesteps
+        if self.total_timesteps:
+            model._update_current_progress_remaining(rollout.timesteps, self.total_timesteps)
+        model.train()
+        model.policy.set_training_mode(False)
+
+        new_version = self.behaviour.version + 1
+        behaviour = BehaviourPolicy(
+            model.policy, new_version, self.behaviour.policy_id, exact=self.exact, seed=self.seed
+        )
+        self.published[new_version] = behaviour
+        for old in [v for v in self.published if v <= new_version - self.keep_versions]:
+            del self.published[old]
+        self.behaviour = behaviour
+        self.updates += 1
+        values = model.logger.name_to_value
+        return UpdateReport(
+            version=new_version,
+            updates=self.updates,
+            timesteps=rollout.timesteps,
+            rollout_reward=float(np.mean(rollout.rewards)),
+            rollout_versions=(int(rollout.versions.min()), int(rollout.versions.max())),
+            losses={k.split("/", 1)[1]: float(v) for k, v in values.items() if k.startswith("train/")},
+        )
+
+
 class OnlineFineTuner:
     """PPO fine-tuning of ``model`` on transitions streamed from a live plant.
 
     :param model: the PPO model to fine-tune (its ``n_steps``, ``batch_size``, ``n_epochs`` etc. are used;
-        it is trained in place, by the learner thread, or by the caller in lockstep mode)
+        trained in place by the caller in lockstep mode; otherwise a copy is trained in the learner process
+        and :attr:`model` is brought up to date from it when read)
     :param lockstep: run each update in the thread that completes the rollout (reproducible)
     :param total_timesteps: the fine-tuning budget, for SB3's progress-dependent schedules (None: progress
         stays at 1, i.e. the initial learning rate and clip range)
-    :param max_pending_rollouts: rollouts that may wait for the learner before new ones are dropped
-    :param on_update: called after every update (in the learner thread, or the caller's in lockstep), with
-        the model quiescent: a safe point to checkpoint it
+    :param max_pending_rollouts: rollouts that may wait for the learner (besides the one it is training
+        on) before new ones are dropped
+    :param on_update: called after every update is published (in the learner process's receiver thread,
+        or the caller's in lockstep); :attr:`model` then holds that update's weights and optimizer state,
+        so it is a safe point to checkpoint it
     :param plant_id: label for logs
     :param policy_id: library id of the policy being fine-tuned (carried by the behaviour copies)
     :param n_steps: transitions per rollout (default ``model.n_steps``; a library policy trained on N
         parallel envs has ``n_steps = rollout_steps / N``, so the controller passes the rollout size)
+    :param learner: the learner process to train in (shared by the plants of a controller); None starts
+        one for this tuner alone, stopped by :meth:`close`. Unused in lockstep.
     """
 
     def __init__(
@@ -394,26 +584,24 @@ class OnlineFineTuner:
         plant_id: str = "",
         policy_id: int | None = None,
         n_steps: int | None = None,
+        learner: LearnerProcess | None = None,
     ) -> None:
         if not isinstance(model.action_space, spaces.MultiBinary):
             raise ValueError(f"OnlineFineTuner needs a MultiBinary action space, got {model.action_space}")
         if max_pending_rollouts < 1:
             raise ValueError("max_pending_rollouts must be >= 1")
-        self.model = model
+        self._model = model
         self.lockstep = lockstep
         self.total_timesteps = total_timesteps
         self.on_update = on_update
         self.plant_id = plant_id
+        self.max_pending_rollouts = max_pending_rollouts
         self.n_steps = int(n_steps if n_steps is not None else model.n_steps)
         if self.n_steps < 1:
             raise ValueError("n_steps must be >= 1")
-        self._prepare_model(model)
 
         self._seed = model.seed if isinstance(model.seed, int) else None
-        self._behaviour = self._publishable(model, 0, policy_id)
-        #: recent published copies by version, for the learner to re-evaluate the rollouts they chose
-        self._published: dict[int, BehaviourPolicy] = {0: self._behaviour}
-        self._keep_versions = max_pending_rollouts + 2
+        keep_versions = max_pending_rollouts + 2
         self._lock = threading.Lock()  # guards the collection state below
         self._rollout = self._new_rollout()
         self._fill = 0
@@ -424,36 +612,38 @@ class OnlineFineTuner:
         self.last_report: UpdateReport | None = None
         self.error: BaseException | None = None
         self._closed = False
-
-        self._queue: queue.Queue[_Rollout | None] = queue.Queue(maxsize=max_pending_rollouts)
+        self._abandoned = False  # closed without waiting: later updates are ignored
         self._idle = threading.Condition()
         self._in_flight = 0
-        self._thread: threading.Thread | None = None
-        if not lockstep:
-            self._thread = threading.Thread(
-                target=self._learn_forever, name=f"ppo-learner-{plant_id}", daemon=True
-            )
-            self._thread.start()
+        self._acknowledged = False  # the learner process has closed this tuner's channel (or died)
 
-    # ------------------------------------------------------------------ set-up
-    def _prepare_model(self, model: PPO) -> None:
-        """Make ``model`` trainable outside ``learn()``: a one-stream rollout buffer, a silent logger."""
-        buffer = getattr(model, "rollout_buffer", None)
-        if buffer is None or buffer.n_envs != 1 or buffer.buffer_size != self.n_steps:
-            model.rollout_buffer = RolloutBuffer(
-                self.n_steps,
-                model.observation_space,
-                model.action_space,
-                device=model.device,
-                gamma=model.gamma,
-                gae_lambda=model.gae_lambda,
-                n_envs=1,
+        self._learner: _Learner | None = None
+        self._process: LearnerProcess | None = None
+        self._model_lock = threading.Lock()
+        self._pending_state: dict[str, Any] | None = None
+        if lockstep:
+            self._learner = _Learner(
+                model, self.n_steps, total_timesteps=total_timesteps, exact=True, seed=self._seed,
+                keep_versions=keep_versions, policy_id=policy_id,
             )
-        model.n_envs = 1
-        model.n_steps = self.n_steps
-        if getattr(model, "_logger", None) is None:
-            model.set_logger(Logger(folder=None, output_formats=[]))
-        model.policy.set_training_mode(False)
+            self._behaviour = self._learner.behaviour
+            return
+        from service.reuse.learner_process import LearnerProcess
+
+        _prepare_model(model, self.n_steps)
+        self._behaviour = BehaviourPolicy(model.policy, 0, policy_id, exact=False, seed=self._seed)
+        self._owns_process = learner is None
+        self._process = learner if learner is not None else LearnerProcess(name=f"ftc-learner-{plant_id}")
+        config = {
+            "n_steps": self.n_steps,
+            "total_timesteps": total_timesteps,
+            "keep_versions": keep_versions,
+            "seed": self._seed,
+            "policy_id": policy_id,
+            "plant_id": plant_id,
+        }
+        archive = serialization.model_to_bytes(model)  # weights and optimizer state
+        self._channel = self._process.open(self._on_learner_message, archive, config)
 
     def _new_rollout(self) -> _Rollout:
         n = self.n_steps
@@ -469,6 +659,21 @@ class OnlineFineTuner:
 
     # ------------------------------------------------------------------ control path
     @property
+    def model(self) -> PPO:
+        """The model being fine-tuned, as of the last update published (weights, optimizer, counters).
+
+        Outside lockstep the training happens in the learner process; the state of each update is kept as
+        it arrives and loaded into this model only when it is read (checkpoints, consolidation), so
+        steps do not pay for it.
+        """
+        if self._learner is None:
+            with self._model_lock:
+                state, self._pending_state = self._pending_state, None
+                if state is not None:
+                    load_model_state(self._model, state)
+        return self._model
+
+    @property
     def version(self) -> int:
         """The weights version answering steps now."""
         return self._behaviour.version
@@ -477,6 +682,11 @@ class OnlineFineTuner:
     def behaviour(self) -> BehaviourPolicy:
         """The published (frozen) copy answering steps now; replaced, never mutated, by each update."""
         return self._behaviour
+
+    @property
+    def learner_pid(self) -> int | None:
+        """Process id of the learner process (None in lockstep)."""
+        return self._process.pid if self._process is not None else None
 
     def act(
         self, levels: np.ndarray | list[float] | tuple[float, ...], deterministic: bool = False
@@ -505,6 +715,7 @@ class OnlineFineTuner:
         :param terminated: the episode ended in a terminal state (no bootstrap)
         :param truncated: the episode was cut by its time limit (bootstrap from ``next_levels``)
         :return: the update's report in lockstep mode when this transition completed a rollout, else None
+        :raises RuntimeError: when the learner failed (its error is the cause) or the tuner is closed
         """
         if self.error is not None:
             raise RuntimeError("the PPO learner failed") from self.error
@@ -514,7 +725,7 @@ class OnlineFineTuner:
         if truncated and not terminated:
             # Time limit: bootstrap with the value of the terminal observation, as SB3 does (issue #633).
             terminal_value = self._behaviour.value(next_levels)
-            rewards[0] += self.model.gamma * terminal_value
+            rewards[0] += self._model.gamma * terminal_value
         done = bool(terminated or truncated)
 
         complete: _Rollout | None = None
@@ -539,135 +750,91 @@ class OnlineFineTuner:
                 self._fill = 0
         if complete is None:
             return None
-        if self.lockstep:
-            return self._update(complete)
+        if self._learner is not None:
+            report = self._learner.update(complete, reevaluate=False)
+            self._publish(self._learner.behaviour, report)
+            return report
         self._submit(complete)
         return None
 
     def _submit(self, rollout: _Rollout) -> None:
+        """Hand a full rollout to the learner process, or drop it when the learner is too far behind."""
+        assert self._process is not None
         with self._idle:
-            try:
-                self._queue.put_nowait(rollout)
-                self._in_flight += 1
-            except queue.Full:
+            if self._in_flight > self.max_pending_rollouts:
                 self.dropped_transitions += self.n_steps
                 metrics.DROPPED_TRANSITIONS.inc(self.n_steps)
                 logger.warning(
                     "learner behind: dropped a rollout of %d transitions", self.n_steps,
                     extra={"plant_id": self.plant_id},
                 )
-
-    # ------------------------------------------------------------------ learner
-    def _learn_forever(self) -> None:
-        # One intra-op thread: a PPO update on minibatches of 64 gains little from more, and the control
-        # steps served by the same process then keep the other core (this setting is process-wide).
-        th.set_num_threads(1)
-        _lower_thread_priority(LEARNER_NICE)
-        while True:
-            rollout = self._queue.get()
-            if rollout is None:
                 return
+            self._in_flight += 1
+        self._process.submit(self._channel, rollout)
+
+    def _publish(self, behaviour: BehaviourPolicy, report: UpdateReport) -> None:
+        """Make ``behaviour`` answer steps (one reference assignment: atomic), count and report the update."""
+        self._behaviour = behaviour
+        self.updates = report.updates
+        metrics.PPO_UPDATES.inc()
+        self.last_report = report
+        logger.debug("PPO update %d -> weights version %d", report.updates, report.version)
+        if self.on_update is not None:
+            self.on_update(report)
+
+    # ------------------------------------------------------------------ learner process
+    def _on_learner_message(self, kind: str, payload: Any) -> None:
+        """What the learner process sent for this tuner (called in its receiver thread)."""
+        if kind == "update":
             try:
-                if self.error is None:
-                    self._update(rollout)
+                if self._abandoned or self.error is not None:
+                    return
+                report, state = payload
+                behaviour = self._behaviour.with_weights(state["policy"], report.version)
+                with self._model_lock:
+                    self._pending_state = state
+                self._publish(behaviour, report)
             except BaseException as exc:  # noqa: BLE001 - kept and re-raised in the control thread
-                logger.exception("PPO update failed", extra={"plant_id": self.plant_id})
+                logger.exception("PPO update could not be published", extra={"plant_id": self.plant_id})
                 self.error = exc
             finally:
                 with self._idle:
-                    self._in_flight -= 1
+                    self._in_flight = max(0, self._in_flight - 1)
                     self._idle.notify_all()
-
-    def _publishable(self, model: PPO, version: int, policy_id: int | None) -> BehaviourPolicy:
-        """A behaviour copy of ``model``'s current weights: exact torch in lockstep, numpy otherwise."""
-        return BehaviourPolicy(model.policy, version, policy_id, exact=self.lockstep, seed=self._seed)
-
-    def _reevaluate(self, rollout: _Rollout) -> None:
-        """Replace the fast path's values and log-probabilities by the torch policy's, one batch per version.
-
-        Each transition is re-evaluated with the copy that chose it (its weights version), so PPO's ratio is
-        still taken against the behaviour policy; a version no longer kept (a learner far behind) keeps
-        the values the fast path recorded, which agree to float32 rounding.
-        """
-        for version in np.unique(rollout.versions):
-            behaviour = self._published.get(int(version))
-            if behaviour is None:
-                continue
-            rows = rollout.versions == version
-            values, log_probs = behaviour.evaluate(rollout.levels[rows], rollout.actions[rows])
-            rollout.values[rows] = values
-            rollout.log_probs[rows] = log_probs
-
-    def _update(self, rollout: _Rollout) -> UpdateReport:
-        """Fill SB3's rollout buffer from ``rollout``, run ``model.train()`` and publish the new weights."""
-        model = self.model
-        if not self.lockstep:
-            self._reevaluate(rollout)
-        buffer = model.rollout_buffer
-        buffer.reset()
-        for i in range(self.n_steps):
-            buffer.add(
-                rollout.levels[i : i + 1],
-                rollout.actions[i : i + 1],
-                rollout.rewards[i : i + 1],
-                rollout.episode_starts[i : i + 1],
-                th.as_tensor(rollout.values[i : i + 1].reshape(1, 1)),
-                th.as_tensor(rollout.log_probs[i : i + 1]),
-            )
-        assert rollout.last_levels is not None
-        with th.no_grad():
-            last_values = model.policy.predict_values(
-                th.as_tensor(rollout.last_levels.reshape(1, N_VALVES), device=model.device)
-            )
-        buffer.compute_returns_and_advantage(last_values=last_values, dones=np.array([rollout.last_done]))
-
-        model.num_timesteps = rollout.timesteps
-        if self.total_timesteps:
-            model._update_current_progress_remaining(rollout.timesteps, self.total_timesteps)
-        model.train()
-        model.policy.set_training_mode(False)
-
-        new_version = self._behaviour.version + 1
-        # atomic publish: one reference assignment; the old copy is never mutated
-        behaviour = self._publishable(model, new_version, self._behaviour.policy_id)
-        self._published[new_version] = behaviour
-        for old in [v for v in self._published if v <= new_version - self._keep_versions]:
-            del self._published[old]
-        self._behaviour = behaviour
-        self.updates += 1
-        metrics.PPO_UPDATES.inc()
-        values = model.logger.name_to_value
-        report = UpdateReport(
-            version=new_version,
-            updates=self.updates,
-            timesteps=rollout.timesteps,
-            rollout_reward=float(np.mean(rollout.rewards)),
-            rollout_versions=(int(rollout.versions.min()), int(rollout.versions.max())),
-            losses={k.split("/", 1)[1]: float(v) for k, v in values.items() if k.startswith("train/")},
-        )
-        self.last_report = report
-        logger.debug("PPO update %d -> weights version %d", self.updates, new_version)
-        if self.on_update is not None:
-            self.on_update(report)
-        return report
+            return
+        with self._idle:
+            if kind == "error" and self.error is None and not self._abandoned:
+                logger.error("PPO update failed in the learner process", extra={"plant_id": self.plant_id})
+                self.error = payload
+            elif kind == "closed":
+                self._acknowledged = True
+            elif kind == "died":
+                if self.error is None and not self._closed:
+                    logger.error("%s", payload, extra={"plant_id": self.plant_id})
+                    self.error = payload
+                self._acknowledged = True
+            self._in_flight = 0 if kind != "closed" else self._in_flight
+            self._idle.notify_all()
 
     # ------------------------------------------------------------------ lifecycle
     def wait_idle(self, timeout: float | None = None) -> bool:
-        """Wait until every submitted rollout has been trained on; True if idle (always, in lockstep)."""
+        """Wait until every submitted rollout has been trained on; True if idle (always, in lockstep).
+
+        A learner that failed leaves nothing in flight: this returns, and :attr:`error` says why.
+        """
         with self._idle:
             return self._idle.wait_for(lambda: self._in_flight == 0, timeout=timeout)
 
     def join(self, timeout: float | None = None) -> bool:
-        """Wait for a closed tuner's learner thread to end; True if it has (always, in lockstep).
+        """Wait until the learner process has let go of a closed tuner; True if it has (always, in lockstep).
 
-        After ``close(wait=False)`` an update already running completes in the background; a process that
-        exits meanwhile can be aborted by torch (a daemon thread inside a kernel at interpreter shutdown),
-        so a controller shutting down joins its learners first.
+        After ``close(wait=False)`` an update already running in the learner process still finishes there
+        (and is ignored); the acknowledgement comes after it.
         """
-        if self._thread is None:
+        if self._process is None:
             return True
-        self._thread.join(timeout)
-        return not self._thread.is_alive()
+        with self._idle:
+            return self._idle.wait_for(lambda: self._acknowledged, timeout=timeout)
 
     @property
     def pending_rollouts(self) -> int:
@@ -680,27 +847,26 @@ class OnlineFineTuner:
         return self._fill
 
     def close(self, wait: bool = True, timeout: float | None = None) -> None:
-        """Stop the learner; a partial rollout is discarded.
+        """Stop learning; a partial rollout is discarded.
 
-        :param wait: finish the queued updates and join the learner thread; ``False`` discards what is
-            queued and returns at once (an update already running completes in the background, and its
-            ``on_update`` is still called: callers that abandon a tuner should ignore it)
-        :param timeout: longest wait for the join, when ``wait``
+        :param wait: let the learner finish the rollouts already submitted (their updates are published
+            and reported) and wait for it to let go of this tuner; ``False`` discards what is queued and
+            returns at once: an update already running finishes in the learner process, but nothing more
+            is published or reported
+        :param timeout: longest wait, when ``wait``
         """
         if self._closed:
             return
         self._closed = True
-        if self._thread is None:
+        if self._process is None:
             return
         if not wait:
-            while True:
-                try:
-                    if self._queue.get_nowait() is not None:
-                        with self._idle:
-                            self._in_flight -= 1
-                            self._idle.notify_all()
-                except queue.Empty:
-                    break
-        self._queue.put(None)
+            self._abandoned = True
+            with self._idle:
+                self._in_flight = 0
+                self._idle.notify_all()
+        self._process.close_channel(self._channel, discard=not wait)
         if wait:
-            self._thread.join(timeout=timeout)
+            self.join(timeout)
+        if self._owns_process:
+            self._process.stop(timeout=timeout if wait else 0.0)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import signal
 import threading
 
 import numpy as np
@@ -11,8 +13,10 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import DummyVecEnv
 from torch import nn
 
+from library_store import serialization
 from service import metrics
-from service.reuse.online import BehaviourPolicy, OnlineFineTuner
+from service.reuse.learner_process import LearnerProcess, LearnerProcessError
+from service.reuse.online import BehaviourPolicy, OnlineFineTuner, _Learner, _Rollout
 from simulator.env import FuelTanksEnv
 
 # A fault that empties both wings in 12-14 steps, and a time limit close to that: the stream holds
@@ -117,18 +121,20 @@ def test_each_transition_carries_the_weights_version_that_chose_it() -> None:
         assert torch.equal(old_value, BehaviourPolicy(_model(seed=3, n_steps=32)).policy.predict_values(obs))
 
 
-def test_threaded_learner_publishes_updates_while_control_goes_on() -> None:
+def test_the_learner_process_publishes_updates_while_control_goes_on() -> None:
     model = _model(seed=5, n_steps=32)
     release = threading.Event()
     tuner = OnlineFineTuner(model, lockstep=False, on_update=lambda _report: release.wait(30))
+    assert tuner.learner_pid is not None and tuner.learner_pid != os.getpid()
     levels = np.full(6, 0.9)
     for _ in range(32):
         tuner.observe(levels, tuner.act(levels), 1.0, levels - 0.01, False, False)
-    # the learner is now inside its first update (held by on_update); steps are still answered
+    # the first update is in the learner process, or held by on_update: steps are still answered
     decisions = [tuner.act(levels) for _ in range(10)]
     assert {d.version for d in decisions} <= {0, 1}
     release.set()
     assert tuner.wait_idle(timeout=60)
+    assert tuner.error is None
     assert tuner.updates == 1 and tuner.version == 1
     assert tuner.act(levels).version == 1
     tuner.close()
@@ -142,22 +148,146 @@ def test_a_learner_that_falls_behind_drops_rollouts_and_counts_them() -> None:
     )
     levels = np.full(6, 0.9)
     dropped_before = metrics.REGISTRY.get_sample_value("ftc_dropped_transitions_total")
-    for rollout in range(4):
+    for _ in range(4):
         for _ in range(32):
             tuner.observe(levels, tuner.act(levels), 1.0, levels - 0.01, False, False)
-        if rollout == 0:
-            # wait until the learner holds rollout 0, so the queue (one slot) is free for rollout 1
-            for _ in range(3000):
-                if tuner._queue.empty():
-                    break
-                threading.Event().wait(0.01)
-    # rollout 0 is being trained on, rollout 1 waits in the queue: rollouts 2 and 3 found it full
+    # rollout 0 is being trained on (its report is held), rollout 1 waits: rollouts 2 and 3 are dropped
     assert tuner.dropped_transitions == 64
     assert metrics.REGISTRY.get_sample_value("ftc_dropped_transitions_total") - dropped_before == 64
     release.set()
     assert tuner.wait_idle(timeout=60)
     assert tuner.updates == 2
     tuner.close()
+
+
+def test_the_learner_process_gives_the_in_process_update_and_the_server_gets_its_state() -> None:
+    """What the learner process trains is what ``_Learner`` trains in-process on the same rollout, and
+    ``tuner.model`` then holds exactly those weights, that Adam state and those counters."""
+    n_steps = 32
+    model = _model(seed=12, n_steps=n_steps)
+    before = _parameters(model)
+    tuner = OnlineFineTuner(model, lockstep=False)
+    rng = np.random.default_rng(3)
+    rows = [rng.uniform(0.0, 1.0, size=6) for _ in range(n_steps)]
+    decisions = []
+    for levels in rows:
+        decision = tuner.act(levels)
+        decisions.append(decision)
+        tuner.observe(levels, decision, 0.5, levels - 0.01, False, False)
+    assert tuner.wait_idle(timeout=60) and tuner.error is None and tuner.updates == 1
+
+    # the same rollout, trained in this process on the archive the tuner sent (seeded as the learner is)
+    reference_model = serialization.load_ppo(serialization.model_to_bytes(_model(seed=12, n_steps=n_steps)))
+    learner = _Learner(
+        reference_model, n_steps, total_timesteps=None, exact=False, seed=12, keep_versions=3, policy_id=None
+    )
+    rollout = _Rollout(
+        levels=np.asarray(rows, dtype=np.float64),
+        actions=np.asarray([d.action for d in decisions], dtype=np.float32),
+        rewards=np.full(n_steps, 0.5),
+        episode_starts=np.arange(n_steps) == 0,
+        values=np.asarray([d.value for d in decisions], dtype=np.float32),
+        log_probs=np.asarray([d.log_prob for d in decisions], dtype=np.float32),
+        versions=np.zeros(n_steps, dtype=np.int64),
+        last_levels=rows[-1] - 0.01,
+        last_done=False,
+        timesteps=n_steps,
+    )
+    report = learner.update(rollout, reevaluate=True)
+    assert report.version == tuner.version == 1
+    expected, got = _parameters(reference_model), _parameters(tuner.model)
+    assert any(not torch.equal(expected[name], before[name]) for name in expected), "nothing was learned"
+    for name in expected:
+        assert torch.equal(expected[name], got[name]), name
+    expected_adam = reference_model.policy.optimizer.state_dict()["state"]
+    got_adam = tuner.model.policy.optimizer.state_dict()["state"]
+    for index in expected_adam:
+        for key in ("step", "exp_avg", "exp_avg_sq"):
+            assert torch.equal(expected_adam[index][key], got_adam[index][key]), (index, key)
+    assert tuner.model.num_timesteps == n_steps and tuner.model._n_updates == reference_model._n_updates
+    # the behaviour copy answering now carries the same weights
+    levels = rows[0]
+    assert (
+        tuner.behaviour.act(levels, deterministic=True).value
+        == BehaviourPolicy(reference_model, exact=False).act(levels, deterministic=True).value
+    )
+    tuner.close()
+
+
+def test_the_learner_stores_the_torch_policys_values_and_log_probs() -> None:
+    """Fast-path steps reach SB3's rollout buffer with what the torch policy computes for them."""
+    n_steps = 32
+    model = _model(seed=10, n_steps=n_steps)
+    learner = _Learner(
+        model, n_steps, total_timesteps=None, exact=False, seed=10, keep_versions=3, policy_id=None
+    )
+    reference = BehaviourPolicy(model, exact=True)
+    rng = np.random.default_rng(2)
+    levels = rng.uniform(0.0, 1.0, size=(n_steps, 6))
+    decisions = [learner.behaviour.act(row) for row in levels]
+    rollout = _Rollout(
+        levels=levels,
+        actions=np.asarray([d.action for d in decisions], dtype=np.float32),
+        rewards=np.ones(n_steps),
+        episode_starts=np.arange(n_steps) == 0,
+        values=np.asarray([d.value for d in decisions], dtype=np.float32),
+        log_probs=np.asarray([d.log_prob for d in decisions], dtype=np.float32),
+        versions=np.zeros(n_steps, dtype=np.int64),
+        last_levels=levels[-1] - 0.01,
+        timesteps=n_steps,
+    )
+    learner.update(rollout, reevaluate=True)
+    buffer = model.rollout_buffer
+    obs, actions = buffer.observations.reshape(n_steps, 6), buffer.actions.reshape(n_steps, 6)
+    values, log_probs = reference.evaluate(obs, actions)
+    assert np.array_equal(buffer.values.reshape(n_steps), values)
+    assert np.array_equal(buffer.log_probs.reshape(n_steps), log_probs)
+
+
+def test_a_learner_process_that_dies_fails_its_tuner_without_blocking_it() -> None:
+    model = _model(seed=13, n_steps=32)
+    tuner = OnlineFineTuner(model, lockstep=False)
+    levels = np.full(6, 0.9)
+    for _ in range(32):
+        tuner.observe(levels, tuner.act(levels), 1.0, levels - 0.01, False, False)
+    assert tuner.wait_idle(timeout=60) and tuner.updates == 1
+    os.kill(tuner.learner_pid, signal.SIGKILL)
+    assert tuner.join(timeout=60)  # the receiver saw the pipe close
+    assert isinstance(tuner.error, LearnerProcessError) and "exited unexpectedly" in str(tuner.error)
+    assert tuner.act(levels).version == 1  # the last weights still answer
+    with pytest.raises(RuntimeError, match="the PPO learner failed"):
+        tuner.observe(levels, tuner.act(levels), 1.0, levels - 0.01, False, False)
+    assert tuner.wait_idle(timeout=1)
+    tuner.close()
+
+
+def test_an_update_that_fails_in_the_learner_process_is_reported_to_its_channel_only() -> None:
+    process = LearnerProcess(name="ftc-learner-test")
+    received: list[tuple[str, object]] = []
+    done = threading.Event()
+
+    def handler(kind: str, payload: object) -> None:
+        received.append((kind, payload))
+        done.set()
+
+    try:
+        config = {"n_steps": 32, "total_timesteps": None, "keep_versions": 3, "seed": 0, "policy_id": None}
+        process.open(handler, b"not an SB3 archive", config)
+        assert done.wait(60)
+        kind, error = received[0]
+        assert kind == "error" and isinstance(error, LearnerProcessError)
+        assert "could not load the archive" in str(error)
+        assert process.alive  # the process itself goes on serving other channels
+        tuner = OnlineFineTuner(_model(seed=14, n_steps=32), lockstep=False, learner=process)
+        levels = np.full(6, 0.9)
+        for _ in range(32):
+            tuner.observe(levels, tuner.act(levels), 1.0, levels - 0.01, False, False)
+        assert tuner.wait_idle(timeout=60) and tuner.error is None and tuner.updates == 1
+        tuner.close()
+        assert tuner.join(timeout=60)
+    finally:
+        process.stop()
+    assert not process.alive
 
 
 def test_the_exact_behaviour_copy_gives_sb3_forward_bit_for_bit() -> None:
@@ -195,21 +325,3 @@ def test_the_fast_behaviour_copy_agrees_with_torch_and_its_seed_reproduces_it() 
     expected, _ = model.predict(levels, deterministic=True)
     got = np.asarray([fast[0].act(row, deterministic=True).valves for row in levels])
     assert np.array_equal(got, expected.astype(np.int8))
-
-
-def test_the_threaded_learner_stores_the_torch_policys_values_and_log_probs() -> None:
-    """Fast-path steps reach SB3's rollout buffer with what the torch policy computes for them."""
-    model = _model(seed=10, n_steps=32)
-    reference = BehaviourPolicy(model, exact=True)
-    tuner = OnlineFineTuner(model, lockstep=False)
-    rng = np.random.default_rng(2)
-    for _ in range(32):
-        levels = rng.uniform(0.0, 1.0, size=6)
-        tuner.observe(levels, tuner.act(levels), 1.0, levels - 0.01, False, False)
-    assert tuner.wait_idle(timeout=60) and tuner.updates == 1
-    buffer = model.rollout_buffer
-    obs, actions = buffer.observations.reshape(32, 6), buffer.actions.reshape(32, 6)
-    values, log_probs = reference.evaluate(obs, actions)
-    assert np.array_equal(buffer.values.reshape(32), values)
-    assert np.array_equal(buffer.log_probs.reshape(32), log_probs)
-    tuner.close()
