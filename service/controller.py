@@ -36,7 +36,9 @@ A new fault event while an adaptation runs ends it cleanly: it is recorded as ``
 stopped (an update already running is ignored), and a new adaptation starts from the plant's active policy.
 
 Control never waits: in the default (threaded) mode, steps only run the network of a behaviour copy;
-ranking, loading, PPO updates, checkpoints and consolidation run in worker threads, and every database
+PPO updates run in a learner process that the plants share (:mod:`service.reuse.learner_process`; a crash
+of it fails the adaptations it was serving, and the plants go back to their active policies); ranking,
+loading, checkpoints and consolidation run in worker threads of the serving process, and every database
 write goes through an :class:`Outbox`. With ``settings.lockstep`` ranking and PPO updates run inside the
 step that triggers them, so a run is bit-reproducible (tests, experiments).
 
@@ -89,6 +91,7 @@ from library_store.records import AdaptationRecord, PolicyRecord
 from library_store.store import LibraryStore
 from service import metrics
 from service.reuse.buffer import TransitionBuffer
+from service.reuse.learner_process import LearnerProcess
 from service.reuse.online import BehaviourPolicy, Decision, OnlineFineTuner, UpdateReport
 from service.reuse.scorers import Candidate, get_scorer
 from service.reuse.training import PPO_CONFIG, scale_reward
@@ -109,12 +112,12 @@ TRANSIENT_DB_ERRORS: tuple[type[BaseException], ...] = (
 #: a provisional id (the write stays queued).
 WRITE_WAIT_S = 5.0
 RECENT_STEPS = 100
-#: Interpreter switch interval of a process serving steps while learners run (Python's default is 5 ms).
-#: A PPO update holds the GIL between its torch kernels; with the default a step can wait a whole interval
-#: for it, which sets the latency tail during an update. Lowering it is process-wide and costs the learner
-#: a little throughput (more GIL hand-offs).
+#: Interpreter switch interval of the serving process (Python's default is 5 ms). PPO updates run in the
+#: learner process, but the serving process still does some work beside the steps (publishing the weights
+#: of each update, writing checkpoints); with the default a step can wait a whole interval for such a
+#: thread. Lowering it is process-wide and costs those threads a little throughput (more GIL hand-offs).
 SWITCH_INTERVAL_S = 0.0005
-#: Longest wait, at shutdown, for the PPO updates still running (all plants together).
+#: Longest wait, at shutdown, for the learner process to stop (it finishes the update it is running).
 LEARNER_JOIN_S = 10.0
 FINAL_STATUSES = frozenset({"completed", "superseded", "interrupted", "failed"})
 UNKNOWN_FAULT_NAME = "unknown"
@@ -567,6 +570,15 @@ class PlantController:
         elif self._mode is Mode.ADAPTING and pending.from_tuner and adaptation.tuner is not None:
             if adaptation.finishing:
                 return
+            if adaptation.tuner.error is not None:
+                # the learner failed (an update raised, or its process died): the adaptation fails and
+                # the plant's active policy takes over from this step on
+                logger.error(
+                    "plant %s: adaptation %d failed: the PPO learner failed (%s)", self.plant_id,
+                    adaptation.ref.id, adaptation.tuner.error,
+                )
+                self._fail(adaptation, RuntimeError(f"the PPO learner failed: {adaptation.tuner.error}"))
+                return
             adaptation.steps += 1  # before observe: an update it triggers sees the step counted
             adaptation.tuner.observe(
                 pending.levels, pending.decision, scale_reward(reward), levels,
@@ -816,6 +828,7 @@ class PlantController:
             plant_id=self.plant_id,
             policy_id=chosen_id,
             n_steps=self.hub.rollout_steps,
+            learner=None if self.hub.settings.lockstep else self.hub.learner_process(),
         )
         with self._lock:
             if not self._current(adaptation):
@@ -836,7 +849,8 @@ class PlantController:
 
     # ------------------------------------------------------------------------------------ fine-tuning
     def _on_update(self, adaptation: _Adaptation, token: int, report: UpdateReport) -> None:
-        """After each PPO update (learner thread, or the step in lockstep): curve, progress, checkpoints."""
+        """After each PPO update (learner process's receiver thread, or the step in lockstep): curve,
+        progress, checkpoints."""
         if adaptation.token != token:
             return  # superseded meanwhile: ignore this update
         adaptation.curve.append(
@@ -1024,7 +1038,8 @@ class PlantController:
     def close(self) -> OnlineFineTuner | None:
         """Stop this plant's background work (an adaptation in progress stays unfinished in the library).
 
-        :return: the stopped tuner, whose learner may still be finishing an update (join it before exit)
+        :return: the stopped tuner, if one was running (the learner process may still be finishing an
+            update for it, which is ignored)
         """
         with self._lock:
             adaptation = self._adaptation
@@ -1067,6 +1082,8 @@ class ControllerHub:
         self._records: dict[int, PolicyRecord] = {}
         self._active_records: list[PolicyRecord] = []
         self._unknown_fault: Any = None
+        self._learner: LearnerProcess | None = None
+        self._learner_lock = threading.Lock()
         self.nominal_policy_id: int | None = self._find_nominal()
         self.active_policies()  # remembered, so ranking and exact matches work while the database is away
         self._resume_plants()
@@ -1191,6 +1208,14 @@ class ControllerHub:
             self._artifacts[policy_id] = content
             self._records[policy_id] = record
 
+    def learner_process(self) -> LearnerProcess:
+        """The learner process the plants' online fine-tuning shares: started on first use, and started
+        again when it has died (the tuners it served have failed; see service.reuse.learner_process)."""
+        with self._learner_lock:
+            if self._learner is None or not self._learner.alive:
+                self._learner = LearnerProcess(name="ftc-learner")
+            return self._learner
+
     # -------------------------------------------------------------------------------------- plants
     def _resume_plants(self) -> None:
         plants = self._read(lambda store: store.list_plants(), default=[])
@@ -1254,12 +1279,12 @@ class ControllerHub:
         """Stop the plants' background work and flush the outbox (for up to ``timeout`` seconds)."""
         with self._lock:
             plants = list(self._plants.values())
-        tuners = [tuner for tuner in (controller.close() for controller in plants) if tuner is not None]
-        # an update already running finishes (and is ignored): exiting under it can abort the process
-        deadline = time.monotonic() + LEARNER_JOIN_S
-        for tuner in tuners:
-            if not tuner.join(max(0.0, deadline - time.monotonic())):
-                logger.warning("plant %s: a PPO update was still running at shutdown", tuner.plant_id)
+        for controller in plants:
+            controller.close()
+        with self._learner_lock:
+            learner, self._learner = self._learner, None
+        if learner is not None:
+            learner.stop(LEARNER_JOIN_S)  # what it was learning is dropped; checkpoints are in the library
         self.outbox.close(timeout)
 
 

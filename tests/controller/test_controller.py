@@ -7,9 +7,13 @@ deterministic and the tests can assert the exact sequence of modes.
 from __future__ import annotations
 
 import os
+import signal
 import threading
+import time
 import uuid
 from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import psycopg
@@ -96,6 +100,25 @@ def _metric(name: str, **labels: str) -> float:
 
 def _plant_id() -> str:
     return f"plant-{uuid.uuid4().hex[:8]}"
+
+
+def _gone(pid: int) -> bool:
+    """Whether no process (or only a zombie) has that id any more."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return True
+    return state in ("Z", "X")
+
+
+def _until(condition: Callable[[], bool], timeout: float = 60.0) -> bool:
+    """Poll ``condition`` until it holds (True) or ``timeout`` seconds pass (False)."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.05)
+    return True
 
 
 def test_fault_event_buffers_ranks_adapts_and_consolidates(
@@ -534,29 +557,58 @@ def test_threaded_controller_adapts_in_the_background(
     assert store.get_policy(record.resulting_policy_id).parent_id == record.chosen_policy_id
 
 
-def test_closing_the_hub_waits_for_a_running_ppo_update(
-    store: LibraryStore, library: dict[str, int], hub_factory
-) -> None:
-    """Shutdown lets an update in flight finish (a process exiting under it can be aborted by torch)."""
-    hub = hub_factory(lockstep=False, finetune_steps=10 * ROLLOUT)
+def _adapting_threaded(hub: ControllerHub, event_id: str, seed: int) -> tuple[Any, PlantLoop]:
+    """A plant of a threaded hub brought to ADAPTING on a leak (its tuner is in the learner process)."""
     controller = hub.get(_plant_id())
-    loop = PlantLoop(controller, seed=4)
-    controller.fault_event("shutdown", LEAK_1.to_dict())
+    loop = PlantLoop(controller, seed=seed)
+    loop.inject(LEAK_1)
+    controller.fault_event(event_id, LEAK_1.to_dict())
     for _ in range(200):
         loop.run(20)
         if controller.mode is Mode.ADAPTING:
             break
         controller.wait_idle(timeout=60)
     assert controller.mode is Mode.ADAPTING
+    return controller, loop
+
+
+def test_closing_the_hub_stops_its_learner_process(
+    store: LibraryStore, library: dict[str, int], hub_factory
+) -> None:
+    hub = hub_factory(lockstep=False, finetune_steps=10 * ROLLOUT)
+    controller, loop = _adapting_threaded(hub, "shutdown", seed=4)
     tuner = controller._adaptation.tuner
-    loop.run(ROLLOUT)  # completes a rollout: the learner starts an update
-    for _ in range(1000):  # until the learner has taken it from its queue (it is then being trained on)
-        if tuner.pending_rollouts == 1 and tuner._queue.empty():
-            break
-        threading.Event().wait(0.005)
-    assert tuner.pending_rollouts == 1
+    pid = tuner.learner_pid
+    assert pid is not None and pid == hub.learner_process().pid and pid != os.getpid()
+    loop.run(ROLLOUT)  # completes a rollout: the learner process starts an update
     hub.close()
-    assert tuner._thread is not None and not tuner._thread.is_alive()
+    assert _gone(pid)
+
+
+def test_a_learner_process_crash_fails_the_adaptation_and_the_plant_keeps_its_active_policy(
+    store: LibraryStore, library: dict[str, int], hub_factory
+) -> None:
+    hub = hub_factory(lockstep=False, finetune_steps=10 * ROLLOUT)
+    controller, loop = _adapting_threaded(hub, "crash", seed=12)
+    adaptation_id = controller.adaptation_id
+    pid = controller._adaptation.tuner.learner_pid
+    os.kill(pid, signal.SIGKILL)
+    assert _until(lambda: controller._adaptation.tuner.error is not None)
+    after = loop.run(10)  # the next step sees the failure: the active policy flies the plant again
+    assert controller.mode is Mode.NOMINAL and controller.adaptation_id is None
+    assert all(r.mode is Mode.NOMINAL and r.policy_id == library["nominal"] for r in after[1:])
+    assert hub.flush(timeout=30)
+    record = store.get_adaptation(adaptation_id)
+    assert record.status == "failed" and "learner process" in record.error and "exited" in record.error
+    # the next fault event gets a new learner process
+    controller.fault_event("after-the-crash", LEAK_1.to_dict())
+    for _ in range(200):
+        loop.run(20)
+        if controller.mode is Mode.ADAPTING:
+            break
+        controller.wait_idle(timeout=60)
+    assert controller.mode is Mode.ADAPTING
+    assert controller._adaptation.tuner.learner_pid not in (None, pid)
 
 
 # ------------------------------------------------------------------------------ learning happens
