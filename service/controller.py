@@ -27,7 +27,9 @@ Modes of a plant (:class:`Mode`)::
   for ``settings.finetune_steps`` transitions. Ranking, and the last steps of an adaptation while it is
   consolidated (whose transitions feed nothing), answer with the deterministic action, as nominal does.
   Every ``settings.checkpoint_every`` PPO updates its weights are saved to the library with status
-  ``checkpoint`` (not a candidate) and linked from the adaptation.
+  ``checkpoint`` (not a candidate) and linked from the adaptation; the checkpoints before the linked one
+  are retired, and once the adaptation ends (consolidated, superseded, interrupted or failed) all of its
+  checkpoints are: a checkpoint only serves to resume an adaptation after a crash.
   When the budget is spent the fine-tuned policy is consolidated into the library in one transaction
   (parent = the chosen policy, fault = the diagnosis, or the ``unknown`` fault when the event named none),
   becomes the plant's active policy, and the plant returns to nominal.
@@ -375,6 +377,8 @@ class _Adaptation:
     #: set by the outbox's writer once that checkpoint is written, and carried by every progress write
     checkpoint_steps: int | None = None
     checkpoint_updates: int | None = None
+    #: superseded or failed: it will never resume, so a checkpoint of it still queued is not written
+    ended: bool = False
 
     @property
     def buffer_fill(self) -> int:
@@ -714,10 +718,12 @@ class PlantController:
             return
         self._adaptation = None
         adaptation.token = -1  # workers holding it see it is no longer current
+        adaptation.ended = True
         if adaptation.tuner is not None:
             adaptation.tuner.close(wait=False)
         self._pending = None
         self._update_adaptation(adaptation, status="superseded", progress=adaptation.progress())
+        self._retire_checkpoints(adaptation, final=True)
         metrics.ADAPTATIONS.labels(state="superseded").inc()
         logger.info("plant %s: adaptation %d superseded", self.plant_id, adaptation.ref.id)
 
@@ -755,10 +761,12 @@ class PlantController:
     def _fail(self, adaptation: _Adaptation, exc: BaseException) -> None:
         self._adaptation = None
         adaptation.token = -1
+        adaptation.ended = True
         if adaptation.tuner is not None:
             adaptation.tuner.close(wait=False)
         self._pending = None
         self._update_adaptation(adaptation, status="failed", error=f"{type(exc).__name__}: {exc}")
+        self._retire_checkpoints(adaptation, final=True)
         metrics.ADAPTATIONS.labels(state="failed").inc()
         self._set_mode(Mode.NOMINAL)
 
@@ -893,8 +901,8 @@ class PlantController:
         plant_id = self.plant_id
 
         def work(store: LibraryStore) -> int | None:
-            if ref.value is None:
-                return None
+            if ref.value is None or adaptation.ended:
+                return None  # not created, or it ended meanwhile: it will never resume from this
             record = store.add_policy(
                 content, name=name, fault=fault, parent_id=parent, status="checkpoint",
                 training={"plant_id": plant_id, "adaptation_id": ref.value, **_summary(progress)},
@@ -905,6 +913,19 @@ class PlantController:
             return record.id
 
         self.hub.outbox.submit(f"checkpoint of adaptation {ref.id}", work, key=f"checkpoint-{id(adaptation)}")
+        self._retire_checkpoints(adaptation)  # the ones before this one
+
+    def _retire_checkpoints(self, adaptation: _Adaptation, *, final: bool = False) -> None:
+        """Queue the retirement of the adaptation's checkpoints it no longer needs (see ``_retire_work``).
+
+        Queued after the write that makes them unneeded (a newer checkpoint, or the final status), so the
+        writer, which applies writes in order, finds that write done. ``final``: queued after the final
+        status (a write of its own, never merged with the earlier ones).
+        """
+        key = f"retire-{'final' if final else 'older'}-{id(adaptation)}"
+        self.hub.outbox.submit(
+            f"retire checkpoints of adaptation {adaptation.ref.id}", _retire_work(adaptation.ref), key=key
+        )
 
     def _library_fault(self, adaptation: _Adaptation) -> Any:
         if adaptation.fault is not None:
@@ -952,6 +973,8 @@ class PlantController:
         if not self._current(adaptation):
             return
         ticket = self.hub.outbox.submit(f"consolidation of adaptation {ref.id}", work)
+        # after the consolidation, and after every checkpoint (the learner is done: none comes later)
+        self._retire_checkpoints(adaptation, final=True)
         # the new policy answers with its library id when the database is there to give one
         ticket.wait(self.hub.write_wait_s)
         with self._lock:
@@ -1033,6 +1056,7 @@ class PlantController:
         logger.info("plant %s: restarting adaptation %d (%s)", self.plant_id, record.id, status)
         scorer = "exact-match" if exact is not None else self.hub.settings.scorer
         self._update_adaptation(adaptation, status=status, scorer=scorer, progress=adaptation.progress())
+        self._retire_checkpoints(adaptation)  # fine-tuning starts afresh: none of its checkpoints is needed
         self._begin(adaptation, exact)
 
     def close(self) -> OnlineFineTuner | None:
@@ -1049,6 +1073,32 @@ class PlantController:
                     adaptation.tuner.close(wait=False)
                     return adaptation.tuner
         return None
+
+
+def _retire_work(ref: IdRef) -> Callable[[LibraryStore], list[int]]:
+    """The write that retires the checkpoint policies of adaptation ``ref`` it no longer needs.
+
+    Decided when the writer applies it, from the adaptation's row: once the adaptation has a final status
+    (completed and consolidated, superseded, interrupted, failed) none of its checkpoints is needed; while
+    it may still resume, only the one its row links to is. Retired policies stay in the library with
+    their artifacts (lineage); the consolidated policy's parent is the chosen policy, not a checkpoint.
+    """
+
+    def work(store: LibraryStore) -> list[int]:
+        if ref.value is None:
+            return []
+        row = store.get_adaptation(ref.value)
+        keep = None if row.status in FINAL_STATUSES else row.checkpoint_policy_id
+        retired = []
+        for record in store.list_policies(status="checkpoint"):
+            if (record.training or {}).get("adaptation_id") == ref.value and record.id != keep:
+                store.retire_policy(record.id)
+                retired.append(record.id)
+        if retired:
+            logger.info("adaptation %d: retired checkpoint policies %s", ref.value, retired)
+        return retired
+
+    return work
 
 
 def _summary(progress: dict[str, Any]) -> dict[str, Any]:
@@ -1235,9 +1285,11 @@ class ControllerHub:
                 if a.status not in FINAL_STATUSES
             ]
             for stale in unfinished[:-1]:
+                stub = _stub_adaptation(stale)
                 controller._update_adaptation(
-                    _stub_adaptation(stale), status="interrupted", error="left unfinished by a restart"
+                    stub, status="interrupted", error="left unfinished by a restart"
                 )
+                controller._retire_checkpoints(stub, final=True)
             if unfinished:
                 try:
                     controller._resume(unfinished[-1])

@@ -102,6 +102,15 @@ def _plant_id() -> str:
     return f"plant-{uuid.uuid4().hex[:8]}"
 
 
+def _checkpoints(store: LibraryStore, adaptation_id: int) -> dict[int, str]:
+    """Status of every checkpoint policy an adaptation wrote, by policy id."""
+    return {
+        record.id: record.status
+        for record in store.list_policies()
+        if record.name.endswith("-checkpoint") and record.training.get("adaptation_id") == adaptation_id
+    }
+
+
 def _gone(pid: int) -> bool:
     """Whether no process (or only a zombie) has that id any more."""
     try:
@@ -167,9 +176,14 @@ def test_fault_event_buffers_ranks_adapts_and_consolidates(
     assert store.get_active_policy(plant_id) == result.id
     assert record.progress["steps"] == 2 * ROLLOUT and record.progress["updates"] == 2
     assert len(record.progress["curve"]) == 2
+    # consolidated: the checkpoints (one per update, K = 1) are retired, and kept for the lineage
     checkpoint = store.get_policy(record.checkpoint_policy_id)
-    assert checkpoint.status == "checkpoint" and checkpoint.parent_id == chosen
-    assert checkpoint.id not in {p.id for p in store.list_policies(status="active")}
+    assert checkpoint.status == "retired" and checkpoint.parent_id == chosen
+    assert _checkpoints(store, adaptation_id) == {
+        policy_id: "retired" for policy_id in _checkpoints(store, adaptation_id)
+    }
+    assert len(_checkpoints(store, adaptation_id)) == 2
+    assert [p.id for p in store.lineage(result.id)][-2:] == [chosen, result.id]
 
     after = [r for r in loop.replies[-20:] if r.mode is Mode.NOMINAL]
     assert after and all(r.policy_id == result.id for r in after)
@@ -277,8 +291,55 @@ def test_a_new_fault_event_supersedes_the_running_adaptation(
     superseded = store.get_adaptation(first)
     assert superseded.status == "superseded" and superseded.finished_at is not None
     assert superseded.resulting_policy_id is None
+    assert superseded.checkpoint_policy_id is None  # 50 steps into its first rollout: no checkpoint yet
     assert store.get_adaptation(second).status == "buffering"
     assert store.get_active_policy(plant_id) == library["nominal"]
+
+
+def test_an_adaptation_keeps_only_its_latest_checkpoint_and_none_once_superseded(
+    store: LibraryStore, library: dict[str, int], hub_factory
+) -> None:
+    hub = hub_factory(finetune_steps=4 * ROLLOUT)
+    controller = hub.get(_plant_id())
+    loop = PlantLoop(controller, seed=11)
+    loop.inject(LEAK_1)
+    adaptation_id = controller.fault_event("checkpoints", LEAK_1.to_dict())
+    loop.run(101 + 2 * ROLLOUT + 10)  # two updates, two checkpoints (K = 1)
+    assert controller.snapshot()["finetune"]["updates"] == 2
+    assert hub.flush(timeout=60)
+    linked = store.get_adaptation(adaptation_id).checkpoint_policy_id
+    checkpoints = _checkpoints(store, adaptation_id)
+    assert len(checkpoints) == 2 and checkpoints.pop(linked) == "checkpoint"
+    assert set(checkpoints.values()) == {"retired"}  # the first one: a resume needs only the latest
+
+    controller.fault_event("supersedes-it", LEAK_4.to_dict())
+    assert hub.flush(timeout=60)
+    assert store.get_adaptation(adaptation_id).status == "superseded"
+    assert set(_checkpoints(store, adaptation_id).values()) == {"retired"}
+    chosen = store.get_adaptation(adaptation_id).chosen_policy_id
+    assert all(store.get_policy(pid).parent_id == chosen for pid in _checkpoints(store, adaptation_id))
+
+
+def test_a_restart_interrupts_the_older_unfinished_adaptations_and_retires_their_checkpoints(
+    store: LibraryStore, library: dict[str, int], hub_factory
+) -> None:
+    plant_id = _plant_id()
+    store.set_active_policy(plant_id, library["nominal"])
+    stale = store.create_adaptation(plant_id, status="adapting", scorer="seed-return")
+    checkpoint = store.add_policy(
+        library_model(7), name=f"{plant_id}-leak-checkpoint", fault=LEAK_1, parent_id=library["leak-0"],
+        status="checkpoint", training={"plant_id": plant_id, "adaptation_id": stale.id},
+    )
+    store.update_adaptation(stale.id, chosen_policy_id=library["leak-0"], checkpoint_policy_id=checkpoint.id)
+    newer = store.create_adaptation(
+        plant_id, status="buffering", scorer="seed-return", progress={"event_id": "newer", "budget": ROLLOUT}
+    )
+
+    hub = hub_factory()
+    assert hub.get(plant_id, create=False).adaptation_id == newer.id
+    assert hub.flush(timeout=30)
+    assert store.get_adaptation(stale.id).status == "interrupted"
+    assert store.get_policy(checkpoint.id).status == "retired"
 
 
 def test_a_restarted_hub_resumes_plants_and_adaptations_from_their_checkpoint(
@@ -312,6 +373,9 @@ def test_a_restarted_hub_resumes_plants_and_adaptations_from_their_checkpoint(
     result = store.get_policy(record.resulting_policy_id)
     assert result.parent_id == record.chosen_policy_id and result.fault_key == LEAK_1.key
     assert store.get_active_policy(plant_id) == result.id
+    # the checkpoint it resumed from (written before the stop) and the later ones are all retired now
+    checkpoints = _checkpoints(store, adaptation_id)
+    assert len(checkpoints) == 3 and set(checkpoints.values()) == {"retired"}
 
 
 @pytest.mark.parametrize(
