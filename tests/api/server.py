@@ -95,6 +95,11 @@ class LiveServer:
         """Everything the server process wrote so far."""
         return self.log_path.read_text(errors="replace") if self.log_path and self.log_path.exists() else ""
 
+    def children(self) -> list[int]:
+        """Process ids whose parent is the server (the learner process, multiprocessing's tracker)."""
+        assert self.process is not None
+        return children_of(self.process.pid)
+
     def kill(self) -> None:
         """SIGKILL: the process gets no chance to clean up (a crash)."""
         if self.process is not None and self.process.poll() is None:
@@ -110,6 +115,30 @@ class LiveServer:
             self.process.wait(timeout=30)
         except subprocess.TimeoutExpired:
             self.kill()
+
+
+def children_of(pid: int) -> list[int]:
+    """Ids of the live processes whose parent is ``pid`` (Linux /proc)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid and fields[0] not in ("Z", "X"):
+            found.append(int(entry.name))
+    return found
+
+
+def process_gone(pid: int) -> bool:
+    """Whether no live process has that id (a zombie waiting for its reaper counts as gone)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return True
+    return state in ("Z", "X")
 
 
 def nominal_artifact(n_steps: int = 64) -> bytes:

@@ -18,7 +18,7 @@ from typing import Any
 import httpx
 import pytest
 
-from tests.api.server import LiveServer
+from tests.api.server import LiveServer, process_gone
 from tests.api.test_protocol import assert_valid_reply, step_message
 
 DIAGNOSIS = {"kind": "leak", "tanks": [1], "magnitude": 0.02}
@@ -61,6 +61,16 @@ def step_until(plant: Plant, condition: Callable[[], bool], what: str, timeout: 
         plant.step(8)
 
 
+def wait_for(condition: Callable[[], bool], timeout: float = 60.0) -> bool:
+    """Poll ``condition`` until it holds (True) or ``timeout`` seconds pass (False)."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.1)
+    return True
+
+
 def library(client: httpx.Client) -> dict[int, str]:
     return {policy["id"]: policy["sha256"] for policy in client.get("/v1/policies").json()["policies"]}
 
@@ -93,6 +103,8 @@ def test_kill_mid_adaptation_and_restart(seeded_database: tuple[str, int], tmp_p
             buffering.step(3)
             assert buffering.snapshot()["mode"] == "buffering"
 
+            learners = first.children()  # the learner process (and multiprocessing's resource tracker)
+            assert learners
             before = {
                 "phoenix": adapting.snapshot(),
                 "ember": buffering.snapshot(),
@@ -101,6 +113,8 @@ def test_kill_mid_adaptation_and_restart(seeded_database: tuple[str, int], tmp_p
             }
     finally:
         first.kill()
+    # no orphan: the learner process sees its pipe close and exits with the server
+    assert wait_for(lambda: all(process_gone(pid) for pid in learners)), learners
 
     second = LiveServer(database_url=url, data_dir=tmp_path / "data", env_overrides=RESTART_ENV)
     second.start()
@@ -149,5 +163,9 @@ def test_kill_mid_adaptation_and_restart(seeded_database: tuple[str, int], tmp_p
             assert ember_snapshot["mode"] == "buffering"
             ember_record = client.get(f"/v1/adaptations/{ember_adaptation}").json()
             assert ember_record["progress"]["restarts"] == 1
+            learners = second.children()
+            assert learners
     finally:
         second.stop()
+    # a clean stop stops the learner process too
+    assert wait_for(lambda: all(process_gone(pid) for pid in learners)), learners
