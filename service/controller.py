@@ -470,7 +470,8 @@ class PlantController:
         self._last_seq: int | None = None
         self._last_reply: StepReply | None = None
         self._pending: _Pending | None = None
-        self._recent: deque[dict[str, float]] = deque(maxlen=RECENT_STEPS)
+        #: (reward, components) of the last steps
+        self._recent: deque[tuple[float, dict[str, float]]] = deque(maxlen=RECENT_STEPS)
         self._reward_params: PlantParams = NOMINAL_PARAMS
         self._adaptation: _Adaptation | None = None
         self._events: dict[str, IdRef] = {}
@@ -501,8 +502,9 @@ class PlantController:
             adaptation = self._adaptation
             recent: dict[str, float] = {}
             if self._recent:
-                for name in self._recent[0]:
-                    recent[name] = float(np.mean([entry[name] for entry in self._recent]))
+                recent["reward"] = float(np.mean([reward for reward, _ in self._recent]))
+                for name in self._recent[0][1]:
+                    recent[name] = float(np.mean([float(parts[name]) for _, parts in self._recent]))
             finetune = None
             ranking = None
             buffer_fill = 0
@@ -554,9 +556,9 @@ class PlantController:
             return
         valves = pending.decision.valves
         reward, components = compute_reward_scalar(
-            req.levels, [int(v) for v in valves], req.supplied, self._reward_params
+            req.levels, valves.tolist(), req.supplied, self._reward_params
         )
-        self._recent.append({"reward": float(reward), **{k: float(v) for k, v in components.items()}})
+        self._recent.append((float(reward), components))  # plain floats; averaged when a snapshot asks
         adaptation = self._adaptation
         if adaptation is None:
             return
@@ -598,18 +600,19 @@ class PlantController:
             decision, from_tuner, sampled = tuner.act(levels), True, True  # PPO learns from it
             policy_id = adaptation.chosen_policy_id  # type: ignore[union-attr]
         elif tuner is not None:
-            decision, from_tuner, sampled = tuner.act(levels, deterministic=True), False, False
+            decision, from_tuner, sampled = tuner.act(levels, deterministic=True, score=False), False, False
             policy_id = adaptation.chosen_policy_id  # type: ignore[union-attr]
         elif self._actor is not None:
             # sampled only while buffering (the scorers need the log-probabilities of sampled actions)
             sampled = self._mode is Mode.BUFFERING
-            decision, from_tuner = self._actor.act(levels, deterministic=not sampled), False
+            decision = self._actor.act(levels, deterministic=not sampled, score=sampled)
+            from_tuner = False
             policy_id = self._active_policy.value
         else:
             return StepReply(req.seq, list(CLOSED_VALVES), None, self._mode)
         if not (req.terminated or req.truncated):
             self._pending = _Pending(req.seq, req.episode, levels, decision, from_tuner, sampled)
-        return StepReply(req.seq, [int(v) for v in decision.valves], policy_id, self._mode)
+        return StepReply(req.seq, decision.valves.tolist(), policy_id, self._mode)
 
     def _set_mode(self, mode: Mode) -> None:
         self._mode = mode

@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import copy
 import logging
+import math
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -316,7 +317,11 @@ class BehaviourPolicy:
         return fresh
 
     def act(
-        self, levels: np.ndarray | list[float] | tuple[float, ...], deterministic: bool = False
+        self,
+        levels: np.ndarray | list[float] | tuple[float, ...],
+        deterministic: bool = False,
+        *,
+        score: bool = True,
     ) -> Decision:
         """Choose valves for one measurement.
 
@@ -324,11 +329,14 @@ class BehaviourPolicy:
         :param deterministic: take the mode of each valve's Bernoulli (open when its probability is over one
             half, as SB3's ``predict(deterministic=True)``) instead of sampling; the log-probability recorded
             is still that of the action taken
+        :param score: also compute the critic's value and the action's log-probability. The fast path
+            skips both when False (they are then NaN): a command that nothing learns from or scores (a
+            nominal step) needs neither, and they are half of its arithmetic. The torch path always
+            computes them.
         """
-        row = np.asarray(levels, dtype=np.float32).reshape(1, N_VALVES)
         if self.exact or self._chains is None:
-            return self._act_torch(row, deterministic)
-        return self._act_numpy(row[0], deterministic)
+            return self._act_torch(np.asarray(levels, dtype=np.float32).reshape(1, N_VALVES), deterministic)
+        return self._act_numpy(np.asarray(levels, dtype=np.float32).reshape(N_VALVES), deterministic, score)
 
     def _act_torch(self, row: np.ndarray, deterministic: bool) -> Decision:
         obs = th.from_numpy(row).to(self.policy.device)
@@ -346,20 +354,23 @@ class BehaviourPolicy:
             version=self.version,
         )
 
-    def _act_numpy(self, obs: np.ndarray, deterministic: bool) -> Decision:
+    def _act_numpy(self, obs: np.ndarray, deterministic: bool, score: bool = True) -> Decision:
         assert self._chains is not None
         actor, critic = self._chains
         logits = actor.numpy(obs)
-        value = critic.numpy(obs)
         probs = 1.0 / (1.0 + np.exp(-logits))
         opened = probs > 0.5 if deterministic else self._rng.random(N_VALVES) < probs
-        # log p(a) = -softplus(-l) for an open valve, -softplus(l) for a closed one
-        log_prob = -float(np.logaddexp(0.0, np.where(opened, -logits, logits)).sum())
+        if score:
+            value = float(critic.numpy(obs)[0])
+            # log p(a) = -softplus(-l) for an open valve, -softplus(l) for a closed one
+            log_prob = -float(np.logaddexp(0.0, np.where(opened, -logits, logits)).sum())
+        else:
+            value = log_prob = math.nan
         return Decision(
             valves=opened.astype(np.int8),
             action=opened.astype(np.float32),
             log_prob=log_prob,
-            value=float(value[0]),
+            value=value,
             version=self.version,
         )
 
@@ -689,13 +700,18 @@ class OnlineFineTuner:
         return self._process.pid if self._process is not None else None
 
     def act(
-        self, levels: np.ndarray | list[float] | tuple[float, ...], deterministic: bool = False
+        self,
+        levels: np.ndarray | list[float] | tuple[float, ...],
+        deterministic: bool = False,
+        *,
+        score: bool = True,
     ) -> Decision:
         """Choose valves for one measurement with the behaviour copy (never waits for the learner).
 
         Sampled unless ``deterministic``: a transition that PPO learns from must carry a sampled action.
+        ``score=False``: a command nothing learns from (see :meth:`BehaviourPolicy.act`).
         """
-        return self._behaviour.act(levels, deterministic)
+        return self._behaviour.act(levels, deterministic, score=score)
 
     def observe(
         self,

@@ -14,6 +14,8 @@ import httpx
 import pytest
 from websockets.sync.client import connect
 
+from service.api.routes.plants import encode_reply
+from service.controller import Mode, StepReply
 from tests.api.server import LiveServer
 
 NOMINAL_LEVELS = [0.95, 0.9, 0.85, 0.85, 0.9, 0.95]
@@ -326,3 +328,16 @@ def test_health_readiness_and_metrics(server: LiveServer, client: httpx.Client, 
     ):
         assert name in metrics.text
     assert f'ftc_plant_mode{{mode="nominal",plant_id="{plant}"}} 1.0' in metrics.text
+
+
+@pytest.mark.parametrize("policy_id", [None, 1, 2**31 - 1])
+@pytest.mark.parametrize("mode", list(Mode))
+def test_the_fast_reply_encoding_is_the_json_of_the_reply(policy_id: int | None, mode: Mode) -> None:
+    """The hand-formatted reply of the hot path is exactly what json.dumps writes for it."""
+    for seq, valves in [(0, [0] * 6), (2**63 - 1, [1, 0, 1, 1, 0, 0]), (17, [1] * 6)]:
+        reply = StepReply(seq, valves, policy_id, mode)
+        expected = json.dumps(
+            {"seq": seq, "valves": valves, "policy_id": policy_id, "mode": mode.value}, separators=(",", ":")
+        )
+        assert encode_reply(reply) == expected
+        assert_valid_reply(json.loads(encode_reply(reply)), seq)

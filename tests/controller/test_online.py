@@ -325,3 +325,16 @@ def test_the_fast_behaviour_copy_agrees_with_torch_and_its_seed_reproduces_it() 
     expected, _ = model.predict(levels, deterministic=True)
     got = np.asarray([fast[0].act(row, deterministic=True).valves for row in levels])
     assert np.array_equal(got, expected.astype(np.int8))
+
+
+def test_an_unscored_fast_step_takes_the_same_action_and_leaves_value_and_log_prob_out() -> None:
+    model = _model(seed=15)
+    scored, unscored = (BehaviourPolicy(model, exact=False, seed=5) for _ in range(2))
+    levels = np.random.default_rng(4).uniform(0.0, 1.0, size=(100, 6))
+    for deterministic in (True, False):
+        for row in levels:
+            full = scored.act(row, deterministic)
+            lean = unscored.act(row, deterministic, score=False)
+            assert np.array_equal(full.valves, lean.valves) and np.array_equal(full.action, lean.action)
+            assert np.isfinite(full.value) and np.isfinite(full.log_prob)
+            assert np.isnan(lean.value) and np.isnan(lean.log_prob)

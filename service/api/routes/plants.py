@@ -26,12 +26,21 @@ def to_step_request(step: StepIn) -> StepRequest:
     )
 
 
+#: The JSON text of a :class:`StepOut` with six valves: ``%d`` of each int, ``null`` or the id, and the
+#: mode's name give the same text as ``json.dumps(..., separators=(",", ":"))``, at a fraction of its cost.
+_REPLY_FORMAT = '{"seq":%d,"valves":[%d,%d,%d,%d,%d,%d],"policy_id":%s,"mode":"%s"}'
+
+
 def encode_reply(reply: StepReply) -> str:
     """The JSON text of a :class:`StepOut` (written directly: this is the hot path of every step)."""
+    valves = reply.valves
+    if len(valves) == 6:
+        policy_id = "null" if reply.policy_id is None else str(int(reply.policy_id))
+        return _REPLY_FORMAT % (reply.seq, *valves, policy_id, reply.mode.value)
     return json.dumps(
         {
             "seq": reply.seq,
-            "valves": [int(v) for v in reply.valves],
+            "valves": [int(v) for v in valves],
             "policy_id": reply.policy_id,
             "mode": reply.mode.value,
         },

@@ -15,9 +15,10 @@ from typing import Any
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from pydantic import ValidationError
+from starlette.concurrency import run_in_threadpool
 
 from service.api.auth import API_KEY_HEADER, key_matches
-from service.api.routes.plants import answer_step, encode_reply, to_step_request
+from service.api.routes.plants import encode_reply, to_step_request
 from service.api.schemas import PLANT_ID_PATTERN, StepIn
 from service.controller import SeqOutOfOrderError
 
@@ -42,7 +43,10 @@ async def stream(websocket: WebSocket, plant_id: str) -> None:
         return
     await websocket.accept()
     hub = app.state.hub
-    hub.get(plant_id)  # a plant seen for the first time starts on the nominal policy now
+    controller = hub.get(plant_id)  # a plant seen for the first time starts on the nominal policy now
+    # A step is a short CPU call, run on the event loop; in lockstep it may run a PPO update, so it goes
+    # to the threadpool (as answer_step does for HTTP).
+    lockstep: bool = hub.settings.lockstep
     max_bytes: int = app.state.settings.max_body_bytes
     too_large = [
         {"loc": ["body"], "type": "body_too_large", "msg": f"message is larger than {max_bytes} bytes"}
@@ -63,8 +67,12 @@ async def stream(websocket: WebSocket, plant_id: str) -> None:
             except ValidationError as exc:
                 await websocket.send_text(_error(422, _errors(exc), _seq_of(message)))
                 continue
+            request = to_step_request(step)
             try:
-                reply = await answer_step(hub, plant_id, to_step_request(step))
+                if lockstep:
+                    reply = await run_in_threadpool(controller.step, request)
+                else:
+                    reply = controller.step(request)
             except SeqOutOfOrderError as exc:
                 await websocket.send_text(
                     _error(
