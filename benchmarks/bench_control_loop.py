@@ -5,11 +5,14 @@ Prints (median over ``--repeats`` runs of ``--steps`` steps each):
 * HTTP step latency p50 / p99 (one keep-alive httpx connection, one plant),
 * WebSocket step latency p50 / p99 and steps/s on one stream (request -> answer, one at a time),
 * both again while PPO updates run (another plant is adapting and fed as fast as it answers, from a
-  separate process; the number of updates that ran during the window is printed),
+  separate process; the updates run in the controller's learner process; the number of updates that ran
+  during the window, and the ratio of each p99 to its idle value, are printed),
 * 50 plants at 10 Hz for ``--duration`` seconds over HTTP: steps, errors, latency p50 / p99 / max.
 
 Targets (issue 5): HTTP p50 <= 1.5 ms, p99 <= 5 ms; WebSocket >= 2,000 steps/s; p99 during an update
-<= 2x idle. This script asserts nothing.
+<= 2x idle. This script asserts nothing. Each line ends with the machine's load averages (1, 5, 15 min):
+the figures are only comparable on a quiet machine. The WebSocket lines also give the CPU time the server
+process spent per step (user + system), which depends less on the client and on other load than the rate.
 
 Usage: ``python benchmarks/bench_control_loop.py [--duration 60] [--steps 2000] [--repeats 3]``
 (``--database-url`` to run against PostgreSQL; default is a fresh SQLite file).
@@ -21,6 +24,7 @@ import argparse
 import asyncio
 import json
 import multiprocessing
+import os
 import re
 import statistics
 import sys
@@ -57,10 +61,13 @@ def wobble(seq: int) -> list[float]:
     return [round(0.5 + 0.4 * np.sin(seq * 0.01 + tank), 6) for tank in range(6)]
 
 
+def load() -> str:
+    """The load averages over 1, 5 and 15 minutes, for the end of a line of figures."""
+    return "load " + "/".join(f"{value:.2f}" for value in os.getloadavg())
+
+
 def cpu_seconds(pid: int) -> float:
     """User + system CPU time a process has used (Linux /proc)."""
-    import os
-
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
@@ -105,24 +112,39 @@ def ws_run(server: LiveServer, plant_id: str, steps: int, first_seq: int) -> tup
     return asyncio.run(run())
 
 
-def measure(server: LiveServer, label: str, steps: int, repeats: int, plant_prefix: str) -> None:
-    http_p50, http_p99, ws_p50, ws_p99, ws_rate = [], [], [], [], []
+def measure(
+    server: LiveServer, label: str, steps: int, repeats: int, plant_prefix: str
+) -> dict[str, float]:
+    """Latency runs over HTTP and the WebSocket; prints the medians over ``repeats`` and returns them."""
+    assert server.process is not None
+    http_p50, http_p99, ws_p50, ws_p99, ws_rate, ws_cpu = [], [], [], [], [], []
     for repeat in range(repeats):
         seq0 = repeat * (steps + 10)
         p50, p99 = percentiles(http_run(server, f"{plant_prefix}-http", steps, seq0))
         http_p50.append(p50)
         http_p99.append(p99)
+        cpu_before = cpu_seconds(server.process.pid)
         latencies, rate = ws_run(server, f"{plant_prefix}-ws", steps, seq0)
+        ws_cpu.append((cpu_seconds(server.process.pid) - cpu_before) / (steps + 1) * 1e6)
         p50, p99 = percentiles(latencies)
         ws_p50.append(p50)
         ws_p99.append(p99)
         ws_rate.append(rate)
     med = statistics.median
-    print(f"[{label}] HTTP step latency  p50 {med(http_p50):6.3f} ms  p99 {med(http_p99):6.3f} ms")
+    figures = {
+        "http_p50": med(http_p50), "http_p99": med(http_p99),
+        "ws_p50": med(ws_p50), "ws_p99": med(ws_p99), "ws_rate": med(ws_rate), "ws_cpu_us": med(ws_cpu),
+    }
     print(
-        f"[{label}] WS   step latency  p50 {med(ws_p50):6.3f} ms  p99 {med(ws_p99):6.3f} ms  "
-        f"rate {med(ws_rate):8.0f} steps/s (one stream)"
+        f"[{label}] HTTP step latency  p50 {figures['http_p50']:6.3f} ms  p99 {figures['http_p99']:6.3f} ms"
+        f"  ({load()})"
     )
+    print(
+        f"[{label}] WS   step latency  p50 {figures['ws_p50']:6.3f} ms  p99 {figures['ws_p99']:6.3f} ms  "
+        f"rate {figures['ws_rate']:8.0f} steps/s (one stream), server CPU {figures['ws_cpu_us']:.0f} us/step"
+        f"  ({load()})"
+    )
+    return figures
 
 
 def ppo_updates(server: LiveServer) -> float:
@@ -142,9 +164,9 @@ def feed_adapting_plant(
     with connect(ws_url, additional_headers={API_KEY_HEADER: api_key}) as websocket:
         while time.monotonic() < deadline:
             if rate_hz > 0:
-                tick = began + (seq - 1_000_000) / rate_hz
-                if tick > time.monotonic():
-                    time.sleep(tick - time.monotonic())
+                delay = began + (seq - 1_000_000) / rate_hz - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
             websocket.send(json.dumps(message(seq, wobble(seq))))
             websocket.recv()
             seq += 1
@@ -225,7 +247,7 @@ async def fleet(server: LiveServer, plants: int, rate_hz: float, duration_s: flo
         f"({len(latencies) / elapsed:.0f}/s, target {plants * rate_hz:.0f}/s), {errors} errors, "
         f"latency p50 {np.percentile(values, 50):.3f} ms p99 {np.percentile(values, 99):.3f} ms "
         f"max {values.max():.3f} ms; CPU: server {server_cpu / elapsed:.0%} of a core, "
-        f"client {client_cpu / elapsed:.0%}"
+        f"client {client_cpu / elapsed:.0%}  ({load()})"
     )
 
 
@@ -256,7 +278,7 @@ def main() -> None:
         server.start()
         try:
             print(f"controller at {server.base_url}, database {database_url.split('@')[-1]}")
-            measure(server, "idle", args.steps, args.repeats, "idle")
+            idle = measure(server, "idle", args.steps, args.repeats, "idle")
 
             start_adaptation(server, "learner")
             before = ppo_updates(server)
@@ -268,14 +290,15 @@ def main() -> None:
             feeder.start()
             try:
                 time.sleep(2.0)  # let the first rollouts fill
-                measure(server, "during PPO updates", args.steps, args.repeats, "busy")
+                busy = measure(server, "during PPO updates", args.steps, args.repeats, "busy")
             finally:
                 feeder.terminate()
                 feeder.join()
             feed = f"fed at {args.feed_rate:.0f} steps/s" if args.feed_rate else "fed as fast as it answers"
             print(
                 f"[during PPO updates] {ppo_updates(server) - before:.0f} PPO updates ran in the window "
-                f"(adapting plant {feed})"
+                f"(adapting plant {feed}); p99 during / idle: "
+                f"HTTP {busy['http_p99'] / idle['http_p99']:.2f}x, WS {busy['ws_p99'] / idle['ws_p99']:.2f}x"
             )
 
             transports = ("http", "ws") if args.fleet_transport == "both" else (args.fleet_transport,)
