@@ -1,7 +1,9 @@
 """``ftc train``: learn the library -- the nominal policy and one policy per requested fault -- and store it.
 
-Each (fault, seed) is one PPO run from scratch with the one configuration (service.reuse.training), in a
-local worker process (``--workers``) or on Ray (``--ray-address auto|local|ADDR``). A policy already in
+Each (fault, seed) is PPO from scratch with the one configuration (service.reuse.training): by default
+the runs of each worker train together as one cohort (``--engine cohort``), or each in its own SB3
+``learn()`` (``--engine sb3``); in local worker processes (``--workers``) or on Ray
+(``--ray-address auto|local|ADDR``). A policy already in
 the library for the same fault, seed and configuration hash (which includes the step budget) is skipped
 unless ``--force``. Only this process writes to the library, one transaction per finished policy, so an
 interrupted run keeps every finished policy and leaves nothing half-written.
@@ -49,16 +51,22 @@ def train(
         None, "--ray-address", help="Run on Ray: 'auto', 'local' (a fresh local instance) or an address."
     ),
     force: bool = typer.Option(False, "--force", help="Train again even when the library has the policy."),
+    engine: str = typer.Option(
+        "cohort", "--engine", help="'cohort': each worker's runs in lockstep (fast); 'sb3': one learn() each."
+    ),
 ) -> None:
     """Train the nominal policy and one policy per fault, and store them in the library."""
     from library_store import LibraryError, LibraryStore
-    from service.reuse.training import PPO_CONFIG, TrainJob, library_faults, train_many
+    from service.reuse.training import ENGINES, PPO_CONFIG, TrainJob, library_faults, train_many
 
     try:
         fault_list = library_faults(faults)
     except ValueError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(code=2) from None
+    if engine not in ENGINES:
+        typer.echo(f"error: --engine must be one of {', '.join(ENGINES)}, got {engine!r}", err=True)
+        raise typer.Exit(code=2)
     budget = int(steps if steps is not None else PPO_CONFIG["total_steps"])
     seed_list = _parse_seeds(seed, seeds)
     try:
@@ -71,7 +79,7 @@ def train(
     with store:
         for fault in fault_list:
             for s in seed_list:
-                job = TrainJob(fault=fault.to_dict(), seed=s, steps=budget)
+                job = TrainJob(fault=fault.to_dict(), seed=s, steps=budget, engine=engine)
                 found = None if force else _existing(store, fault.key, s, job.config_hash)
                 if found is not None:
                     typer.echo(f"skip  {fault.name:<12} seed {s}: policy {found.id} already in the library")
@@ -81,7 +89,10 @@ def train(
             typer.echo("nothing to train: the library has every requested policy (use --force to retrain)")
             return
         where = f"Ray ({ray_address})" if ray_address else f"{workers} local worker(s)"
-        typer.echo(f"training {len(jobs)} policies, {budget} steps each, on {where}")
+        restarts = int(PPO_CONFIG["restarts"])
+        typer.echo(f"training {len(jobs)} policies, {budget} steps each"
+                   + (f" (best of {restarts} runs on validation episodes)" if restarts > 1 else "")
+                   + f", {engine} engine, on {where}")
         done_steps = [0] * len(jobs)
         total = budget * len(jobs)
         started = time.monotonic()
@@ -96,9 +107,10 @@ def train(
                     f"{jobs[i].name}:{100 * d // jobs[i].steps}%" for i, d in enumerate(done_steps)
                     if 0 < d < jobs[i].steps
                 ]
+                shown = " ".join(running) if len(running) <= 6 else f"{len(running)} policies learning"
                 typer.echo(
                     f"  {100 * sum(done_steps) // total:3d}% overall, {now - started:6.1f} s"
-                    + (f"  [{' '.join(running)}]" if running else "")
+                    + (f"  [{shown}]" if running else "")
                 )
 
         finished = 0

@@ -17,12 +17,15 @@ nominal plant (benchmarks/tune_ppo.py; figures in the README), and explains why 
 - the rollout layout ``n_envs x n_steps`` = 10 x 50 = 500 (the batched FuelTanksVecEnv): ten plants per
   update see ten initial states instead of two, the returns are bootstrapped after 50 steps (less
   variance than whole-episode returns), and it runs about twice as many env-steps/s as one env.
-- the budget ``total_steps`` = 100,000. The gain over closed valves comes from rare, coordinated pairs
-  of open valves (one transfer needs two open valves; the model-predictive reference opens valves on
-  about 1 % of the steps), whose benefit -- wings that run dry together, a centred load -- shows tens of
-  steps later. Six independent Bernoulli valves first learn "closed" (every single opening only costs
-  activity) and only then the pairs: at 40,000 steps 8 of the 17 library policies were still below a
-  rule baseline, at 80,000-120,000 the failing ones beat both.
+- the budget ``total_steps`` = 200,000 (the paper's 40,000 is the reference). The gain over closed
+  valves comes from rare, coordinated pairs of open valves (one transfer needs two open valves; the
+  model-predictive reference opens valves on about 1 % of the steps), whose benefit -- wings that run
+  dry together, a centred load -- shows tens of steps later. Six independent Bernoulli valves first
+  learn "closed" (every single opening only costs activity) and only then the pairs: at 40,000 steps 8
+  of the 17 library policies were still below a rule baseline; at 100,000, 15 of 17 (nominal and
+  valves25-1 within about a point of closed valves); at 200,000, 17 of 17 for seed 0 and 16 of 17 for
+  seed 1 (valves25-1: 483.8 against 485.4). On the nominal plant, 7 of 8 seeds beat closed valves at
+  200,000 steps, with the selected checkpoint late (120,000-200,000): learning there is slow, not stuck.
 - entropy: 0.01 is kept; 0.05-0.1 kept the valves random for longer and ended below closed valves.
 - ``initial_open_probability`` = 0.08, "closed by default": SB3 starts each Bernoulli valve at p = 1/2
   (random valves, which pay activity), so PPO first spends updates unlearning "open".
@@ -42,19 +45,29 @@ nominal plant (benchmarks/tune_ppo.py; figures in the README), and explains why 
   Nominal and valves25-1 remain within a few points of closed valves and seed-sensitive (nominal
   483.6 / 485.0 / 487.8 for seeds 0 / 1 / 2, against 485.0 closed): on them closed valves are
   near-optimal and the gain is a few rare openings.
-- the whole library (benchmarks/library_quality.py, seed 0, 10 evaluation episodes, --workers 2):
-  15 of 17 policies beat both rules with this configuration (was 12 of 17 without the prior and the
-  selection); the two misses are nominal (483.6 against closed 485.0) and valves25-1 (484.4 / 485.4).
-  With ``--set ent_coef=0.005`` it was 16 of 17 (nominal 485.2, valves25-1 495.6, but valves25-4
-  479.2 against 479.4), margins too small for one seed to decide, so the paper's 0.01 stays.
+- ``restarts`` = 2: each library policy is the better of two runs (seeds ``seed`` and
+  :func:`restart_seed`) by the return of its selected checkpoint on the validation episodes -- model
+  selection on data the evaluation never sees. On faults where closed valves are near-optimal one
+  seed in a few stays a point below them (above), and a second run costs little with the cohort engine.
+- Earlier measurements that led here (benchmarks/library_quality.py, seed 0, 10 evaluation episodes,
+  --workers 2, 100,000 steps): 15 of 17 with the prior and the selection (12 of 17 without), 16 of 17
+  with ``--set ent_coef=0.005`` (margins too small for one seed to decide, so the paper's 0.01 stays)
+  and 16 of 17 with four restarts (nominal 484.8 against 485.0).
+
+Engines: library runs are computed by default as one :class:`~service.reuse.cohort.PPOCohort` per
+worker (``engine="cohort"``): SB3's algorithm with a run axis, checked update for update against SB3's
+``PPO.train()`` and several times the throughput of one ``learn()`` per run; ``engine="sb3"`` keeps
+one SB3 ``learn()`` per run (:func:`train_policy`). Both keep the configuration above; the cohort's
+random numbers come from its own per-run streams, so the two engines give different (equally
+distributed) runs for the same seed, and the library's configuration hash tells them apart.
 
 Evaluation (:func:`evaluate`) is deterministic: a valve is open when the policy's Bernoulli probability
 exceeds 1/2 (SB3's ``deterministic=True``), the same for every fault, over seeded episodes shared by all
 controllers compared (learned policies and the rules of :mod:`service.reuse.rules`).
 
-Library training runs one process per policy (``concurrent.futures`` with the spawn start method,
-``torch.set_num_threads(1)`` in each) or, with a Ray address, one Ray task per policy
-(:func:`train_many`). Workers return the policy as SB3 zip bytes; only the parent writes to the library,
+Library training runs one cohort per worker process (``concurrent.futures`` with the spawn start
+method, ``torch.set_num_threads(1)`` in each; with the sb3 engine one process per policy) or, with a
+Ray address, one Ray task per cohort (:func:`train_many`). Workers return the policy as SB3 zip bytes; only the parent writes to the library,
 one transaction per policy, so an interrupted run leaves no half-written policy.
 """
 
@@ -111,11 +124,11 @@ PPO_CONFIG: dict[str, Any] = {
     "reward_scale": REWARD_SCALE,
     "net_arch": {"pi": [96, 96], "vf": [96, 96]},
     "activation": "tanh",
-    "total_steps": 100_000,
+    "total_steps": 200_000,
     "initial_open_probability": 0.08,
     "select_every": 5_000,
     "select_episodes": 10,
-    "restarts": 1,
+    "restarts": 2,
 }
 
 _ACTIVATIONS: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU}

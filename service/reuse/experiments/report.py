@@ -275,6 +275,10 @@ def _markdown(result: ExperimentResult, summary: dict[str, Any], estimate: dict[
         f"Vanilla's final moving average",
         f"- {cfg.plants} plant(s) learn in parallel (the rollout layout of the one PPO configuration); "
         f"budget and buffer count environment steps over all of them",
+        f"- engine: {cfg.engine}"
+        + (" (learning runs computed many at a time as PPO cohorts, service/reuse/cohort.py; each "
+           "run's randomness from its own seed)" if cfg.engine == "cohort" else
+           " (one Stable-Baselines3 learn() per run)"),
         f"- scorers: {', '.join(plan.scorers)}; MPC = service.reuse.rules.ModelPredictive (true fault, "
         f"64 patterns, horizon {cfg.mpc_horizon}); zero-shot J0 over {cfg.zero_shot_episodes} episodes",
         f"- F-matrix: {int(result.timing['runs'])} runs, {int(result.timing['computed'])} computed in "
