@@ -67,8 +67,9 @@ controllers compared (learned policies and the rules of :mod:`service.reuse.rule
 
 Library training runs one cohort per worker process (``concurrent.futures`` with the spawn start
 method, ``torch.set_num_threads(1)`` in each; with the sb3 engine one process per policy) or, with a
-Ray address, one Ray task per cohort (:func:`train_many`). Workers return the policy as SB3 zip bytes; only the parent writes to the library,
-one transaction per policy, so an interrupted run leaves no half-written policy.
+Ray address, one Ray task per cohort (:func:`train_many`). Workers return the policy as SB3 zip
+bytes; only the parent writes to the library, one transaction per policy, so an interrupted run
+leaves no half-written policy.
 """
 
 from __future__ import annotations
@@ -435,26 +436,33 @@ def train_policy(
     if selector is not None:
         selector.finish()
     wall = time.perf_counter() - started
-    evaluation = evaluate(model, fault_obj, episodes=evaluate_episodes)
-    summary = {
-        "fault": fault_obj.name,
-        "fault_key": fault_obj.key,
-        "seed": int(seed),
-        "steps": int(model.num_timesteps),
-        "budget": budget,
-        "config_hash": config_hash(full_config, budget),
-        "wall_s": round(wall, 3),
-        "env_steps_per_s": round(model.num_timesteps / wall, 1),
-        "curve": callback.curve,
-        "final_train_return": callback.curve[-1][1] if callback.curve else None,
-        "mean_return": evaluation["mean_return"],
-        "evaluation": {k: evaluation[k] for k in ("mean_return", "std_return", "episodes", "seed")},
-    }
+    summary = _summary(model, fault_obj, seed, budget, config_hash(full_config, budget), wall,
+                       model.num_timesteps / wall, callback.curve, evaluate_episodes)
     if selector is not None:
         summary["selection"] = {"step": selector.best_step, "validation_return": selector.best_return,
                                 "validation_seed": VALIDATION_SEED, "history": selector.history}
     env.close()
     return model, summary
+
+
+def _summary(model: PPO, fault_obj: Any, seed: int, budget: int, digest: str, wall: float, rate: float,
+             curve: list[tuple[int, float]], evaluate_episodes: int) -> dict[str, Any]:
+    """The training summary the library stores, with the deterministic evaluation of ``model``."""
+    evaluation = evaluate(model, fault_obj, episodes=evaluate_episodes)
+    return {
+        "fault": fault_obj.name,
+        "fault_key": fault_obj.key,
+        "seed": int(seed),
+        "steps": int(model.num_timesteps),
+        "budget": budget,
+        "config_hash": digest,
+        "wall_s": round(wall, 3),
+        "env_steps_per_s": round(rate, 1),
+        "curve": curve,
+        "final_train_return": curve[-1][1] if curve else None,
+        "mean_return": evaluation["mean_return"],
+        "evaluation": {k: evaluation[k] for k in ("mean_return", "std_return", "episodes", "seed")},
+    }
 
 
 def restart_seed(seed: int, restart: int) -> int:
@@ -476,10 +484,10 @@ def train_cohort(
     Same configuration, budget, checkpoint selection (every ``select_every`` steps, on the validation
     episodes, the best weights of each run kept) and final evaluation (:func:`evaluate` of the SB3
     model) as :func:`train_policy`; the summaries have the same fields plus ``engine`` and
-    ``cohort_size``. With ``restarts`` = K > 1 in the configuration each job is K runs (seeds
-    :func:`restart_seed`) and keeps the one whose selected checkpoint did best on the validation
-    episodes (``restarts`` in the summary lists them all). ``progress(member index, steps done)`` is
-    called after every update for every member of the cohort.
+    ``cohort_size`` (``env_steps_per_s`` counts the whole cohort). With ``restarts`` = K > 1 in the
+    configuration each job is K runs (seeds :func:`restart_seed`) and keeps the one whose selected
+    checkpoint did best on the validation episodes (``restarts`` in the summary lists them all).
+    ``progress(member index, steps done)`` is called after every update for every cohort member.
     """
     from service.reuse.cohort import CohortRun, PPOCohort
 
@@ -546,23 +554,10 @@ def train_cohort(
         group = range(job * restarts, (job + 1) * restarts)
         r = max(group, key=lambda k: (best_return[k] if select_every else k == group[0], -k))
         model = cohort.to_sb3(r, seed=int(seed))
-        evaluation = evaluate(model, fault_obj, episodes=evaluate_episodes)
-        summary = {
-            "fault": fault_obj.name,
-            "fault_key": fault_obj.key,
-            "seed": int(seed),
-            "steps": int(cohort.num_timesteps),
-            "budget": budget,
-            "config_hash": config_hash({**full_config, "engine": "cohort"}, budget),
-            "engine": "cohort",
-            "cohort_size": R,
-            "wall_s": round(wall, 3),
-            "env_steps_per_s": round(R * cohort.num_timesteps / wall, 1),
-            "curve": curves[r],
-            "final_train_return": curves[r][-1][1] if curves[r] else None,
-            "mean_return": evaluation["mean_return"],
-            "evaluation": {k: evaluation[k] for k in ("mean_return", "std_return", "episodes", "seed")},
-        }
+        summary = _summary(model, fault_obj, seed, budget, config_hash({**full_config, "engine": "cohort"},
+                                                                       budget),
+                           wall, R * cohort.num_timesteps / wall, curves[r], evaluate_episodes)
+        summary.update(engine="cohort", cohort_size=R)
         if select_every:
             summary["selection"] = {"step": int(best_step[r]), "validation_return": float(best_return[r]),
                                     "validation_seed": VALIDATION_SEED, "history": history[r]}
