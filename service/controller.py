@@ -840,6 +840,8 @@ class PlantController:
             policy_id=chosen_id,
             n_steps=self.hub.rollout_steps,
             learner=None if self.hub.settings.lockstep else self.hub.learner_process(),
+            archive_every=self.hub.settings.checkpoint_every,
+            archive_offset=adaptation.updates_offset,
         )
         with self._lock:
             if not self._current(adaptation):
@@ -894,7 +896,7 @@ class PlantController:
         self, adaptation: _Adaptation, tuner: OnlineFineTuner, updates: int, timesteps: int
     ) -> None:
         """Save the weights just updated as a ``checkpoint`` policy and link it from the adaptation."""
-        content = serialization.model_to_bytes(tuner.model)
+        content = tuner.model_bytes()  # written by the learner process when it runs apart
         progress = adaptation.progress()
         checkpoint_steps = adaptation.steps_offset + timesteps
         progress["checkpoint_steps"] = checkpoint_steps
@@ -953,7 +955,7 @@ class PlantController:
         final_actor = BehaviourPolicy(
             tuner.model.policy, version=tuner.version, exact=self.hub.settings.lockstep
         )
-        content = serialization.model_to_bytes(tuner.model)
+        content = tuner.model_bytes()
         policy_ref = IdRef()
         ref, parent, fault = adaptation.ref, adaptation.chosen_policy_id, self._library_fault(adaptation)
         name, plant_id = self._policy_name(adaptation), self.plant_id

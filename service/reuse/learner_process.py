@@ -18,7 +18,8 @@ Protocol: one duplex pipe, pickled tuples, in order.
 * serving process -> learner: ``("open", channel, archive, config)`` (an SB3 zip: weights *and* optimizer
   state), ``("rollout", channel, rollout)``, ``("close", channel, discard)``, ``("stop",)``;
 * learner -> serving process: ``("update", channel, report, state)`` with ``state`` the policy weights,
-  optimizer state and counters as numpy arrays (:func:`service.reuse.online.model_state`),
+  optimizer state and counters as numpy arrays (:func:`service.reuse.online.model_state`), plus the SB3
+  archive after the updates the channel asked for (``archive_every``: the controller's checkpoints),
   ``("error", channel, traceback)`` when an update raised, ``("closed", channel)``.
 
 The serving process writes from a sender thread (a full pipe never blocks a control step) and reads in a
@@ -250,6 +251,7 @@ def _serve(conn: Connection, nice: int) -> None:
     from service.reuse.online import _Learner, model_state
 
     learners: dict[int, _Learner] = {}
+    configs: dict[int, dict[str, Any]] = {}
     jobs: deque[tuple[Any, ...]] = deque()
 
     def take(message: tuple[Any, ...]) -> bool:
@@ -260,6 +262,7 @@ def _serve(conn: Connection, nice: int) -> None:
             return False
         if kind == "open":
             _, channel, archive, config = message
+            configs[channel] = config
             try:
                 learners[channel] = _Learner(
                     serialization.load_ppo(archive),
@@ -301,7 +304,12 @@ def _serve(conn: Connection, nice: int) -> None:
                 continue
             try:
                 report = learner.update(job[2], reevaluate=True)
-                reply: tuple[Any, ...] = ("update", channel, report, model_state(learner.model))
+                state = model_state(learner.model)
+                config = configs[channel]
+                every = config.get("archive_every")
+                if every and (config.get("archive_offset", 0) + report.updates) % every == 0:
+                    state["archive"] = serialization.model_to_bytes(learner.model)  # a checkpoint is due
+                reply: tuple[Any, ...] = ("update", channel, report, state)
             except Exception:  # noqa: BLE001 - reported to the tuner, which fails; other channels go on
                 learners.pop(channel, None)
                 reply = ("error", channel, traceback.format_exc())

@@ -582,6 +582,10 @@ class OnlineFineTuner:
         parallel envs has ``n_steps = rollout_steps / N``, so the controller passes the rollout size)
     :param learner: the learner process to train in (shared by the plants of a controller); None starts
         one for this tuner alone, stopped by :meth:`close`. Unused in lockstep.
+    :param archive_every: outside lockstep, the learner process also writes the SB3 archive (weights and
+        optimizer state) after every update whose number plus ``archive_offset`` is a multiple of this,
+        so :meth:`model_bytes` costs the serving process nothing then (the controller's checkpoints)
+    :param archive_offset: updates done before this tuner (an adaptation resumed from a checkpoint)
     """
 
     def __init__(
@@ -596,6 +600,8 @@ class OnlineFineTuner:
         policy_id: int | None = None,
         n_steps: int | None = None,
         learner: LearnerProcess | None = None,
+        archive_every: int | None = None,
+        archive_offset: int = 0,
     ) -> None:
         if not isinstance(model.action_space, spaces.MultiBinary):
             raise ValueError(f"OnlineFineTuner needs a MultiBinary action space, got {model.action_space}")
@@ -632,6 +638,7 @@ class OnlineFineTuner:
         self._process: LearnerProcess | None = None
         self._model_lock = threading.Lock()
         self._pending_state: dict[str, Any] | None = None
+        self._archive: tuple[int, bytes] | None = None  # (weights version, SB3 archive) from the learner
         if lockstep:
             self._learner = _Learner(
                 model, self.n_steps, total_timesteps=total_timesteps, exact=True, seed=self._seed,
@@ -652,6 +659,8 @@ class OnlineFineTuner:
             "seed": self._seed,
             "policy_id": policy_id,
             "plant_id": plant_id,
+            "archive_every": archive_every,
+            "archive_offset": archive_offset,
         }
         archive = serialization.model_to_bytes(model)  # weights and optimizer state
         self._channel = self._process.open(self._on_learner_message, archive, config)
@@ -683,6 +692,17 @@ class OnlineFineTuner:
                 if state is not None:
                     load_model_state(self._model, state)
         return self._model
+
+    def model_bytes(self) -> bytes:
+        """The SB3 archive of :attr:`model` (weights and optimizer state), for a checkpoint or consolidation.
+
+        The learner process's own archive of the last update when it wrote one (``archive_every``),
+        otherwise serialized here.
+        """
+        archive = self._archive
+        if archive is not None and archive[0] == self.version:
+            return archive[1]
+        return serialization.model_to_bytes(self.model)
 
     @property
     def version(self) -> int:
@@ -807,8 +827,10 @@ class OnlineFineTuner:
                     return
                 report, state = payload
                 behaviour = self._behaviour.with_weights(state["policy"], report.version)
+                archive = state.pop("archive", None)
                 with self._model_lock:
                     self._pending_state = state
+                    self._archive = (report.version, archive) if archive is not None else None
                 self._publish(behaviour, report)
             except BaseException as exc:  # noqa: BLE001 - kept and re-raised in the control thread
                 logger.exception("PPO update could not be published", extra={"plant_id": self.plant_id})

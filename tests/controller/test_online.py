@@ -338,3 +338,28 @@ def test_an_unscored_fast_step_takes_the_same_action_and_leaves_value_and_log_pr
             assert np.array_equal(full.valves, lean.valves) and np.array_equal(full.action, lean.action)
             assert np.isfinite(full.value) and np.isfinite(full.log_prob)
             assert np.isnan(lean.value) and np.isnan(lean.log_prob)
+
+
+def test_the_learner_process_writes_the_archive_of_the_updates_asked_for() -> None:
+    """With ``archive_every`` the checkpoint's SB3 archive comes from the learner process, and it holds
+    the weights and Adam state the serving process has for that update."""
+    tuner = OnlineFineTuner(_model(seed=16, n_steps=32), lockstep=False, archive_every=2, archive_offset=1)
+    levels = np.full(6, 0.9)
+    for _ in range(32):
+        tuner.observe(levels, tuner.act(levels), 1.0, levels - 0.01, False, False)
+    assert tuner.wait_idle(timeout=60) and tuner.error is None and tuner.updates == 1
+    assert tuner._archive is not None and tuner._archive[0] == 1  # update 1 + offset 1 is a multiple of 2
+    archived = serialization.load_ppo(tuner.model_bytes())
+    for name, tensor in _parameters(tuner.model).items():
+        assert torch.equal(_parameters(archived)[name], tensor), name
+    adam, archived_adam = tuner.model.policy.optimizer.state_dict(), archived.policy.optimizer.state_dict()
+    for index, state in adam["state"].items():
+        assert torch.equal(state["exp_avg_sq"], archived_adam["state"][index]["exp_avg_sq"])
+    assert archived.num_timesteps == 32
+    for _ in range(32):
+        tuner.observe(levels, tuner.act(levels), 1.0, levels - 0.01, False, False)
+    assert tuner.wait_idle(timeout=60) and tuner.updates == 2
+    assert tuner._archive is None  # update 2 was not asked for: model_bytes serializes here
+    local = serialization.load_ppo(tuner.model_bytes())
+    assert all(torch.equal(t, _parameters(tuner.model)[n]) for n, t in _parameters(local).items())
+    tuner.close()
