@@ -4,15 +4,18 @@ Prints (median over ``--repeats`` runs of ``--steps`` steps each):
 
 * HTTP step latency p50 / p99 (one keep-alive httpx connection, one plant),
 * WebSocket step latency p50 / p99 and steps/s on one stream (request -> answer, one at a time),
-* both again while PPO updates run (another plant is adapting and fed as fast as it answers, from a
-  separate process; the updates run in the controller's learner process; the number of updates that ran
-  during the window, and the ratio of each p99 to its idle value, are printed),
+* both again while another plant, in nominal mode, is fed as fast as it answers from a separate process
+  (what the feed alone costs: event loop and CPU), then while PPO updates run (that plant is now adapting,
+  fed the same way; the updates run in the controller's learner process; the measurement starts after the
+  first update; the number of updates during the window and the p99 ratios to both earlier phases are
+  printed),
 * 50 plants at 10 Hz for ``--duration`` seconds over HTTP: steps, errors, latency p50 / p99 / max.
 
 Targets (issue 5): HTTP p50 <= 1.5 ms, p99 <= 5 ms; WebSocket >= 2,000 steps/s; p99 during an update
 <= 2x idle. This script asserts nothing. Each line ends with the machine's load averages (1, 5, 15 min):
 the figures are only comparable on a quiet machine. The WebSocket lines also give the CPU time the server
-process spent per step (user + system), which depends less on the client and on other load than the rate.
+process spent per step it answered (user + system; all plants' steps, the feeder's included), which depends
+less on the client and on other load than the rate.
 
 Usage: ``python benchmarks/bench_control_loop.py [--duration 60] [--steps 2000] [--repeats 3]``
 (``--database-url`` to run against PostgreSQL; default is a fresh SQLite file).
@@ -22,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import multiprocessing
 import os
@@ -30,6 +34,7 @@ import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -123,9 +128,10 @@ def measure(
         p50, p99 = percentiles(http_run(server, f"{plant_prefix}-http", steps, seq0))
         http_p50.append(p50)
         http_p99.append(p99)
-        cpu_before = cpu_seconds(server.process.pid)
+        cpu_before, served_before = cpu_seconds(server.process.pid), steps_served(server)
         latencies, rate = ws_run(server, f"{plant_prefix}-ws", steps, seq0)
-        ws_cpu.append((cpu_seconds(server.process.pid) - cpu_before) / (steps + 1) * 1e6)
+        cpu = cpu_seconds(server.process.pid) - cpu_before
+        ws_cpu.append(cpu / max(1.0, steps_served(server) - served_before) * 1e6)
         p50, p99 = percentiles(latencies)
         ws_p50.append(p50)
         ws_p99.append(p99)
@@ -141,22 +147,32 @@ def measure(
     )
     print(
         f"[{label}] WS   step latency  p50 {figures['ws_p50']:6.3f} ms  p99 {figures['ws_p99']:6.3f} ms  "
-        f"rate {figures['ws_rate']:8.0f} steps/s (one stream), server CPU {figures['ws_cpu_us']:.0f} us/step"
-        f"  ({load()})"
+        f"rate {figures['ws_rate']:8.0f} steps/s (one stream), "
+        f"server CPU {figures['ws_cpu_us']:.0f} us/step served  ({load()})"
     )
     return figures
 
 
-def ppo_updates(server: LiveServer) -> float:
+def counter(server: LiveServer, name: str) -> float:
+    """A counter of the server's /metrics (0 when absent)."""
     text = httpx.get(server.base_url + "/metrics").text
-    match = re.search(r"^ftc_ppo_updates_total (\S+)$", text, re.MULTILINE)
+    match = re.search(rf"^{name} (\S+)$", text, re.MULTILINE)
     return float(match.group(1)) if match else 0.0
+
+
+def ppo_updates(server: LiveServer) -> float:
+    return counter(server, "ftc_ppo_updates_total")
+
+
+def steps_served(server: LiveServer) -> float:
+    """Steps the server answered, all plants together (the adapting plant's feeder included)."""
+    return counter(server, "ftc_steps_total")
 
 
 def feed_adapting_plant(
     base_url: str, api_key: str, plant_id: str, stop_after_s: float, rate_hz: float = 0.0
 ) -> None:
-    """Keep an adapting plant stepping (as fast as it answers, or at ``rate_hz``), so PPO updates run."""
+    """Keep a plant stepping (as fast as it answers, or at ``rate_hz``): an adapting one runs PPO updates."""
     ws_url = base_url.replace("http://", "ws://") + f"/v1/plants/{plant_id}/stream"
     began = time.monotonic()
     deadline = began + stop_after_s
@@ -170,6 +186,22 @@ def feed_adapting_plant(
             websocket.send(json.dumps(message(seq, wobble(seq))))
             websocket.recv()
             seq += 1
+
+
+@contextlib.contextmanager
+def feeding(server: LiveServer, plant_id: str, rate_hz: float) -> Iterator[None]:
+    """A separate process keeps ``plant_id`` stepping over its own stream while the block runs."""
+    feeder = multiprocessing.get_context("spawn").Process(
+        target=feed_adapting_plant,
+        args=(server.base_url, server.api_key, plant_id, 3600.0, rate_hz),
+        daemon=True,
+    )
+    feeder.start()
+    try:
+        yield
+    finally:
+        feeder.terminate()
+        feeder.join()
 
 
 def start_adaptation(server: LiveServer, plant_id: str) -> None:
@@ -279,26 +311,27 @@ def main() -> None:
         try:
             print(f"controller at {server.base_url}, database {database_url.split('@')[-1]}")
             idle = measure(server, "idle", args.steps, args.repeats, "idle")
+            feed = f"fed at {args.feed_rate:.0f} steps/s" if args.feed_rate else "fed as fast as it answers"
+
+            # The same feed to a nominal plant (no learning): what the feeder alone costs the others.
+            with feeding(server, "fed-nominal", args.feed_rate):
+                time.sleep(1.0)
+                fed = measure(server, "fed plant, no PPO", args.steps, args.repeats, "fed")
 
             start_adaptation(server, "learner")
-            before = ppo_updates(server)
-            feeder = multiprocessing.get_context("spawn").Process(
-                target=feed_adapting_plant,
-                args=(server.base_url, server.api_key, "learner", 3600.0, args.feed_rate),
-                daemon=True,
-            )
-            feeder.start()
-            try:
-                time.sleep(2.0)  # let the first rollouts fill
+            with feeding(server, "learner", args.feed_rate):
+                first = ppo_updates(server)
+                deadline = time.monotonic() + 180
+                while ppo_updates(server) == first and time.monotonic() < deadline:
+                    time.sleep(0.5)  # the learner process starts, and the first rollout fills
+                before = ppo_updates(server)
                 busy = measure(server, "during PPO updates", args.steps, args.repeats, "busy")
-            finally:
-                feeder.terminate()
-                feeder.join()
-            feed = f"fed at {args.feed_rate:.0f} steps/s" if args.feed_rate else "fed as fast as it answers"
+                after = ppo_updates(server)
             print(
-                f"[during PPO updates] {ppo_updates(server) - before:.0f} PPO updates ran in the window "
-                f"(adapting plant {feed}); p99 during / idle: "
-                f"HTTP {busy['http_p99'] / idle['http_p99']:.2f}x, WS {busy['ws_p99'] / idle['ws_p99']:.2f}x"
+                f"[during PPO updates] {after - before:.0f} PPO updates ran in the window (plant {feed}); "
+                f"p99 during / idle: HTTP {busy['http_p99'] / idle['http_p99']:.2f}x, "
+                f"WS {busy['ws_p99'] / idle['ws_p99']:.2f}x; during / fed without PPO: "
+                f"HTTP {busy['http_p99'] / fed['http_p99']:.2f}x, WS {busy['ws_p99'] / fed['ws_p99']:.2f}x"
             )
 
             transports = ("http", "ws") if args.fleet_transport == "both" else (args.fleet_transport,)
