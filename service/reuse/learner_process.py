@@ -278,6 +278,7 @@ def _serve(conn: Connection, nice: int) -> None:
         elif kind == "close" and message[2]:
             channel = message[1]
             learners.pop(channel, None)
+            configs.pop(channel, None)
             jobs = deque(job for job in jobs if job[1] != channel)
             conn.send(("closed", channel))
         else:
@@ -297,6 +298,7 @@ def _serve(conn: Connection, nice: int) -> None:
             channel = job[1]
             if job[0] == "close":
                 learners.pop(channel, None)
+                configs.pop(channel, None)
                 conn.send(("closed", channel))
                 continue
             learner = learners.get(channel)

@@ -806,7 +806,10 @@ class OnlineFineTuner:
                 )
                 return
             self._in_flight += 1
-        self._process.submit(self._channel, rollout)
+        if not self._process.submit(self._channel, rollout):  # the process is gone: "died" says why
+            with self._idle:
+                self._in_flight = max(0, self._in_flight - 1)
+                self._idle.notify_all()
 
     def _publish(self, behaviour: BehaviourPolicy, report: UpdateReport) -> None:
         """Make ``behaviour`` answer steps (one reference assignment: atomic), count and report the update."""
