@@ -51,4 +51,6 @@ def register(app: typer.Typer) -> None:
             log_level=settings.log_level.lower(),
             ws_max_size=settings.max_body_bytes * WS_FRAME_FACTOR,
             access_log=False,  # one line per control step would swamp the log
+            # control messages are ~200 bytes: compressing them costs more than it saves on loopback/LAN
+            ws_per_message_deflate=False,
         )
