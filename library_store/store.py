@@ -205,13 +205,19 @@ class LibraryStore:
         raise LibraryError(f"unsupported database {dialect!r}: use SQLite or PostgreSQL")
 
     # ----------------------------------------------------------------------------------------- policies
-    def _prepare_artifact(self, model_or_zip_bytes: PPO | bytes, what: str) -> _PreparedArtifact:
-        """Validate a model or an archive before anything is written; raises ArtifactValidationError."""
+    def _prepare_artifact(self, model_or_zip_bytes: PPO | bytes, what: str, load_check: bool = True
+                          ) -> _PreparedArtifact:
+        """Validate a model or an archive before anything is written; raises ArtifactValidationError.
+
+        An archive is inspected (zip, metadata, spaces) and, with ``load_check``, also loaded with SB3.
+        """
         if isinstance(model_or_zip_bytes, bytes | bytearray | memoryview):
             content = bytes(model_or_zip_bytes)
             info = serialization.inspect_artifact(content)
             expected = serialization.signature_of(*self.expected_spaces)
             serialization.check_signature(info.spaces, expected, what)
+            if not load_check:
+                return _PreparedArtifact(content, info)
             model = serialization.load_ppo(content)
             serialization.check_spaces(
                 model.observation_space, model.action_space, self.expected_spaces, what
@@ -239,11 +245,16 @@ class LibraryStore:
         training: dict[str, Any] | None = None,
         seed: int | None = None,
         status: str = "active",
+        load_check: bool = True,
     ) -> PolicyRecord:
         """Store a policy and return its record (with its id and the next version of ``name``).
 
         :param model_or_zip_bytes: an SB3 PPO model, or the bytes of its zip archive (validated: an SB3 PPO
             archive whose spaces are FuelTanks-v0's).
+        :param load_check: also load an archive with SB3 before storing it (a few milliseconds). The
+            controller turns it off for the checkpoints its own learner process wrote, which are stored
+            every few updates from a thread of the serving process; the zip, its metadata and its spaces
+            are still checked, and the sha256 is verified on every load.
         :param name: the policy's name; versions are counted per name and never reused.
         :param fault: the fault it was learned for, anything ``simulator.faults.parse_fault`` accepts.
         :param parent_id: the policy it was fine-tuned from (lineage).
@@ -252,7 +263,7 @@ class LibraryStore:
         :raises ArtifactValidationError: when the model or bytes are not acceptable (nothing is written).
         :raises PolicyNotFoundError: when ``parent_id`` does not exist (nothing is written).
         """
-        prepared = self._prepare_artifact(model_or_zip_bytes, f"policy {name!r}")
+        prepared = self._prepare_artifact(model_or_zip_bytes, f"policy {name!r}", load_check)
         fault_row = canonical_fault(fault)
         _check_policy_status(status)
         return self._write(

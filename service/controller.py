@@ -909,7 +909,7 @@ class PlantController:
             if ref.value is None or adaptation.ended:
                 return None  # not created, or it ended meanwhile: it will never resume from this
             record = store.add_policy(
-                content, name=name, fault=fault, parent_id=parent, status="checkpoint",
+                content, name=name, fault=fault, parent_id=parent, status="checkpoint", load_check=False,
                 training={"plant_id": plant_id, "adaptation_id": ref.value, **_summary(progress)},
             )
             store.update_adaptation(ref.value, checkpoint_policy_id=record.id, progress=progress)

@@ -169,35 +169,56 @@ class _Chain:
 
     torch_ops: tuple[tuple[str, Any, Any], ...]
     numpy_ops: tuple[tuple[str, Any, Any], ...]
+    #: state-dict prefix of each op's Linear (None for activations), to rebuild the chain from weights
+    names: tuple[str | None, ...] = ()
 
     @staticmethod
-    def of(*modules: nn.Module) -> _Chain | None:
-        """The chain of ``modules`` (``Sequential`` flattened); None unless all are Linear or activations."""
+    def of(*modules: nn.Module, names: dict[int, str] | None = None) -> _Chain | None:
+        """The chain of ``modules`` (``Sequential`` flattened); None unless all are Linear or activations.
+
+        ``names`` maps ``id(module)`` to its state-dict prefix (``policy.named_modules()``).
+        """
         flat: list[nn.Module] = []
         for module in modules:
             flat.extend(module if isinstance(module, nn.Sequential) else [module])
         torch_ops: list[tuple[str, Any, Any]] = []
         numpy_ops: list[tuple[str, Any, Any]] = []
+        prefixes: list[str | None] = []
         for module in flat:
             if isinstance(module, nn.Linear):
                 weight = module.weight.detach()
                 bias = module.bias.detach() if module.bias is not None else None
                 torch_ops.append(("linear", weight, bias))
-                weight_t = np.array(weight.numpy().T, dtype=np.float32)  # (in, out): row @ weight_t
-                bias_np = (
-                    np.array(bias.numpy(), dtype=np.float32) if bias is not None
-                    else np.zeros(weight_t.shape[1], dtype=np.float32)
-                )
-                weight_t.flags.writeable = False
-                bias_np.flags.writeable = False
-                numpy_ops.append(("linear", weight_t, bias_np))
+                bias_np = None if bias is None else bias.numpy()
+                numpy_ops.append(("linear", *_numpy_linear(weight.numpy(), bias_np)))
+                prefixes.append((names or {}).get(id(module)))
             elif type(module) in _ACTIVATIONS:
                 torch_fn, numpy_fn = _ACTIVATIONS[type(module)]
                 torch_ops.append(("activation", torch_fn, None))
                 numpy_ops.append(("activation", numpy_fn, None))
+                prefixes.append(None)
             else:
                 return None
-        return _Chain(tuple(torch_ops), tuple(numpy_ops))
+        return _Chain(tuple(torch_ops), tuple(numpy_ops), tuple(prefixes))
+
+    def with_weights(self, weights: dict[str, np.ndarray]) -> _Chain | None:
+        """The same chain on ``weights`` (a state dict as numpy arrays); None if a name is unknown."""
+        torch_ops: list[tuple[str, Any, Any]] = []
+        numpy_ops: list[tuple[str, Any, Any]] = []
+        for (kind, a, b), (_, na, nb), prefix in zip(self.torch_ops, self.numpy_ops, self.names, strict=True):
+            if kind != "linear":
+                torch_ops.append((kind, a, b))
+                numpy_ops.append((kind, na, nb))
+                continue
+            if prefix is None or f"{prefix}.weight" not in weights:
+                return None
+            weight = np.asarray(weights[f"{prefix}.weight"], dtype=np.float32)
+            bias = weights.get(f"{prefix}.bias")
+            bias = None if bias is None else np.asarray(bias, dtype=np.float32)
+            torch_ops.append(("linear", th.from_numpy(weight.copy()),
+                              None if bias is None else th.from_numpy(bias.copy())))
+            numpy_ops.append(("linear", *_numpy_linear(weight, bias)))
+        return _Chain(tuple(torch_ops), tuple(numpy_ops), self.names)
 
     def torch(self, x: th.Tensor) -> th.Tensor:
         for kind, a, b in self.torch_ops:
@@ -210,6 +231,16 @@ class _Chain:
         return x
 
 
+def _numpy_linear(weight: np.ndarray, bias: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """Read-only float32 (in, out) weight and bias of a Linear layer for ``row @ weight_t + bias``."""
+    weight_t = np.array(weight.T, dtype=np.float32)
+    bias_np = (np.array(bias, dtype=np.float32) if bias is not None
+               else np.zeros(weight_t.shape[1], dtype=np.float32))
+    weight_t.flags.writeable = False
+    bias_np.flags.writeable = False
+    return weight_t, bias_np
+
+
 def _plain_mlp(policy: ActorCriticPolicy) -> tuple[_Chain, _Chain] | None:
     """(actor -> logits, critic -> value) chains when the policy is a plain MLP on the flat observation."""
     extractors = [policy.features_extractor]
@@ -220,8 +251,9 @@ def _plain_mlp(policy: ActorCriticPolicy) -> tuple[_Chain, _Chain] | None:
     mlp = policy.mlp_extractor
     if not isinstance(mlp, MlpExtractor):
         return None
-    actor = _Chain.of(mlp.policy_net, policy.action_net)
-    critic = _Chain.of(mlp.value_net, policy.value_net)
+    names = {id(module): name for name, module in policy.named_modules()}
+    actor = _Chain.of(mlp.policy_net, policy.action_net, names=names)
+    critic = _Chain.of(mlp.value_net, policy.value_net, names=names)
     if actor is None or critic is None:
         return None
     return actor, critic
@@ -294,26 +326,52 @@ class BehaviourPolicy:
         self, frozen: ActorCriticPolicy, version: int, policy_id: int | None, exact: bool, seed: int | None
     ) -> None:
         """Take ``frozen`` (a copy nobody else holds) as this copy's network."""
-        self.policy = frozen
+        self._policy: ActorCriticPolicy | None = frozen
+        self._template = frozen
+        self._weights: dict[str, np.ndarray] | None = None
+        self._device = frozen.device
         self.version = version
         self.policy_id = policy_id
         self.exact = exact
         self._seed = seed
-        self._chains = _plain_mlp(self.policy) if self.policy.device.type == "cpu" else None
+        self._chains = _plain_mlp(frozen) if frozen.device.type == "cpu" else None
         self._rng = np.random.default_rng(None if seed is None else [seed, version])
+
+    @property
+    def policy(self) -> ActorCriticPolicy:
+        """The torch policy of this copy (built on first use for a copy made by :meth:`with_weights`)."""
+        if self._policy is None:
+            assert self._weights is not None
+            frozen = copy.deepcopy(self._template)
+            with th.no_grad():
+                for name, tensor in frozen.state_dict().items():
+                    tensor.copy_(th.as_tensor(self._weights[name]))
+            self._policy = frozen
+        return self._policy
 
     def with_weights(self, weights: dict[str, np.ndarray], version: int) -> BehaviourPolicy:
         """A new copy of the same network carrying ``weights`` (a policy ``state_dict`` as numpy arrays).
 
         What the serving process builds from the weights a learner process sends back: this copy is left
-        as it is (steps may be using it), the new one is published in its place.
+        as it is (steps may be using it), the new one is published in its place. For a plain MLP only the
+        small chains are rebuilt (tens of microseconds); the torch module, which steps on the fast path
+        never touch, is copied only if something asks for :attr:`policy` -- a deep copy costs
+        milliseconds with the interpreter lock held, and would stall the control steps once per update.
         """
-        frozen = copy.deepcopy(self.policy)
-        with th.no_grad():
-            for name, tensor in frozen.state_dict().items():
-                tensor.copy_(th.as_tensor(weights[name]))
         fresh = BehaviourPolicy.__new__(BehaviourPolicy)
-        fresh._adopt(frozen, version, self.policy_id, self.exact, self._seed)
+        chains = None
+        if self._chains is not None:
+            actor, critic = (chain.with_weights(weights) for chain in self._chains)
+            chains = (actor, critic) if actor is not None and critic is not None else None
+        if chains is None:  # not a plain MLP: the module itself answers, so copy it now
+            frozen = copy.deepcopy(self.policy)
+            with th.no_grad():
+                for name, tensor in frozen.state_dict().items():
+                    tensor.copy_(th.as_tensor(weights[name]))
+            fresh._adopt(frozen, version, self.policy_id, self.exact, self._seed)
+            return fresh
+        fresh._adopt(self._template, version, self.policy_id, self.exact, self._seed)
+        fresh._policy, fresh._weights, fresh._chains = None, weights, chains
         return fresh
 
     def act(
@@ -339,9 +397,9 @@ class BehaviourPolicy:
         return self._act_numpy(np.asarray(levels, dtype=np.float32).reshape(N_VALVES), deterministic, score)
 
     def _act_torch(self, row: np.ndarray, deterministic: bool) -> Decision:
-        obs = th.from_numpy(row).to(self.policy.device)
+        obs = th.from_numpy(row).to(self._device)
         with th.inference_mode():
-            logits, values = _torch_outputs(self.policy, obs, self._chains)
+            logits, values = self._outputs(obs)
             probs = th.sigmoid(logits)
             actions = th.round(probs) if deterministic else th.bernoulli(probs)
             log_probs = _bernoulli_log_prob(logits, actions)
@@ -381,15 +439,29 @@ class BehaviourPolicy:
         :param actions: (n, 6) actions taken
         :return: float32 arrays of shape (n,)
         """
-        obs = th.as_tensor(np.asarray(levels, dtype=np.float32), device=self.policy.device)
-        taken = th.as_tensor(np.asarray(actions, dtype=np.float32), device=self.policy.device)
+        obs = th.as_tensor(np.asarray(levels, dtype=np.float32), device=self._device)
+        taken = th.as_tensor(np.asarray(actions, dtype=np.float32), device=self._device)
         with th.inference_mode():
-            logits, values = _torch_outputs(self.policy, obs, self._chains)
+            logits, values = self._outputs(obs)
             log_probs = _bernoulli_log_prob(logits, taken)
         return values.cpu().numpy().reshape(-1), log_probs.cpu().numpy().reshape(-1)
 
+    def _outputs(self, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """(logits, values) of a float32 batch: the chains' torch ops when the network is a plain MLP."""
+        if self._chains is not None:
+            return self._chains[0].torch(obs), self._chains[1].torch(obs)
+        return _torch_outputs(self.policy, obs, None)
+
     def value(self, levels: np.ndarray | list[float] | tuple[float, ...]) -> th.Tensor:
-        """The critic's value of one measurement, shaped as SB3's ``predict_values(...)[0]`` (1,)."""
+        """The critic's value of one measurement, shaped as SB3's ``predict_values(...)[0]`` (1,).
+
+        A plain MLP is evaluated with its chain (the same torch operations on the same weights as
+        ``predict_values``, so the same bits), without building the torch module of the copy.
+        """
+        if self._chains is not None:
+            obs = th.as_tensor(np.asarray(levels, dtype=np.float32).reshape(1, N_VALVES), device=self._device)
+            with th.no_grad():
+                return self._chains[1].torch(obs)[0]
         obs = self.policy.obs_to_tensor(np.asarray(levels, dtype=np.float64))[0]
         with th.no_grad():
             return self.policy.predict_values(obs)[0]  # type: ignore[arg-type]

@@ -363,3 +363,34 @@ def test_the_learner_process_writes_the_archive_of_the_updates_asked_for() -> No
     local = serialization.load_ppo(tuner.model_bytes())
     assert all(torch.equal(t, _parameters(tuner.model)[n]) for n, t in _parameters(local).items())
     tuner.close()
+
+
+def test_a_copy_rebuilt_from_weights_answers_as_a_full_copy_without_copying_the_module() -> None:
+    """What the serving process publishes after each update: the weights a learner sent, in small chains
+    (no deep copy of the torch module in the receiver thread); actions, values and log-probabilities
+    are those of a full copy of a policy carrying the same weights."""
+    old, new = _model(seed=16), _model(seed=17)
+    weights = {name: tensor.numpy().copy() for name, tensor in new.policy.state_dict().items()}
+    levels = np.random.default_rng(6).uniform(0.0, 1.0, size=(100, 6))
+    for exact in (False, True):
+        rebuilt = BehaviourPolicy(old, exact=exact, seed=3).with_weights(weights, version=5)
+        reference = BehaviourPolicy(new, 5, exact=exact, seed=3)
+        assert rebuilt.version == 5 and rebuilt._policy is None  # the module is not copied
+        torch.manual_seed(0)
+        got = [rebuilt.act(row) for row in levels]
+        torch.manual_seed(0)
+        expected = [reference.act(row) for row in levels]
+        for a, b in zip(got, expected, strict=True):
+            assert np.array_equal(a.action, b.action) and a.value == b.value and a.log_prob == b.log_prob
+        with torch.no_grad():
+            sb3_value = new.policy.predict_values(new.policy.obs_to_tensor(levels[0])[0])[0][0]
+        assert float(rebuilt.value(levels[0])[0]) == float(sb3_value)
+        taken = np.asarray([d.action for d in got])
+        values, log_probs = rebuilt.evaluate(levels, taken)
+        expected_values, expected_log_probs = reference.evaluate(levels, taken)
+        np.testing.assert_array_equal(values, expected_values)
+        np.testing.assert_array_equal(log_probs, expected_log_probs)
+        assert rebuilt._policy is None
+        # asking for the module builds it, with the new weights
+        for name, tensor in rebuilt.policy.state_dict().items():
+            np.testing.assert_array_equal(tensor.numpy(), weights[name])

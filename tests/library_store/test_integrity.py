@@ -98,12 +98,14 @@ def _zip_with_bad_metadata() -> bytes:
         "wrong-dtype",
     ],
 )
+@pytest.mark.parametrize("load_check", [True, False], ids=["loaded", "inspected-only"])
 def test_invalid_artifact_is_rejected_and_leaves_no_row(
-    store: LibraryStore, make_content, message: str
+    store: LibraryStore, make_content, message: str, load_check: bool
 ) -> None:  # noqa: ANN001
+    # the inspection alone (what checkpoints from the controller's own learner get) catches each case
     before = _row_counts(store)
     with pytest.raises(ArtifactValidationError, match=message):
-        store.add_policy(make_content(), name="rejected", fault=LEAK_TANK1)
+        store.add_policy(make_content(), name="rejected", fault=LEAK_TANK1, load_check=load_check)
     assert _row_counts(store) == before
     assert store.list_policies(name="rejected") == []
 
