@@ -62,16 +62,11 @@ class LearnerProcessError(RuntimeError):
 def _set_priority(pid: int, nice: int) -> None:
     """Set the nice value of process ``pid`` (0: the caller) to ``nice``; a no-op where not permitted.
 
-    With ``FTC_LEARNER_IDLE`` set (the experiment below), also the SCHED_IDLE policy."""
+    (SCHED_IDLE instead was tried on the 2-core machine: within the benchmark's run-to-run noise.)"""
     try:
         os.setpriority(os.PRIO_PROCESS, pid, nice)
     except (AttributeError, OSError):  # not Linux/Unix, or not permitted: keep the default priority
         logger.debug("could not lower the learner process's priority")
-    if os.environ.get("FTC_LEARNER_IDLE"):
-        try:
-            os.sched_setscheduler(pid, os.SCHED_IDLE, os.sched_param(0))  # type: ignore[attr-defined]
-        except (AttributeError, OSError):
-            logger.debug("could not set SCHED_IDLE")
 
 
 class LearnerProcess:
