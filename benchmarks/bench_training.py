@@ -78,8 +78,8 @@ def main() -> None:
     print(f"one SB3 run, FuelTanksVecEnv ({n_envs} x {500 // n_envs}):          {batched:8.0f} env-steps/s")
     for size in (int(s) for s in args.cohorts.split(",") if s.strip()):
         rate = _cohort_rate(size, args.steps, args.repeats)
-        print(f"cohort of {size:>3} runs ({n_envs} x {500 // n_envs} each), one process: {rate:8.0f} env-steps/s "
-              f"({rate / batched:.1f}x the SB3 VecEnv run)", flush=True)
+        print(f"cohort of {size:>3} runs ({n_envs} x {500 // n_envs} each), one process: "
+              f"{rate:8.0f} env-steps/s ({rate / batched:.1f}x the SB3 VecEnv run)", flush=True)
     if args.skip_library:
         return
     for engine in (e.strip() for e in args.engines.split(",") if e.strip()):
