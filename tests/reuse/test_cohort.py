@@ -228,6 +228,7 @@ def test_local_workers_train_cohorts() -> None:
     results = dict(train_many(jobs, workers=2, on_progress=lambda i, s: seen.append(i)))
     assert sorted(results) == [0, 1, 2]
     assert [results[i].summary["fault"] for i in range(3)] == ["nominal", "pumps-1", "leaks-4"]
-    assert {results[i].summary["cohort_size"] for i in range(3)} == {1, 2}
+    restarts = PPO_CONFIG["restarts"]  # a cohort holds every restart of its jobs
+    assert {results[i].summary["cohort_size"] for i in range(3)} == {restarts, 2 * restarts}
     assert all(results[i].artifact[:2] == b"PK" for i in range(3))
     assert set(seen) == {0, 1, 2}
