@@ -627,13 +627,18 @@ def _adapting_threaded(hub: ControllerHub, event_id: str, seed: int) -> tuple[An
     loop = PlantLoop(controller, seed=seed)
     loop.inject(LEAK_1)
     controller.fault_event(event_id, LEAK_1.to_dict())
+    _run_until_adapting(controller, loop)
+    return controller, loop
+
+
+def _run_until_adapting(controller, loop) -> None:  # noqa: ANN001
+    """Fly the plant until its adaptation is fine-tuning (buffering and ranking done)."""
     for _ in range(200):
         loop.run(20)
         if controller.mode is Mode.ADAPTING:
             break
         controller.wait_idle(timeout=60)
     assert controller.mode is Mode.ADAPTING
-    return controller, loop
 
 
 def test_closing_the_hub_stops_its_learner_process(
@@ -666,12 +671,7 @@ def test_a_learner_process_crash_fails_the_adaptation_and_the_plant_keeps_its_ac
     assert record.status == "failed" and "learner process" in record.error and "exited" in record.error
     # the next fault event gets a new learner process
     controller.fault_event("after-the-crash", LEAK_1.to_dict())
-    for _ in range(200):
-        loop.run(20)
-        if controller.mode is Mode.ADAPTING:
-            break
-        controller.wait_idle(timeout=60)
-    assert controller.mode is Mode.ADAPTING
+    _run_until_adapting(controller, loop)
     assert controller._adaptation.tuner.learner_pid not in (None, pid)
 
 
