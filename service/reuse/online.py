@@ -231,6 +231,15 @@ class _Chain:
         return x
 
 
+def _module_with(template: ActorCriticPolicy, weights: dict[str, np.ndarray]) -> ActorCriticPolicy:
+    """A frozen copy of ``template`` carrying ``weights`` (a state dict as numpy arrays)."""
+    frozen = copy.deepcopy(template)
+    with th.no_grad():
+        for name, tensor in frozen.state_dict().items():
+            tensor.copy_(th.as_tensor(weights[name]))
+    return frozen
+
+
 def _numpy_linear(weight: np.ndarray, bias: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
     """Read-only float32 (in, out) weight and bias of a Linear layer for ``row @ weight_t + bias``."""
     weight_t = np.array(weight.T, dtype=np.float32)
@@ -342,11 +351,7 @@ class BehaviourPolicy:
         """The torch policy of this copy (built on first use for a copy made by :meth:`with_weights`)."""
         if self._policy is None:
             assert self._weights is not None
-            frozen = copy.deepcopy(self._template)
-            with th.no_grad():
-                for name, tensor in frozen.state_dict().items():
-                    tensor.copy_(th.as_tensor(self._weights[name]))
-            self._policy = frozen
+            self._policy = _module_with(self._template, self._weights)
         return self._policy
 
     def with_weights(self, weights: dict[str, np.ndarray], version: int) -> BehaviourPolicy:
@@ -364,10 +369,7 @@ class BehaviourPolicy:
             actor, critic = (chain.with_weights(weights) for chain in self._chains)
             chains = (actor, critic) if actor is not None and critic is not None else None
         if chains is None:  # not a plain MLP: the module itself answers, so copy it now
-            frozen = copy.deepcopy(self.policy)
-            with th.no_grad():
-                for name, tensor in frozen.state_dict().items():
-                    tensor.copy_(th.as_tensor(weights[name]))
+            frozen = _module_with(self._template, weights)
             fresh._adopt(frozen, version, self.policy_id, self.exact, self._seed)
             return fresh
         fresh._adopt(self._template, version, self.policy_id, self.exact, self._seed)
