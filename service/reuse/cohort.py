@@ -87,7 +87,8 @@ class CohortRollout:
     advantages: torch.Tensor | None = None
 
 
-def _stream(seed: int, label: int) -> np.random.Generator:
+def random_stream(seed: int, label: int) -> np.random.Generator:
+    """An independent generator for stream ``label`` of the run seeded ``seed``."""
     return np.random.default_rng([int(seed) % (2**63), label])
 
 
@@ -161,8 +162,8 @@ class PPOCohort:
         }
         self.optimizer = torch.optim.Adam(list(self.params.values()), lr=float(self.config["learning_rate"]),
                                           eps=1e-5)
-        self.action_rngs = [_stream(run.seed, _ACTIONS) for run in self.runs]
-        self.minibatch_rngs = [_stream(run.seed, _MINIBATCHES) for run in self.runs]
+        self.action_rngs = [random_stream(run.seed, _ACTIONS) for run in self.runs]
+        self.minibatch_rngs = [random_stream(run.seed, _MINIBATCHES) for run in self.runs]
         faults = [run.fault_obj for run in self.runs for _ in range(self.n_envs)]
         self.plants = PlantBatch(self.n_runs * self.n_envs, faults, max_episode_steps)
         self.num_timesteps = 0  # environment steps per run
@@ -375,10 +376,10 @@ class PPOCohort:
         from service.reuse.training import PPO_CONFIG, make_ppo
         from simulator.env import FuelTanksVecEnv
 
-        overrides = {k: v for k, v in self.config.items() if k != "n_envs"}
+        # only the settings that differ from the one configuration (n_envs is the env's own)
+        overrides = {k: v for k, v in self.config.items() if k != "n_envs" and v != PPO_CONFIG.get(k)}
         env = FuelTanksVecEnv(self.n_envs, faults=self.runs[run].fault_obj, seed=self.runs[run].seed)
-        model = make_ppo(env, seed=self.runs[run].seed if seed is None else seed,
-                         **{k: v for k, v in overrides.items() if v != PPO_CONFIG.get(k)})
+        model = make_ppo(env, seed=self.runs[run].seed if seed is None else seed, **overrides)
         model.policy.load_state_dict(self.state_dict(run))
         model.num_timesteps = self.num_timesteps
         return model

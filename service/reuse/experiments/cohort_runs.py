@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from service.reuse.cohort import ACTOR_LAYERS, N_VALVES, CohortRun, PPOCohort
+from service.reuse.cohort import ACTOR_LAYERS, N_VALVES, CohortRun, PPOCohort, random_stream
 from service.reuse.experiments.fmatrix import COMPONENTS, EXTANT, ExperimentConfig, Run
 
 #: Run kinds this engine computes (the rest -- rules and zero-shot -- run one by one).
@@ -94,10 +94,8 @@ def _buffer_phase(cohort: PPOCohort, extant: Mapping[str, torch.Tensor], steps: 
     Returns each run's transitions ordered plant by plant, the last row of each plant's segment flagged
     as an end (as :func:`service.reuse.experiments.fmatrix._buffer_phase` stores them).
     """
-    from service.reuse.cohort import _stream
-
     R, E = cohort.n_runs, cohort.n_envs
-    streams = [_stream(run.seed, _BUFFER_STREAM) for run in cohort.runs]
+    streams = [random_stream(run.seed, _BUFFER_STREAM) for run in cohort.runs]
     cohort.reset()
     keys = ("levels", "valves", "rewards", "next_levels", "dones", "log_probs")
     rows: dict[str, list[np.ndarray]] = {k: [] for k in keys}
