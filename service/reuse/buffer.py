@@ -1,9 +1,11 @@
 """The transition buffer M that the controller fills after a fault event and the scorers rank on.
 
 One row per control step under the behaviour (extant) policy: the levels it saw, the valves it
-commanded, the reward that followed, the levels after the step, whether the episode ended there, and
-the behaviour policy's log-probability of the commanded valves. Arrays are float64 numpy so the
-buffer can be stored, compared and replayed without torch.
+commanded, the reward that followed, the levels after the step, whether the episode ended there, the
+behaviour policy's log-probability of the commanded valves, and the fuel supplied to the engines over
+the step (m^3; the deficit sensor, which fault identification uses as a second observation; NaN where it
+was not measured). Arrays are float64 numpy so the buffer can be stored, compared and replayed without
+torch.
 """
 
 from __future__ import annotations
@@ -22,10 +24,11 @@ def _empty(*shape: int) -> np.ndarray:
 
 @dataclass
 class TransitionBuffer:
-    """Transitions ``(x_t, u_t, r_t, x_{t+1}, done_t, log pi(u_t|x_t))`` of one behaviour policy.
+    """Transitions ``(x_t, u_t, r_t, x_{t+1}, done_t, log pi(u_t|x_t), supplied_t)`` of one behaviour policy.
 
     ``rewards[t]`` is the reward received for commanding ``valves[t]`` in ``levels[t]`` (the paper's
-    r_{t+1}); ``dones[t]`` is 1.0 when the episode ended after step t (terminated or truncated).
+    r_{t+1}); ``dones[t]`` is 1.0 when the episode ended after step t (terminated or truncated);
+    ``supplied[t]`` the fuel delivered over that step (NaN when unknown; left out, it is all NaN).
     """
 
     levels: np.ndarray = field(default_factory=lambda: _empty(N_VALVES))
@@ -34,6 +37,7 @@ class TransitionBuffer:
     next_levels: np.ndarray = field(default_factory=lambda: _empty(N_VALVES))
     dones: np.ndarray = field(default_factory=lambda: _empty())
     log_probs: np.ndarray = field(default_factory=lambda: _empty())
+    supplied: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.levels = np.asarray(self.levels, dtype=np.float64).reshape(-1, N_VALVES)
@@ -42,6 +46,9 @@ class TransitionBuffer:
         self.rewards = np.asarray(self.rewards, dtype=np.float64).reshape(-1)
         self.dones = np.asarray(self.dones, dtype=np.float64).reshape(-1)
         self.log_probs = np.asarray(self.log_probs, dtype=np.float64).reshape(-1)
+        if self.supplied is None:
+            self.supplied = np.full(len(self.rewards), np.nan)
+        self.supplied = np.asarray(self.supplied, dtype=np.float64).reshape(-1)
         n = len(self.levels)
         sizes = {
             "levels": n,
@@ -50,6 +57,7 @@ class TransitionBuffer:
             "next_levels": len(self.next_levels),
             "dones": len(self.dones),
             "log_probs": len(self.log_probs),
+            "supplied": len(self.supplied),
         }
         if len(set(sizes.values())) != 1:
             raise ValueError(f"buffer arrays disagree in length: {sizes}")
@@ -63,6 +71,7 @@ class TransitionBuffer:
         next_levels: Any,
         dones: Any,
         log_probs: Any,
+        supplied: Any = None,
     ) -> TransitionBuffer:
         """Build a buffer from array-likes (lists or numpy); raises ValueError on ragged input."""
         return cls(
@@ -72,6 +81,7 @@ class TransitionBuffer:
             next_levels=np.array(next_levels, dtype=np.float64),
             dones=np.array(dones, dtype=np.float64),
             log_probs=np.array(log_probs, dtype=np.float64),
+            supplied=None if supplied is None else np.array(supplied, dtype=np.float64),
         )
 
     def append(
@@ -82,6 +92,7 @@ class TransitionBuffer:
         next_levels: Any,
         done: bool,
         log_prob: float,
+        supplied: float = float("nan"),
     ) -> None:
         """Add one transition at the end."""
         self.levels = np.vstack([self.levels, np.asarray(levels, dtype=np.float64).reshape(1, N_VALVES)])
@@ -92,6 +103,7 @@ class TransitionBuffer:
         self.rewards = np.append(self.rewards, float(reward))
         self.dones = np.append(self.dones, float(bool(done)))
         self.log_probs = np.append(self.log_probs, float(log_prob))
+        self.supplied = np.append(self.supplied, float(supplied))
 
     def __len__(self) -> int:
         return len(self.rewards)
@@ -118,6 +130,7 @@ class TransitionBuffer:
             "next_levels": self.next_levels.tolist(),
             "dones": self.dones.tolist(),
             "log_probs": self.log_probs.tolist(),
+            "supplied": [None if np.isnan(v) else v for v in self.supplied.tolist()],
         }
 
 
@@ -125,14 +138,16 @@ def collect_buffer(model: Any, fault: Any = None, steps: int = 500, seed: int = 
     """Run ``model`` (an SB3 PPO) on the plant with ``fault`` for ``steps`` steps and buffer it.
 
     Actions are sampled (the behaviour policy is stochastic, as online); resets are seeded by ``seed``,
-    so the same call gives the same buffer.
+    so the same call gives the same buffer. Every episode runs on the faulty plant (each reset passes
+    the fault again: a reset without it reverts the env to its default, nominal plant).
     """
     import torch
 
     from simulator.env import FuelTanksEnv
 
     env = FuelTanksEnv()
-    levels, _ = env.reset(seed=seed, options={"fault": fault} if fault is not None else None)
+    options = {"fault": fault} if fault is not None else None
+    levels, _ = env.reset(seed=seed, options=options)
     buffer = TransitionBuffer()
     torch.manual_seed(seed)
     policy = model.policy
@@ -143,10 +158,10 @@ def collect_buffer(model: Any, fault: Any = None, steps: int = 500, seed: int = 
             action = dist.sample()
             log_prob = float(dist.log_prob(action).sum())
         valves = action.cpu().numpy().reshape(-1).astype(np.int8)
-        next_levels, reward, terminated, truncated, _ = env.step(valves)
+        next_levels, reward, terminated, truncated, info = env.step(valves)
         done = bool(terminated or truncated)
-        buffer.append(levels, valves, float(reward), next_levels, done, log_prob)
+        buffer.append(levels, valves, float(reward), next_levels, done, log_prob, float(info["supplied"]))
         levels = next_levels
         if done:
-            levels, _ = env.reset()
+            levels, _ = env.reset(options=options)
     return buffer
