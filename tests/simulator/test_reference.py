@@ -13,8 +13,8 @@ import simulator  # noqa: F401
 from simulator.faults import parse_fault
 from simulator.reward import COMPONENTS
 
-# The fixture lives in the shared folder beside the working tree.
-REFERENCE = Path(__file__).resolve().parents[3] / "shared" / "data" / "reference_plant.json"
+# Vendored with its provenance (tests/simulator/data/README.md): a fresh clone needs nothing beside it.
+REFERENCE = Path(__file__).resolve().parent / "data" / "reference_plant.json"
 TRAJECTORIES = json.loads(REFERENCE.read_text())["trajectories"]
 TOLERANCE = 1e-9
 
