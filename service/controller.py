@@ -98,6 +98,7 @@ from service.reuse.online import BehaviourPolicy, Decision, OnlineFineTuner, Upd
 from service.reuse.scorers import Candidate, get_scorer
 from service.reuse.training import PPO_CONFIG, scale_reward
 from service.settings import Settings
+from service.telemetry_ring import TelemetryRing
 from simulator.plant import NOMINAL_PARAMS, PlantParams
 from simulator.reward import compute_reward_scalar
 
@@ -477,6 +478,10 @@ class PlantController:
         self._events: dict[str, IdRef] = {}
         self._tokens = itertools.count(1)
         self.steps = 0
+        #: the plant's recent steps, episode returns and marks (own lock; read by the dashboard)
+        self.telemetry = TelemetryRing()
+        #: (reward, components) of the transition the step in progress completed, if it completed one
+        self._step_reward: tuple[float, dict[str, float]] | None = None
         self._set_mode(Mode.NOMINAL)
 
     # ----------------------------------------------------------------------------------- reading
@@ -495,6 +500,34 @@ class PlantController:
         """The running adaptation's id (provisional while the database is away), or None."""
         adaptation = self._adaptation
         return adaptation.ref.id if adaptation is not None else None
+
+    def live_view(self) -> dict[str, Any]:
+        """What the dashboard shows of the plant, read without the control step's lock.
+
+        Each attribute is read once (an atomic reference read), so a step in progress is never waited
+        for; the fields may straddle a step (a mode of one step beside a buffer fill of the next), which
+        a view refreshed several times a second does not mind.
+        """
+        adaptation = self._adaptation
+        tuner = adaptation.tuner if adaptation is not None else None
+        finetune = None
+        if adaptation is not None and tuner is not None:
+            finetune = {
+                "steps": adaptation.steps_offset + adaptation.steps,
+                "budget": adaptation.budget,
+                "updates": adaptation.updates_offset + tuner.updates,
+            }
+        return {
+            "plant_id": self.plant_id,
+            "mode": self._mode.value,
+            "active_policy_id": self._active_policy.value,
+            "adaptation_id": adaptation.ref.id if adaptation is not None else None,
+            "buffer_fill": adaptation.buffer_fill if adaptation is not None else 0,
+            "buffer_size": self.hub.settings.buffer_steps,
+            "chosen_policy_id": adaptation.chosen_policy_id if adaptation is not None else None,
+            "finetune": finetune,
+            "steps": self.steps,
+        }
 
     def snapshot(self) -> dict[str, Any]:
         """The plant's state as plain data (for ``GET /v1/plants/{plant_id}``)."""
@@ -542,10 +575,17 @@ class PlantController:
                 if req.seq < self._last_seq:
                     raise SeqOutOfOrderError(req.seq, self._last_seq)
             levels = np.asarray(req.levels, dtype=np.float64)
+            self._step_reward = None
             self._complete_transition(req, levels)
             reply = self._command(req, levels)
             self._last_seq, self._last_reply = req.seq, reply
             self.steps += 1
+            rewarded = self._step_reward
+            self.telemetry.record(
+                req.seq, req.episode, req.levels, req.supplied, reply.valves, reply.policy_id, reply.mode,
+                rewarded[0] if rewarded is not None else None, rewarded[1] if rewarded is not None else None,
+                req.terminated or req.truncated,
+            )
         metrics.STEPS.inc()
         metrics.STEP_LATENCY.observe(time.perf_counter() - started)
         return reply
@@ -559,6 +599,7 @@ class PlantController:
             req.levels, valves.tolist(), req.supplied, self._reward_params
         )
         self._recent.append((float(reward), components))  # plain floats; averaged when a snapshot asks
+        self._step_reward = self._recent[-1]
         adaptation = self._adaptation
         if adaptation is None:
             return
@@ -615,6 +656,8 @@ class PlantController:
         return StepReply(req.seq, decision.valves.tolist(), policy_id, self._mode)
 
     def _set_mode(self, mode: Mode) -> None:
+        if mode is not self._mode:
+            self.telemetry.mark("mode", mode.value)
         self._mode = mode
         for each in Mode:
             metrics.PLANT_MODE.labels(plant_id=self.plant_id, mode=each.value).set(1 if each is mode else 0)
@@ -660,6 +703,10 @@ class PlantController:
                     self._create_adaptation_work(ref, event_id, diagnosis, status, scorer, adaptation),
                 )
                 metrics.ADAPTATIONS.labels(state="started").inc()
+                self.telemetry.mark(
+                    "diagnosis", fault.name if fault is not None else "unknown fault",
+                    {"event_id": event_id, "diagnosis": diagnosis},
+                )
                 logger.info(
                     "plant %s: fault event %s (%s): %s", self.plant_id, event_id,
                     fault.name if fault is not None else "unknown fault", status,
