@@ -36,7 +36,9 @@ NAMING_CONVENTION = {
 }
 
 POLICY_STATUSES = ("active", "retired", "checkpoint")
-ADAPTATION_STATUSES = ("buffering", "ranking", "adapting", "completed", "superseded", "interrupted", "failed")
+ADAPTATION_STATUSES = (
+    "buffering", "identifying", "ranking", "adapting", "completed", "superseded", "interrupted", "failed",
+)
 ADAPTATION_FINAL_STATUSES = frozenset({"completed", "superseded", "interrupted", "failed"})
 
 
@@ -132,7 +134,7 @@ class FaultEventRow(Base):
 
 
 class AdaptationRow(Base):
-    """One adaptation: buffering, ranking (every candidate's score), fine-tuning and its outcome."""
+    """One adaptation: buffering, identification, ranking (every candidate's score), fine-tuning, outcome."""
 
     __tablename__ = "adaptations"
     __table_args__ = (Index("ix_adaptations_plant_id_status", "plant_id", "status"),)
@@ -148,6 +150,8 @@ class AdaptationRow(Base):
     resulting_policy_id: Mapped[int | None] = mapped_column(ForeignKey("policies.id"))
     checkpoint_policy_id: Mapped[int | None] = mapped_column(ForeignKey("policies.id"))
     progress: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    #: the fault identified from the buffer (service.reuse.identification), or why it could not be
+    identification: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     error: Mapped[str | None] = mapped_column(Text)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)

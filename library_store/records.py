@@ -111,6 +111,8 @@ class AdaptationRecord:
     created_at: datetime
     updated_at: datetime
     finished_at: datetime | None
+    #: what identification measured from the buffer (see ``service.api.schemas.IdentificationOut``)
+    identification: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready fields."""

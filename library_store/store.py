@@ -18,7 +18,7 @@ from sqlalchemy import Engine, func, select, text, update
 from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
-from library_store import serialization
+import library_store.serialization as serialization
 from library_store.database import make_engine
 from library_store.errors import (
     AdaptationNotFoundError,
@@ -71,6 +71,7 @@ _ADAPTATION_FIELDS = frozenset(
         "resulting_policy_id",
         "checkpoint_policy_id",
         "progress",
+        "identification",
         "error",
         "fault_event_id",
     }
@@ -572,7 +573,8 @@ class LibraryStore:
 
     def update_adaptation(self, adaptation_id: int, **fields: Any) -> AdaptationRecord:
         """Change an adaptation's fields (status, scorer, buffer_summary, scores, chosen_policy_id,
-        resulting_policy_id, checkpoint_policy_id, progress, error); a final status sets ``finished_at``.
+        resulting_policy_id, checkpoint_policy_id, progress, identification, error); a final status sets
+        ``finished_at``.
         """
         unknown = set(fields) - _ADAPTATION_FIELDS
         if unknown:
@@ -746,6 +748,7 @@ def _adaptation_record(row: AdaptationRow) -> AdaptationRecord:
         resulting_policy_id=row.resulting_policy_id,
         checkpoint_policy_id=row.checkpoint_policy_id,
         progress=row.progress,
+        identification=row.identification,
         error=row.error,
         created_at=as_utc(row.created_at) or row.created_at,
         updated_at=as_utc(row.updated_at) or row.updated_at,

@@ -58,3 +58,42 @@ def test_up_down_up_and_the_store_refuses_other_revisions(database_url: str) -> 
 def test_models_and_migrations_agree(database_url: str) -> None:
     upgrade(database_url)
     assert _differences(database_url) == []
+
+
+def _adaptation_columns(url: str) -> set[str]:
+    engine = make_engine(url)
+    try:
+        return {column["name"] for column in inspect(engine).get_columns("adaptations")}
+    finally:
+        engine.dispose()
+
+
+def test_the_identification_column_comes_and_goes_with_its_revision_and_keeps_the_rows(
+    database_url: str,
+) -> None:
+    upgrade(database_url)
+    store = LibraryStore.open(database_url)
+    try:
+        created = store.create_adaptation("plant-migrated", status="identifying")
+        identification = {
+            "fault": {"components": [{"kind": "leak", "tanks": [2], "magnitude": 0.004}]},
+            "explained": True, "diagnosis_agrees": False, "unidentified": ["pump[3]"], "wall_s": 0.2,
+        }
+        stored = store.update_adaptation(created.id, identification=identification)
+        assert stored.identification == identification
+        assert store.get_adaptation(created.id).identification == identification
+    finally:
+        store.close()
+
+    downgrade(database_url, "0001")
+    assert current(database_url) == "0001"
+    assert "identification" not in _adaptation_columns(database_url)
+    upgrade(database_url)
+    assert "identification" in _adaptation_columns(database_url)
+    store = LibraryStore.open(database_url)
+    try:
+        kept = store.get_adaptation(created.id)  # the row survived the round trip, without its record
+        assert kept.plant_id == "plant-migrated" and kept.status == "identifying"
+        assert kept.identification is None
+    finally:
+        store.close()
