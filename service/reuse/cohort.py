@@ -8,7 +8,7 @@ random streams, rollout and minibatch order; only the arithmetic is shared, as b
 over a leading run axis (``torch.baddbmm``), with one :class:`~simulator.vector.PlantBatch` of
 ``R * n_envs`` plants underneath.
 
-It is the one PPO configuration (:data:`service.reuse.training.PPO_CONFIG`) and SB3's PPO algorithm,
+It is the one PPO configuration (:data:`service.reuse.ppo.PPO_CONFIG`) and SB3's PPO algorithm,
 written out once for a run axis; tests/reuse/test_cohort.py checks one update against SB3's own
 ``PPO.train()`` on the same rollout and minibatch order (parameters agree to float32 rounding). Per run,
 as in SB3's ``collect_rollouts`` and ``train``:
@@ -39,6 +39,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
+from service.reuse.ppo import PPO_CONFIG, make_ppo
 from simulator.episode import MAX_EPISODE_STEPS
 from simulator.faults import Fault, parse_fault
 from simulator.vector import PlantBatch
@@ -119,7 +120,7 @@ class PPOCohort:
     """R PPO learners on their own plants, stepped and updated together (see the module docstring).
 
     :param runs: the learners
-    :param config: overrides of :data:`service.reuse.training.PPO_CONFIG`
+    :param config: overrides of :data:`service.reuse.ppo.PPO_CONFIG`
     :param n_envs: plants per run (default the configuration's ``n_envs``); a rollout is
         ``rollout_steps // n_envs`` steps of each
     :param max_episode_steps: the plants' time limit (the environment's 300)
@@ -127,8 +128,6 @@ class PPOCohort:
 
     def __init__(self, runs: Sequence[CohortRun], config: dict[str, Any] | None = None,
                  n_envs: int | None = None, max_episode_steps: int = MAX_EPISODE_STEPS) -> None:
-        from service.reuse.training import PPO_CONFIG
-
         if not runs:
             raise ValueError("a cohort needs at least one run")
         unknown = set(config or {}) - set(PPO_CONFIG)
@@ -373,7 +372,6 @@ class PPOCohort:
 
     def to_sb3(self, run: int, seed: int | None = None) -> Any:
         """Run ``run``'s policy as an SB3 PPO with the one configuration (savable, loadable, usable)."""
-        from service.reuse.training import PPO_CONFIG, make_ppo
         from simulator.env import FuelTanksVecEnv
 
         # only the settings that differ from the one configuration (n_envs is the env's own)

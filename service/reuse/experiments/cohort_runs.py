@@ -33,7 +33,8 @@ import torch
 from torch.nn import functional as F
 
 from service.reuse.cohort import ACTOR_LAYERS, N_VALVES, CohortRun, PPOCohort, random_stream
-from service.reuse.experiments.fmatrix import COMPONENTS, EXTANT, ExperimentConfig, Run
+from service.reuse.experiments.protocol import EXTANT
+from service.reuse.experiments.runs import COMPONENTS, ExperimentConfig, Run
 
 #: Run kinds this engine computes (the rest -- rules and zero-shot -- run one by one).
 COHORT_KINDS = ("buffer", "finetune", "vanilla", "scratch")

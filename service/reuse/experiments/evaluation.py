@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from service.reuse.experiments import metrics
+import service.reuse.experiments.metrics as metrics
 from service.reuse.experiments.fmatrix import COMPONENTS, Run
 from service.reuse.experiments.protocol import Trial
 

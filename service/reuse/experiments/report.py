@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from service.reuse.experiments import metrics
+import service.reuse.experiments.metrics as metrics
 from service.reuse.experiments.evaluation import RULE_METHODS, UnitOutcome, learning_speed_window, ours
 from service.reuse.experiments.fmatrix import COMPONENTS
 from service.reuse.experiments.pipeline import ExperimentResult, estimate_seconds, full_protocol_runs
