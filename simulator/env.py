@@ -12,7 +12,15 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from simulator.episode import MAX_EPISODE_STEPS, WING_EMPTY_LEVEL, checked_levels, random_levels
+from simulator.episode import (
+    MAX_EPISODE_STEPS,
+    WING_EMPTY_LEVEL,
+    checked_levels,
+    checked_noise,
+    measure,
+    noise_generator,
+    random_levels,
+)
 from simulator.faults import Fault, parse_fault
 from simulator.plant import N_TANKS, PlantParams, step
 from simulator.reward import compute_reward_scalar
@@ -20,7 +28,7 @@ from simulator.vector import FuelTanksVecEnv, FuelTanksVectorEnv, make_vector_en
 
 __all__ = ["FuelTanksEnv", "FuelTanksVecEnv", "FuelTanksVectorEnv", "make_vector_env", "RESET_OPTIONS"]
 
-RESET_OPTIONS = ("levels", "fault")
+RESET_OPTIONS = ("levels", "fault", "sensor_noise")
 
 
 class FuelTanksEnv(gym.Env[np.ndarray, np.ndarray]):
@@ -57,7 +65,11 @@ class FuelTanksEnv(gym.Env[np.ndarray, np.ndarray]):
 
     ## Observation Space
 
-    ``Box(0, H, (6,), float64)``: the fuel level of each tank, in full precision.
+    ``Box(0, H, (6,), float64)``: the fuel level of each tank as its sensor reads it, in full precision.
+    With ``sensor_noise = sigma > 0`` a reading is the true level plus N(0, sigma^2) (m), clipped to
+    [0, H], drawn from a generator of its own derived from the seed (so sigma = 0, the default, draws
+    nothing and the observation is the true level exactly). The plant integrates the true levels and the
+    reward is computed from them; ``info["true_levels"]`` carries them.
 
     | Index | Observation        | Min | Max      | Unit |
     |-------|--------------------|-----|----------|------|
@@ -77,7 +89,8 @@ class FuelTanksEnv(gym.Env[np.ndarray, np.ndarray]):
     | level     | total fuel / total capacity                                  | [0, 1]   |
     | deficit   | share of the engines' demand the pumps did not meet          | [0, 1]   |
 
-    ``info`` also holds ``supplied`` and ``leaked`` (m^3 over the step) and ``fault`` (its name).
+    ``info`` also holds ``supplied`` and ``leaked`` (m^3 over the step), ``fault`` (its name) and
+    ``true_levels`` (the post-step levels without sensor noise).
 
     ## Starting State
 
@@ -86,10 +99,11 @@ class FuelTanksEnv(gym.Env[np.ndarray, np.ndarray]):
     | level of tank i| ``H_i * (1 - 0.2 * U_i)``, U_i uniform in [0, 1) (seeded)   | m    |
     | fault          | the environment's ``fault`` (nominal by default)            | -    |
 
-    ``reset(options={"levels": [6 floats], "fault": spec})`` sets either explicitly; ``spec`` is anything
-    :func:`simulator.faults.parse_fault` accepts (catalogue index, name, or description). A fault given
-    at reset or injected lasts until the end of the episode; the next reset without the option returns
-    to the environment's own ``fault``.
+    ``reset(options={"levels": [6 floats], "fault": spec, "sensor_noise": sigma})`` sets any of them
+    explicitly; ``spec`` is anything :func:`simulator.faults.parse_fault` accepts (catalogue index, name,
+    or description). A fault or noise given at reset (or a fault injected) lasts until the end of the
+    episode; the next reset without the option returns to the environment's own ``fault`` and
+    ``sensor_noise``. Reset info holds ``fault`` and ``true_levels``.
 
     ## Episode End
 
@@ -100,8 +114,9 @@ class FuelTanksEnv(gym.Env[np.ndarray, np.ndarray]):
 
     ## Arguments
 
-    ``gymnasium.make("FuelTanks-v0", fault=None, render_mode=None)``; ``render_mode="rgb_array"``
-    draws the tanks, valves and pumps.
+    ``gymnasium.make("FuelTanks-v0", fault=None, render_mode=None, sensor_noise=0.0)``;
+    ``render_mode="rgb_array"`` draws the tanks, valves and pumps; ``sensor_noise`` is the standard
+    deviation of the level sensors (m).
 
     ## Version History
 
@@ -115,6 +130,7 @@ class FuelTanksEnv(gym.Env[np.ndarray, np.ndarray]):
         fault: object = None,
         render_mode: str | None = None,
         max_episode_steps: int = MAX_EPISODE_STEPS,
+        sensor_noise: float = 0.0,
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
@@ -125,6 +141,9 @@ class FuelTanksEnv(gym.Env[np.ndarray, np.ndarray]):
         self.render_mode = render_mode
         self.max_episode_steps = int(max_episode_steps)
         self.default_fault: Fault = parse_fault(fault)
+        self.default_sensor_noise: float = checked_noise(sensor_noise)
+        self._sensor_noise = self.default_sensor_noise
+        self._noise_rng: np.random.Generator | None = None
         self._fault: Fault = self.default_fault
         self._params: PlantParams = self._fault.apply()
         height = self._params.height
@@ -148,8 +167,13 @@ class FuelTanksEnv(gym.Env[np.ndarray, np.ndarray]):
         return self._params
 
     @property
+    def sensor_noise(self) -> float:
+        """Standard deviation of the level sensors in this episode (m)."""
+        return self._sensor_noise
+
+    @property
     def levels(self) -> np.ndarray:
-        """A copy of the current levels (m)."""
+        """A copy of the current true levels (m), without sensor noise."""
         return np.array(self._levels, dtype=np.float64)
 
     @property
@@ -161,19 +185,32 @@ class FuelTanksEnv(gym.Env[np.ndarray, np.ndarray]):
         self._fault = fault
         self._params = fault.apply()
 
+    def _observe(self, levels: tuple[float, ...]) -> np.ndarray:
+        """The sensors' reading of ``levels`` (the levels themselves when the noise is 0)."""
+        if self._sensor_noise == 0.0:
+            return np.array(levels, dtype=np.float64)
+        if self._noise_rng is None:
+            self._noise_rng = noise_generator(self.np_random)
+        return measure(np.array(levels), self._sensor_noise, self._noise_rng, self._params.height)
+
     # -- gymnasium API ----------------------------------------------------------------------------
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
-        """Start an episode; ``options`` may hold ``levels`` (six floats in [0, H]) and ``fault``."""
+        """Start an episode; ``options`` may hold ``levels`` (six floats in [0, H]), ``fault`` and
+        ``sensor_noise`` (m, >= 0)."""
         super().reset(seed=seed)
+        if seed is not None:
+            self._noise_rng = None  # derived again from the new seed when first needed
         options = options or {}
         unknown = set(options) - set(RESET_OPTIONS)
         if unknown:
             raise ValueError(f"unknown reset options {sorted(unknown)}; allowed: {', '.join(RESET_OPTIONS)}")
         fault_spec = options.get("fault")
         self._set_fault(parse_fault(fault_spec) if fault_spec is not None else self.default_fault)
+        noise = options.get("sensor_noise")
+        self._sensor_noise = checked_noise(noise) if noise is not None else self.default_sensor_noise
         height = self._params.height
         if options.get("levels") is not None:
             levels = checked_levels(options["levels"], height)
@@ -183,10 +220,12 @@ class FuelTanksEnv(gym.Env[np.ndarray, np.ndarray]):
         self._elapsed = 0
         self._last_valves = (0,) * N_TANKS
         self._last_info = {}
-        return np.array(self._levels, dtype=np.float64), {"fault": self._fault.name}
+        true_levels = np.array(self._levels, dtype=np.float64)
+        return self._observe(self._levels), {"fault": self._fault.name, "true_levels": true_levels}
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
-        """Apply the valve command for one control step (dt = 1 s)."""
+        """Apply the valve command for one control step (dt = 1 s); the observation is the sensors'
+        reading, the reward and ``info["true_levels"]`` the true plant's."""
         valves = action.tolist() if isinstance(action, np.ndarray) else list(action)
         if len(valves) != N_TANKS:
             raise ValueError(f"action must hold {N_TANKS} valve states, got {action!r}")
@@ -201,9 +240,15 @@ class FuelTanksEnv(gym.Env[np.ndarray, np.ndarray]):
             or levels[3] + levels[4] + levels[5] < WING_EMPTY_LEVEL
         )
         truncated = self._elapsed >= self.max_episode_steps
-        info = {"components": components, "supplied": supplied, "leaked": leaked, "fault": self._fault.name}
+        info = {
+            "components": components,
+            "supplied": supplied,
+            "leaked": leaked,
+            "fault": self._fault.name,
+            "true_levels": np.array(levels, dtype=np.float64),
+        }
         self._last_info = info
-        return np.array(levels, dtype=np.float64), reward, terminated, truncated, info
+        return self._observe(levels), reward, terminated, truncated, info
 
     def inject_fault(self, spec: object) -> Fault:
         """An abrupt fault from now on (levels and step count kept); returns the parsed fault.

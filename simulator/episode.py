@@ -44,3 +44,48 @@ def wings_empty(levels: np.ndarray) -> np.ndarray:
     left = levels[..., 0] + levels[..., 1] + levels[..., 2]
     right = levels[..., 3] + levels[..., 4] + levels[..., 5]
     return (left < WING_EMPTY_LEVEL) | (right < WING_EMPTY_LEVEL)
+
+
+#: The sensor-noise generator is spawned from the plant's seeded generator under this key, so that noise
+#: draws never consume the reset draws (a noise of 0 draws nothing and leaves every trajectory unchanged).
+NOISE_STREAM_KEY = 0x5E4501
+
+
+def noise_generator(rng: np.random.Generator) -> np.random.Generator:
+    """The level sensors' own generator, derived from (not drawn from) the plant's seeded ``rng``.
+
+    The same seed gives the same noise in :class:`~simulator.env.FuelTanksEnv` and in a plant of a
+    :class:`~simulator.vector.PlantBatch`; ``rng``'s state is left untouched.
+    """
+    seed_seq = rng.bit_generator.seed_seq
+    if not isinstance(seed_seq, np.random.SeedSequence):  # a generator built without a SeedSequence
+        raise TypeError("the plant's generator has no SeedSequence to derive the sensor noise from")
+    child = np.random.SeedSequence(
+        seed_seq.entropy, spawn_key=(*seed_seq.spawn_key, NOISE_STREAM_KEY), pool_size=seed_seq.pool_size
+    )
+    return np.random.Generator(np.random.PCG64(child))
+
+
+def checked_noise(value: object) -> float:
+    """The reset option / scenario field ``sensor_noise``: a finite standard deviation >= 0 (m).
+
+    :raises ValueError: naming the option and the accepted values
+    """
+    try:
+        sigma = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise ValueError(f"sensor_noise must be a number >= 0 (m), got {value!r}") from None
+    if isinstance(value, bool) or not np.isfinite(sigma) or sigma < 0.0:
+        raise ValueError(f"sensor_noise must be a finite number >= 0 (m), got {value!r}")
+    return sigma
+
+
+def measure(levels: np.ndarray, sigma: float, rng: np.random.Generator, height: np.ndarray) -> np.ndarray:
+    """What the level sensors read: ``levels + N(0, sigma^2)`` clipped to ``[0, H]``.
+
+    With ``sigma == 0`` this is a copy of ``levels`` and nothing is drawn from ``rng``.
+    """
+    if sigma == 0.0:
+        return np.array(levels, dtype=np.float64)
+    noisy = np.asarray(levels, dtype=np.float64) + rng.normal(0.0, sigma, N_TANKS)
+    return np.clip(noisy, 0.0, height)

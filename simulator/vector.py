@@ -15,6 +15,11 @@ then without seeds, under the same actions (tested), so results carry over betwe
 ``faults`` is None (nominal), one fault spec for every plant, or a list with one spec per plant (a
 single fault with several components is then given as ``{"components": [...]}``, a JSON string or a
 :class:`~simulator.faults.Fault`).
+
+Sensor noise (``sensor_noise``, the level sensors' standard deviation in m; 0 by default) works as in
+``FuelTanksEnv``: the observations are the readings (true level + N(0, sigma^2), clipped to [0, H], from a
+per-plant generator derived from the plant's seed), the plant integrates and rewards the true levels, and
+the step's true levels come along (``true_levels``). A reset option ``sensor_noise`` lasts one episode.
 """
 
 from __future__ import annotations
@@ -29,12 +34,29 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
 
-from simulator.episode import MAX_EPISODE_STEPS, checked_levels, random_levels, wings_empty
+from simulator.episode import (
+    MAX_EPISODE_STEPS,
+    checked_levels,
+    checked_noise,
+    measure,
+    noise_generator,
+    random_levels,
+    wings_empty,
+)
 from simulator.faults import Fault, parse_fault
 from simulator.plant import N_TANKS, BatchParams, PlantParams, step_batch
 from simulator.reward import COMPONENTS, compute_reward
 
 __all__ = ["PlantBatch", "FuelTanksVecEnv", "FuelTanksVectorEnv", "make_vector_env", "resolve_faults"]
+
+#: What a plant's reset accepts (as ``FuelTanksEnv.reset``'s options).
+RESET_OPTIONS = ("levels", "fault", "sensor_noise")
+
+
+def _check_option_names(option: dict[str, Any]) -> None:
+    unknown = set(option) - set(RESET_OPTIONS)
+    if unknown:
+        raise ValueError(f"unknown reset options {sorted(unknown)}; allowed: {', '.join(RESET_OPTIONS)}")
 
 
 def resolve_faults(faults: object, n: int) -> list[Fault]:
@@ -53,9 +75,18 @@ class PlantBatch:
     :param n: number of plants
     :param faults: None, one spec, or a list of n specs (each plant's own fault between resets)
     :param max_episode_steps: truncation horizon
+    :param sensor_noise: standard deviation of the level sensors (m) of every plant, between resets
+
+    ``levels`` holds the true levels, ``measured`` what the sensors read (equal when the noise is 0).
     """
 
-    def __init__(self, n: int, faults: object = None, max_episode_steps: int = MAX_EPISODE_STEPS) -> None:
+    def __init__(
+        self,
+        n: int,
+        faults: object = None,
+        max_episode_steps: int = MAX_EPISODE_STEPS,
+        sensor_noise: float = 0.0,
+    ) -> None:
         if n < 1:
             raise ValueError(f"the number of plants must be >= 1, got {n}")
         self.n = int(n)
@@ -72,6 +103,10 @@ class PlantBatch:
             rows[i] = unique[fault.key]
         self.params: BatchParams = BatchParams.stack(params).take(rows)
         self.levels = np.repeat(self.params.height[:1], self.n, axis=0)
+        self.measured = self.levels.copy()
+        self.default_sensor_noise = checked_noise(sensor_noise)
+        self.sensor_noise = np.full(self.n, self.default_sensor_noise)
+        self._noise_rngs: list[np.random.Generator | None] = [None] * self.n
         self.elapsed = np.zeros(self.n, dtype=np.int64)
         self.valves = np.zeros((self.n, N_TANKS), dtype=np.int8)
         self._overridden = np.zeros(self.n, dtype=bool)  # fault differs from the default this episode
@@ -86,14 +121,26 @@ class PlantBatch:
     def seed(self, row: int, seed: int | None) -> None:
         """A fresh generator for plant ``row`` (as ``gymnasium.Env.reset(seed=seed)`` makes one)."""
         self._rngs[row] = seeding.np_random(seed)[0]
+        self._noise_rngs[row] = None  # derived again from the new seed when first needed
+
+    def _measure(self, row: int, levels: np.ndarray) -> np.ndarray:
+        """Plant ``row``'s sensor reading of ``levels``."""
+        sigma = float(self.sensor_noise[row])
+        if sigma == 0.0:
+            return np.array(levels, dtype=np.float64)
+        rng = self._noise_rngs[row]
+        if rng is None:
+            base = self._rngs[row]
+            if base is None:
+                base = self._rngs[row] = seeding.np_random(None)[0]
+            rng = self._noise_rngs[row] = noise_generator(base)
+        return measure(levels, sigma, rng, self.params.height[row])
 
     def reset_rows(self, rows: Iterable[int], options: Sequence[dict[str, Any] | None] | None = None) -> None:
         """Start a new episode for the given plants; ``options[k]`` as for ``FuelTanksEnv.reset``."""
         for k, row in enumerate(rows):
             option = (options[k] if options is not None else None) or {}
-            unknown = set(option) - {"levels", "fault"}
-            if unknown:
-                raise ValueError(f"unknown reset options {sorted(unknown)}; allowed: levels, fault")
+            _check_option_names(option)
             if option.get("fault") is not None:
                 self.set_fault(row, parse_fault(option["fault"]))
             elif self._overridden[row]:
@@ -106,15 +153,21 @@ class PlantBatch:
                 self.levels[row] = checked_levels(option["levels"], height)
             else:
                 self.levels[row] = random_levels(rng, height)
+            noise = option.get("sensor_noise")
+            self.sensor_noise[row] = checked_noise(noise) if noise is not None else self.default_sensor_noise
+            if self.sensor_noise[row] > 0.0 and self.measured is self.levels:
+                self.measured = self.levels.copy()
+            self.measured[row] = self._measure(row, self.levels[row])
             self.elapsed[row] = 0
             self.valves[row] = 0
 
     def step(self, valves: np.ndarray) -> dict[str, Any]:
         """One control step of every plant, with autoreset of the finished ones.
 
-        :return: dict with ``obs`` (levels after autoreset), ``reward``, ``terminated``, ``truncated``,
-            ``components`` (dict of arrays), ``supplied``, ``leaked``, ``done_rows`` (indices) and
-            ``final_levels`` (their last levels, ``(len(done_rows), 6)``)
+        :return: dict with ``obs`` (sensor readings after autoreset), ``reward``, ``terminated``,
+            ``truncated``, ``components`` (dict of arrays), ``supplied``, ``leaked``, ``true_levels`` (the
+            step's true post-step levels, before autoreset), ``done_rows`` (indices) and ``final_levels``
+            (their last readings, ``(len(done_rows), 6)``)
         """
         valves = np.asarray(valves)
         if valves.shape != (self.n, N_TANKS):
@@ -123,22 +176,31 @@ class PlantBatch:
         after = np.asarray(result.levels)
         reward, components = compute_reward(after, valves, result.supplied, self.params)
         self.levels = after
+        true_levels = after.copy()
+        noisy = np.flatnonzero(self.sensor_noise > 0.0)
+        if noisy.size:
+            self.measured = after.copy()
+            for row in noisy.tolist():
+                self.measured[row] = self._measure(row, after[row])
+        else:
+            self.measured = after  # the readings are the levels (reset_rows separates them before noise)
         self.valves[:] = valves > 0.5
         self.elapsed += 1
         terminated = wings_empty(self.levels)
         truncated = self.elapsed >= self.max_episode_steps
         done_rows = np.flatnonzero(terminated | truncated)
-        final_levels = self.levels[done_rows].copy()
+        final_levels = self.measured[done_rows].copy()
         if done_rows.size:
             self.reset_rows(done_rows.tolist())
         return {
-            "obs": self.levels.copy(),
+            "obs": self.measured.copy(),
             "reward": reward,
             "terminated": terminated,
             "truncated": truncated,
             "components": components,
             "supplied": result.supplied,
             "leaked": result.leaked,
+            "true_levels": true_levels,
             "done_rows": done_rows,
             "final_levels": final_levels,
         }
@@ -165,9 +227,11 @@ class FuelTanksVecEnv(VecEnv):
     :param seed: plant i's first reset uses seed + i (like ``VecEnv.seed``); None draws fresh entropy
     :param render_mode: None or ``"rgb_array"``
     :param max_episode_steps: truncation horizon (300)
-    :param step_infos: put ``components``, ``supplied``, ``leaked`` and ``fault`` in every step's info
-        dict (as ``FuelTanksEnv`` does); turn off for large batches, where building N dicts per step
-        costs more than the plant itself. ``last_components`` always holds the batch arrays.
+    :param step_infos: put ``components``, ``supplied``, ``leaked``, ``fault`` and ``true_levels`` in
+        every step's info dict (as ``FuelTanksEnv`` does); turn off for large batches, where building N
+        dicts per step costs more than the plant itself. ``last_components`` always holds the batch arrays.
+    :param sensor_noise: standard deviation of the level sensors (m); ``set_options`` may hold
+        ``sensor_noise`` too (one reset)
     """
 
     def __init__(
@@ -178,10 +242,11 @@ class FuelTanksVecEnv(VecEnv):
         render_mode: str | None = None,
         max_episode_steps: int = MAX_EPISODE_STEPS,
         step_infos: bool = True,
+        sensor_noise: float = 0.0,
     ) -> None:
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        self.batch = PlantBatch(n_envs, faults, max_episode_steps)
+        self.batch = PlantBatch(n_envs, faults, max_episode_steps, sensor_noise)
         self._render_mode = render_mode
         self.step_infos = step_infos
         self.last_components: dict[str, np.ndarray] = {}
@@ -202,7 +267,7 @@ class FuelTanksVecEnv(VecEnv):
         self._reset_seeds()
         self._reset_options()
         self.reset_infos = [{"fault": fault.name} for fault in batch.faults]
-        return batch.levels.copy()
+        return batch.measured.copy()
 
     def step_async(self, actions: np.ndarray) -> None:
         self._actions = np.asarray(actions)
@@ -219,12 +284,14 @@ class FuelTanksVecEnv(VecEnv):
             columns = [out["components"][name].tolist() for name in COMPONENTS]
             supplied = out["supplied"].tolist()
             leaked = out["leaked"].tolist()
+            true_levels = out["true_levels"]
             infos: list[dict[str, Any]] = [
                 {
                     "components": dict(zip(COMPONENTS, values, strict=True)),
                     "supplied": supplied[i],
                     "leaked": leaked[i],
                     "fault": self.batch.faults[i].name,
+                    "true_levels": true_levels[i],
                     "TimeLimit.truncated": time_limit[i],
                 }
                 for i, values in enumerate(zip(*columns, strict=True))
@@ -308,9 +375,11 @@ class FuelTanksVectorEnv(gym.vector.VectorEnv):
     """A Gymnasium ``VectorEnv`` of N plants (autoreset mode ``SAME_STEP``).
 
     ``reset(seed=s)`` seeds plant i with s + i (or ``seed[i]`` from a list); ``options`` may hold
-    ``levels`` ((6,) for all or (N, 6)) and ``fault`` (one spec for all, or a list of N).
-    ``step`` returns infos ``components`` (dict of (N,) arrays), ``supplied``, ``leaked`` and, for
-    plants whose episode ended, ``final_obs`` (object array) with the mask ``_final_obs``.
+    ``levels`` ((6,) for all or (N, 6)), ``fault`` (one spec for all, or a list of N) and
+    ``sensor_noise`` (one number for all, or a list of N).
+    ``step`` returns infos ``components`` (dict of (N,) arrays), ``supplied``, ``leaked``, ``true_levels``
+    ((N, 6), before autoreset) and, for plants whose episode ended, ``final_obs`` (object array) with the
+    mask ``_final_obs``.
     """
 
     metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "autoreset_mode": AutoresetMode.SAME_STEP}
@@ -322,10 +391,11 @@ class FuelTanksVectorEnv(gym.vector.VectorEnv):
         render_mode: str | None = None,
         max_episode_steps: int = MAX_EPISODE_STEPS,
         seed: int | None = None,
+        sensor_noise: float = 0.0,
     ) -> None:
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
-        self.batch = PlantBatch(num_envs, faults, max_episode_steps)
+        self.batch = PlantBatch(num_envs, faults, max_episode_steps, sensor_noise)
         self.num_envs = int(num_envs)
         self.render_mode = render_mode
         self.single_observation_space = _observation_space(self.batch)
@@ -349,9 +419,7 @@ class FuelTanksVectorEnv(gym.vector.VectorEnv):
                 self.batch.seed(row, row_seed)
         per_row: list[dict[str, Any] | None] = [None] * n
         if options:
-            unknown = set(options) - {"levels", "fault"}
-            if unknown:
-                raise ValueError(f"unknown reset options {sorted(unknown)}; allowed: levels, fault")
+            _check_option_names(options)
             faults = resolve_faults(options["fault"], n) if options.get("fault") is not None else [None] * n
             levels = options.get("levels")
             if levels is not None:
@@ -361,10 +429,20 @@ class FuelTanksVectorEnv(gym.vector.VectorEnv):
                     raise ValueError(f"reset option 'levels' must be (6,) or ({n}, 6), got {array.shape}")
             else:
                 levels_rows = [None] * n
-            per_row = [{"fault": faults[i], "levels": levels_rows[i]} for i in range(n)]
+            noise = options.get("sensor_noise")
+            if isinstance(noise, list | tuple | np.ndarray):
+                noise_rows = list(noise)
+                if len(noise_rows) != n:
+                    raise ValueError(f"reset option 'sensor_noise': a list must hold {n} values")
+            else:
+                noise_rows = [noise] * n
+            per_row = [
+                {"fault": faults[i], "levels": levels_rows[i], "sensor_noise": noise_rows[i]}
+                for i in range(n)
+            ]
         self.batch.reset_rows(range(n), per_row)
         names = np.array([f.name for f in self.batch.faults], dtype=object)
-        return self.batch.levels.copy(), {"fault": names}
+        return self.batch.measured.copy(), {"fault": names, "true_levels": self.batch.levels.copy()}
 
     def step(
         self, actions: np.ndarray
@@ -374,6 +452,7 @@ class FuelTanksVectorEnv(gym.vector.VectorEnv):
             "components": out["components"],
             "supplied": out["supplied"],
             "leaked": out["leaked"],
+            "true_levels": out["true_levels"],
         }
         if out["done_rows"].size:
             final_obs = np.full(self.num_envs, None, dtype=object)
@@ -404,6 +483,7 @@ def make_vector_env(
     seed: int | None = None,
     render_mode: str | None = None,
     max_episode_steps: int = MAX_EPISODE_STEPS,
+    sensor_noise: float = 0.0,
     **kwargs: Any,
 ) -> FuelTanksVectorEnv:
     """A Gymnasium ``VectorEnv`` of ``num_envs`` plants (also ``gymnasium.make_vec("FuelTanks-v0", n)``).
@@ -414,4 +494,4 @@ def make_vector_env(
         faults = kwargs.pop("fault")
     if kwargs:
         raise TypeError(f"unexpected arguments {sorted(kwargs)}")
-    return FuelTanksVectorEnv(num_envs, faults, render_mode, max_episode_steps, seed)
+    return FuelTanksVectorEnv(num_envs, faults, render_mode, max_episode_steps, seed, sensor_noise)
