@@ -7,6 +7,7 @@ its directory is created when missing; PostgreSQL URLs are used as given (psycop
 from __future__ import annotations
 
 import logging
+import os
 import sqlite3
 from pathlib import Path
 from typing import Any
@@ -17,13 +18,27 @@ from sqlalchemy.engine import make_url
 logger = logging.getLogger(__name__)
 
 SQLITE_BUSY_TIMEOUT_MS = 30_000
+#: Where the embedded database lives when nothing else is said (the service's ``data_dir`` default).
+DEFAULT_DATA_DIR = Path(".ftc")
+#: The embedded database's file inside a data directory.
+LIBRARY_FILE = "library.db"
+
+
+def resolve_url(database_url: str | None, data_dir: Path) -> str:
+    """The database in use: ``database_url`` when given, else SQLite at ``<data_dir>/library.db``.
+
+    The one rule: the service's settings call it with their values, :func:`default_url` with the
+    environment's, so the library store never imports the service to learn where its database is.
+    """
+    if database_url:
+        return database_url
+    return f"sqlite:///{(Path(data_dir) / LIBRARY_FILE).resolve()}"
 
 
 def default_url() -> str:
-    """The URL the settings select: FTC_DATABASE_URL, or SQLite inside FTC_DATA_DIR."""
-    from service.settings import Settings
-
-    return Settings().resolved_database_url()
+    """The URL the environment selects: ``FTC_DATABASE_URL``, or SQLite inside ``FTC_DATA_DIR``."""
+    data_dir = Path(os.environ.get("FTC_DATA_DIR", DEFAULT_DATA_DIR))
+    return resolve_url(os.environ.get("FTC_DATABASE_URL"), data_dir)
 
 
 def _prepare_sqlite_connection(dbapi_connection: sqlite3.Connection, _record: Any) -> None:

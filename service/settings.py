@@ -12,6 +12,8 @@ from pathlib import Path
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from library_store.database import DEFAULT_DATA_DIR, resolve_url
+
 
 class Settings(BaseSettings):
     """Everything the processes read from the environment."""
@@ -19,7 +21,7 @@ class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="FTC_", env_file=None, extra="ignore")
 
     data_dir: Path = Field(
-        default=Path(".ftc"), description="Where the embedded database, keys and logs live."
+        default=DEFAULT_DATA_DIR, description="Where the embedded database, keys and logs live."
     )
     database_url: str | None = Field(
         default=None, description="SQLAlchemy URL; default is SQLite at <data_dir>/library.db."
@@ -32,14 +34,19 @@ class Settings(BaseSettings):
     scorer: str = "seed-return"
     checkpoint_every: int = Field(default=5, ge=1, description="K: PPO updates between checkpoints.")
     lockstep: bool = Field(default=False, description="Run PPO updates in the control thread (reproducible).")
+    sensor_noise: float = Field(
+        default=0.0,
+        ge=0.0,
+        le=0.1,
+        allow_inf_nan=False,
+        description="Standard deviation (m) of the level sensors, as fault identification assumes it.",
+    )
     max_body_bytes: int = 65_536
     log_level: str = "INFO"
 
     def resolved_database_url(self) -> str:
         """The database URL in use: FTC_DATABASE_URL, or SQLite inside the data directory."""
-        if self.database_url:
-            return self.database_url
-        return f"sqlite:///{(self.data_dir / 'library.db').resolve()}"
+        return resolve_url(self.database_url, self.data_dir)
 
 
 @lru_cache(maxsize=1)

@@ -1,0 +1,150 @@
+"""The layers contract: what may import what, and no import cycles (run by ``make test``).
+
+Every import counts, at module level or inside a function, because a function-level import is still a
+dependency (it only hides a cycle). The layers, lowest first::
+
+    simulator  <  library_store (and migrations)  <  service
+
+Inside ``service``: ``settings`` and ``metrics`` are leaves; ``reuse`` (learning, scoring, experiments)
+sits below the controller, and the API and the commands sit on top. Nothing imports upward, and the
+simulator (the plant, its environments and the simulator process) never imports torch or
+Stable-Baselines3.
+"""
+
+from __future__ import annotations
+
+import ast
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("simulator", "library_store", "migrations", "service")
+
+#: (importer prefix, forbidden prefixes): a module under the importer may import none of these.
+FORBIDDEN: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("simulator", ("library_store", "migrations", "service", "torch", "stable_baselines3")),
+    ("library_store", ("service",)),
+    ("migrations", ("service",)),
+    ("service.settings", ("service.reuse", "service.controller", "service.api", "service.commands")),
+    ("service.metrics", ("service.reuse", "service.controller", "service.api", "service.commands")),
+    ("service.reuse", ("service.controller", "service.api", "service.commands", "service.cli")),
+    ("service.controller", ("service.api", "service.commands", "service.cli")),
+    ("service.api", ("service.commands", "service.cli")),
+)
+
+# The SB3 VecEnv adapter still lives in simulator/vector.py (issue 11 moves it to service); until then
+# that one module may import Stable-Baselines3 (never torch directly).
+ALLOWED: frozenset[tuple[str, str]] = frozenset({("simulator.vector", "stable_baselines3")})
+
+
+def _modules() -> dict[str, Path]:
+    modules: dict[str, Path] = {}
+    for package in PACKAGES:
+        for path in (ROOT / package).rglob("*.py"):
+            parts = path.relative_to(ROOT).with_suffix("").parts
+            if parts[-1] == "__init__":
+                parts = parts[:-1]
+            modules[".".join(parts)] = path
+    return modules
+
+
+MODULES = _modules()
+
+
+def _imports(module: str, path: Path) -> Iterator[str]:
+    """Every name ``module`` imports (absolute), at any depth of its code."""
+    package = module if path.name == "__init__.py" else module.rpartition(".")[0]
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            yield from (alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                anchor = package
+                for _ in range(node.level - 1):
+                    anchor = anchor.rpartition(".")[0]
+                base = f"{anchor}.{base}" if base else anchor
+            yield base
+            yield from (f"{base}.{alias.name}" for alias in node.names)
+
+
+def _resolve(name: str) -> str | None:
+    """The project module ``name`` refers to (a module, or the module holding an imported object)."""
+    while name and name not in MODULES:
+        name = name.rpartition(".")[0]
+    return name or None
+
+
+def _under(name: str, prefix: str) -> bool:
+    return name == prefix or name.startswith(prefix + ".")
+
+
+def test_the_modules_are_found() -> None:
+    expected = {"simulator.plant", "library_store.store", "service.controller", "service.reuse.ppo"}
+    assert expected <= set(MODULES)
+
+
+@pytest.mark.parametrize("module", sorted(MODULES))
+def test_nothing_imports_upward(module: str) -> None:
+    rules = [forbidden for importer, forbidden in FORBIDDEN if _under(module, importer)]
+    bad = sorted(
+        {
+            name
+            for name in _imports(module, MODULES[module])
+            for forbidden in rules
+            for prefix in forbidden
+            if _under(name, prefix) and (module, prefix) not in ALLOWED
+        }
+    )
+    assert not bad, f"{module} imports {bad}, which its layer may not depend on"
+
+
+def _strongly_connected(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Tarjan's components with more than one module (each one is an import cycle)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    found: list[list[str]] = []
+
+    def visit(node: str) -> None:
+        index[node] = low[node] = len(index)
+        stack.append(node)
+        on_stack.add(node)
+        for target in graph[node]:
+            if target not in index:
+                visit(target)
+                low[node] = min(low[node], low[target])
+            elif target in on_stack:
+                low[node] = min(low[node], index[target])
+        if low[node] == index[node]:
+            component = []
+            while True:
+                member = stack.pop()
+                on_stack.discard(member)
+                component.append(member)
+                if member == node:
+                    break
+            if len(component) > 1:
+                found.append(sorted(component))
+
+    for node in sorted(graph):
+        if node not in index:
+            visit(node)
+    return found
+
+
+def test_no_import_cycles() -> None:
+    graph: dict[str, set[str]] = {module: set() for module in MODULES}
+    for module, path in MODULES.items():
+        for name in _imports(module, path):
+            target = _resolve(name)
+            if target is not None and target != module:
+                graph[module].add(target)
+    assert _strongly_connected(graph) == []
+
+
+def test_the_cycle_finder_finds_a_cycle() -> None:
+    assert _strongly_connected({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
