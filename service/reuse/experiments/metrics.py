@@ -177,21 +177,21 @@ def bootstrap_ci(
     """Mean and percentile bootstrap confidence interval of the mean: (mean, low, high).
 
     Used on paired differences (method minus Vanilla), one value per (target, seed) unit: resampling
-    whole units keeps each pair together. NaNs are dropped; a single value gives a zero-width interval.
+    whole units keeps each pair together. NaNs are dropped; a single value (or values all equal) gives a
+    zero-width interval. The interval is :func:`scipy.stats.bootstrap` with the percentile method, seeded.
     """
     data = np.asarray(values, dtype=np.float64)
     data = data[~np.isnan(data)]
     if data.size == 0:
         return float("nan"), float("nan"), float("nan")
     mean = float(data.mean())
-    if data.size == 1:
+    if data.size == 1 or np.ptp(data) == 0:
         return mean, mean, mean
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, data.size, size=(n_resamples, data.size))
-    means = data[idx].mean(axis=1)
-    alpha = (1.0 - level) / 2.0
-    low, high = np.quantile(means, [alpha, 1.0 - alpha])
-    return mean, float(low), float(high)
+    result = stats.bootstrap(
+        (data,), np.mean, n_resamples=n_resamples, confidence_level=level, method="percentile",
+        rng=np.random.default_rng(seed),
+    )
+    return mean, float(result.confidence_interval.low), float(result.confidence_interval.high)
 
 
 def bootstrap_band(
