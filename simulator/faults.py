@@ -315,3 +315,46 @@ def parse_fault(spec: object) -> Fault:
     if isinstance(spec, list | tuple):
         return _from_components([_component(c) for c in spec])
     raise FaultSpecError("fault", _SPEC_ALLOWED, spec)
+
+
+#: Magnitude ranges of :func:`random_fault` per kind (inside the catalogue's admissible ranges).
+RANDOM_FAULT_RANGES: dict[str, tuple[float, float]] = {
+    "valve_stuck": (0.1, 0.6),
+    "leak": (0.002, 0.01),
+    "pump": (0.05, 0.5),
+}
+
+
+def random_fault(rng: np.random.Generator, *, components: tuple[int, int] = (1, 3)) -> Fault:
+    """A random composite fault drawn from ``rng`` (seeded: the same generator state, the same fault).
+
+    The number of components is uniform in ``components`` (inclusive); each has a kind drawn uniformly
+    from valve_stuck, leak and pump, one or two distinct tanks (a tank appears at most once per kind;
+    a kind whose tanks are all taken is skipped) and a magnitude uniform in :data:`RANDOM_FAULT_RANGES`:
+
+    - valve_stuck: minimum opening 0.1-0.6;
+    - leak: 0.002-0.01 m^3/s;
+    - pump: remaining capacity 0.05-0.5 of nominal.
+
+    :param rng: the generator the draws come from
+    :param components: (fewest, most) components, 1 <= fewest <= most
+    :return: a :class:`Fault` (catalogue entry when it happens to equal one, else category ``custom``)
+    """
+    low, high = components
+    if not 1 <= low <= high:
+        raise ValueError(f"components must satisfy 1 <= fewest <= most, got {components}")
+    count = int(rng.integers(low, high + 1))
+    taken: dict[str, set[int]] = {kind: set() for kind in KINDS}
+    parts: list[FaultComponent] = []
+    for _ in range(count):
+        kind = KINDS[int(rng.integers(len(KINDS)))]
+        free = [t for t in range(N_TANKS) if t not in taken[kind]]
+        if not free:
+            continue
+        size = min(len(free), int(rng.integers(1, 3)))
+        tanks = tuple(int(t) for t in rng.choice(free, size=size, replace=False))
+        lo, hi = RANDOM_FAULT_RANGES[kind]
+        magnitude = round(float(rng.uniform(lo, hi)), 4 if kind != "leak" else 5)
+        taken[kind].update(tanks)
+        parts.append(FaultComponent(kind, tanks, magnitude))
+    return _from_components(parts)

@@ -1,0 +1,685 @@
+"""Fault identification: the fault family's 18 parameters measured from a transition buffer.
+
+The family (spec/plant.md) has, per tank i, the valve's minimum opening ``vmin_i`` in [0, 1], the leak
+rate ``leak_i`` in [0, 0.1] m^3/s and the pump's remaining capacity ``pump_i`` in [0, 1] (a fraction of
+the nominal capacity). :func:`identify` estimates them from a :class:`~service.reuse.buffer.TransitionBuffer`
+(measured levels, commanded valves, measured next levels, fuel supplied) and an optional diagnosis.
+
+How (the dynamics are piecewise -- min/max in the pumps, a valve joins the conduit only when its opening
+is above zero -- so a plain descent from the nominal point gets stuck):
+
+1. **Multi-step prediction.** The buffer is cut into its episodes (a ``done`` or a break in the chain
+   ``next_levels[t] == levels[t+1]`` ends one) and each episode into windows of ``window`` steps. A
+   candidate parameter set is scored by simulating every window from its measured start with the
+   recorded valves and comparing the predicted levels and supply with the measured ones at every step.
+   A leak or a valve's error grows along the window while the sensor noise does not, which is what makes
+   the fit usable at 2 mm noise (a one-step fit is not). All candidates x all windows advance in one
+   :func:`~simulator.plant.step_batch` call per window step.
+2. **Greedy structure search.** Faults are few: from a start (the nominal plant, and the diagnosis when
+   there is one) every absent parameter is tried at every value of a coarse grid in one batch; the one
+   that lowers the cost most is added if the drop is significant (``significance``, in units of the
+   noise's chi-square), and all present parameters are then refined jointly (a bounded
+   Levenberg-Marquardt whose finite-difference Jacobian is one batched call). Repeated until no
+   addition is significant; present parameters whose removal is not significant are pruned. The start
+   with the lower penalised cost wins.
+3. **Excitation.** Each parameter is scanned over a uniform grid of its range with the others at the
+   estimate; a parameter for which most of its range fits the data as well as the estimate (a pump
+   that never had to supply, a valve never closed while another was open, a leak in an empty tank) is
+   reported *unidentified*: nominal in the point estimate, uniform over its range in the posterior.
+4. **Posterior.** For each identified parameter, a 1-D conditional likelihood ``exp(-chi2 / 2)`` on a
+   grid around the estimate (and the coarse grid) with the others fixed; samples are drawn from these
+   independently (correlations between parameters are ignored: an approximation, stated here).
+5. **Explained verdict.** The noise floor is the RMS residual the *fitted* model itself gives on a
+   synthetic buffer: the fitted plant replayed from each episode's first measured state with the
+   recorded valves, plus seeded sensor noise of the set level. The data is explained when its RMS
+   level residual is within ``explain_margin`` of that floor (plus ``explain_atol``).
+
+The chi-square uses ``2 sigma^2 + floor^2`` per level residual (the window's start and end are both
+measured) and divides by the mean number of windows a transition appears in.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from service.reuse.buffer import TransitionBuffer
+from simulator.faults import Fault, FaultComponent, parse_fault
+from simulator.plant import N_TANKS, NOMINAL_PARAMS, BatchParams, PlantParams, step_batch
+
+logger = logging.getLogger(__name__)
+
+KIND_OF_BLOCK = ("valve_stuck", "leak", "pump")
+PARAMETER_NAMES: tuple[str, ...] = tuple(
+    f"{prefix}_{i}" for prefix in ("vmin", "leak", "pump") for i in range(N_TANKS)
+)
+N_PARAMETERS = len(PARAMETER_NAMES)
+#: Nominal value of each parameter (vmin 0, leak 0, pump capacity fraction 1).
+NOMINAL_THETA = np.array([0.0] * N_TANKS + [0.0] * N_TANKS + [1.0] * N_TANKS)
+#: Admissible range (low, high) of each parameter.
+LOWER = np.zeros(N_PARAMETERS)
+UPPER = np.array([1.0] * N_TANKS + [0.1] * N_TANKS + [1.0] * N_TANKS)
+#: Typical scale of each parameter (finite differences and LM scaling).
+SCALE = np.array([1.0] * N_TANKS + [0.01] * N_TANKS + [1.0] * N_TANKS)
+
+_SEARCH_GRIDS = (
+    np.array([0.02, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.8, 1.0]),  # vmin
+    np.array([0.0005, 0.001, 0.002, 0.004, 0.006, 0.008, 0.01, 0.02, 0.05, 0.1]),  # leak
+    np.array([0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.8, 0.9]),  # pump
+)
+_SCAN_POINTS = 11
+
+
+def _block(p: int) -> int:
+    return p // N_TANKS
+
+
+def _search_grid(p: int) -> np.ndarray:
+    return _SEARCH_GRIDS[_block(p)]
+
+
+def _scan_grid(p: int) -> np.ndarray:
+    return np.linspace(LOWER[p], UPPER[p], _SCAN_POINTS)
+
+
+@dataclass(frozen=True)
+class IdentificationSettings:
+    """Knobs of :func:`identify`.
+
+    :param sensor_noise: standard deviation of the level sensors (m)
+    :param posterior_samples: rows of :attr:`Identification.samples`
+    :param window: steps simulated ahead from each measured state
+    :param stride: steps between window starts
+    :param significance: chi-square drop that adds (or keeps) a parameter
+    :param max_parameters: most non-nominal parameters the search adds
+    :param unidentified_share: a parameter whose range fits the data over at least this share of its
+        scan grid is unidentified
+    :param explain_margin: relative excess of the RMS residual over the noise floor still explained
+    :param explain_atol: absolute excess (m) still explained (covers rounding at zero noise)
+    :param residual_floor: smallest residual scale (m) of the chi-square (keeps zero noise finite)
+    :param refine_iterations: Levenberg-Marquardt iterations per refinement
+    """
+
+    sensor_noise: float = 0.0
+    posterior_samples: int = 64
+    window: int = 10
+    stride: int = 10
+    significance: float = 16.0
+    max_parameters: int = 8
+    unidentified_share: float = 0.5
+    explain_margin: float = 0.15
+    explain_atol: float = 1e-6
+    residual_floor: float = 1e-6
+    refine_iterations: int = 25
+
+    def __post_init__(self) -> None:
+        if self.sensor_noise < 0 or not np.isfinite(self.sensor_noise):
+            raise ValueError(f"sensor_noise must be a finite number >= 0, got {self.sensor_noise}")
+        if self.window < 1 or self.stride < 1 or self.posterior_samples < 1:
+            raise ValueError("window, stride and posterior_samples must be >= 1")
+
+
+@dataclass(frozen=True)
+class Identification:
+    """The outcome of :func:`identify`.
+
+    ``fault`` is the point estimate (unidentified parameters nominal), ``estimate`` and ``uncertainty``
+    (1-sigma) give all 18 parameters by :data:`PARAMETER_NAMES`, ``unidentified`` the parameters the
+    buffer did not excite, ``residuals`` the RMS multi-step level-prediction error (m) of the
+    identified, nominal and diagnosed plants and the noise floor, ``explained`` whether the family
+    explains the data, ``diagnosis_agrees`` whether the diagnosis has the identified structure (None
+    without one), ``samples`` (S, 18) posterior samples.
+    """
+
+    fault: Fault
+    estimate: dict[str, float]
+    uncertainty: dict[str, float]
+    unidentified: tuple[str, ...]
+    residuals: dict[str, float | None]
+    explained: bool
+    diagnosis_agrees: bool | None
+    samples: np.ndarray = field(repr=False)
+    diagnosis: Fault | None = None
+    sensor_noise: float = 0.0
+    noise_estimate: float | None = None
+    transitions: int = 0
+    wall_s: float = 0.0
+
+    @property
+    def params(self) -> PlantParams:
+        """The point estimate's plant parameters."""
+        return theta_to_params(np.array([self.estimate[name] for name in PARAMETER_NAMES]))
+
+    def posterior_params(self, n: int, seed: int = 0) -> list[PlantParams]:
+        """``n`` plants drawn from the posterior samples (without replacement while ``n`` <= S)."""
+        if n < 1:
+            raise ValueError(f"n must be >= 1, got {n}")
+        rng = np.random.default_rng(seed)
+        rows = rng.choice(len(self.samples), size=n, replace=n > len(self.samples))
+        return [theta_to_params(self.samples[r]) for r in rows]
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready record without the samples; ``parse_fault(d["fault"])`` gives :attr:`fault` back."""
+        return {
+            "fault": {"components": [c.to_dict() for c in self.fault.components]},
+            "fault_key": self.fault.key,
+            "estimate": dict(self.estimate),
+            "uncertainty": dict(self.uncertainty),
+            "unidentified": list(self.unidentified),
+            "residuals": dict(self.residuals),
+            "explained": self.explained,
+            "diagnosis": None if self.diagnosis is None else {
+                "components": [c.to_dict() for c in self.diagnosis.components]
+            },
+            "diagnosis_agrees": self.diagnosis_agrees,
+            "sensor_noise": self.sensor_noise,
+            "noise_estimate": self.noise_estimate,
+            "transitions": self.transitions,
+            "wall_s": self.wall_s,
+        }
+
+
+# --------------------------------------------------------------------------------------------------
+# Parameters <-> plants
+# --------------------------------------------------------------------------------------------------
+
+
+def theta_to_params(theta: np.ndarray, base: PlantParams = NOMINAL_PARAMS) -> PlantParams:
+    """The plant of one parameter vector (18,) in :data:`PARAMETER_NAMES` order."""
+    theta = np.asarray(theta, dtype=np.float64)
+    return base.replace(
+        vmin=theta[:N_TANKS], leak=theta[N_TANKS : 2 * N_TANKS], pump=base.pump * theta[2 * N_TANKS :]
+    )
+
+
+def fault_to_theta(fault: Fault | None) -> np.ndarray:
+    """The parameter vector (18,) of a fault applied to the nominal plant."""
+    if fault is None:
+        return NOMINAL_THETA.copy()
+    p = fault.apply(NOMINAL_PARAMS)
+    return np.concatenate([p.vmin, p.leak, p.pump / NOMINAL_PARAMS.pump])
+
+
+def _magnitude(p: int, value: float) -> float:
+    rounded = float(f"{value:.5g}")
+    return min(max(rounded, LOWER[p]), UPPER[p])
+
+
+def theta_to_fault(theta: np.ndarray) -> Fault:
+    """The fault whose overrides give ``theta`` (one component per non-nominal parameter, merged when
+    magnitudes are equal to 5 significant digits)."""
+    parts = []
+    for p in range(N_PARAMETERS):
+        magnitude = _magnitude(p, float(theta[p]))
+        if magnitude == NOMINAL_THETA[p]:
+            continue
+        parts.append(FaultComponent(KIND_OF_BLOCK[_block(p)], (p % N_TANKS,), magnitude))
+    return parse_fault(parts) if parts else parse_fault(None)
+
+
+def structure(theta: np.ndarray, among: np.ndarray | None = None) -> frozenset[tuple[str, int]]:
+    """The set of (kind, tank) with a non-nominal value (optionally only where ``among`` is True)."""
+    out = set()
+    for p in range(N_PARAMETERS):
+        if among is not None and not among[p]:
+            continue
+        if _magnitude(p, float(theta[p])) != NOMINAL_THETA[p]:
+            out.add((KIND_OF_BLOCK[_block(p)], p % N_TANKS))
+    return frozenset(out)
+
+
+# --------------------------------------------------------------------------------------------------
+# Windows and the batched multi-step predictor
+# --------------------------------------------------------------------------------------------------
+
+
+def segments(buffer: TransitionBuffer) -> list[tuple[int, int]]:
+    """Episodes of the buffer as half-open transition ranges: a ``done`` or a broken chain ends one."""
+    n = len(buffer)
+    out = []
+    start = 0
+    for t in range(n):
+        last = t == n - 1
+        if last or buffer.dones[t] > 0.5 or not np.array_equal(buffer.next_levels[t], buffer.levels[t + 1]):
+            out.append((start, t + 1))
+            start = t + 1
+    return out
+
+
+@dataclass
+class _Windows:
+    start_levels: np.ndarray  # (M, 6)
+    valves: np.ndarray  # (k, M, 6)
+    target_levels: np.ndarray  # (k, M, 6)
+    target_supplied: np.ndarray  # (k, M), 0 where unknown
+    level_mask: np.ndarray  # (k, M) window step holds a transition
+    supply_mask: np.ndarray  # (k, M) ... and its supply is known
+    overlap: float  # mean number of windows per transition
+
+    @property
+    def m(self) -> int:
+        return self.start_levels.shape[0]
+
+    @property
+    def k(self) -> int:
+        return self.valves.shape[0]
+
+
+def _windows(buffer: TransitionBuffer, window: int, stride: int) -> _Windows:
+    starts, lengths = [], []
+    for a, b in segments(buffer):
+        for s in range(a, b, stride):
+            starts.append(s)
+            lengths.append(min(window, b - s))
+    m, k = len(starts), window
+    valves = np.zeros((k, m, N_TANKS))
+    target = np.zeros((k, m, N_TANKS))
+    supplied = np.zeros((k, m))
+    mask = np.zeros((k, m), dtype=bool)
+    for w, (s, length) in enumerate(zip(starts, lengths, strict=True)):
+        rows = np.arange(s, s + length)
+        valves[:length, w] = buffer.valves[rows]
+        target[:length, w] = buffer.next_levels[rows]
+        supplied[:length, w] = buffer.supplied[rows]
+        mask[:length, w] = True
+    supply_mask = mask & np.isfinite(supplied)
+    supplied = np.where(supply_mask, supplied, 0.0)
+    overlap = float(mask.sum()) / max(len(buffer), 1)
+    return _Windows(buffer.levels[starts].copy(), valves, target, supplied, mask, supply_mask, overlap)
+
+
+def _batch_params(thetas: np.ndarray, repeat: int) -> BatchParams:
+    """BatchParams of C candidates, each repeated ``repeat`` times (candidate-major rows)."""
+    c = thetas.shape[0]
+    n = c * repeat
+    base = NOMINAL_PARAMS
+    rep = lambda a: np.repeat(a, repeat, axis=0)  # noqa: E731
+    tile = lambda a: np.broadcast_to(a, (n, *a.shape)).copy()  # noqa: E731
+    return BatchParams(
+        height=tile(base.height),
+        area=tile(base.area),
+        resistance=tile(base.resistance),
+        vmin=rep(thetas[:, :N_TANKS]),
+        vmax=tile(base.vmax),
+        pump=rep(thetas[:, 2 * N_TANKS :] * base.pump),
+        leak=rep(thetas[:, N_TANKS : 2 * N_TANKS]),
+        engine_demand=tile(base.engine_demand),
+        g=base.g,
+        dt=base.dt,
+    )
+
+
+class _Predictor:
+    """Scores candidate parameter vectors on the buffer's windows (all candidates in one batch)."""
+
+    def __init__(self, windows: _Windows, sigma: float, floor: float) -> None:
+        self.w = windows
+        self.variance = 2.0 * sigma**2 + floor**2
+        self.evaluations = 0
+
+    def residuals(self, thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Level residuals (C, k, M, 6) and supply residuals (C, k, M), zero where masked."""
+        w = self.w
+        thetas = np.atleast_2d(np.clip(thetas, LOWER, UPPER))
+        c, m = thetas.shape[0], w.m
+        params = _batch_params(thetas, m)
+        x = np.tile(w.start_levels, (c, 1))
+        level_res = np.empty((c, w.k, m, N_TANKS))
+        supply_res = np.empty((c, w.k, m))
+        for j in range(w.k):
+            out = step_batch(x, np.tile(w.valves[j], (c, 1)), params)
+            x = out.levels
+            level_res[:, j] = (x.reshape(c, m, N_TANKS) - w.target_levels[j]) * w.level_mask[j][:, None]
+            supply_res[:, j] = (out.supplied.reshape(c, m) - w.target_supplied[j]) * w.supply_mask[j]
+        self.evaluations += c
+        return level_res, supply_res
+
+    def chi2(self, thetas: np.ndarray) -> np.ndarray:
+        """Chi-square of each candidate (C,), in units of the noise, per transition (overlap removed)."""
+        level_res, supply_res = self.residuals(thetas)
+        ssr = (level_res**2).sum(axis=(1, 2, 3)) + (supply_res**2).sum(axis=(1, 2))
+        return ssr / self.variance / self.w.overlap
+
+    def vector(self, thetas: np.ndarray) -> np.ndarray:
+        """Whitened residual vectors (C, R) whose squared norm is :meth:`chi2`."""
+        level_res, supply_res = self.residuals(thetas)
+        c = level_res.shape[0]
+        flat = np.concatenate([level_res.reshape(c, -1), supply_res.reshape(c, -1)], axis=1)
+        return flat / np.sqrt(self.variance * self.w.overlap)
+
+    def level_rms(self, theta: np.ndarray) -> float:
+        """RMS level residual (m) of one candidate over all window steps."""
+        level_res, _ = self.residuals(theta[None])
+        count = self.w.level_mask.sum() * N_TANKS
+        return float(np.sqrt((level_res**2).sum() / max(count, 1)))
+
+
+# --------------------------------------------------------------------------------------------------
+# Search
+# --------------------------------------------------------------------------------------------------
+
+
+def _refine(
+    pred: _Predictor, theta: np.ndarray, active: list[int], iterations: int
+) -> tuple[np.ndarray, float]:
+    """Bounded Levenberg-Marquardt on the active parameters; returns (theta, chi2)."""
+    theta = theta.copy()
+    if not active:
+        return theta, float(pred.chi2(theta[None])[0])
+    idx = np.array(active)
+    scale = SCALE[idx]
+    lam = 1e-3
+    base = pred.vector(theta[None])[0]
+    cost = float(base @ base)
+    for _ in range(iterations):
+        h = 1e-6 * scale
+        step_dir = np.where(theta[idx] + h > UPPER[idx], -h, h)
+        probes = np.repeat(theta[None], len(idx), axis=0)
+        probes[np.arange(len(idx)), idx] += step_dir
+        jac = ((pred.vector(probes) - base) / step_dir[:, None]).T  # (R, A)
+        g = jac.T @ base
+        hess = jac.T @ jac
+        diag = np.diag(hess).copy()
+        diag[diag <= 0] = 1.0
+        lams = lam * np.array([0.01, 1.0, 100.0, 1e4])
+        trials = np.repeat(theta[None], len(lams), axis=0)
+        for r, lm in enumerate(lams):
+            try:
+                delta = np.linalg.solve(hess + lm * np.diag(diag), -g)
+            except np.linalg.LinAlgError:
+                delta = np.zeros(len(idx))
+            trials[r, idx] = np.clip(theta[idx] + delta, LOWER[idx], UPPER[idx])
+        vectors = pred.vector(trials)
+        costs = (vectors**2).sum(axis=1)
+        best = int(np.argmin(costs))
+        if costs[best] < cost:
+            improvement = cost - costs[best]
+            theta, base, cost = trials[best], vectors[best], float(costs[best])
+            lam = max(lams[best] / 10.0, 1e-9)
+            if improvement <= 1e-12 * max(cost, 1e-300) or cost < 1e-20:
+                break
+        else:
+            lam = lams[-1] * 10.0
+            if lam > 1e12:
+                break
+    return theta, cost
+
+
+def _greedy(
+    pred: _Predictor, start: np.ndarray, settings: IdentificationSettings
+) -> tuple[np.ndarray, float]:
+    """Forward selection with joint refinement, then pruning; returns (theta, chi2)."""
+    tau = settings.significance
+    theta = start.copy()
+    active = [p for p in range(N_PARAMETERS) if theta[p] != NOMINAL_THETA[p]]
+    theta, cost = _refine(pred, theta, active, settings.refine_iterations)
+    while len(active) < settings.max_parameters:
+        candidates, labels = [], []
+        for p in range(N_PARAMETERS):
+            if p in active:
+                continue
+            for v in _search_grid(p):
+                trial = theta.copy()
+                trial[p] = v
+                candidates.append(trial)
+                labels.append(p)
+        if not candidates:
+            break
+        costs = pred.chi2(np.array(candidates))
+        best = int(np.argmin(costs))
+        if cost - costs[best] < tau:
+            break
+        p = labels[best]
+        active.append(p)
+        new_theta, new_cost = _refine(pred, candidates[best], active, settings.refine_iterations)
+        theta, cost = new_theta, new_cost
+    # prune: a parameter whose removal costs less than tau goes back to nominal
+    changed = True
+    while changed and active:
+        changed = False
+        trials = np.repeat(theta[None], len(active), axis=0)
+        for r, p in enumerate(active):
+            trials[r, p] = NOMINAL_THETA[p]
+        costs = pred.chi2(trials)
+        r = int(np.argmin(costs))
+        if costs[r] - cost < tau:
+            active.pop(r)
+            theta, cost = _refine(pred, trials[r], active, settings.refine_iterations)
+            changed = True
+    theta[[p for p in range(N_PARAMETERS) if p not in active]] = NOMINAL_THETA[
+        [p for p in range(N_PARAMETERS) if p not in active]
+    ]
+    return theta, cost
+
+
+def _scan(
+    pred: _Predictor, theta: np.ndarray, cost: float
+) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
+    """Per parameter: scan values and chi2 (others at the estimate); also the curvature sigma (18,)."""
+    # curvature from one-sided finite differences
+    h = 1e-6 * SCALE
+    step_dir = np.where(theta + h > UPPER, -h, h)
+    probes = np.repeat(theta[None], N_PARAMETERS, axis=0)
+    probes[np.arange(N_PARAMETERS), np.arange(N_PARAMETERS)] += step_dir
+    base = pred.vector(theta[None])[0]
+    jac = (pred.vector(probes) - base) / step_dir[:, None]
+    info = (jac**2).sum(axis=1)
+    sigma = np.where(info > 0, 1.0 / np.sqrt(np.maximum(info, 1e-300)), UPPER - LOWER)
+    sigma = np.minimum(sigma, UPPER - LOWER)
+    values: list[np.ndarray] = []
+    for p in range(N_PARAMETERS):
+        local = theta[p] + sigma[p] * np.array([-4, -3, -2, -1.5, -1, -0.5, 0.5, 1, 1.5, 2, 3, 4])
+        grid = np.concatenate([_scan_grid(p), _search_grid(p), local, [theta[p], NOMINAL_THETA[p]]])
+        values.append(np.unique(np.clip(grid, LOWER[p], UPPER[p])))
+    sizes = [len(v) for v in values]
+    trials = np.repeat(theta[None], sum(sizes), axis=0)
+    offset = 0
+    for p, v in enumerate(values):
+        trials[offset : offset + len(v), p] = v
+        offset += len(v)
+    costs = pred.chi2(trials)
+    split = np.split(costs, np.cumsum(sizes)[:-1])
+    return values, [np.asarray(s) for s in split], sigma
+
+
+def _conditional(values: np.ndarray, costs: np.ndarray, cost: float) -> tuple[np.ndarray, np.ndarray]:
+    """Piecewise-linear density exp(-(chi2 - min) / 2) on sorted ``values``: (values, cell weights)."""
+    dens = np.exp(-0.5 * np.maximum(costs - min(cost, costs.min()), 0.0))
+    widths = np.diff(values)
+    cells = 0.5 * (dens[:-1] + dens[1:]) * widths
+    return values, cells
+
+
+def _sample_conditional(
+    values: np.ndarray, cells: np.ndarray, n: int, rng: np.random.Generator
+) -> np.ndarray:
+    if len(values) < 2 or cells.sum() <= 0:
+        return np.full(n, values[int(np.argmin(np.abs(values - values.mean())))] if len(values) else 0.0)
+    cell = rng.choice(len(cells), size=n, p=cells / cells.sum())
+    return values[cell] + rng.random(n) * (values[cell + 1] - values[cell])
+
+
+def _cell_moments(values: np.ndarray, cells: np.ndarray) -> tuple[float, float]:
+    total = cells.sum()
+    if total <= 0:
+        return float(values.mean()), 0.0
+    mids = 0.5 * (values[:-1] + values[1:])
+    widths = np.diff(values)
+    mean = float((cells * mids).sum() / total)
+    second = float((cells * (mids**2 + widths**2 / 12.0)).sum() / total)
+    return mean, float(np.sqrt(max(second - mean**2, 0.0)))
+
+
+# --------------------------------------------------------------------------------------------------
+# Noise floor
+# --------------------------------------------------------------------------------------------------
+
+
+def _synthetic_buffer(
+    buffer: TransitionBuffer, theta: np.ndarray, sigma: float, seed: int
+) -> TransitionBuffer:
+    """The fitted plant replayed from each episode's first measured state with the recorded valves,
+    with seeded sensor noise ``sigma`` (clipped to [0, H]) on every measured level."""
+    segs = segments(buffer)
+    n = len(buffer)
+    lengths = np.array([b - a for a, b in segs])
+    starts = np.array([a for a, _ in segs])
+    params = BatchParams.repeat(theta_to_params(theta), len(segs))
+    true = np.zeros((n + len(segs), N_TANKS))  # states per segment, laid out segment after segment
+    supplied = np.zeros(n)
+    x = buffer.levels[starts].copy()
+    rows_start = starts + np.arange(len(segs))  # offset of each segment's states in `true`
+    true[rows_start] = x
+    for j in range(int(lengths.max())):
+        out = step_batch(x, buffer.valves[np.minimum(starts + j, n - 1)], params)
+        x = out.levels
+        live = j < lengths
+        true[rows_start[live] + j + 1] = x[live]
+        supplied[(starts + j)[live]] = out.supplied[live]
+    rng = np.random.default_rng(seed)
+    measured = np.clip(true + rng.normal(0.0, sigma, true.shape), 0.0, NOMINAL_PARAMS.height)
+    levels = np.concatenate([measured[r : r + length] for r, length in zip(rows_start, lengths, strict=True)])
+    next_levels = np.concatenate(
+        [measured[r + 1 : r + 1 + length] for r, length in zip(rows_start, lengths, strict=True)]
+    )
+    dones = np.zeros(n)
+    dones[starts + lengths - 1] = 1.0
+    supplied = np.where(np.isfinite(buffer.supplied), supplied, np.nan)
+    return TransitionBuffer(
+        levels=levels, valves=buffer.valves, rewards=np.zeros(n), next_levels=next_levels, dones=dones,
+        log_probs=np.zeros(n), supplied=supplied,
+    )
+
+
+# --------------------------------------------------------------------------------------------------
+# identify
+# --------------------------------------------------------------------------------------------------
+
+
+def _diagnosis_agrees(
+    diagnosis: Fault, theta: np.ndarray, sigma: np.ndarray, excited: np.ndarray
+) -> bool:
+    """The diagnosis has the identified structure among excited parameters, and each of its excited
+    magnitudes lies within 3 sigma or 20 % of the estimate."""
+    diag = fault_to_theta(diagnosis)
+    if structure(diag, excited) != structure(theta, excited):
+        return False
+    for p in np.flatnonzero(excited):
+        if diag[p] == NOMINAL_THETA[p] and theta[p] == NOMINAL_THETA[p]:
+            continue
+        tolerance = max(3.0 * sigma[p], 0.2 * abs(theta[p] - NOMINAL_THETA[p]), 1e-12)
+        if abs(diag[p] - theta[p]) > tolerance:
+            return False
+    return True
+
+
+def identify(
+    buffer: TransitionBuffer,
+    diagnosis: Fault | None = None,
+    settings: IdentificationSettings | None = None,
+    *,
+    seed: int = 0,
+) -> Identification:
+    """Identify the fault family's parameters from ``buffer`` (see the module docstring).
+
+    :param buffer: transitions of the plant under some behaviour (levels as measured)
+    :param diagnosis: the fault the diagnosis names, if any (a start of the search and what
+        ``diagnosis_agrees`` judges); anything :func:`~simulator.faults.parse_fault` takes
+    :param settings: noise level and search knobs (defaults: noise-free sensors)
+    :param seed: seeds the noise-floor replay and the posterior samples
+    :return: the :class:`Identification`
+    :raises ValueError: for an empty buffer
+    """
+    began = time.perf_counter()
+    settings = settings or IdentificationSettings()
+    if len(buffer) == 0:
+        raise ValueError("cannot identify from an empty buffer")
+    if diagnosis is not None:
+        diagnosis = parse_fault(diagnosis)
+    sigma_noise = settings.sensor_noise
+    windows = _windows(buffer, settings.window, settings.stride)
+    pred = _Predictor(windows, sigma_noise, settings.residual_floor)
+
+    starts = [NOMINAL_THETA.copy()]
+    if diagnosis is not None and not diagnosis.is_nominal:
+        starts.append(fault_to_theta(diagnosis))
+    best_theta, best_score, best_cost = None, np.inf, np.inf
+    for start in starts:
+        theta, cost = _greedy(pred, start, settings)
+        present = sum(_magnitude(p, theta[p]) != NOMINAL_THETA[p] for p in range(N_PARAMETERS))
+        score = cost + settings.significance * present
+        if score < best_score:
+            best_theta, best_score, best_cost = theta, score, cost
+    assert best_theta is not None
+    theta, cost = best_theta, best_cost
+
+    values, costs, curvature = _scan(pred, theta, cost)
+    tau = settings.significance
+    unidentified_mask = np.zeros(N_PARAMETERS, dtype=bool)
+    for p in range(N_PARAMETERS):
+        grid = _scan_grid(p)
+        on_grid = np.isin(values[p], grid)
+        consistent = (costs[p][on_grid] - cost) < tau
+        unidentified_mask[p] = consistent.mean() >= settings.unidentified_share
+    if np.any(unidentified_mask & (theta != NOMINAL_THETA)):
+        theta = theta.copy()
+        theta[unidentified_mask] = NOMINAL_THETA[unidentified_mask]
+        active = [p for p in range(N_PARAMETERS) if theta[p] != NOMINAL_THETA[p]]
+        theta, cost = _refine(pred, theta, active, settings.refine_iterations)
+    excited = ~unidentified_mask
+
+    rng = np.random.default_rng(seed)
+    n_samples = settings.posterior_samples
+    samples = np.empty((n_samples, N_PARAMETERS))
+    uncertainty = np.empty(N_PARAMETERS)
+    for p in range(N_PARAMETERS):
+        if unidentified_mask[p]:
+            samples[:, p] = rng.uniform(LOWER[p], UPPER[p], n_samples)
+            uncertainty[p] = (UPPER[p] - LOWER[p]) / np.sqrt(12.0)
+            continue
+        v, cells = _conditional(values[p], costs[p], cost)
+        samples[:, p] = _sample_conditional(v, cells, n_samples, rng)
+        uncertainty[p] = _cell_moments(v, cells)[1]
+
+    rms_identified = pred.level_rms(theta)
+    rms_nominal = pred.level_rms(NOMINAL_THETA)
+    rms_diagnosis = None if diagnosis is None else pred.level_rms(fault_to_theta(diagnosis))
+    noise_floor = 0.0
+    noise_estimate = None
+    if sigma_noise > 0:
+        synthetic = _synthetic_buffer(buffer, theta, sigma_noise, seed)
+        synthetic_pred = _Predictor(_windows(synthetic, settings.window, settings.stride), sigma_noise, 0.0)
+        noise_floor = synthetic_pred.level_rms(theta)
+        if noise_floor > 0:
+            noise_estimate = sigma_noise * rms_identified / noise_floor
+    explained = rms_identified <= noise_floor * (1.0 + settings.explain_margin) + settings.explain_atol
+    agrees = None if diagnosis is None else _diagnosis_agrees(diagnosis, theta, uncertainty, excited)
+    wall = time.perf_counter() - began
+    logger.debug(
+        "identified %s in %.3f s (%d candidate evaluations); rms %.3g m, floor %.3g m",
+        theta_to_fault(theta).key, wall, pred.evaluations, rms_identified, noise_floor,
+    )
+    return Identification(
+        fault=theta_to_fault(theta),
+        estimate={name: float(theta[p]) for p, name in enumerate(PARAMETER_NAMES)},
+        uncertainty={name: float(uncertainty[p]) for p, name in enumerate(PARAMETER_NAMES)},
+        unidentified=tuple(name for p, name in enumerate(PARAMETER_NAMES) if unidentified_mask[p]),
+        residuals={
+            "identified": rms_identified,
+            "nominal": rms_nominal,
+            "diagnosis": rms_diagnosis,
+            "noise_floor": noise_floor,
+        },
+        explained=bool(explained),
+        diagnosis_agrees=agrees,
+        samples=samples,
+        diagnosis=diagnosis,
+        sensor_noise=sigma_noise,
+        noise_estimate=noise_estimate,
+        transitions=len(buffer),
+        wall_s=wall,
+    )
