@@ -8,10 +8,29 @@ from __future__ import annotations
 
 import importlib
 import logging
+from typing import Annotated
 
 import typer
 
+from service import __version__
+
 app = typer.Typer(no_args_is_help=True, add_completion=False, help="Fault-tolerant fuel-system control.")
+
+
+def _show_version(value: bool) -> None:
+    if value:
+        typer.echo(f"ftc {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: Annotated[
+        bool,
+        typer.Option("--version", callback=_show_version, is_eager=True, help="Print the version and exit."),
+    ] = False,
+) -> None:
+    """Fault-tolerant fuel-system control."""
 
 # (module under service.commands, attribute, group name or None for top-level commands)
 _GROUPS: list[tuple[str, str, str | None]] = [

@@ -1,0 +1,16 @@
+"""The ``ftc`` entry point itself (each command group is tested beside its package)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from importlib.metadata import version
+
+
+def test_version_prints_the_installed_package_version() -> None:
+    done = subprocess.run(
+        [sys.executable, "-m", "service.cli", "--version"],
+        capture_output=True, text=True, timeout=120, check=False,
+    )
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == f"ftc {version('ftc')}"
