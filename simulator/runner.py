@@ -25,6 +25,13 @@ the step that ends an episode (``terminated`` or ``truncated``) the runner sends
 final levels and the flag set, so that the controller sees the last transition's outcome; that answer's
 valves are not applied. A fault, once injected, stays in the plant across resets.
 
+Sensor noise (the scenario's ``sensor_noise``): the controller is sent the levels as the sensors read them
+(true levels plus noise, see :class:`simulator.env.FuelTanksEnv`); the telemetry records both the readings
+and the true levels, and each episode's reset levels, so that every transition can be rebuilt from it.
+
+Diagnoses: a one-component diagnosis goes out as ``{kind, tanks, magnitude}`` (what every controller
+version accepts), a diagnosis of several components as ``{"components": [...]}``.
+
 Pacing: ``realtime = F`` runs one step every ``dt / F`` wall-clock seconds (1 = one step per simulated
 second); 0 runs as fast as the controller answers.
 
@@ -321,13 +328,23 @@ class WebSocketStepChannel:
 
 
 def diagnosis_payload(fault: Fault | None) -> dict[str, Any] | None:
-    """The protocol's diagnosis (one ``{kind, tanks, magnitude}`` component), or None for 'unknown'."""
+    """The protocol's diagnosis, or None for 'unknown'.
+
+    One component: ``{kind, tanks, magnitude}``; several: ``{"components": [{kind, tanks, magnitude},
+    ...]}``.
+
+    :raises ValueError: for a fault without components (the nominal plant is no diagnosis)
+    """
     if fault is None:
         return None
-    if len(fault.components) != 1:
-        raise ValueError(f"fault {fault.name!r}: the diagnosis protocol carries exactly one fault component")
-    component = fault.components[0]
-    return {"kind": component.kind, "tanks": list(component.tanks), "magnitude": float(component.magnitude)}
+    if not fault.components:
+        raise ValueError(f"fault {fault.name!r}: a diagnosis names at least one fault component")
+    components = [
+        {"kind": c.kind, "tanks": list(c.tanks), "magnitude": float(c.magnitude)} for c in fault.components
+    ]
+    if len(components) == 1:
+        return components[0]
+    return {"components": components}
 
 
 @dataclass
@@ -507,11 +524,11 @@ class PlantRunner:
 
     def _run(self) -> PlantRunResult:
         scenario = self.scenario
-        env = FuelTanksEnv()
+        env = FuelTanksEnv(sensor_noise=scenario.sensor_noise)
         options: dict[str, Any] = {}
         if scenario.initial_levels is not None:
             options["levels"] = list(scenario.initial_levels)
-        levels, _ = env.reset(seed=self.seed, options=options or None)
+        levels, reset_info = env.reset(seed=self.seed, options=options or None)
         at_step: dict[int, list[tuple[int, FaultEvent]]] = {}
         at_episode: dict[int, list[tuple[int, FaultEvent]]] = {}
         for index, event in enumerate(scenario.events):
@@ -589,6 +606,8 @@ class PlantRunner:
                     if scenario.after_adaptation is not None:
                         stop_after_episode = episode + scenario.after_adaptation.episodes
 
+            reset_levels = tuple(float(x) for x in levels) if t == 0 else None
+            reset_true = tuple(float(x) for x in reset_info["true_levels"]) if t == 0 else None
             levels, reward, terminated, truncated, info = env.step(np.asarray(valves, dtype=np.int8))
             components = {name: float(value) for name, value in info["components"].items()}
             supplied = float(info["supplied"])
@@ -611,6 +630,9 @@ class PlantRunner:
                 diagnosed=diagnosed,
                 fallback=fallback,
                 latency_ms=latency_ms,
+                true_levels=tuple(float(x) for x in info["true_levels"]),
+                reset_levels=reset_levels,
+                reset_true_levels=reset_true,
             )
             self.result.records.append(record)
             if self.telemetry is not None:
@@ -656,7 +678,9 @@ class PlantRunner:
                     break
                 episode += 1
                 t, supplied, episode_return, episode_fallbacks = 0, 0.0, 0.0, 0
-                levels, _ = env.reset(options={"fault": active_fault} if active_fault is not None else None)
+                levels, reset_info = env.reset(
+                    options={"fault": active_fault} if active_fault is not None else None
+                )
 
             if period > 0:
                 pause = started + step * period - time.monotonic()

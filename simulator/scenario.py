@@ -16,6 +16,12 @@ Example (scenarios/demo-leak.yaml)::
         fault: leak in tank 0     # catalogue index, catalogue name, description or {kind, tanks, magnitude}
         diagnosis: {delay: 5}     # the true fault, 5 steps later; "never" sends nothing
 
+A diagnosis names a fault in any form a fault takes, several components included (a leak together with a
+stuck valve: a list of ``{kind, tanks, magnitude}``, or ``{components: [...]}``); it must name at least one
+component (a diagnosis of "no fault" is not an event: leave the event out, or send it ``anonymous``).
+``sensor_noise`` (m, default 0) is the standard deviation of the plant's level sensors: the controller is
+sent the noisy readings, the plant and the rewards use the true levels.
+
 Steps are counted over the whole run (episode resets do not restart the count). A fault, once injected,
 stays in the plant across resets (the paper's faults are abrupt and permanent); a later event's fault
 replaces the earlier one.
@@ -140,7 +146,9 @@ class FaultEvent(BaseModel):
     episode: int | None = Field(
         default=None, ge=0, description="Episode from whose first step the fault acts."
     )
-    fault: FaultSpec = Field(description="Catalogue index, name, description, or {kind, tanks, magnitude}.")
+    fault: FaultSpec = Field(
+        description="Catalogue index, name, description, {kind, tanks, magnitude}, or a list of them."
+    )
     diagnosis: Diagnosis | None = Field(
         default_factory=Diagnosis, description='When and what to diagnose; "never" (or null) sends nothing.'
     )
@@ -169,10 +177,10 @@ class FaultEvent(BaseModel):
         if (self.step is None) == (self.episode is None):
             raise ValueError("give exactly one of 'step' and 'episode' (when the fault appears)")
         diagnosed = self.diagnosed_fault()
-        if diagnosed is not None and len(diagnosed.components) != 1:
+        if diagnosed is not None and not diagnosed.components:
             raise ValueError(
-                f"diagnosis: the diagnosis event names exactly one fault component, and {diagnosed.name!r} "
-                f"has {len(diagnosed.components)}; give diagnosis.fault or 'anonymous: true'"
+                f"diagnosis: a diagnosis names at least one fault component, and {diagnosed.name!r} has "
+                "none; give diagnosis.fault, 'anonymous: true' or diagnosis 'never'"
             )
         return self
 
@@ -210,6 +218,9 @@ class Scenario(BaseModel):
     after_adaptation: AfterAdaptation | None = None
     plants: list[str] | None = Field(default=None, min_length=1, description="Plant ids (CLI may override).")
     initial_levels: list[float] | None = Field(default=None, min_length=6, max_length=6)
+    sensor_noise: float = Field(
+        default=0.0, ge=0.0, allow_inf_nan=False, description="Std of the level sensors (m); 0 = exact."
+    )
     realtime: float | None = Field(default=None, ge=0, description="Pace factor (1 = one step per second).")
     events: list[FaultEvent] = Field(default_factory=list)
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from simulator.faults import CATALOGUE
+from simulator.faults import CATALOGUE, parse_fault
 from simulator.scenario import ScenarioError, load_scenario, parse_scenario, resolve_fault
 
 REPO = Path(__file__).resolve().parents[2]
@@ -117,15 +117,41 @@ def test_fault_time_must_be_given_once() -> None:
         parse_scenario({"episodes": 3, "events": [{"fault": 9}]})
 
 
-def test_diagnosis_must_name_one_component() -> None:
+def test_diagnosis_may_name_several_components_in_any_fault_form() -> None:
     two = [
         {"kind": "leak", "tanks": [0], "magnitude": 0.005},
         {"kind": "pump", "tanks": [3], "magnitude": 0.1},
     ]
-    with pytest.raises(ScenarioError, match="exactly one fault component"):
-        parse_scenario({"episodes": 1, "events": [{"step": 1, "fault": two}]})
-    # the same fault injected, diagnosed anonymously, is fine
-    parse_scenario({"episodes": 1, "events": [{"step": 1, "fault": two, "diagnosis": {"anonymous": True}}]})
+    # the true (injected) fault of two components is the diagnosis by default
+    (event,) = parse_scenario({"episodes": 1, "events": [{"step": 1, "fault": two}]}).events
+    assert event.diagnosed_fault() == parse_fault(two)
+    # a wrong diagnosis in the {"components": [...]} form, or as a catalogue name, parses too
+    wrong = {"components": [{"kind": "valve_stuck", "tanks": [1, 4], "magnitude": 0.25}, two[1]]}
+    (event,) = parse_scenario(
+        {"episodes": 1, "events": [{"step": 1, "fault": two, "diagnosis": {"fault": wrong}}]}
+    ).events
+    assert {c.kind for c in event.diagnosed_fault().components} == {"valve_stuck", "pump"}
+    (event,) = parse_scenario(
+        {"episodes": 1, "events": [{"step": 1, "fault": two, "diagnosis": {"fault": "valves25-1"}}]}
+    ).events
+    assert event.diagnosed_fault().name == "valves25-1"
+
+
+def test_diagnosis_must_name_a_component() -> None:
+    with pytest.raises(ScenarioError, match="at least one fault component") as caught:
+        parse_scenario({"episodes": 1, "events": [{"step": 1, "fault": 9, "diagnosis": {"fault": 0}}]})
+    assert caught.value.fields == ["events.0"]
+    # the nominal plant injected, never diagnosed, is fine
+    parse_scenario({"episodes": 1, "events": [{"step": 1, "fault": 0, "diagnosis": "never"}]})
+
+
+def test_sensor_noise_field() -> None:
+    assert parse_scenario({"episodes": 1}).sensor_noise == 0.0
+    assert parse_scenario({"episodes": 1, "sensor_noise": 0.002}).sensor_noise == 0.002
+    for bad in (-0.1, float("inf"), "loud"):
+        with pytest.raises(ScenarioError) as caught:
+            parse_scenario({"episodes": 1, "sensor_noise": bad})
+        assert caught.value.fields == ["sensor_noise"]
 
 
 def test_length_must_be_given_once() -> None:
