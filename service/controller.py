@@ -5,9 +5,9 @@ The API (HTTP and WebSocket) and the experiments drive the same objects: :class:
 
 Modes of a plant (:class:`Mode`)::
 
-    NOMINAL --fault event--> BUFFERING --N transitions--> RANKING --chosen, loaded--> ADAPTING
-       ^                                                                                  |
-       +----------------- budget spent: fine-tuned policy consolidated -------------------+
+    NOMINAL --fault event--> BUFFERING --N transitions--> IDENTIFYING --> RANKING --chosen--> ADAPTING
+       ^                                                                                        |
+       +---------------------- budget spent: fine-tuned policy consolidated --------------------+
 
 * **nominal** -- the plant's active policy answers every step with its *deterministic* action: each
   valve takes the mode of its Bernoulli (open when its probability is over one half, as SB3's
@@ -16,11 +16,29 @@ Modes of a plant (:class:`Mode`)::
 * **buffering** -- after a fault event, the extant (active) policy keeps control, now *sampling* its
   actions, and ``N`` (``settings.buffer_steps``) transitions are buffered with the log-probabilities of the
   actions taken (the scorers weigh the buffer by them, so they must be those of a sampled action).
+  Each transition also carries the fuel supplied over its step (``StepRequest.supplied`` of the step that
+  shows the command's outcome), the second observation fault identification uses.
+* **identifying** -- a worker thread (inline in lockstep) fits the fault's parameters to the buffer
+  (:func:`service.reuse.identification.identify`, with ``settings.sensor_noise``) and records the result in
+  the adaptation's ``identification``: the identified fault, the uncertainties, the residuals, whether the
+  fault family explains the data, the unexcited (unidentified) parameters, whether the diagnosis agrees
+  and the wall time. When the family explains the data, the identified fault's parameters replace the
+  diagnosis's in the controller's reward from then on (the activity term depends on the valves' minimum
+  openings). A failure of identification is recorded (``identification.error``) and the adaptation ranks
+  as without it. The extant policy answers meanwhile, with its deterministic action.
 * **ranking** -- a worker thread scores the library's active policies plus the extant one with the
   configured scorer (``settings.scorer``) on the buffer, records every score in the adaptation, and loads
   the best; the extant policy keeps answering meanwhile. When the library holds a policy for exactly the
-  diagnosed fault, that policy is reused directly: there is no buffering or ranking (the adaptation's
-  scorer reads ``exact-match``) and the plant is in this mode only while it loads.
+  diagnosed fault, that policy is reused directly (the adaptation's scorer reads ``exact-match``): there is
+  no ranking, the plant is in this mode only while it loads, and the matched policy flies (and is
+  fine-tuned) at once. It still buffers: its first ``N`` transitions while adapting (sampled by the matched
+  policy and its fine-tuned versions, with their log-probabilities) are identified as above, off the
+  control path. When the data agree with the diagnosis, the adaptation goes on as it is. When they
+  contradict it (``diagnosis_agrees`` False), the adaptation goes on as for an unknown fault: the matched
+  policy's fine-tuning is dropped (its checkpoints retired), the library plus the extant policy are ranked
+  on that same buffer, and the best is fine-tuned for the whole budget.
+  A diagnosis the data contradict is never the consolidated policy's fault, on either path: the policy
+  is stored under the ``unknown`` fault of the event.
 * **adapting** -- the chosen policy controls the plant, sampling its actions (PPO is on-policy: the rollout
   must hold actions drawn from the policy whose log-probabilities it stores), and is fine-tuned online
   (:class:`service.reuse.online.OnlineFineTuner`, the one PPO configuration the policy was trained with)
@@ -56,10 +74,12 @@ consecutive ``seq`` values of the same episode (a gap means the command may not 
 Restart (``ControllerHub`` start-up): every plant in the library resumes its active policy. An adaptation
 left unfinished by a stopped controller **resumes from its last checkpoint** when it was adapting and had
 one (same adaptation id, the checkpoint's weights and optimizer state, the remaining budget); otherwise
-(it was buffering or ranking, or no checkpoint was written yet) it is **restarted from buffering** under
-the same adaptation id (``progress.restarts`` counts restarts). Older unfinished adaptations of the same
-plant are marked ``interrupted``. The checkpoint's figures (``progress.checkpoint_steps`` and
-``checkpoint_updates``) are kept in memory and carried by every later progress write, so a second stop before
+(it was buffering, identifying or ranking, or no checkpoint was written yet) it is **restarted from
+buffering** under the same adaptation id (``progress.restarts`` counts restarts). An identification
+recorded before the stop still holds (the reward's parameters, a rejected diagnosis, which is then not
+reused as an exact match). Older unfinished adaptations of the same plant are marked ``interrupted``.
+The checkpoint's figures (``progress.checkpoint_steps`` and ``checkpoint_updates``) are kept in memory
+and carried by every later progress write, so a second stop before
 the next checkpoint resumes from the same checkpoint with the same remaining budget.
 
 A plant with no policy at all (an empty library) answers with all valves closed, the runner's safe
@@ -132,6 +152,7 @@ class Mode(StrEnum):
 
     NOMINAL = "nominal"
     BUFFERING = "buffering"
+    IDENTIFYING = "identifying"
     RANKING = "ranking"
     ADAPTING = "adapting"
 
@@ -363,6 +384,17 @@ class _Adaptation:
     next_levels: list[np.ndarray] = field(default_factory=list)
     dones: list[float] = field(default_factory=list)
     log_probs: list[float] = field(default_factory=list)
+    supplied: list[float] = field(default_factory=list)
+    #: the identification's record (the adaptation's ``identification`` column), once identified
+    identification: dict[str, Any] | None = None
+    #: the data contradicted the diagnosis: the adaptation goes on as for an unknown fault
+    diagnosis_rejected: bool = False
+    #: exact match: still buffering the matched policy's transitions for the identification
+    identify_pending: bool = False
+    #: an identification job is running (exact match, while adapting)
+    identifying: bool = False
+    #: bumped when a tuner's fine-tuning is dropped: its checkpoints still queued are not written
+    generation: int = 0
     scorer: str | None = None
     ranking: list[dict[str, Any]] | None = None
     chosen_policy_id: int | None = None
@@ -387,8 +419,22 @@ class _Adaptation:
 
     def buffer(self) -> TransitionBuffer:
         return TransitionBuffer.from_arrays(
-            self.levels, self.valves, self.rewards, self.next_levels, self.dones, self.log_probs
+            self.levels, self.valves, self.rewards, self.next_levels, self.dones, self.log_probs,
+            supplied=self.supplied,
         )
+
+    def record(
+        self, levels: np.ndarray, valves: np.ndarray, reward: float, next_levels: np.ndarray, done: bool,
+        log_prob: float, supplied: float,
+    ) -> None:
+        """Buffer one transition (``supplied``: the fuel delivered over its step, m^3)."""
+        self.levels.append(levels)
+        self.valves.append(valves.astype(np.float64))
+        self.rewards.append(float(reward))
+        self.next_levels.append(next_levels)
+        self.dones.append(float(done))
+        self.log_probs.append(log_prob)
+        self.supplied.append(float(supplied))
 
     def progress(self) -> dict[str, Any]:
         """The adaptation's ``progress`` JSON (what a restart resumes from: budget, checkpoint figures)."""
@@ -606,12 +652,9 @@ class PlantController:
         done = bool(req.terminated or req.truncated)
         if self._mode is Mode.BUFFERING and pending.sampled:
             # (a command given in nominal mode, just before the fault event, was not sampled: left out)
-            adaptation.levels.append(pending.levels)
-            adaptation.valves.append(valves.astype(np.float64))
-            adaptation.rewards.append(float(reward))
-            adaptation.next_levels.append(levels)
-            adaptation.dones.append(float(done))
-            adaptation.log_probs.append(pending.decision.log_prob)
+            adaptation.record(
+                pending.levels, valves, reward, levels, done, pending.decision.log_prob, req.supplied
+            )
             if adaptation.buffer_fill >= self.hub.settings.buffer_steps:
                 self._start_ranking(adaptation)
         elif self._mode is Mode.ADAPTING and pending.from_tuner and adaptation.tuner is not None:
@@ -627,10 +670,19 @@ class PlantController:
                 self._fail(adaptation, RuntimeError(f"the PPO learner failed: {adaptation.tuner.error}"))
                 return
             adaptation.steps += 1  # before observe: an update it triggers sees the step counted
-            adaptation.tuner.observe(
+            tuner = adaptation.tuner
+            tuner.observe(
                 pending.levels, pending.decision, scale_reward(reward), levels,
                 bool(req.terminated), bool(req.truncated),
             )
+            if adaptation.identify_pending:  # an exact match: its first N transitions are identified
+                adaptation.record(
+                    pending.levels, valves, reward, levels, done, pending.decision.log_prob, req.supplied
+                )
+                if adaptation.buffer_fill >= self.hub.settings.buffer_steps:
+                    self._start_checking_diagnosis(adaptation)
+                    if not self._current(adaptation) or adaptation.tuner is not tuner:
+                        return  # (lockstep) the diagnosis was rejected: another policy adapts from now on
             if adaptation.steps_offset + adaptation.steps >= adaptation.budget:
                 self._start_finish(adaptation)
 
@@ -720,6 +772,7 @@ class PlantController:
         if exact is not None:
             adaptation.scorer = "exact-match"
             adaptation.ranking = [{"policy_id": exact.id, "name": exact.name, "score": None}]
+            adaptation.identify_pending = adaptation.identification is None
             self._set_mode(Mode.RANKING)
             self._launch(adaptation, lambda: self._prepare_tuner(adaptation, exact.id))
         elif self._actor is None:
@@ -821,17 +874,137 @@ class PlantController:
         self._set_mode(Mode.NOMINAL)
 
     def _start_ranking(self, adaptation: _Adaptation) -> None:
-        self._set_mode(Mode.RANKING)
-        metrics.ADAPTATIONS.labels(state="ranking").inc()
+        """The buffer is full: identify the fault, then rank (a worker thread; inline in lockstep)."""
+        self._set_mode(Mode.IDENTIFYING)
+        metrics.ADAPTATIONS.labels(state="identifying").inc()
         buffer = adaptation.buffer()
-        summary = {
-            "steps": len(buffer),
-            "mean_reward": float(np.mean(buffer.rewards)),
-            "episode_ends": int(buffer.dones.sum()),
-        }
-        self._update_adaptation(adaptation, status="ranking", buffer_summary=summary)
+        self._update_adaptation(adaptation, status="identifying", buffer_summary=_buffer_summary(buffer))
         extant = self._actor
-        self._launch(adaptation, lambda: self._rank(adaptation, buffer, extant))
+        self._launch(adaptation, lambda: self._identify_and_rank(adaptation, buffer, extant))
+
+    def _identify_and_rank(
+        self, adaptation: _Adaptation, buffer: TransitionBuffer, extant: BehaviourPolicy | None
+    ) -> None:
+        """IDENTIFYING, then RANKING on the same buffer."""
+        self._identify(adaptation, buffer)
+        with self._lock:
+            if not self._current(adaptation):
+                return
+            self._set_mode(Mode.RANKING)
+        metrics.ADAPTATIONS.labels(state="ranking").inc()
+        self._update_adaptation(adaptation, status="ranking")
+        self._rank(adaptation, buffer, extant)
+
+    def _identify(self, adaptation: _Adaptation, buffer: TransitionBuffer) -> dict[str, Any] | None:
+        """Identify the fault from ``buffer`` and record it; never raises (a failure is recorded).
+
+        Once the fault family explains the data, the identified fault's parameters are the reward's. A
+        diagnosis the data contradict (``diagnosis_agrees`` False) marks the adaptation as one of an
+        unknown fault. Returns the record, or None when the adaptation ended meanwhile.
+        """
+        settings = self.hub.settings
+        started = time.perf_counter()
+        params: PlantParams | None = None
+        rejected = False
+        try:
+            from service.reuse.identification import IdentificationSettings, identify
+
+            result = identify(
+                buffer, adaptation.fault, IdentificationSettings(sensor_noise=settings.sensor_noise), seed=0
+            )
+            record = _identification_record(result)
+            if record["explained"]:
+                params = result.fault.apply()
+            rejected = adaptation.fault is not None and record["diagnosis_agrees"] is False
+        except Exception as exc:  # noqa: BLE001 - the adaptation goes on without it
+            logger.exception(
+                "plant %s: identification failed for adaptation %d", self.plant_id, adaptation.ref.id
+            )
+            record = {"error": f"{type(exc).__name__}: {exc}"}
+        if params is not None:
+            source = "identified"
+        else:
+            source = "diagnosis" if adaptation.fault is not None else "nominal"
+        record.update(
+            reward_params=source, sensor_noise=settings.sensor_noise, buffer_steps=len(buffer),
+            wall_s=round(time.perf_counter() - started, 6),
+        )
+        with self._lock:
+            if not self._current(adaptation):
+                return None
+            adaptation.identification = record
+            if params is not None:
+                adaptation.reward_params = params
+                self._reward_params = params
+            adaptation.diagnosis_rejected = rejected
+        self._update_adaptation(adaptation, identification=record)
+        logger.info(
+            "plant %s: adaptation %d identified %s (explained %s, diagnosis agrees %s) in %.3f s",
+            self.plant_id, adaptation.ref.id, (record.get("fault") or {}).get("name", "nothing"),
+            record.get("explained"), record.get("diagnosis_agrees"), record["wall_s"],
+        )
+        return record
+
+    def _start_checking_diagnosis(self, adaptation: _Adaptation) -> None:
+        """An exact match's buffer is full: identify it while the matched policy goes on adapting."""
+        adaptation.identify_pending = False
+        adaptation.identifying = True
+        buffer = adaptation.buffer()
+        self._update_adaptation(adaptation, buffer_summary=_buffer_summary(buffer))
+        extant = self._actor
+        self._launch(adaptation, lambda: self._check_diagnosis(adaptation, buffer, extant))
+
+    def _check_diagnosis(
+        self, adaptation: _Adaptation, buffer: TransitionBuffer, extant: BehaviourPolicy | None
+    ) -> None:
+        """Identify an exact match's buffer; when the data contradict the diagnosis, drop the matched
+        policy's fine-tuning and rank the library on that buffer, as for an unknown fault."""
+        try:
+            self._identify(adaptation, buffer)
+            with self._lock:
+                if not self._current(adaptation) or not adaptation.diagnosis_rejected or adaptation.finishing:
+                    return  # the diagnosis agrees (or the adaptation ended, or is being consolidated)
+                dropped = adaptation.tuner
+                adaptation.tuner = None
+                adaptation.token = next(self._tokens)  # the dropped tuner's updates are ignored from now on
+                adaptation.generation += 1
+                discarded_steps = adaptation.steps_offset + adaptation.steps
+                adaptation.steps = adaptation.steps_offset = adaptation.updates_offset = 0
+                adaptation.curve = []
+                adaptation.chosen_policy_id = None
+                adaptation.scorer = self.hub.settings.scorer
+                adaptation.ranking = None
+                self._pending = None
+                self._set_mode(Mode.RANKING)
+        finally:
+            adaptation.identifying = False
+        if dropped is not None:
+            dropped.close(wait=False)
+        metrics.ADAPTATIONS.labels(state="ranking").inc()
+        logger.info(
+            "plant %s: the data contradict the diagnosis of adaptation %d: %d fine-tuning steps of the "
+            "matched policy dropped, ranking the library on the buffer", self.plant_id, adaptation.ref.id,
+            discarded_steps,
+        )
+        self._unlink_checkpoint(adaptation, scorer=adaptation.scorer)
+        self._retire_checkpoints(adaptation)  # none is linked now: every one of the matched policy's
+        self._rank(adaptation, buffer, extant)
+
+    def _unlink_checkpoint(self, adaptation: _Adaptation, *, scorer: str | None) -> None:
+        """Queue the write that makes the adaptation a ranking one again, with no checkpoint to resume from
+        (the in-memory checkpoint figures are cleared by the writer, in order with the checkpoint writes)."""
+        ref = adaptation.ref
+
+        def work(store: LibraryStore) -> AdaptationRecord | None:
+            if ref.value is None:
+                return None
+            adaptation.checkpoint_steps = adaptation.checkpoint_updates = None
+            return store.update_adaptation(
+                ref.value, status="ranking", scorer=scorer, chosen_policy_id=None, checkpoint_policy_id=None,
+                progress=adaptation.progress(),
+            )
+
+        self.hub.outbox.submit(f"adaptation {ref.id} of {self.plant_id} ranks again", work)
 
     def _rank(
         self, adaptation: _Adaptation, buffer: TransitionBuffer, extant: BehaviourPolicy | None
@@ -951,10 +1124,12 @@ class PlantController:
         ref, parent, fault = adaptation.ref, adaptation.chosen_policy_id, self._library_fault(adaptation)
         name = self._policy_name(adaptation) + "-checkpoint"
         plant_id = self.plant_id
+        generation = adaptation.generation
 
         def work(store: LibraryStore) -> int | None:
-            if ref.value is None or adaptation.ended:
-                return None  # not created, or it ended meanwhile: it will never resume from this
+            if ref.value is None or adaptation.ended or adaptation.generation != generation:
+                # not created, or it ended meanwhile, or this fine-tuning was dropped: never resumed from
+                return None
             record = store.add_policy(
                 content, name=name, fault=fault, parent_id=parent, status="checkpoint", load_check=False,
                 training={"plant_id": plant_id, "adaptation_id": ref.value, **_summary(progress)},
@@ -964,7 +1139,9 @@ class PlantController:
             adaptation.checkpoint_steps, adaptation.checkpoint_updates = checkpoint_steps, updates
             return record.id
 
-        self.hub.outbox.submit(f"checkpoint of adaptation {ref.id}", work, key=f"checkpoint-{id(adaptation)}")
+        self.hub.outbox.submit(
+            f"checkpoint of adaptation {ref.id}", work, key=f"checkpoint-{id(adaptation)}-{generation}"
+        )
         self._retire_checkpoints(adaptation)  # the ones before this one
 
     def _retire_checkpoints(self, adaptation: _Adaptation, *, final: bool = False) -> None:
@@ -980,12 +1157,15 @@ class PlantController:
         )
 
     def _library_fault(self, adaptation: _Adaptation) -> Any:
-        if adaptation.fault is not None:
+        """The fault a policy of this adaptation is stored under: the diagnosis, unless there was none or
+        the data contradicted it (then the event's ``unknown`` fault)."""
+        if adaptation.fault is not None and not adaptation.diagnosis_rejected:
             return adaptation.fault
         return UnknownFault(self.plant_id, adaptation.event_id)
 
     def _policy_name(self, adaptation: _Adaptation) -> str:
-        fault_name = adaptation.fault.name if adaptation.fault is not None else UNKNOWN_FAULT_NAME
+        known = adaptation.fault is not None and not adaptation.diagnosis_rejected
+        fault_name = adaptation.fault.name if known else UNKNOWN_FAULT_NAME
         return f"{self.plant_id}-{fault_name}"
 
     def _start_finish(self, adaptation: _Adaptation) -> None:
@@ -1044,13 +1224,15 @@ class PlantController:
         )
 
     def wait_idle(self, timeout: float | None = None) -> bool:
-        """Wait until no ranking, loading, update or consolidation is in progress (tests, experiments)."""
+        """Wait until no identification, ranking, loading, update or consolidation is in progress (tests,
+        experiments)."""
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             with self._lock:
                 adaptation = self._adaptation
                 busy = adaptation is not None and (
-                    self._mode is Mode.RANKING
+                    self._mode in (Mode.IDENTIFYING, Mode.RANKING)
+                    or adaptation.identifying
                     or adaptation.finishing
                     or (adaptation.tuner is not None and adaptation.tuner.pending_rollouts > 0)
                 )
@@ -1082,9 +1264,18 @@ class PlantController:
         )
         if adaptation.event_id:
             self._events[adaptation.event_id] = adaptation.ref
+        if record.identification:  # what was identified before the stop still holds
+            adaptation.identification = dict(record.identification)
+            adaptation.diagnosis_rejected = (
+                fault is not None and record.identification.get("diagnosis_agrees") is False
+            )
+            if record.identification.get("reward_params") == "identified":
+                adaptation.reward_params = _fault_of(record.identification["fault"]).apply()
         self._reward_params = adaptation.reward_params
         self._adaptation = adaptation
         if record.status == "adapting" and record.checkpoint_policy_id is not None:
+            # an exact match resumed before its buffer was identified buffers again
+            adaptation.identify_pending = record.scorer == "exact-match" and adaptation.identification is None
             adaptation.steps_offset = int(progress.get("checkpoint_steps", 0))
             adaptation.updates_offset = int(progress.get("checkpoint_updates", 0))
             adaptation.checkpoint_steps = adaptation.steps_offset
@@ -1103,7 +1294,8 @@ class PlantController:
             )
             return
         adaptation.restarts += 1
-        exact = self.hub.find_exact_policy(fault) if fault is not None else None
+        known = fault is not None and not adaptation.diagnosis_rejected  # a rejected diagnosis is not reused
+        exact = self.hub.find_exact_policy(fault) if known else None
         status = "ranking" if exact is not None else "buffering"
         logger.info("plant %s: restarting adaptation %d (%s)", self.plant_id, record.id, status)
         scorer = "exact-match" if exact is not None else self.hub.settings.scorer
@@ -1151,6 +1343,48 @@ def _retire_work(ref: IdRef) -> Callable[[LibraryStore], list[int]]:
         return retired
 
     return work
+
+
+def _buffer_summary(buffer: TransitionBuffer) -> dict[str, Any]:
+    """The adaptation's ``buffer_summary``: transitions, their mean reward, the episode ends among them."""
+    return {
+        "steps": len(buffer),
+        "mean_reward": float(np.mean(buffer.rewards)) if len(buffer) else None,
+        "episode_ends": int(buffer.dones.sum()),
+    }
+
+
+def _plain(value: Any) -> Any:
+    """``value`` as JSON both databases take: numpy scalars and arrays as numbers and lists, tuples as
+    lists, non-finite floats as None (PostgreSQL's JSON has no NaN)."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _plain(value.tolist())
+    if isinstance(value, np.bool_ | bool):
+        return bool(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, float | np.floating):
+        return float(value) if np.isfinite(value) else None
+    return value
+
+
+def _identification_record(result: Any) -> dict[str, Any]:
+    """The adaptation's ``identification`` from a ``service.reuse.identification.Identification``: its own
+    JSON record, with the identified fault in the form the fault routes take and the verdicts as booleans
+    (``diagnosis_agrees`` None when there was no diagnosis)."""
+    record = _plain(dict(result.to_dict()))
+    record["fault"] = _plain(result.fault.to_dict())
+    record["explained"] = bool(result.explained)
+    agrees = result.diagnosis_agrees
+    record["diagnosis_agrees"] = None if agrees is None else bool(agrees)
+    record["unidentified"] = _plain(list(result.unidentified))
+    record["residuals"] = _plain(dict(result.residuals))
+    record.pop("error", None)
+    return record
 
 
 def _summary(progress: dict[str, Any]) -> dict[str, Any]:
@@ -1378,6 +1612,11 @@ class ControllerHub:
         """Every plant id this controller serves, sorted."""
         with self._lock:
             return sorted(self._plants)
+
+    def plant_controllers(self) -> list[PlantController]:
+        """Every plant's controller, without taking the hub's lock (a copy of the dict's values, atomic in
+        CPython): for the dashboard's reads, which must not wait on the step path's locks."""
+        return list(self._plants.values())
 
     def close(self, timeout: float = 10.0) -> None:
         """Stop the plants' background work and flush the outbox (for up to ``timeout`` seconds)."""

@@ -21,11 +21,14 @@ router = APIRouter(prefix="/plants", tags=["faults"])
     },
 )
 def report_fault(plant_id: PlantIdPath, body: FaultIn, hub: HubDep) -> FaultAccepted:
-    """Report a diagnosed (or unknown) fault; the same event_id returns the same adaptation."""
+    """Report a diagnosed (or unknown) fault; the same event_id returns the same adaptation.
+
+    The diagnosis takes the forms a fault takes: one component ``{kind, tanks, magnitude}``,
+    ``{"components": [...]}`` or a list of components (several are recorded as ``{"components": [...]}``).
+    """
     controller = hub.get(plant_id, create=False)
-    diagnosis = None
-    if body.diagnosis is not None:
-        diagnosis = body.diagnosis.model_dump()
+    diagnosis = body.diagnosis_spec()
+    if diagnosis is not None:
         parse_fault(diagnosis)  # the catalogue's own range checks (FaultSpecError names the field -> 422)
     adaptation_id = controller.fault_event(body.event_id, diagnosis)
     return FaultAccepted(plant_id=plant_id, event_id=body.event_id, adaptation_id=adaptation_id)
