@@ -1,0 +1,118 @@
+"""The twin: the batched plant with identified (or known) parameters, for rolling out controllers.
+
+A :class:`Twin` holds S plants (posterior samples of an identification, or one perfect plant of a known
+fault) and rolls out C controllers from K start states on every plant at once: all C x S x K episodes
+advance in one :func:`~simulator.plant.step_batch` call per time step, and each PPO actor is evaluated
+once per step on its S x K rows (torch, no grad). Episodes follow the environment's rules
+(simulator/episode.py): the reward of simulator/reward.py with each plant's own parameters, termination
+after a step that leaves a wing's summed level below 0.01 m, truncation at ``horizon`` steps.
+
+Controllers are SB3 PPO models or their ``ActorCriticPolicy`` (deterministic action: each valve open when
+its Bernoulli probability exceeds 0.5, as ``predict(deterministic=True)``), or rules with
+``act(levels (N, 6)) -> valves (N, 6)`` (:mod:`service.reuse.rules`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from simulator.episode import MAX_EPISODE_STEPS, wings_empty
+from simulator.faults import parse_fault
+from simulator.plant import N_TANKS, BatchParams, PlantParams, step_batch
+from simulator.reward import compute_reward
+
+if TYPE_CHECKING:
+    from service.reuse.identification import Identification
+
+
+def start_levels(seeds: Sequence[int]) -> np.ndarray:
+    """The reset levels (K, 6) of FuelTanks-v0 episodes seeded ``seeds`` (no sensor noise)."""
+    from simulator.env import FuelTanksEnv
+
+    env = FuelTanksEnv()
+    return np.stack([np.asarray(env.reset(seed=int(s))[0], dtype=np.float64) for s in seeds])
+
+
+def _actor(controller: Any) -> Any | None:
+    """The ActorCriticPolicy of a PPO model or policy, or None for a rule."""
+    policy = getattr(controller, "policy", controller)
+    return policy if hasattr(policy, "get_distribution") else None
+
+
+def _act(controller: Any, levels: np.ndarray) -> np.ndarray:
+    """Deterministic valves (N, 6) of one controller for levels (N, 6)."""
+    policy = _actor(controller)
+    if policy is None:
+        return np.asarray(controller.act(levels), dtype=np.int8).reshape(-1, N_TANKS)
+    import torch
+
+    with torch.no_grad():
+        obs = torch.as_tensor(levels, dtype=torch.float32, device=policy.device)
+        probs = policy.get_distribution(obs).distribution.probs
+    return (probs > 0.5).cpu().numpy().astype(np.int8).reshape(-1, N_TANKS)
+
+
+class Twin:
+    """S plants that roll out controllers together.
+
+    :param params: the plants (posterior samples, or one known plant); all share g and dt
+    """
+
+    def __init__(self, params: Sequence[PlantParams]) -> None:
+        if len(params) == 0:
+            raise ValueError("a twin needs at least one plant")
+        self.params = list(params)
+        self._stacked = BatchParams.stack(self.params)
+
+    @property
+    def samples(self) -> int:
+        """S, the number of plants."""
+        return len(self.params)
+
+    @classmethod
+    def from_fault(cls, fault: object) -> Twin:
+        """A perfect twin: the one plant of a known fault (anything ``parse_fault`` takes)."""
+        return cls([parse_fault(fault).apply()])
+
+    @classmethod
+    def from_identification(cls, identification: Identification, samples: int = 16, seed: int = 0) -> Twin:
+        """A twin of ``samples`` posterior draws of ``identification`` (``samples=0``: the point estimate)."""
+        if samples == 0:
+            return cls([identification.params])
+        return cls(identification.posterior_params(samples, seed=seed))
+
+    def returns(
+        self, controllers: Sequence[Any], start_levels: np.ndarray, horizon: int = MAX_EPISODE_STEPS
+    ) -> np.ndarray:
+        """Undiscounted episode returns (C, S, K) of each controller on each plant from each start.
+
+        :param controllers: C PPO models / policies or rules
+        :param start_levels: (K, 6) initial levels within [0, H]
+        :param horizon: truncation (steps)
+        """
+        starts = np.asarray(start_levels, dtype=np.float64).reshape(-1, N_TANKS)
+        c, s, k = len(controllers), self.samples, starts.shape[0]
+        if c == 0:
+            return np.zeros((0, s, k))
+        per = s * k
+        plant_of_row = np.tile(np.repeat(np.arange(s), k), c)
+        params = self._stacked.take(plant_of_row)
+        x = np.tile(starts, (c * s, 1))
+        alive = np.ones(c * per, dtype=bool)
+        total = np.zeros(c * per)
+        valves = np.zeros((c * per, N_TANKS), dtype=np.int8)
+        for _ in range(horizon):
+            for i, controller in enumerate(controllers):
+                rows = slice(i * per, (i + 1) * per)
+                valves[rows] = _act(controller, x[rows])
+            out = step_batch(x, valves, params)
+            reward, _ = compute_reward(out.levels, valves, out.supplied, params)
+            total += np.where(alive, reward, 0.0)
+            x = np.where(alive[:, None], out.levels, x)
+            alive &= ~wings_empty(x)
+            if not alive.any():
+                break
+        return total.reshape(c, s, k)
