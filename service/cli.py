@@ -11,8 +11,11 @@ import logging
 from typing import Annotated
 
 import typer
+from pydantic import ValidationError
 
 from service import __version__
+from service.logs import configure_logging
+from service.settings import get_settings
 
 app = typer.Typer(no_args_is_help=True, add_completion=False, help="Fault-tolerant fuel-system control.")
 
@@ -61,7 +64,14 @@ def _build() -> None:
 
 def main() -> None:
     """Entry point of the console script."""
-    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        settings = get_settings()
+    except ValidationError as exc:  # a bad FTC_* variable: say which, in one line each, and stop
+        for error in exc.errors():
+            name = "FTC_" + "_".join(str(part) for part in error["loc"]).upper()
+            typer.echo(f"ftc: invalid {name}: {error['msg']}", err=True)
+        raise SystemExit(2) from None
+    configure_logging(logging.WARNING, settings.log_format)
     _build()
     app()
 

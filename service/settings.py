@@ -13,6 +13,7 @@ from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from library_store.database import DEFAULT_DATA_DIR, resolve_url
+from service.logs import LogFormat
 
 
 class Settings(BaseSettings):
@@ -43,6 +44,9 @@ class Settings(BaseSettings):
     )
     max_body_bytes: int = 65_536
     log_level: str = "INFO"
+    log_format: LogFormat = Field(
+        default=LogFormat.TEXT, description="Log lines as text, or one JSON object per line (production)."
+    )
 
     def resolved_database_url(self) -> str:
         """The database URL in use: FTC_DATABASE_URL, or SQLite inside the data directory."""

@@ -32,9 +32,10 @@ def register(app: typer.Typer) -> None:
         from library_store.errors import SchemaNotAtHeadError
         from library_store.store import LibraryStore
         from service.api.main import create_app
+        from service.logs import configure_logging
 
         settings = get_settings()
-        logging.getLogger().setLevel(settings.log_level.upper())
+        configure_logging(settings.log_level, settings.log_format)
         logging.getLogger("alembic").setLevel(logging.WARNING)  # its revision check is not news
         url = settings.resolved_database_url()
         try:
@@ -51,6 +52,7 @@ def register(app: typer.Typer) -> None:
             log_level=settings.log_level.lower(),
             ws_max_size=settings.max_body_bytes * WS_FRAME_FACTOR,
             access_log=False,  # one line per control step would swamp the log
+            log_config=None,  # uvicorn's loggers propagate to ours: one format (FTC_LOG_FORMAT) for all
             # control messages are ~200 bytes: compressing them costs more than it saves on loopback/LAN
             ws_per_message_deflate=False,
         )
