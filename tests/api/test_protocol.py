@@ -37,7 +37,7 @@ def step_message(seq: int, levels: list[float] | None = None, **changes: Any) ->
 def assert_valid_reply(reply: dict[str, Any], seq: int) -> None:
     assert reply["seq"] == seq
     assert len(reply["valves"]) == 6 and set(reply["valves"]) <= {0, 1}
-    assert reply["mode"] in ("nominal", "buffering", "ranking", "adapting")
+    assert reply["mode"] in ("nominal", "buffering", "identifying", "ranking", "adapting")
 
 
 def fields_named(response: httpx.Response) -> list[str]:

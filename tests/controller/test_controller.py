@@ -744,7 +744,8 @@ def test_the_extant_policy_keeps_answering_while_the_ranking_runs(
     loop.inject(LEAK_1)
     adaptation_id = controller.fault_event("slow-ranking", LEAK_1.to_dict())
     loop.run(101)
-    assert controller.mode is Mode.RANKING
+    # identification comes first (a worker thread, a fraction of a second), then the held ranking
+    assert _until(lambda: controller.mode is Mode.RANKING, timeout=30), controller.mode
     during = loop.run(30)  # the ranking is held: every step is still answered, by the extant policy
     assert all(r.mode is Mode.RANKING and r.policy_id == library["nominal"] for r in during)
     held_scorer.set()
