@@ -426,10 +426,9 @@ def plot_run(records: Iterable[StepRecord], path: str | Path, title: str | None 
     The fault's injection is a solid red line, its diagnosis a dashed one; steps on the safe fallback show
     in grey.
     """
-    import matplotlib
+    from simulator.plotting import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
     from matplotlib.patches import Patch
 
     by_plant: dict[str, list[StepRecord]] = {}

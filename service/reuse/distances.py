@@ -31,6 +31,7 @@ from torch.nn import functional as F
 
 from service.reuse.buffer import TransitionBuffer
 from service.reuse.scorers import PolicyStack
+from simulator.plotting import pyplot
 
 #: The 64 joint valve patterns, one per row (valve 0 first; itertools.product order).
 VALVE_PATTERNS = np.array(list(itertools.product((0, 1), repeat=6)), dtype=np.float64)
@@ -161,10 +162,7 @@ def _colour(category: str | None) -> str:
 def plot_heatmap(matrix: np.ndarray, names: Sequence[str], categories: Sequence[str | None], path: Path,
                  title: str = "Policy distances") -> Path:
     """Heat map of a (normalised) distance matrix with tick labels coloured by fault category."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, ax = plt.subplots(figsize=(8, 7))
     image = ax.imshow(matrix, cmap="viridis", vmin=0.0, vmax=max(1.0, float(np.max(matrix))))
@@ -180,8 +178,7 @@ def plot_heatmap(matrix: np.ndarray, names: Sequence[str], categories: Sequence[
 
 def _save_figure(fig, path: Path) -> Path:
     """Lay out, write (creating the folder) and close a figure; return where it went."""
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -193,10 +190,7 @@ def _save_figure(fig, path: Path) -> Path:
 def plot_mds(coords: np.ndarray, names: Sequence[str], categories: Sequence[str | None], path: Path,
              title: str = "MDS of policy distances") -> Path:
     """Two-dimensional MDS scatter, one colour per fault category, each point labelled."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, ax = plt.subplots(figsize=(7, 6))
     seen: set[str] = set()

@@ -29,6 +29,7 @@ from service.reuse.experiments.evaluation import RULE_METHODS, UnitOutcome, lear
 from service.reuse.experiments.fmatrix import COMPONENTS
 from service.reuse.experiments.pipeline import ExperimentResult, estimate_seconds, full_protocol_runs
 from service.reuse.experiments.protocol import EXTANT
+from simulator.plotting import pyplot
 
 logger = logging.getLogger(__name__)
 
@@ -159,10 +160,7 @@ def _binned_curves(units: Sequence[UnitOutcome], method: str, bins: int) -> np.n
 
 def plot_learning_curves(result: ExperimentResult, directory: Path) -> dict[str, Any]:
     """One PNG per (split, category): mean and 95 % band of the per-step reward over the budget."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     budget = result.plan.config.budget
     bins = max(10, min(80, budget // 250))
