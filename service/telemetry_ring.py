@@ -157,17 +157,21 @@ class TelemetryRing:
         return self._written
 
     def since(self, cursor: int = -1, limit: int | None = None) -> tuple[list[dict[str, Any]], int]:
-        """The samples after ``cursor`` that are still held, oldest first, at most ``limit`` (the newest).
+        """The samples after ``cursor`` that are still held, oldest first.
 
+        :param limit: at most this many: when more are held, evenly spaced ones, the newest always
+            among them (a chart keeps its time axis; a viewer far behind is not sent everything)
         :return: ``(samples, last)``: the samples as JSON-ready dicts, and the cursor to pass next time
             (``cursor`` itself when there is nothing new)
         """
         with self._lock:
             written = self._written
             first = max(cursor + 1, written - self.capacity, 0)
-            if limit is not None:
-                first = max(first, written - limit)
-            raw = [self._slots[index % self.capacity] for index in range(first, written)]
+            count = written - first
+            stride = 1 if limit is None or count <= limit else -(-count // max(limit, 1))
+            # from the newest backwards, so the last sample is always sent
+            raw = [self._slots[index % self.capacity] for index in range(written - 1, first - 1, -stride)]
+        raw.reverse()
         return [_sample_dict(item) for item in raw if item is not None], max(cursor, written - 1)
 
     def latest(self) -> dict[str, Any] | None:

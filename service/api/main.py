@@ -19,8 +19,10 @@ from library_store.store import LibraryStore
 from service.api.auth import resolve_api_key
 from service.api.deps import require_api_key
 from service.api.errors import install_error_handlers
+from service.api.library_distances import DistanceCache
 from service.api.limits import BodySizeLimit
-from service.api.routes import adaptations, faults, health, plants, policies, stream
+from service.api.live import TicketBook, ViewerCount
+from service.api.routes import adaptations, dashboard, faults, health, live, plants, policies, stream, ui
 from service.api.schemas import Problem
 from service.controller import ControllerHub
 from service.settings import Settings
@@ -44,11 +46,13 @@ def create_app(settings: Settings, hub: ControllerHub | None = None) -> FastAPI:
         if hub is not None:
             app.state.hub = hub
             app.state.store = hub.store
+            app.state.distances = DistanceCache(hub.store)
             yield
             return
         store = LibraryStore.open(settings.resolved_database_url())
         try:
             app.state.store = store
+            app.state.distances = DistanceCache(store)
             app.state.hub = ControllerHub(store, settings)
             logger.info("controller serving %d known plants", len(app.state.hub.plants()))
             try:
@@ -66,14 +70,19 @@ def create_app(settings: Settings, hub: ControllerHub | None = None) -> FastAPI:
     )
     app.state.settings = settings
     app.state.api_key = resolve_api_key(settings)
+    app.state.tickets = TicketBook()  # the dashboard's push channel (service.api.live)
+    app.state.viewers = ViewerCount()
     install_error_handlers(app)
     guarded = [Depends(require_api_key)]
     refused: dict[int | str, dict[str, Any]] = {
         401: {"model": Problem, "description": "Missing or wrong key."}
     }
-    for module in (plants, faults, adaptations, policies):
+    for module in (plants, faults, adaptations, policies, dashboard):
         app.include_router(module.router, prefix=API_PREFIX, dependencies=guarded, responses=refused)
     app.include_router(stream.router, prefix=API_PREFIX)  # checks the key itself, before accepting
+    app.include_router(live.router, prefix=API_PREFIX)  # checks a single-use ticket, before accepting
+    app.include_router(ui.router)  # the dashboard's static page: no data, no key
+    ui.mount_static(app)
     app.include_router(health.router)
     app.add_middleware(BodySizeLimit, max_body_bytes=settings.max_body_bytes)
     return app
