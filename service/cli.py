@@ -38,6 +38,7 @@ def _root(
 # (module under service.commands, attribute, group name or None for top-level commands)
 _GROUPS: list[tuple[str, str, str | None]] = [
     ("simulate", "register", None),
+    ("identify", "register", None),
     ("db", "app", "db"),
     ("library", "app", "library"),
     ("train", "register", None),

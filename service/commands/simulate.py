@@ -1,9 +1,11 @@
 """``ftc simulate``: run the plant standalone under a fixed valve rule and print what it earned.
 
-``ftc simulate --fault 9 --episodes 1 --actions closed|open|random [--seed S] [--plot out.png]`` plays
-episodes of FuelTanks-v0 and prints one row per episode (return and the sums of the reward components);
-``--plot`` writes the first episode's tank levels and reward components over time (the paper's fig. 3).
-The standalone part is :func:`run_standalone`, so that a controller-driven mode can sit beside it.
+``ftc simulate --fault 9 --episodes 1 --actions closed|open|random [--seed S] [--sensor-noise S]
+[--plot out.png] [--telemetry out.csv]`` plays episodes of FuelTanks-v0 and prints one row per episode
+(return and the sums of the reward components); ``--plot`` writes the first episode's tank levels and
+reward components over time (the paper's fig. 3); ``--telemetry`` writes every step to the same CSV as a
+flight against a controller (:mod:`simulator.telemetry`; plant id ``standalone``, mode ``standalone``),
+which ``ftc identify`` reads. The standalone part is :func:`run_standalone`.
 
 ``ftc simulate --controller URL --plant-id ID --scenario FILE [--transport http|ws] [--realtime F]
 [--api-key K] [--telemetry out.csv] [--plot out.png]`` plays the plant against a running controller
@@ -11,8 +13,11 @@ The standalone part is :func:`run_standalone`, so that a controller-driven mode 
 telemetry goes to the CSV, the figure is drawn at the end, and the return of each episode is printed
 before and after the fault. ``--plant-id`` may be given several times (one thread per plant). The key
 comes from ``--api-key``, else ``FTC_API_KEY``, else the key file ``ftc serve`` generated in the data
-directory. In this mode ``--fault``, ``--episodes``, ``--actions`` and ``--seed`` do not apply: the
-scenario says what happens.
+directory. ``--sensor-noise`` there replaces the scenario's ``sensor_noise``.
+
+An option that does nothing is an error (exit code 2), never silence: ``--fault``, ``--episodes``,
+``--actions`` and ``--seed`` given with ``--controller`` (the scenario says what happens), and
+``--transport``, ``--realtime``, ``--api-key`` and ``--deadline`` given on a standalone run.
 """
 
 from __future__ import annotations
@@ -28,8 +33,19 @@ import typer
 import simulator  # noqa: F401  (registers FuelTanks-v0)
 from simulator.faults import FaultSpecError, parse_fault
 from simulator.reward import COMPONENTS
+from simulator.telemetry import StepRecord, TelemetryWriter
 
 ACTION_RULES = ("closed", "open", "random")
+#: Plant id and mode of a standalone run's telemetry rows.
+STANDALONE = "standalone"
+#: Options that only a standalone run uses, and only a flight against a controller uses.
+STANDALONE_OPTIONS = {"fault": "--fault", "episodes": "--episodes", "actions": "--actions", "seed": "--seed"}
+CONTROLLER_OPTIONS = {
+    "transport": "--transport",
+    "realtime": "--realtime",
+    "api_key": "--api-key",
+    "deadline": "--deadline",
+}
 
 
 @dataclass
@@ -41,32 +57,43 @@ class EpisodeSummary:
     episode_return: float
     component_sums: dict[str, float]
     end: str  # "terminated" (a wing ran dry) or "truncated" (300 steps)
-    levels: np.ndarray = field(repr=False)  # (steps + 1, 6), initial levels first
+    levels: np.ndarray = field(repr=False)  # (steps + 1, 6), initial levels first, as the sensors read
     valves: np.ndarray = field(repr=False)  # (steps, 6)
     rewards: np.ndarray = field(repr=False)  # (steps,)
     components: dict[str, np.ndarray] = field(repr=False)  # name -> (steps,)
+    true_levels: np.ndarray | None = field(default=None, repr=False)  # (steps + 1, 6), without noise
 
 
 def run_standalone(
-    fault: object = 0, episodes: int = 1, actions: str = "closed", seed: int | None = 0
+    fault: object = 0,
+    episodes: int = 1,
+    actions: str = "closed",
+    seed: int | None = 0,
+    sensor_noise: float = 0.0,
+    telemetry: TelemetryWriter | None = None,
 ) -> list[EpisodeSummary]:
     """Play ``episodes`` episodes on ``fault`` with a fixed valve rule; episode k resets with seed + k.
 
     :param fault: anything :func:`simulator.faults.parse_fault` accepts
     :param actions: ``closed`` (all valves shut), ``open`` (all open) or ``random`` (uniform, seeded)
-    :raises ValueError: for an unknown action rule or episode count (FaultSpecError for a bad fault)
+    :param sensor_noise: standard deviation of the level sensors (m); the levels returned and written are
+        the readings, ``true_levels`` the plant's
+    :param telemetry: each step goes there as a :class:`~simulator.telemetry.StepRecord` (steps counted
+        over the run, plant id and mode ``standalone``)
+    :raises ValueError: for an unknown action rule, episode count or noise (FaultSpecError for a bad fault)
     """
     if actions not in ACTION_RULES:
         raise ValueError(f"actions must be one of {', '.join(ACTION_RULES)}, got {actions!r}")
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     parsed = parse_fault(fault)
-    env = gym.make("FuelTanks-v0", fault=parsed)
+    env = gym.make("FuelTanks-v0", fault=parsed, sensor_noise=sensor_noise)
     rng = np.random.default_rng(seed)
     summaries = []
+    run_step = 0
     for episode in range(episodes):
-        obs, _ = env.reset(seed=None if seed is None else seed + episode)
-        levels, valves, rewards = [obs], [], []
+        obs, reset_info = env.reset(seed=None if seed is None else seed + episode)
+        levels, true_levels, valves, rewards = [obs], [reset_info["true_levels"]], [], []
         components: dict[str, list[float]] = {name: [] for name in COMPONENTS}
         while True:
             if actions == "closed":
@@ -76,7 +103,24 @@ def run_standalone(
             else:
                 action = rng.integers(0, 2, size=6, dtype=np.int8)
             obs, reward, terminated, truncated, info = env.step(action)
+            if telemetry is not None:
+                t = len(rewards)
+                record = _standalone_record(
+                    step=run_step,
+                    episode=episode,
+                    t=t,
+                    reset=(levels[0], true_levels[0]) if t == 0 else None,
+                    levels=obs,
+                    valves=action,
+                    reward=float(reward),
+                    ended=(bool(terminated), bool(truncated)),
+                    info=info,
+                    fault_name=parsed.name if parsed.components else "",
+                )
+                telemetry.write(record)
+            run_step += 1
             levels.append(obs)
+            true_levels.append(info["true_levels"])
             valves.append(action)
             rewards.append(float(reward))
             for name in COMPONENTS:
@@ -95,10 +139,51 @@ def run_standalone(
                 valves=np.array(valves),
                 rewards=np.array(rewards),
                 components=arrays,
+                true_levels=np.array(true_levels),
             )
         )
     env.close()
     return summaries
+
+
+def _standalone_record(
+    *,
+    step: int,
+    episode: int,
+    t: int,
+    reset: tuple[np.ndarray, np.ndarray] | None,
+    levels: np.ndarray,
+    valves: np.ndarray,
+    reward: float,
+    ended: tuple[bool, bool],
+    info: dict[str, Any],
+    fault_name: str,
+) -> StepRecord:
+    """The telemetry row of one standalone step; ``reset`` (read and true levels) on an episode's first."""
+    terminated, truncated = ended
+    return StepRecord(
+        plant_id=STANDALONE,
+        step=step,
+        episode=episode,
+        t=t,
+        levels=tuple(float(x) for x in levels),
+        valves=tuple(int(v) for v in valves),
+        reward=reward,
+        components={name: float(value) for name, value in info["components"].items()},
+        supplied=float(info["supplied"]),
+        terminated=terminated,
+        truncated=truncated,
+        mode=STANDALONE,
+        policy_id=None,
+        fault=fault_name,
+        fault_active=bool(fault_name),
+        diagnosed=False,
+        fallback=False,
+        latency_ms=None,
+        true_levels=tuple(float(x) for x in info["true_levels"]),
+        reset_levels=None if reset is None else tuple(float(x) for x in reset[0]),
+        reset_true_levels=None if reset is None else tuple(float(x) for x in reset[1]),
+    )
 
 
 def format_table(summaries: list[EpisodeSummary]) -> str:
@@ -124,7 +209,23 @@ def _parse_fault_option(text: str) -> object:
     return int(text) if text.strip().lstrip("-").isdigit() else text
 
 
+def _given(ctx: typer.Context, names: dict[str, str]) -> list[str]:
+    """The options among ``names`` (parameter -> flag) that the user typed on the command line.
+
+    Compared by name: typer may carry its own copy of click's ``ParameterSource`` enum.
+    """
+    sources = {name: ctx.get_parameter_source(name) for name in names}
+    return [
+        flag for name, flag in names.items() if getattr(sources[name], "name", None) == "COMMANDLINE"
+    ]
+
+
+def _applies(flags: list[str]) -> str:
+    return "applies" if len(flags) == 1 else "apply"
+
+
 def simulate(
+    ctx: typer.Context,
     fault: Annotated[
         str, typer.Option(help="Catalogue index (0-16), name (e.g. leaks-1) or JSON description.")
     ] = "0",
@@ -157,28 +258,59 @@ def simulate(
     api_key: Annotated[
         str | None, typer.Option(envvar="FTC_API_KEY", show_envvar=True, help="The controller's API key.")
     ] = None,
-    telemetry: Annotated[Path | None, typer.Option(help="Write every step to this CSV file.")] = None,
+    telemetry: Annotated[
+        Path | None,
+        typer.Option(help="Write every step to this CSV file (standalone too; `ftc identify` reads it)."),
+    ] = None,
     deadline: Annotated[
         float, typer.Option(min=0.01, help="Seconds a step waits for the controller before the fallback.")
     ] = 2.0,
+    sensor_noise: Annotated[
+        float | None,
+        typer.Option(
+            min=0.0,
+            help="Std of the level sensors (m); default 0, or with --controller the scenario's sensor_noise.",
+        ),
+    ] = None,
 ) -> None:
     """Run the plant standalone, or against a controller with --controller and a scenario."""
     if controller is not None or scenario is not None or plant_id:
+        ignored = _given(ctx, STANDALONE_OPTIONS)
+        if ignored:
+            typer.echo(
+                f"error: {', '.join(ignored)} {_applies(ignored)} to a standalone run only; with "
+                "--controller the scenario says what happens",
+                err=True,
+            )
+            raise typer.Exit(2)
         _run_with_controller(
-            controller, plant_id or [], scenario, transport, realtime, api_key, telemetry, plot, deadline
+            controller, plant_id or [], scenario, transport, realtime, api_key, telemetry, plot, deadline,
+            sensor_noise,
         )
         return
+    ignored = _given(ctx, CONTROLLER_OPTIONS)
+    if ignored:
+        typer.echo(f"error: {', '.join(ignored)} {_applies(ignored)} with --controller only", err=True)
+        raise typer.Exit(2)
+    noise = 0.0 if sensor_noise is None else sensor_noise
+    writer = TelemetryWriter(telemetry) if telemetry is not None else None
     try:
         fault_obj = parse_fault(_parse_fault_option(fault))
-        summaries = run_standalone(fault_obj, episodes, actions, seed)
+        summaries = run_standalone(fault_obj, episodes, actions, seed, noise, telemetry=writer)
     except FaultSpecError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
     except ValueError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
-    typer.echo(f"fault {fault_obj.name}: {fault_obj.describe()}; valves {actions}; seed {seed}")
+    finally:
+        if writer is not None:
+            writer.close()
+    noise_text = f"; sensor noise {noise:g} m" if noise else ""
+    typer.echo(f"fault {fault_obj.name}: {fault_obj.describe()}; valves {actions}; seed {seed}{noise_text}")
     typer.echo(format_table(summaries))
+    if telemetry is not None:
+        typer.echo(f"telemetry written to {telemetry}")
     if plot is not None:
         from simulator.render import plot_episode
 
@@ -214,6 +346,7 @@ def _run_with_controller(
     telemetry_path: Path | None,
     plot_path: Path | None,
     deadline: float,
+    sensor_noise: float | None = None,
 ) -> None:
     """The controller-driven mode: play the scenario, write telemetry and figure, print the summary."""
     from simulator.runner import ControllerRejectedError, RunnerConfig, RunnerError, run_plants
@@ -234,6 +367,8 @@ def _run_with_controller(
     except ScenarioError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
+    if sensor_noise is not None:
+        plan = plan.model_copy(update={"sensor_noise": sensor_noise})
     plants = plant_ids or plan.plants
     if not plants:
         typer.echo("error: give --plant-id (or list 'plants' in the scenario)", err=True)
@@ -252,7 +387,8 @@ def _run_with_controller(
         raise typer.Exit(2) from None
     typer.echo(
         f"scenario {plan.name}: plants {', '.join(plants)} -> {controller} ({transport}, "
-        f"{'as fast as answered' if pace == 0 else f'realtime x{pace:g}'})"
+        f"{'as fast as answered' if pace == 0 else f'realtime x{pace:g}'}"
+        + (f", sensor noise {plan.sensor_noise:g} m)" if plan.sensor_noise else ")")
     )
     writer = TelemetryWriter(telemetry_path) if telemetry_path is not None else None
     try:
