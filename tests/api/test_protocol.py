@@ -311,6 +311,29 @@ def test_policy_upload_is_validated_by_the_library(client: httpx.Client, nominal
     assert "garbage" not in [p["name"] for p in client.get("/v1/policies").json()["policies"]]
 
 
+def test_policy_upload_as_a_multipart_form(client: httpx.Client, nominal_policy_id: int) -> None:
+    """The form OpenAPI client generators send: the zip as the ``file`` part, the fields beside it."""
+    artifact = client.get(f"/v1/policies/{nominal_policy_id}/artifact").content
+    fault = json.dumps({"kind": "leak", "tanks": [1], "magnitude": 0.02})
+    response = client.post(
+        "/v1/policies",
+        files={"file": ("policy.zip", artifact, "application/zip")},
+        data={"name": "form-upload", "fault": fault, "parent_id": str(nominal_policy_id)},
+    )
+    assert response.status_code == 201, response.text
+    uploaded = response.json()
+    assert uploaded["name"] == "form-upload" and uploaded["parent_id"] == nominal_policy_id
+    assert uploaded["fault"]["components"] == [{"kind": "leak", "tanks": [1], "magnitude": 0.02}]
+    assert client.get(f"/v1/policies/{uploaded['id']}/artifact").content == artifact
+
+    no_file = client.post("/v1/policies", data={"name": "no-file"}, files={"other": ("x", b"x")})
+    assert no_file.status_code == 422 and fields_named(no_file) == ["body.file"]
+    no_name = client.post("/v1/policies", files={"file": ("policy.zip", artifact, "application/zip")})
+    assert no_name.status_code == 422 and fields_named(no_name) == ["query.name"]
+    names = [p["name"] for p in client.get("/v1/policies").json()["policies"]]
+    assert "no-file" not in names
+
+
 def test_health_readiness_and_metrics(server: LiveServer, client: httpx.Client, plant: str) -> None:
     assert httpx.get(server.base_url + "/healthz").json() == {"status": "alive"}
     ready = httpx.get(server.base_url + "/readyz")

@@ -30,6 +30,39 @@ def list_policies(
     return PolicyList(policies=[PolicyOut.model_validate(record) for record in records])
 
 
+#: The multipart form of an upload (what OpenAPI client generators handle): the zip and the same fields.
+_FORM_SCHEMA = {
+    "type": "object",
+    "required": ["file"],
+    "properties": {
+        "file": {"type": "string", "format": "binary", "description": "The SB3 PPO zip."},
+        "name": {"type": "string", "description": "Policy name (or the `name` query parameter)."},
+        "fault": {"type": "string", "description": "Fault: catalogue name or JSON spec (or the query)."},
+        "parent_id": {"type": "integer", "minimum": 1, "description": "Parent policy (or the query)."},
+    },
+}
+_MULTIPART = "multipart/form-data"
+
+
+def _unprocessable(loc: list[str | int], message: str, kind: str) -> HTTPException:
+    return HTTPException(422, detail=[{"loc": loc, "msg": message, "type": kind}])
+
+
+async def _form_upload(request: Request) -> tuple[bytes, dict[str, str]]:
+    """The zip and the text fields of a multipart upload; 422 when the ``file`` part is missing."""
+    form = await request.form()
+    try:
+        upload = form.get("file")
+        if upload is None or isinstance(upload, str):
+            message = "a multipart upload needs the zip as its 'file' part"
+            raise _unprocessable(["body", "file"], message, "missing")
+        artifact = await upload.read()
+        fields = {key: value for key, value in form.items() if key != "file" and isinstance(value, str)}
+    finally:
+        await form.close()
+    return artifact, fields
+
+
 @router.post(
     "",
     status_code=status.HTTP_201_CREATED,
@@ -42,15 +75,22 @@ def list_policies(
     openapi_extra={
         "requestBody": {
             "required": True,
-            "description": "The SB3 PPO zip (as written by `model.save`).",
-            "content": {"application/zip": {"schema": {"type": "string", "format": "binary"}}},
+            "description": "The SB3 PPO zip (as written by `model.save`): the raw body, or a multipart form.",
+            "content": {
+                "application/zip": {"schema": {"type": "string", "format": "binary"}},
+                _MULTIPART: {"schema": _FORM_SCHEMA},
+            },
         }
     },
 )
 async def upload_policy(
     request: Request,
     store: StoreDep,
-    name: Annotated[str, Query(min_length=1, max_length=200, description="Policy name (versions count up).")],
+    name: Annotated[
+        str | None,
+        Query(min_length=1, max_length=200, description="Policy name (versions count up); required here "
+              "or as a form field."),
+    ] = None,
     fault: Annotated[
         str | None,
         Query(max_length=4096, description="Fault it was trained for: catalogue name or JSON spec."),
@@ -58,12 +98,25 @@ async def upload_policy(
     parent_id: Annotated[int | None, Query(ge=1, le=MAX_ID)] = None,
 ) -> PolicyOut:
     """Upload an SB3 PPO zip with its fault; the library validates it before it becomes a candidate."""
-    artifact = await request.body()
+    if request.headers.get("content-type", "").startswith(_MULTIPART):
+        artifact, fields = await _form_upload(request)
+        name = name or fields.get("name")
+        fault = fault if fault is not None else fields.get("fault")
+        if parent_id is None and fields.get("parent_id"):
+            try:
+                parent_id = int(fields["parent_id"])
+            except ValueError:
+                message = "parent_id must be an integer"
+                raise _unprocessable(["body", "parent_id"], message, "int_parsing") from None
+    else:
+        artifact = await request.body()
+    if not name or len(name) > 200:
+        raise _unprocessable(["query", "name"], "a policy name of 1-200 characters is required", "missing")
     try:
         fault_spec = parse_fault(fault) if fault is not None else None
     except FaultSpecError as exc:
         loc = ["query", "fault", *([exc.field] if getattr(exc, "field", None) else [])]
-        raise HTTPException(422, detail=[{"loc": loc, "msg": str(exc), "type": "fault_spec"}]) from exc
+        raise _unprocessable(loc, str(exc), "fault_spec") from exc
     record = await run_in_threadpool(
         store.add_policy, artifact, name=name, fault=fault_spec, parent_id=parent_id
     )
