@@ -202,3 +202,29 @@ def test_config_rejects_bad_values() -> None:
         RunnerConfig(controller_url="http://x", realtime=-1)
     with pytest.raises(ValueError, match="controller URL"):
         RunnerConfig(controller_url="localhost:8000")
+
+
+def test_a_diagnosis_of_several_components_is_sent_as_components(server: FakeServer) -> None:
+    two = [
+        {"kind": "leak", "tanks": [2], "magnitude": 0.004},
+        {"kind": "valve_stuck", "tanks": [1], "magnitude": 0.5},
+    ]
+    scenario = parse_scenario(
+        {
+            "seed": 1,
+            "steps": 30,
+            "events": [
+                {"step": 5, "fault": two, "diagnosis": {"delay": 2}},  # the true fault
+                {"step": 10, "fault": two, "diagnosis": {"fault": "leaks-2"}},  # one component, the old form
+            ],
+        }
+    )
+    PlantRunner(scenario, "p1", config(server)).run()
+    first, second = (event["diagnosis"] for event in server.state.faults)
+    assert first == {
+        "components": [
+            {"kind": "valve_stuck", "tanks": [1], "magnitude": 0.5},
+            {"kind": "leak", "tanks": [2], "magnitude": 0.004},
+        ]
+    }
+    assert second == {"kind": "leak", "tanks": [1], "magnitude": 0.005}
