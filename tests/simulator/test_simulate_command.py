@@ -45,3 +45,45 @@ def test_bad_input_exits_with_one_line() -> None:
     assert "magnitude" in result.output and "(0, 0.1]" in result.output
     result = CliRunner().invoke(app, ["simulate", "--actions", "sometimes"])
     assert result.exit_code == 2 and "closed, open, random" in result.output
+
+
+def test_standalone_telemetry_is_written(tmp_path: Path) -> None:
+    from simulator.telemetry import read_telemetry, read_transitions
+
+    out = tmp_path / "run.csv"
+    result = CliRunner().invoke(
+        app, ["simulate", "--fault", "leaks-1", "--episodes", "2", "--seed", "3", "--telemetry", str(out),
+              "--sensor-noise", "0.002"]
+    )
+    assert result.exit_code == 0, result.output
+    assert "sensor noise 0.002 m" in result.output.splitlines()[0]
+    assert f"telemetry written to {out}" in result.output
+    steps = [int(line.split()[1]) for line in result.output.splitlines()[2:4]]
+    rows = read_telemetry(out)
+    assert len(rows) == sum(steps) and {row["fault"] for row in rows} == {"leaks-1"}
+    assert {row["plant_id"] for row in rows} == {"standalone"}
+    transitions = read_transitions(out)
+    assert len(transitions) == sum(steps) and transitions.dones.sum() == 2
+    assert not np.array_equal(transitions.levels, transitions.true_levels)  # the readings are noisy
+
+
+@pytest.mark.parametrize(
+    "given", [["--seed", "3"], ["--fault", "9", "--episodes", "2"], ["--actions", "open"]]
+)
+def test_standalone_options_with_a_controller_are_an_error(given: list[str], tmp_path: Path) -> None:
+    scenario = tmp_path / "s.yaml"
+    scenario.write_text("steps: 10\n")
+    flight = ["simulate", "--controller", "http://127.0.0.1:9", "--scenario", str(scenario)]
+    result = CliRunner().invoke(app, [*flight, *given])
+    assert result.exit_code == 2
+    (line,) = result.output.strip().splitlines()
+    assert all(flag in line for flag in given if flag.startswith("--")) and "standalone" in line
+
+
+def test_controller_options_on_a_standalone_run_are_an_error() -> None:
+    result = CliRunner().invoke(app, ["simulate", "--realtime", "1", "--deadline", "3"])
+    assert result.exit_code == 2
+    assert result.output.strip() == "error: --realtime, --deadline apply with --controller only"
+    # the key from the environment is no option given: the run goes on
+    result = CliRunner().invoke(app, ["simulate"], env={"FTC_API_KEY": "k"})
+    assert result.exit_code == 0, result.output
