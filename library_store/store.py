@@ -352,8 +352,14 @@ class LibraryStore:
         parent_id: int | None = None,
         *,
         name: str | None = None,
+        after_id: int | None = None,
+        limit: int | None = None,
     ) -> list[PolicyRecord]:
-        """Policies matching every filter given, oldest first; artifacts are not read."""
+        """Policies matching every filter given, oldest first; artifacts are not read.
+
+        :param after_id: only policies with a larger id (keyset paging: pass the last id of a page)
+        :param limit: at most this many (None: all)
+        """
         query = select(PolicyRow, FaultRow).outerjoin(FaultRow, PolicyRow.fault_id == FaultRow.id)
         if fault_key is not None:
             query = query.where(FaultRow.key == fault_key)
@@ -365,8 +371,10 @@ class LibraryStore:
             query = query.where(PolicyRow.parent_id == parent_id)
         if name is not None:
             query = query.where(PolicyRow.name == name)
+        if after_id is not None:
+            query = query.where(PolicyRow.id > after_id)
         with self._transaction() as session:
-            rows = session.execute(query.order_by(PolicyRow.id)).all()
+            rows = session.execute(query.order_by(PolicyRow.id).limit(limit)).all()
             return [_policy_record(policy, fault) for policy, fault in rows]
 
     def get_policy(self, policy_id: int) -> PolicyRecord:
@@ -611,18 +619,24 @@ class LibraryStore:
             return _adaptation_record(row)
 
     def list_adaptations(
-        self, plant_id: str | None = None, status: str | None = None
+        self,
+        plant_id: str | None = None,
+        status: str | None = None,
+        *,
+        after_id: int | None = None,
+        limit: int | None = None,
     ) -> list[AdaptationRecord]:
-        """Adaptations matching the filters, oldest first."""
+        """Adaptations matching the filters, oldest first (``after_id``/``limit`` page as for policies)."""
         query = select(AdaptationRow)
         if plant_id is not None:
             query = query.where(AdaptationRow.plant_id == plant_id)
         if status is not None:
             query = query.where(AdaptationRow.status == status)
+        if after_id is not None:
+            query = query.where(AdaptationRow.id > after_id)
+        query = query.order_by(AdaptationRow.id).limit(limit)
         with self._transaction() as session:
-            return [
-                _adaptation_record(row) for row in session.execute(query.order_by(AdaptationRow.id)).scalars()
-            ]
+            return [_adaptation_record(row) for row in session.execute(query).scalars()]
 
     def interrupt_unfinished_adaptations(self, plant_id: str | None = None) -> list[int]:
         """Mark adaptations left mid-way (by a stopped controller) ``interrupted``; returns their ids."""

@@ -198,6 +198,17 @@ class UnknownPlantError(LookupError):
         super().__init__(f"plant {plant_id!r} is not known to the controller")
 
 
+class PlantLimitError(RuntimeError):
+    """A new plant past ``settings.max_plants``: this controller serves no more plants."""
+
+    def __init__(self, plant_id: str, limit: int) -> None:
+        self.plant_id = plant_id
+        self.limit = limit
+        super().__init__(
+            f"plant {plant_id!r} refused: this controller serves at most {limit} plants (FTC_MAX_PLANTS)"
+        )
+
+
 # ============================================================================================ outbox
 class IdRef:
     """An id that the database assigns later: provisional (negative) until the outbox has written it."""
@@ -1589,6 +1600,7 @@ class ControllerHub:
         """The controller of ``plant_id``; a new plant starts on the nominal policy (when ``create``).
 
         :raises UnknownPlantError: when the plant is unknown and ``create`` is False
+        :raises PlantLimitError: when it is new and the controller already serves ``settings.max_plants``
         """
         with self._lock:
             controller = self._plants.get(plant_id)
@@ -1596,6 +1608,8 @@ class ControllerHub:
                 return controller
             if not create:
                 raise UnknownPlantError(plant_id)
+            if len(self._plants) >= self.settings.max_plants:
+                raise PlantLimitError(plant_id, self.settings.max_plants)
             nominal = self.nominal_policy_id
             actor = self._actors.get(nominal) if nominal is not None else None
             controller = PlantController(self, plant_id, IdRef(nominal), actor)

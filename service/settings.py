@@ -43,6 +43,9 @@ class Settings(BaseSettings):
         description="Standard deviation (m) of the level sensors, as fault identification assumes it.",
     )
     max_body_bytes: int = 65_536
+    max_plants: int = Field(
+        default=1_000, ge=1, description="Most plants one controller serves; a new plant past it gets a 409."
+    )
     log_level: str = "INFO"
     log_format: LogFormat = Field(
         default=LogFormat.TEXT, description="Log lines as text, or one JSON object per line (production)."

@@ -21,7 +21,7 @@ from library_store.errors import (
     FaultSpecInvalidError,
     PolicyNotFoundError,
 )
-from service.controller import TRANSIENT_DB_ERRORS, SeqOutOfOrderError, UnknownPlantError
+from service.controller import TRANSIENT_DB_ERRORS, PlantLimitError, SeqOutOfOrderError, UnknownPlantError
 from simulator.faults import FaultSpecError
 
 logger = logging.getLogger(__name__)
@@ -47,6 +47,10 @@ async def _seq_out_of_order(_: Request, exc: Exception) -> JSONResponse:
     return JSONResponse(
         field_problem(["body", "seq"], str(exc), "seq_out_of_order"), status.HTTP_409_CONFLICT
     )
+
+
+async def _plant_limit(_: Request, exc: Exception) -> JSONResponse:
+    return JSONResponse({"detail": str(exc)}, status.HTTP_409_CONFLICT)
 
 
 async def _not_found(_: Request, exc: Exception) -> JSONResponse:
@@ -86,6 +90,7 @@ def install_error_handlers(app: FastAPI) -> None:
     app.add_exception_handler(RequestValidationError, _invalid_request)
     app.add_exception_handler(SeqOutOfOrderError, _seq_out_of_order)
     app.add_exception_handler(UnknownPlantError, _not_found)
+    app.add_exception_handler(PlantLimitError, _plant_limit)
     app.add_exception_handler(PolicyNotFoundError, _not_found)
     app.add_exception_handler(AdaptationNotFoundError, _not_found)
     app.add_exception_handler(FaultSpecError, _fault_spec)

@@ -33,6 +33,9 @@ MAX_INT = 2**63 - 1
 #: Largest library id (policies, adaptations): their columns are 32-bit integers on PostgreSQL, and a
 #: larger id in a query is a database error there, not "not found".
 MAX_ID = 2**31 - 1
+#: List routes answer a page at a time: this many entries unless ``limit`` says otherwise, at most MAX_PAGE.
+DEFAULT_PAGE = 100
+MAX_PAGE = 1_000
 
 PLANT_ID_PATTERN = r"^[A-Za-z0-9_.:-]{1,64}$"
 
@@ -217,9 +220,13 @@ class PlantOut(BaseModel):
 
 
 class PlantList(BaseModel):
-    """Every plant the controller knows."""
+    """One page of the plants the controller knows, in plant-id order."""
 
     plants: list[PlantOut]
+    total: int = Field(description="How many plants the controller knows in all.")
+    next_after: str | None = Field(
+        default=None, description="Pass as `after` for the next page; null on the last page."
+    )
 
 
 class Problem(BaseModel):
@@ -261,6 +268,9 @@ class PolicyList(BaseModel):
     """Policies matching the filters, newest last."""
 
     policies: list[PolicyOut]
+    next_after_id: int | None = Field(
+        default=None, description="Pass as `after_id` for the next page; null on the last page."
+    )
 
 
 class IdentificationOut(BaseModel):
@@ -340,6 +350,9 @@ class AdaptationList(BaseModel):
     """Adaptations matching the filters."""
 
     adaptations: list[AdaptationOut]
+    next_after_id: int | None = Field(
+        default=None, description="Pass as `after_id` for the next page; null on the last page."
+    )
 
 
 # ------------------------------------------------------------------------------------- the dashboard

@@ -7,7 +7,15 @@ from typing import Annotated
 from fastapi import APIRouter, Path, Query
 
 from service.api.deps import StoreDep
-from service.api.schemas import MAX_ID, PLANT_ID_PATTERN, AdaptationList, AdaptationOut, Problem
+from service.api.schemas import (
+    DEFAULT_PAGE,
+    MAX_ID,
+    MAX_PAGE,
+    PLANT_ID_PATTERN,
+    AdaptationList,
+    AdaptationOut,
+    Problem,
+)
 
 router = APIRouter(prefix="/adaptations", tags=["adaptations"])
 
@@ -17,10 +25,18 @@ def list_adaptations(
     store: StoreDep,
     plant_id: Annotated[str | None, Query(pattern=PLANT_ID_PATTERN)] = None,
     status: Annotated[str | None, Query(max_length=16)] = None,
+    limit: Annotated[int, Query(ge=1, le=MAX_PAGE, description="Most adaptations in a page.")] = DEFAULT_PAGE,
+    after_id: Annotated[
+        int | None, Query(ge=0, le=MAX_ID, description="Start after this id (`next_after_id`).")
+    ] = None,
 ) -> AdaptationList:
-    """List adaptations, optionally of one plant or in one state."""
-    records = store.list_adaptations(plant_id=plant_id, status=status)
-    return AdaptationList(adaptations=[AdaptationOut.model_validate(record) for record in records])
+    """List adaptations, optionally of one plant or in one state, oldest first."""
+    records = store.list_adaptations(plant_id=plant_id, status=status, after_id=after_id, limit=limit + 1)
+    page = records[:limit]
+    return AdaptationList(
+        adaptations=[AdaptationOut.model_validate(record) for record in page],
+        next_after_id=page[-1].id if len(records) > limit else None,
+    )
 
 
 @router.get(

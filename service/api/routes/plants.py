@@ -2,13 +2,24 @@
 
 from __future__ import annotations
 
+import bisect
 import json
+from typing import Annotated
 
-from fastapi import APIRouter, Response
+from fastapi import APIRouter, Query, Response
 from starlette.concurrency import run_in_threadpool
 
 from service.api.deps import HubDep, PlantIdPath
-from service.api.schemas import PlantList, PlantOut, Problem, StepIn, StepOut
+from service.api.schemas import (
+    DEFAULT_PAGE,
+    MAX_PAGE,
+    PLANT_ID_PATTERN,
+    PlantList,
+    PlantOut,
+    Problem,
+    StepIn,
+    StepOut,
+)
 from service.controller import ControllerHub, StepReply, StepRequest
 
 router = APIRouter(prefix="/plants", tags=["plants"])
@@ -77,12 +88,22 @@ async def step(plant_id: PlantIdPath, body: StepIn, hub: HubDep) -> Response:
 
 
 @router.get("", response_model=PlantList)
-def list_plants(hub: HubDep) -> PlantList:
-    """List every plant the controller knows, with its state."""
+def list_plants(
+    hub: HubDep,
+    limit: Annotated[int, Query(ge=1, le=MAX_PAGE, description="Most plants in this page.")] = DEFAULT_PAGE,
+    after: Annotated[
+        str | None, Query(pattern=PLANT_ID_PATTERN, description="Start after this plant id (`next_after`).")
+    ] = None,
+) -> PlantList:
+    """List the plants the controller knows, with their state, a page at a time in plant-id order."""
+    plant_ids = hub.plants()
+    start = bisect.bisect_right(plant_ids, after) if after is not None else 0
+    page = plant_ids[start : start + limit]
+    more = start + limit < len(plant_ids)
     return PlantList(
-        plants=[
-            PlantOut.model_validate(hub.get(plant_id, create=False).snapshot()) for plant_id in hub.plants()
-        ]
+        plants=[PlantOut.model_validate(hub.get(plant_id, create=False).snapshot()) for plant_id in page],
+        total=len(plant_ids),
+        next_after=page[-1] if more and page else None,
     )
 
 

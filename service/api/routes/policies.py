@@ -8,7 +8,7 @@ from fastapi import APIRouter, HTTPException, Path, Query, Request, Response, st
 from starlette.concurrency import run_in_threadpool
 
 from service.api.deps import StoreDep
-from service.api.schemas import MAX_ID, PolicyList, PolicyOut, Problem
+from service.api.schemas import DEFAULT_PAGE, MAX_ID, MAX_PAGE, PolicyList, PolicyOut, Problem
 from simulator.faults import FaultSpecError, parse_fault
 
 router = APIRouter(prefix="/policies", tags=["policies"])
@@ -24,10 +24,21 @@ def list_policies(
     category: Annotated[str | None, Query(max_length=64)] = None,
     status: PolicyStatus | None = None,
     parent_id: Annotated[int | None, Query(ge=1, le=MAX_ID)] = None,
+    limit: Annotated[int, Query(ge=1, le=MAX_PAGE, description="Most policies in this page.")] = DEFAULT_PAGE,
+    after_id: Annotated[
+        int | None, Query(ge=0, le=MAX_ID, description="Start after this policy id (`next_after_id`).")
+    ] = None,
 ) -> PolicyList:
-    """List the library's policies, optionally filtered by fault, category, status or parent."""
-    records = store.list_policies(fault_key=fault_key, category=category, status=status, parent_id=parent_id)
-    return PolicyList(policies=[PolicyOut.model_validate(record) for record in records])
+    """List the library's policies, optionally filtered by fault, category, status or parent; oldest first."""
+    records = store.list_policies(
+        fault_key=fault_key, category=category, status=status, parent_id=parent_id, after_id=after_id,
+        limit=limit + 1,
+    )
+    page = records[:limit]
+    return PolicyList(
+        policies=[PolicyOut.model_validate(record) for record in page],
+        next_after_id=page[-1].id if len(records) > limit else None,
+    )
 
 
 #: The multipart form of an upload (what OpenAPI client generators handle): the zip and the same fields.

@@ -20,7 +20,7 @@ from starlette.concurrency import run_in_threadpool
 from service.api.auth import API_KEY_HEADER, key_matches
 from service.api.routes.plants import encode_reply, to_step_request
 from service.api.schemas import PLANT_ID_PATTERN, StepIn
-from service.controller import SeqOutOfOrderError
+from service.controller import PlantLimitError, SeqOutOfOrderError
 
 logger = logging.getLogger(__name__)
 
@@ -28,6 +28,8 @@ router = APIRouter(prefix="/plants", tags=["plants"])
 
 #: WebSocket close code for a refused key (RFC 6455 "policy violation").
 POLICY_VIOLATION = 1008
+#: WebSocket close code for a controller that serves no more plants (its FTC_MAX_PLANTS is reached).
+TRY_AGAIN_LATER = 1013
 _PLANT_ID = re.compile(PLANT_ID_PATTERN)
 
 
@@ -41,9 +43,13 @@ async def stream(websocket: WebSocket, plant_id: str) -> None:
     if _PLANT_ID.fullmatch(plant_id) is None:
         await websocket.close(code=POLICY_VIOLATION, reason="plant_id must match " + PLANT_ID_PATTERN)
         return
-    await websocket.accept()
     hub = app.state.hub
-    controller = hub.get(plant_id)  # a plant seen for the first time starts on the nominal policy now
+    try:
+        controller = hub.get(plant_id)  # a plant seen for the first time starts on the nominal policy now
+    except PlantLimitError as exc:
+        await websocket.close(code=TRY_AGAIN_LATER, reason=str(exc)[:120])
+        return
+    await websocket.accept()
     # A step is a short CPU call, run on the event loop; in lockstep it may run a PPO update, so it goes
     # to the threadpool (as answer_step does for HTTP).
     lockstep: bool = hub.settings.lockstep
