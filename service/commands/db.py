@@ -4,14 +4,15 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
+from typing import Annotated
 
 import typer
 
 app = typer.Typer(no_args_is_help=True, help="Database schema migrations of the policy library.")
 
-_URL_OPTION = typer.Option(
-    None, "--database-url", help="SQLAlchemy URL (default: FTC_DATABASE_URL or SQLite)."
-)
+DatabaseUrlOpt = Annotated[
+    str | None, typer.Option("--database-url", help="SQLAlchemy URL (default: FTC_DATABASE_URL or SQLite).")
+]
 
 
 def _url(url: str | None) -> str:
@@ -41,7 +42,8 @@ def _shown(url: str) -> str:
 
 @app.command()
 def upgrade(
-    revision: str = typer.Argument("head", help="Target revision."), database_url: str | None = _URL_OPTION
+    revision: Annotated[str, typer.Argument(help="Target revision.")] = "head",
+    database_url: DatabaseUrlOpt = None,
 ) -> None:
     """Upgrade the database to REVISION (default: head); a no-op when it is there already."""
     from library_store import migrate
@@ -54,7 +56,7 @@ def upgrade(
 
 
 @app.command()
-def current(database_url: str | None = _URL_OPTION) -> None:
+def current(database_url: DatabaseUrlOpt = None) -> None:
     """Show the database's revision and whether it is at head."""
     from library_store import migrate
 
@@ -68,10 +70,10 @@ def current(database_url: str | None = _URL_OPTION) -> None:
 
 @app.command()
 def downgrade(
-    revision: str = typer.Argument(
-        ..., help='Target revision: "-1" for one step, "base" for an empty schema.'
-    ),
-    database_url: str | None = _URL_OPTION,
+    revision: Annotated[
+        str, typer.Argument(help='Target revision: "-1" for one step, "base" for an empty schema.')
+    ],
+    database_url: DatabaseUrlOpt = None,
 ) -> None:
     """Downgrade the database to REVISION ("base" drops every table of the library)."""
     from library_store import migrate

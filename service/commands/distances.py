@@ -8,18 +8,25 @@ a heat map and embedded in two dimensions with classical MDS, with the fault cat
 from __future__ import annotations
 
 import json
+from enum import StrEnum
 from pathlib import Path
+from typing import Annotated
 
 import typer
 
+from service.vocabulary import DistanceMetric
+
+#: ``--metric``: one of the distances, or ``all`` of them.
+MetricChoice = StrEnum("MetricChoice", {**{m.name: m.value for m in DistanceMetric}, "ALL": "all"})
+
 
 def distances(
-    metric: str = typer.Option("jsd", "--metric", help="jsd | vector-js | cosine | euclidean | l1 | all."),
-    heatmap: Path | None = typer.Option(None, "--heatmap", help="Write the heat map (figure 4) here (PNG)."),
-    mds: Path | None = typer.Option(None, "--mds", help="Write the MDS embedding (figure 5) here (PNG)."),
-    steps: int = typer.Option(500, "--steps", min=1, help="Buffer length (nominal policy, nominal plant)."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the buffer's episodes and action sampling."),
-    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
+    metric: Annotated[MetricChoice, typer.Option(help="The distance, or all of them.")] = MetricChoice.JSD,
+    heatmap: Annotated[Path | None, typer.Option(help="Write the heat map (figure 4) here (PNG).")] = None,
+    mds: Annotated[Path | None, typer.Option(help="Write the MDS embedding (figure 5) here (PNG).")] = None,
+    steps: Annotated[int, typer.Option(min=1, help="Buffer length (nominal policy, nominal plant).")] = 500,
+    seed: Annotated[int, typer.Option(help="Seed of the buffer's episodes and action sampling.")] = 0,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
 ) -> None:
     """Pairwise distances between the library's policies, with figures."""
     from library_store import LibraryError, LibraryStore
@@ -33,10 +40,7 @@ def distances(
         plot_mds,
     )
 
-    metrics = list(METRICS) if metric == "all" else [metric]
-    if any(m not in METRICS for m in metrics):
-        typer.echo(f"error: --metric must be one of {', '.join(METRICS)} or all, got {metric!r}", err=True)
-        raise typer.Exit(code=2)
+    metrics = list(METRICS) if metric == "all" else [metric.value]
     try:
         with LibraryStore.open() as store:
             records = store.list_policies(status="active")

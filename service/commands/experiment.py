@@ -15,6 +15,8 @@ from typing import Annotated
 
 import typer
 
+from service.vocabulary import Engine
+
 app = typer.Typer(no_args_is_help=True, help="Reproduce the paper's experiments (tables 2/3, figures 4/5).")
 
 logger = logging.getLogger(__name__)
@@ -54,8 +56,8 @@ PlantsOpt = Annotated[
 ]
 HorizonOpt = Annotated[int, typer.Option("--mpc-horizon", min=1, help="MPC look-ahead in steps.")]
 EngineOpt = Annotated[
-    str,
-    typer.Option("--engine", help="Learning runs: 'cohort' (many at once) or 'sb3' (one learn() each)."),
+    Engine,
+    typer.Option(help="Learning runs: 'cohort' (many at once) or 'sb3' (one learn() each)."),
 ]
 CohortOpt = Annotated[int, typer.Option("--cohort-size", min=1, help="Runs per cohort (cohort engine).")]
 ProgressOpt = Annotated[bool, typer.Option("--progress/--no-progress", help="Show progress bars.")]
@@ -131,7 +133,7 @@ def _run(
     mpc_horizon: int,
     plants: int,
     progress: bool,
-    engine: str = "cohort",
+    engine: Engine = Engine.COHORT,
     cohort_size: int = 32,
 ) -> None:
     from service.reuse.experiments import ExperimentConfig, ExperimentPlan, run_experiment, write_report
@@ -145,7 +147,7 @@ def _run(
         _fail(f"unknown scorer(s) {given}; known: {', '.join(sorted(SCORERS))}")
     try:
         config = ExperimentConfig(budget=steps, buffer_steps=buffer_steps, mpc_horizon=mpc_horizon,
-                                  plants=plants, engine=engine)
+                                  plants=plants, engine=engine.value)
         plan = ExperimentPlan(
             splits=splits,
             seeds=tuple(range(seeds)),
@@ -186,7 +188,7 @@ def _command(splits: tuple[str, ...]):
         mpc_horizon: HorizonOpt = 10,
         plants: PlantsOpt = 0,
         progress: ProgressOpt = True,
-        engine: EngineOpt = "cohort",
+        engine: EngineOpt = Engine.COHORT,
         cohort_size: CohortOpt = 32,
     ) -> None:
         _run(splits, seeds, steps, scorers, workers, ray_address, out, categories, targets, buffer_steps,

@@ -11,7 +11,7 @@ import json
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, TypeVar
+from typing import TYPE_CHECKING, Annotated, Any, TypeVar
 
 import typer
 
@@ -22,7 +22,8 @@ app = typer.Typer(no_args_is_help=True, help="The policy library: list, show, ex
 
 T = TypeVar("T")
 
-_JSON_OPTION = typer.Option(False, "--json", help="Print JSON instead of a table.")
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")]
+PolicyIdArg = Annotated[int, typer.Argument(help="Policy id.")]
 
 
 def _fail(message: str) -> typer.Exit:
@@ -82,10 +83,12 @@ def _echo_json(value: Any) -> None:
 
 @app.command("ls")
 def list_policies(
-    as_json: bool = _JSON_OPTION,
-    status: str | None = typer.Option(None, help="Only policies with this status (active, retired)."),
-    category: str | None = typer.Option(None, help="Only policies for faults of this category."),
-    fault: str | None = typer.Option(None, "--fault", help="Only policies for this fault (any fault spec)."),
+    as_json: JsonOpt = False,
+    status: Annotated[
+        str | None, typer.Option(help="Only policies with this status (active, retired, checkpoint).")
+    ] = None,
+    category: Annotated[str | None, typer.Option(help="Only policies for faults of this category.")] = None,
+    fault: Annotated[str | None, typer.Option(help="Only policies for this fault (any fault spec).")] = None,
 ) -> None:
     """List policies: id, name, fault, parent, status, created, size, mean return."""
 
@@ -106,7 +109,7 @@ def list_policies(
 
 
 @app.command()
-def show(policy_id: int = typer.Argument(..., help="Policy id."), as_json: bool = _JSON_OPTION) -> None:
+def show(policy_id: PolicyIdArg, as_json: JsonOpt = False) -> None:
     """Show everything recorded about one policy, and its lineage."""
 
     def action(store: LibraryStore) -> tuple[PolicyRecord, list[PolicyRecord]]:
@@ -126,8 +129,8 @@ def show(policy_id: int = typer.Argument(..., help="Policy id."), as_json: bool 
 
 @app.command()
 def export(
-    policy_id: int = typer.Argument(..., help="Policy id."),
-    output: Path = typer.Option(..., "-o", "--output", help="Where to write the SB3 zip."),
+    policy_id: PolicyIdArg,
+    output: Annotated[Path, typer.Option("-o", "--output", help="Where to write the SB3 zip.")],
 ) -> None:
     """Write a policy's SB3 zip (checked against its sha256), which PPO.load opens."""
     content = _run(lambda store: store.load_artifact(policy_id))
@@ -138,12 +141,10 @@ def export(
 
 @app.command("import")
 def import_policy(
-    path: Path = typer.Argument(..., help="An SB3 PPO zip for FuelTanks-v0."),
-    fault: str = typer.Option(
-        ..., "--fault", help="The fault it was learned for: catalogue name, index, JSON."
-    ),
-    name: str | None = typer.Option(None, "--name", help="Policy name (default: the file's stem)."),
-    parent: int | None = typer.Option(None, "--parent", help="Id of the policy it was derived from."),
+    path: Annotated[Path, typer.Argument(help="An SB3 PPO zip for FuelTanks-v0.")],
+    fault: Annotated[str, typer.Option(help="The fault it was learned for: catalogue name, index, JSON.")],
+    name: Annotated[str | None, typer.Option(help="Policy name (default: the file's stem).")] = None,
+    parent: Annotated[int | None, typer.Option(help="Id of the policy it was derived from.")] = None,
 ) -> None:
     """Import an SB3 PPO zip; it is validated (SB3 PPO, FuelTanks-v0 spaces) before anything is written."""
     if not path.is_file():
@@ -158,7 +159,7 @@ def import_policy(
 
 
 @app.command()
-def retire(policy_id: int = typer.Argument(..., help="Policy id.")) -> None:
+def retire(policy_id: PolicyIdArg) -> None:
     """Retire a policy: it is no longer a candidate, but stays in the library for lineage."""
     record = _run(lambda store: store.retire_policy(policy_id))
     typer.echo(f"policy {record.id} ({record.name} v{record.version}) retired")

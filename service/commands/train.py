@@ -12,9 +12,11 @@ interrupted run keeps every finished policy and leaves nothing half-written.
 from __future__ import annotations
 
 import time
-from typing import Any
+from typing import Annotated, Any
 
 import typer
+
+from service.vocabulary import Engine
 
 
 def _parse_seeds(seed: int, seeds: str | None) -> list[int]:
@@ -42,31 +44,32 @@ def _existing(store: Any, fault_key: str, seed: int, config_hash: str) -> Any:
 
 
 def train(
-    faults: str = typer.Option("all", "--faults", help="'all', a category (valves50) or a list (0,5,9)."),
-    steps: int | None = typer.Option(None, "--steps", min=500, help="PPO steps per policy (default: tuned)."),
-    seed: int = typer.Option(0, "--seed", help="Seed of each run (resets and PPO randomness)."),
-    seeds: str | None = typer.Option(None, "--seeds", help="Several seeds, e.g. 0,1,2 (overrides --seed)."),
-    workers: int = typer.Option(2, "--workers", min=1, help="Local worker processes."),
-    ray_address: str | None = typer.Option(
-        None, "--ray-address", help="Run on Ray: 'auto', 'local' (a fresh local instance) or an address."
-    ),
-    force: bool = typer.Option(False, "--force", help="Train again even when the library has the policy."),
-    engine: str = typer.Option(
-        "cohort", "--engine", help="'cohort': each worker's runs in lockstep (fast); 'sb3': one learn() each."
-    ),
+    faults: Annotated[str, typer.Option(help="'all', a category (valves50) or a list (0,5,9).")] = "all",
+    steps: Annotated[
+        int | None, typer.Option(min=500, help="PPO steps per policy (default: tuned).")
+    ] = None,
+    seed: Annotated[int, typer.Option(help="Seed of each run (resets and PPO randomness).")] = 0,
+    seeds: Annotated[str | None, typer.Option(help="Several seeds, e.g. 0,1,2 (overrides --seed).")] = None,
+    workers: Annotated[int, typer.Option(min=1, help="Local worker processes.")] = 2,
+    ray_address: Annotated[
+        str | None, typer.Option(help="Run on Ray: 'auto', 'local' (a fresh local instance) or an address.")
+    ] = None,
+    force: Annotated[
+        bool, typer.Option("--force", help="Train again even when the library has the policy.")
+    ] = False,
+    engine: Annotated[
+        Engine, typer.Option(help="'cohort': each worker's runs in lockstep (fast); 'sb3': one learn() each.")
+    ] = Engine.COHORT,
 ) -> None:
     """Train the nominal policy and one policy per fault, and store them in the library."""
     from library_store import LibraryError, LibraryStore
-    from service.reuse.training import ENGINES, PPO_CONFIG, TrainJob, library_faults, train_many
+    from service.reuse.training import PPO_CONFIG, TrainJob, library_faults, train_many
 
     try:
         fault_list = library_faults(faults)
     except ValueError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(code=2) from None
-    if engine not in ENGINES:
-        typer.echo(f"error: --engine must be one of {', '.join(ENGINES)}, got {engine!r}", err=True)
-        raise typer.Exit(code=2)
     budget = int(steps if steps is not None else PPO_CONFIG["total_steps"])
     seed_list = _parse_seeds(seed, seeds)
     try:
@@ -79,7 +82,7 @@ def train(
     with store:
         for fault in fault_list:
             for s in seed_list:
-                job = TrainJob(fault=fault.to_dict(), seed=s, steps=budget, engine=engine)
+                job = TrainJob(fault=fault.to_dict(), seed=s, steps=budget, engine=engine.value)
                 found = None if force else _existing(store, fault.key, s, job.config_hash)
                 if found is not None:
                     typer.echo(f"skip  {fault.name:<12} seed {s}: policy {found.id} already in the library")

@@ -31,13 +31,14 @@ from torch.nn import functional as F
 
 from service.reuse.buffer import TransitionBuffer
 from service.reuse.scorers import PolicyStack
+from service.vocabulary import DistanceMetric
 from simulator.plotting import pyplot
 
 #: The 64 joint valve patterns, one per row (valve 0 first; itertools.product order).
 VALVE_PATTERNS = np.array(list(itertools.product((0, 1), repeat=6)), dtype=np.float64)
 
-VECTOR_METRICS = ("vector-js", "cosine", "euclidean", "l1")
-METRICS = ("jsd", *VECTOR_METRICS)
+VECTOR_METRICS = tuple(m.value for m in DistanceMetric if m is not DistanceMetric.JSD)
+METRICS = tuple(m.value for m in DistanceMetric)
 
 
 def joint_log_probabilities(logits: np.ndarray | torch.Tensor) -> np.ndarray:

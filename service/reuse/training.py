@@ -103,6 +103,7 @@ from service.reuse.ppo import (  # noqa: F401 - the one configuration, re-export
     make_ppo,
     scale_reward,
 )
+from service.vocabulary import Engine
 
 logger = logging.getLogger(__name__)
 
@@ -113,7 +114,7 @@ EVAL_EPISODES = 10
 VALIDATION_SEED = 20_000
 #: How library runs are computed: ``cohort`` trains many runs in lockstep (service/reuse/cohort.py, the
 #: default: several times the throughput), ``sb3`` one Stable-Baselines3 ``learn()`` per run.
-ENGINES = ("cohort", "sb3")
+ENGINES = tuple(Engine)
 
 
 def _act_batch(controller: Any, levels: np.ndarray, deterministic: bool) -> np.ndarray:

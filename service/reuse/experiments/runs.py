@@ -12,10 +12,11 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 from service.reuse.ppo import PPO_CONFIG
+from service.vocabulary import Engine
 from simulator.reward import COMPONENTS  # noqa: F401 - the reward components the runs record
 
 CACHE_SCHEMA = 1
-ENGINES = ("cohort", "sb3")
+ENGINES = tuple(Engine)
 RULES = ("closed", "random", "mpc")
 RUN_KINDS = ("buffer", "finetune", "vanilla", "scratch", "rule", "zero-shot")
 #: PPO_CONFIG keys that do not affect any run of the F-matrix (library training only; it never calls

@@ -1,0 +1,27 @@
+"""Names the service's parts agree on, as string enums (light: no torch, so the CLI imports it freely).
+
+A ``StrEnum`` member is equal to its string, so JSON, settings and database values stay plain strings.
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+
+
+class Engine(StrEnum):
+    """How PPO learning runs are computed (library training, the F-matrix)."""
+
+    #: many runs step and update together as batched tensors (service/reuse/cohort.py): the default
+    COHORT = "cohort"
+    #: one Stable-Baselines3 ``learn()`` per run
+    SB3 = "sb3"
+
+
+class DistanceMetric(StrEnum):
+    """Policy distances (service/reuse/distances.py; figures 4 and 5 of the paper)."""
+
+    JSD = "jsd"
+    VECTOR_JS = "vector-js"
+    COSINE = "cosine"
+    EUCLIDEAN = "euclidean"
+    L1 = "l1"
