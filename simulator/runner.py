@@ -156,6 +156,9 @@ class PlantRunResult:
     diagnosis_steps: list[int] = field(default_factory=list)
     adaptation_ids: list[int] = field(default_factory=list)
     adaptation_done_step: int | None = None
+    #: The controller's record of each adaptation (``GET /v1/adaptations/{id}``) at the end of the run,
+    #: identification included; those the controller could not give are missing.
+    adaptations: dict[int, dict[str, Any]] = field(default_factory=dict)
 
     @property
     def steps(self) -> int:
@@ -493,6 +496,20 @@ class PlantRunner:
             return False
         return str(adaptation.get("status")) in ADAPTATION_FINAL_STATUSES
 
+    def _fetch_adaptations(self) -> None:
+        """Keep the controller's final record of each adaptation in the result (best effort)."""
+        for adaptation_id in self.result.adaptation_ids:
+            if self._adaptations_unsupported:
+                return
+            try:
+                self.result.adaptations[adaptation_id] = self.client.adaptation(adaptation_id)
+            except ControllerRejectedError:
+                self._adaptations_unsupported = True
+            except ControllerUnavailableError as exc:
+                self.log.warning(
+                    "plant %s: adaptation %d not fetched (%s)", self.plant_id, adaptation_id, exc
+                )
+
     def _message(
         self,
         episode: int,
@@ -688,6 +705,8 @@ class PlantRunner:
                     self.stop.wait(pause)
         if self._pending and not self.stop.is_set():
             self._deliver_diagnoses(step)
+        if not self.stop.is_set():
+            self._fetch_adaptations()
         self.log.info(
             "plant %s: run ended after %d steps (%d on the fallback)",
             self.plant_id,

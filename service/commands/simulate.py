@@ -412,6 +412,32 @@ def _run_with_controller(
         typer.echo(f"figure written to {path}")
 
 
+def format_identification_line(identification: dict[str, Any] | None) -> str | None:
+    """One line on what the controller identified (its adaptation record's ``identification``)."""
+    if not identification:
+        return None
+    if identification.get("error"):
+        return f"identification failed: {identification['error']}"
+    try:
+        fault = parse_fault(identification.get("fault"))
+        described = fault.describe()
+    except (FaultSpecError, TypeError, ValueError):
+        described = str(identification.get("fault"))
+    explained = identification.get("explained")
+    verdicts = [
+        {True: "explained by the fault family", False: "NOT explained by the fault family"}.get(
+            explained, "explained: unknown"
+        )
+    ]
+    agrees = identification.get("diagnosis_agrees")
+    if agrees is not None:
+        verdicts.append("the diagnosis agrees" if agrees else "the data CONTRADICT the diagnosis")
+    unidentified = identification.get("unidentified") or []
+    if unidentified:
+        verdicts.append(f"{len(unidentified)} parameters not excited")
+    return f"identified {described} ({'; '.join(verdicts)})"
+
+
 def format_run_summary(result: Any) -> str:
     """What a controller-driven run of one plant did: each episode's return and where it lies relative
     to the fault, then the whole episodes before the fault, right after it and after the adaptation."""
@@ -429,6 +455,10 @@ def format_run_summary(result: Any) -> str:
             f"adaptation {', '.join(map(str, result.adaptation_ids)) or '-'}"
             + (f", finished at step {done}" if done is not None else "")
         )
+    for adaptation_id, adaptation in getattr(result, "adaptations", {}).items():
+        line = format_identification_line(adaptation.get("identification"))
+        if line:
+            lines.append(f"  adaptation {adaptation_id}: {line}")
     header = ["episode", "steps", "phase", "return", "fallback", "mode at end"]
     rows = [
         [str(e.episode), str(e.steps), e.phase, f"{e.episode_return:.3f}", str(e.fallback_steps)]

@@ -94,3 +94,25 @@ def test_bad_input_is_one_line_and_exit_2(leak_csv: Path, tmp_path: Path) -> Non
         writer.writeheader()
         writer.writerows(rows + [{**row, "plant_id": "p2"} for row in rows])
     assert "several plants (standalone, p2)" in _one_error(["--telemetry", str(fleet)])
+
+
+def test_the_flight_summary_line_of_an_identification_record(leak_csv: Path) -> None:
+    """``ftc simulate --controller`` prints the controller's identification record in one line; the record
+    here is the real one (identify's to_dict through JSON, as the API sends it)."""
+    import numpy as np
+
+    from service.reuse.buffer import TransitionBuffer
+    from service.reuse.identification import identify as run_identification
+    from simulator.telemetry import read_transitions
+
+    got = read_transitions(leak_csv, to_step=150)
+    buffer = TransitionBuffer.from_arrays(
+        got.levels, got.valves, got.rewards, got.next_levels, got.dones, np.zeros(len(got)), got.supplied
+    )
+    record = json.loads(json.dumps(run_identification(buffer, parse_fault("leaks-2")).to_dict()))
+    line = simulate.format_identification_line(record)
+    assert line is not None and line.startswith("identified leak 0.005 m^3/s in tank 0 (")
+    assert "explained by the fault family" in line and "CONTRADICT the diagnosis" in line
+    failed = simulate.format_identification_line({"error": "buffer empty"})
+    assert failed == "identification failed: buffer empty"
+    assert simulate.format_identification_line(None) is None

@@ -8,6 +8,7 @@ consolidates, the telemetry and the figure are written, and a controller restart
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -116,6 +117,20 @@ def test_scenario_fault_diagnosis_and_adaptation_happen(controller: LiveServer, 
     assert consolidated["parent_id"] == adaptation["chosen_policy_id"]
     # after consolidation the steps were answered by the consolidated policy
     assert rows[-1]["policy_id"] == str(adaptation["resulting_policy_id"])
+    # the summary prints what the controller identified from its buffer
+    (line,) = [line for line in output.splitlines() if line.startswith("  adaptation 1: ")]
+    assert "identified leak" in line and "tank 0" in line, output
+
+    # the same identification offline, on the flight's CSV from the fault on
+    offline = subprocess.run(
+        [sys.executable, "-m", "service.cli", "identify", "--telemetry", str(telemetry), "--from-step", "60",
+         "--to-step", "160", "--diagnosis", "leaks-1", "--json"],
+        capture_output=True, text=True, timeout=120, check=False,
+    )
+    assert offline.returncode == 0, offline.stderr
+    answer = json.loads(offline.stdout)
+    assert [(c["kind"], c["tanks"]) for c in answer["fault"]["components"]] == [("leak", [0])]
+    assert answer["diagnosis_agrees"] is True
 
 
 @pytest.mark.parametrize("transport", ["http", "ws"])
