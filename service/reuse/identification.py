@@ -23,9 +23,11 @@ is above zero -- so a plain descent from the nominal point gets stuck):
    addition is significant; present parameters whose removal is not significant are pruned. The start
    with the lower penalised cost wins.
 3. **Excitation.** Each parameter is scanned over a uniform grid of its range with the others at the
-   estimate; a parameter for which most of its range fits the data as well as the estimate (a pump
-   that never had to supply, a valve never closed while another was open, a leak in an empty tank) is
-   reported *unidentified*: nominal in the point estimate, uniform over its range in the posterior.
+   estimate; a parameter for which the nominal value and most of its range fit the data as well as
+   the estimate (a pump that never had to supply, a valve never closed while another was open, a leak
+   in an empty tank) is reported *unidentified*: nominal in the point estimate, uniform over its
+   range in the posterior. A parameter whose nominal value does not fit is identified even when its
+   magnitude is poorly determined (its posterior is then wide).
 4. **Posterior.** For each identified parameter, a 1-D conditional likelihood ``exp(-chi2 / 2)`` on a
    grid around the estimate (and the coarse grid) with the others fixed; samples are drawn from these
    independently (correlations between parameters are ignored: an approximation, stated here).
@@ -71,7 +73,15 @@ _SEARCH_GRIDS = (
     np.array([0.0005, 0.001, 0.002, 0.004, 0.006, 0.008, 0.01, 0.02, 0.05, 0.1]),  # leak
     np.array([0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.8, 0.9]),  # pump
 )
+_PAIR_GRID = np.array([0.05, 0.1, 0.25, 0.5, 0.75, 1.0])
 _SCAN_POINTS = 11
+#: Relative moves (of a parameter's distance from nominal) tried by the refinement's line search.
+_POLISH_MOVES = np.array([-3e-2, -1e-2, -3e-3, -1e-3, -3e-4, -1e-4, 1e-4, 3e-4, 1e-3, 3e-3, 1e-2, 3e-2])
+_POLISH_ROUNDS = 4
+#: Finite-difference step of the refinement's Jacobian, relative to each parameter's scale.
+_FD_STEP = 1e-4
+#: A refinement near the noise level stops when an iteration lowers the chi-square by less than this.
+_REFINE_TOLERANCE = 1e-2
 
 
 def _block(p: int) -> int:
@@ -102,11 +112,13 @@ class IdentificationSettings:
     :param explain_atol: absolute excess (m) still explained (covers rounding at zero noise)
     :param residual_floor: smallest residual scale (m) of the chi-square (keeps zero noise finite)
     :param refine_iterations: Levenberg-Marquardt iterations per refinement
+    :param screen_stride: steps between window starts when screening candidates (fewer windows)
+    :param tries: best screened candidates refined per search round before the search stops
     """
 
     sensor_noise: float = 0.0
     posterior_samples: int = 64
-    window: int = 10
+    window: int = 20
     stride: int = 10
     significance: float = 16.0
     max_parameters: int = 8
@@ -115,6 +127,8 @@ class IdentificationSettings:
     explain_atol: float = 1e-6
     residual_floor: float = 1e-6
     refine_iterations: int = 25
+    screen_stride: int = 20
+    tries: int = 3
 
     def __post_init__(self) -> None:
         if self.sensor_noise < 0 or not np.isfinite(self.sensor_noise):
@@ -320,6 +334,10 @@ class _Predictor:
         self.w = windows
         self.variance = 2.0 * sigma**2 + floor**2
         self.evaluations = 0
+        #: observations per transition-scale chi-square (its expected value at the truth)
+        self.observations = float(
+            (windows.level_mask.sum() * N_TANKS + windows.supply_mask.sum()) / windows.overlap
+        )
 
     def residuals(self, thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Level residuals (C, k, M, 6) and supply residuals (C, k, M), zero where masked."""
@@ -363,20 +381,17 @@ class _Predictor:
 # --------------------------------------------------------------------------------------------------
 
 
-def _refine(
-    pred: _Predictor, theta: np.ndarray, active: list[int], iterations: int
+def _levenberg_marquardt(
+    pred: _Predictor, theta: np.ndarray, idx: np.ndarray, iterations: int
 ) -> tuple[np.ndarray, float]:
-    """Bounded Levenberg-Marquardt on the active parameters; returns (theta, chi2)."""
-    theta = theta.copy()
-    if not active:
-        return theta, float(pred.chi2(theta[None])[0])
-    idx = np.array(active)
+    """Bounded LM on ``theta[idx]``; the Jacobian (forward differences) and the trial steps of several
+    dampings are each one batched evaluation."""
     scale = SCALE[idx]
     lam = 1e-3
     base = pred.vector(theta[None])[0]
     cost = float(base @ base)
     for _ in range(iterations):
-        h = 1e-6 * scale
+        h = _FD_STEP * scale
         step_dir = np.where(theta[idx] + h > UPPER[idx], -h, h)
         probes = np.repeat(theta[None], len(idx), axis=0)
         probes[np.arange(len(idx)), idx] += step_dir
@@ -385,11 +400,11 @@ def _refine(
         hess = jac.T @ jac
         diag = np.diag(hess).copy()
         diag[diag <= 0] = 1.0
-        lams = lam * np.array([0.01, 1.0, 100.0, 1e4])
+        lams = np.concatenate([[0.0], lam * np.array([0.01, 1.0, 100.0, 1e4])])
         trials = np.repeat(theta[None], len(lams), axis=0)
         for r, lm in enumerate(lams):
             try:
-                delta = np.linalg.solve(hess + lm * np.diag(diag), -g)
+                delta = np.linalg.lstsq(hess + lm * np.diag(diag), -g, rcond=None)[0]
             except np.linalg.LinAlgError:
                 delta = np.zeros(len(idx))
             trials[r, idx] = np.clip(theta[idx] + delta, LOWER[idx], UPPER[idx])
@@ -400,7 +415,9 @@ def _refine(
             improvement = cost - costs[best]
             theta, base, cost = trials[best], vectors[best], float(costs[best])
             lam = max(lams[best] / 10.0, 1e-9)
-            if improvement <= 1e-12 * max(cost, 1e-300) or cost < 1e-20:
+            # converged, or (near the noise level) no longer moving the chi-square measurably
+            noisy_fit = cost > 0.1 * pred.observations
+            if improvement <= 1e-12 * cost or cost < 1e-20 or (noisy_fit and improvement < _REFINE_TOLERANCE):
                 break
         else:
             lam = lams[-1] * 10.0
@@ -409,34 +426,94 @@ def _refine(
     return theta, cost
 
 
-def _greedy(
-    pred: _Predictor, start: np.ndarray, settings: IdentificationSettings
+def _refine(
+    pred: _Predictor, theta: np.ndarray, active: list[int], iterations: int
 ) -> tuple[np.ndarray, float]:
-    """Forward selection with joint refinement, then pruning; returns (theta, chi2)."""
+    """Refine the active parameters jointly; returns (theta, chi2).
+
+    Levenberg-Marquardt, then a batched line search of small relative moves of each parameter, which
+    crosses the small discontinuities of the multi-step prediction (a tank that empties one step
+    earlier, a tie between sources) where LM stalls; LM again after every accepted move.
+    """
+    theta = theta.copy()
+    if not active:
+        return theta, float(pred.chi2(theta[None])[0])
+    idx = np.array(active)
+    theta, cost = _levenberg_marquardt(pred, theta, idx, iterations)
+    for _ in range(_POLISH_ROUNDS):
+        if cost < 1e-20:
+            break
+        trials = []
+        for p in idx:
+            span = max(abs(theta[p] - NOMINAL_THETA[p]), 0.01 * SCALE[p])
+            for f in _POLISH_MOVES:
+                trial = theta.copy()
+                trial[p] = np.clip(theta[p] + f * span, LOWER[p], UPPER[p])
+                trials.append(trial)
+        costs = pred.chi2(np.array(trials))
+        best = int(np.argmin(costs))
+        if costs[best] >= cost - max(_REFINE_TOLERANCE, 1e-9 * cost):
+            break
+        theta, cost = _levenberg_marquardt(pred, trials[best], idx, iterations)
+    return theta, cost
+
+
+def _candidates(theta: np.ndarray, active: list[int]) -> tuple[np.ndarray, list[tuple[int, ...]]]:
+    """Every absent parameter at every search-grid value, and every pair of absent stuck valves at a
+    common opening (two stuck valves are needed for any flow while all others are closed)."""
+    rows, labels = [], []
+    for p in range(N_PARAMETERS):
+        if p in active:
+            continue
+        for v in _search_grid(p):
+            trial = theta.copy()
+            trial[p] = v
+            rows.append(trial)
+            labels.append((p,))
+    free_valves = [p for p in range(N_TANKS) if p not in active]
+    for i, p in enumerate(free_valves):
+        for q in free_valves[i + 1 :]:
+            for v in _PAIR_GRID:
+                trial = theta.copy()
+                trial[[p, q]] = v
+                rows.append(trial)
+                labels.append((p, q))
+    return np.array(rows), labels
+
+
+def _greedy(
+    pred: _Predictor, screen: _Predictor, start: np.ndarray, settings: IdentificationSettings
+) -> tuple[np.ndarray, float]:
+    """Forward selection with joint refinement, then pruning; returns (theta, chi2).
+
+    Candidates are screened on ``screen`` (fewer windows); the best few are refined on ``pred`` and
+    the first whose refined chi2 drops by ``significance`` is kept.
+    """
     tau = settings.significance
     theta = start.copy()
     active = [p for p in range(N_PARAMETERS) if theta[p] != NOMINAL_THETA[p]]
     theta, cost = _refine(pred, theta, active, settings.refine_iterations)
     while len(active) < settings.max_parameters:
-        candidates, labels = [], []
-        for p in range(N_PARAMETERS):
-            if p in active:
+        candidates, labels = _candidates(theta, active)
+        if not len(candidates):
+            break
+        order = np.argsort(screen.chi2(candidates))
+        tried: set[tuple[int, ...]] = set()
+        accepted = False
+        for r in order:
+            if labels[r] in tried:
                 continue
-            for v in _search_grid(p):
-                trial = theta.copy()
-                trial[p] = v
-                candidates.append(trial)
-                labels.append(p)
-        if not candidates:
+            tried.add(labels[r])
+            if len(tried) > settings.tries:
+                break
+            trial_active = active + [p for p in labels[r] if p not in active]
+            new_theta, new_cost = _refine(pred, candidates[r], trial_active, settings.refine_iterations)
+            if cost - new_cost >= tau:
+                theta, cost, active = new_theta, new_cost, trial_active
+                accepted = True
+                break
+        if not accepted:
             break
-        costs = pred.chi2(np.array(candidates))
-        best = int(np.argmin(costs))
-        if cost - costs[best] < tau:
-            break
-        p = labels[best]
-        active.append(p)
-        new_theta, new_cost = _refine(pred, candidates[best], active, settings.refine_iterations)
-        theta, cost = new_theta, new_cost
     # prune: a parameter whose removal costs less than tau goes back to nominal
     changed = True
     while changed and active:
@@ -457,9 +534,10 @@ def _greedy(
 
 
 def _scan(
-    pred: _Predictor, theta: np.ndarray, cost: float
-) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
-    """Per parameter: scan values and chi2 (others at the estimate); also the curvature sigma (18,)."""
+    pred: _Predictor, theta: np.ndarray
+) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray, float]:
+    """Per parameter: scan values and chi2 (others at the estimate); the curvature sigma (18,) and the
+    estimate's own chi2."""
     # curvature from one-sided finite differences
     h = 1e-6 * SCALE
     step_dir = np.where(theta + h > UPPER, -h, h)
@@ -472,8 +550,8 @@ def _scan(
     sigma = np.minimum(sigma, UPPER - LOWER)
     values: list[np.ndarray] = []
     for p in range(N_PARAMETERS):
-        local = theta[p] + sigma[p] * np.array([-4, -3, -2, -1.5, -1, -0.5, 0.5, 1, 1.5, 2, 3, 4])
-        grid = np.concatenate([_scan_grid(p), _search_grid(p), local, [theta[p], NOMINAL_THETA[p]]])
+        local = theta[p] + sigma[p] * np.array([-3, -2, -1, -0.5, 0.5, 1, 2, 3])
+        grid = np.concatenate([_scan_grid(p), local, [theta[p], NOMINAL_THETA[p]]])
         values.append(np.unique(np.clip(grid, LOWER[p], UPPER[p])))
     sizes = [len(v) for v in values]
     trials = np.repeat(theta[None], sum(sizes), axis=0)
@@ -481,17 +559,21 @@ def _scan(
     for p, v in enumerate(values):
         trials[offset : offset + len(v), p] = v
         offset += len(v)
-    costs = pred.chi2(trials)
-    split = np.split(costs, np.cumsum(sizes)[:-1])
-    return values, [np.asarray(s) for s in split], sigma
+    costs = pred.chi2(np.vstack([trials, theta[None]]))
+    split = np.split(costs[:-1], np.cumsum(sizes)[:-1])
+    return values, [np.asarray(s) for s in split], sigma, float(costs[-1])
 
 
 def _conditional(values: np.ndarray, costs: np.ndarray, cost: float) -> tuple[np.ndarray, np.ndarray]:
-    """Piecewise-linear density exp(-(chi2 - min) / 2) on sorted ``values``: (values, cell weights)."""
-    dens = np.exp(-0.5 * np.maximum(costs - min(cost, costs.min()), 0.0))
-    widths = np.diff(values)
-    cells = 0.5 * (dens[:-1] + dens[1:]) * widths
-    return values, cells
+    """The density exp(-(chi2 - min) / 2) on sorted ``values``, with chi2 interpolated linearly on 16
+    sub-cells of each cell (so that a wide cell next to a narrow peak gets no spurious mass):
+    (points, cell masses)."""
+    cells_of = zip(values[:-1], values[1:], strict=True)
+    fine = np.unique(np.concatenate([np.linspace(a, b, 17) for a, b in cells_of]))
+    chi2 = np.interp(fine, values, costs)
+    dens = np.exp(-0.5 * np.maximum(chi2 - min(cost, chi2.min()), 0.0))
+    cells = 0.5 * (dens[:-1] + dens[1:]) * np.diff(fine)
+    return fine, cells
 
 
 def _sample_conditional(
@@ -603,28 +685,40 @@ def identify(
     sigma_noise = settings.sensor_noise
     windows = _windows(buffer, settings.window, settings.stride)
     pred = _Predictor(windows, sigma_noise, settings.residual_floor)
+    screen = _Predictor(
+        _windows(buffer, settings.window, max(settings.screen_stride, settings.stride)),
+        sigma_noise,
+        settings.residual_floor,
+    )
 
     starts = [NOMINAL_THETA.copy()]
     if diagnosis is not None and not diagnosis.is_nominal:
         starts.append(fault_to_theta(diagnosis))
-    best_theta, best_score, best_cost = None, np.inf, np.inf
-    for start in starts:
-        theta, cost = _greedy(pred, start, settings)
+    best_theta, best_score, best_cost = NOMINAL_THETA.copy(), np.inf, np.inf
+
+    def run(start: np.ndarray) -> None:
+        nonlocal best_theta, best_score, best_cost
+        theta, cost = _greedy(pred, screen, start, settings)
         present = sum(_magnitude(p, theta[p]) != NOMINAL_THETA[p] for p in range(N_PARAMETERS))
         score = cost + settings.significance * present
         if score < best_score:
             best_theta, best_score, best_cost = theta, score, cost
-    assert best_theta is not None
+
+    for start in starts:
+        run(start)
     theta, cost = best_theta, best_cost
 
-    values, costs, curvature = _scan(pred, theta, cost)
+    values, costs, curvature, scan_cost = _scan(screen, theta)
     tau = settings.significance
     unidentified_mask = np.zeros(N_PARAMETERS, dtype=bool)
     for p in range(N_PARAMETERS):
         grid = _scan_grid(p)
         on_grid = np.isin(values[p], grid)
-        consistent = (costs[p][on_grid] - cost) < tau
-        unidentified_mask[p] = consistent.mean() >= settings.unidentified_share
+        consistent = (costs[p][on_grid] - scan_cost) < tau
+        nominal_fits = costs[p][values[p] == NOMINAL_THETA[p]][0] - scan_cost < tau
+        # the data may fix a component's presence (nominal does not fit) but hardly its magnitude (a
+        # stuck valve of the fullest tank drains at the sinks' rate): identified, with a wide posterior
+        unidentified_mask[p] = bool(nominal_fits) and consistent.mean() >= settings.unidentified_share
     if np.any(unidentified_mask & (theta != NOMINAL_THETA)):
         theta = theta.copy()
         theta[unidentified_mask] = NOMINAL_THETA[unidentified_mask]
@@ -641,7 +735,7 @@ def identify(
             samples[:, p] = rng.uniform(LOWER[p], UPPER[p], n_samples)
             uncertainty[p] = (UPPER[p] - LOWER[p]) / np.sqrt(12.0)
             continue
-        v, cells = _conditional(values[p], costs[p], cost)
+        v, cells = _conditional(values[p], costs[p], scan_cost)
         samples[:, p] = _sample_conditional(v, cells, n_samples, rng)
         uncertainty[p] = _cell_moments(v, cells)[1]
 

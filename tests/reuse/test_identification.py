@@ -1,0 +1,219 @@
+"""Fault identification: the identified fault, its uncertainty, excitation and the explained verdict.
+
+Buffers come from the real plant: either a random-valve behaviour on any PlantParams (fast; it can also
+fly a plant outside the fault family), or a quickly trained nominal PPO through ``collect_buffer``, as
+the controller collects them (slow). Noisy buffers add the same seeded noise to each measured state,
+so ``next_levels[t] == levels[t+1]`` within an episode still holds.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from service.reuse.buffer import TransitionBuffer, collect_buffer
+from service.reuse.identification import (
+    NOMINAL_THETA,
+    PARAMETER_NAMES,
+    Identification,
+    IdentificationSettings,
+    fault_to_theta,
+    identify,
+    segments,
+    structure,
+)
+from simulator.episode import MAX_EPISODE_STEPS, random_levels, wings_empty
+from simulator.faults import CATALOGUE, parse_fault, random_fault
+from simulator.plant import NOMINAL_PARAMS, PlantParams, step
+from simulator.reward import compute_reward_scalar
+
+NOISE = 0.002
+
+
+def random_valve_buffer(
+    params: PlantParams, steps: int = 500, seed: int = 0, p_open: float = 0.5, closed: bool = False
+) -> TransitionBuffer:
+    """``steps`` transitions of the plant ``params`` under random valves (all closed with ``closed``);
+    episodes reset as the env does (levels H (1 - 0.2 U), termination when a wing is empty, truncation
+    at 300 steps)."""
+    rng = np.random.default_rng(seed)
+    buffer = TransitionBuffer()
+    x = random_levels(rng, params.height)
+    t = 0
+    for _ in range(steps):
+        u = np.zeros(6, dtype=np.int8) if closed else (rng.random(6) < p_open).astype(np.int8)
+        out = step(x, u, params)
+        after = np.array(out.levels)
+        reward, _ = compute_reward_scalar(out.levels, u.tolist(), out.supplied, params)
+        t += 1
+        done = bool(wings_empty(after)) or t >= MAX_EPISODE_STEPS
+        buffer.append(x, u, reward, after, done, 0.0, out.supplied)
+        x = after
+        if done:
+            x, t = random_levels(rng, params.height), 0
+    return buffer
+
+
+def measured(
+    buffer: TransitionBuffer, sigma: float, seed: int = 0, bias: tuple[int, float] | None = None
+) -> TransitionBuffer:
+    """The buffer as noisy (and optionally biased: (tank, metres)) level sensors report it."""
+    rng = np.random.default_rng(seed)
+    levels, next_levels = buffer.levels.copy(), buffer.next_levels.copy()
+    for a, b in segments(buffer):
+        states = np.vstack([buffer.levels[a:b], buffer.next_levels[b - 1 : b]])
+        states = states + rng.normal(0.0, sigma, states.shape) if sigma > 0 else states.copy()
+        if bias is not None:
+            states[:, bias[0]] += bias[1]
+        states = np.clip(states, 0.0, 1.0)
+        levels[a:b], next_levels[a:b] = states[:-1], states[1:]
+    return TransitionBuffer(
+        levels=levels, valves=buffer.valves, rewards=buffer.rewards, next_levels=next_levels,
+        dones=buffer.dones, log_probs=buffer.log_probs, supplied=buffer.supplied,
+    )
+
+
+def excited(ident: Identification) -> np.ndarray:
+    return np.array([name not in ident.unidentified for name in PARAMETER_NAMES])
+
+
+def estimate(ident: Identification) -> np.ndarray:
+    return np.array([ident.estimate[name] for name in PARAMETER_NAMES])
+
+
+def assert_identified(ident: Identification, fault: object, rel: float) -> None:
+    """Same structure as ``fault`` among excited parameters; each excited faulty magnitude within
+    ``rel`` (relative)."""
+    truth = fault_to_theta(parse_fault(fault))
+    mask = excited(ident)
+    assert structure(estimate(ident), mask) == structure(truth, mask), ident.fault.key
+    faulty = mask & (truth != NOMINAL_THETA)
+    error = np.abs(estimate(ident)[faulty] - truth[faulty]) / np.abs(truth[faulty])
+    assert np.all(error <= rel), (ident.fault.key, error)
+
+
+@pytest.mark.parametrize("fault", CATALOGUE[1:], ids=lambda f: f.name)
+def test_every_catalogue_fault_is_identified_exactly_without_noise(fault) -> None:
+    ident = identify(random_valve_buffer(fault.apply(), seed=fault.index))
+    assert ident.fault == fault  # structure and magnitudes (rounded to 5 digits) round-trip
+    assert parse_fault(ident.to_dict()["fault"]) == fault
+    assert ident.explained and ident.diagnosis_agrees is None
+    assert ident.residuals["identified"] < 1e-9 < ident.residuals["nominal"]
+
+
+@pytest.mark.parametrize("seed", [3, 5, 7, 9])
+def test_random_composite_faults_are_identified_without_noise(seed: int) -> None:
+    fault = random_fault(np.random.default_rng(seed))
+    ident = identify(random_valve_buffer(fault.apply(), seed=seed))
+    assert_identified(ident, fault, rel=0.02)
+    assert ident.explained
+
+
+@pytest.mark.parametrize("name", ["leaks-2", "pumps-1", "pumps-3", "valves50-1"])
+def test_faults_are_identified_at_two_millimetre_noise(name: str) -> None:
+    fault = parse_fault(name)
+    buffer = measured(random_valve_buffer(fault.apply(), seed=fault.index), NOISE, seed=fault.index)
+    ident = identify(buffer, settings=IdentificationSettings(sensor_noise=NOISE))
+    assert_identified(ident, fault, rel=0.10)
+    assert ident.explained
+    assert ident.residuals["noise_floor"] == pytest.approx(NOISE * np.sqrt(2.0), rel=0.2)
+    assert ident.noise_estimate == pytest.approx(NOISE, rel=0.2)
+
+
+def test_a_wrong_diagnosis_is_contradicted_and_a_right_one_confirmed() -> None:
+    truth = parse_fault({"kind": "leak", "tanks": [2], "magnitude": 0.005})
+    buffer = random_valve_buffer(truth.apply(), seed=11)
+    wrong = identify(buffer, diagnosis=parse_fault({"kind": "leak", "tanks": [0], "magnitude": 0.005}))
+    assert wrong.fault == truth and wrong.diagnosis_agrees is False
+    assert wrong.residuals["diagnosis"] > 100 * max(wrong.residuals["identified"], 1e-12)
+    right = identify(buffer, diagnosis=truth)
+    assert right.fault == truth and right.diagnosis_agrees is True
+    imprecise = identify(buffer, diagnosis={"kind": "leak", "tanks": [2], "magnitude": 0.0055})
+    assert imprecise.diagnosis_agrees is True  # a 10 % off magnitude is imprecise, not wrong
+
+
+def test_without_a_diagnosis_the_diagnosis_fields_are_empty() -> None:
+    ident = identify(random_valve_buffer(CATALOGUE[9].apply(), seed=1))
+    assert ident.diagnosis_agrees is None and ident.residuals["diagnosis"] is None
+    record = ident.to_dict()
+    assert record["diagnosis"] is None and "samples" not in record
+
+
+@pytest.mark.parametrize("sigma", [0.0, NOISE])
+def test_out_of_family_data_is_flagged_unexplained(sigma: float) -> None:
+    settings = IdentificationSettings(sensor_noise=sigma)
+    clean = random_valve_buffer(NOMINAL_PARAMS, seed=5)
+    biased = identify(measured(clean, sigma, seed=5, bias=(1, 0.01)), settings=settings)
+    assert not biased.explained
+    half_open = NOMINAL_PARAMS.replace(vmax=np.array([1.0, 1.0, 0.5, 1.0, 1.0, 1.0]))
+    throttled = identify(measured(random_valve_buffer(half_open, seed=6), sigma, seed=6), settings=settings)
+    assert not throttled.explained
+    in_family = identify(measured(random_valve_buffer(CATALOGUE[2].apply(), seed=7), sigma, seed=7),
+                         settings=settings)
+    assert in_family.explained
+
+
+def test_parameters_the_buffer_did_not_excite_are_unidentified_not_guessed() -> None:
+    fault = parse_fault({"kind": "valve_stuck", "tanks": [1, 4], "magnitude": 0.3})
+    settings = IdentificationSettings(posterior_samples=400)
+    ident = identify(random_valve_buffer(fault.apply(), seed=2, closed=True), settings=settings)
+    # valves never commanded open: the stuck pair still exchanges fuel, so it is identified
+    assert ident.fault == fault
+    closed_all = identify(random_valve_buffer(NOMINAL_PARAMS, seed=2, closed=True), settings=settings)
+    # all valves closed on the nominal plant: one stuck valve alone moves no fuel, so no single vmin is
+    # excited, and each one's posterior is uniform over [0, 1]
+    for tank in range(6):
+        name = f"vmin_{tank}"
+        assert name in closed_all.unidentified
+        assert closed_all.estimate[name] == 0.0
+        assert closed_all.uncertainty[name] == pytest.approx(1 / np.sqrt(12))
+        column = closed_all.samples[:, PARAMETER_NAMES.index(name)]
+        assert 0.0 <= column.min() and column.max() <= 1.0 and column.std() == pytest.approx(0.29, abs=0.03)
+    assert closed_all.fault.is_nominal
+
+
+def test_posterior_samples_concentrate_on_an_identified_leak() -> None:
+    fault = CATALOGUE[10]
+    buffer = measured(random_valve_buffer(fault.apply(), seed=3), NOISE, seed=3)
+    ident = identify(buffer, settings=IdentificationSettings(sensor_noise=NOISE), seed=1)
+    assert ident.samples.shape == (64, len(PARAMETER_NAMES))
+    leak = ident.samples[:, PARAMETER_NAMES.index("leak_1")]
+    assert abs(leak.mean() - 0.005) < 3 * ident.uncertainty["leak_1"] + 1e-4
+    assert 0 < ident.uncertainty["leak_1"] < 0.0005
+    plants = ident.posterior_params(8, seed=2)
+    assert len(plants) == 8 and all(isinstance(p, PlantParams) for p in plants)
+    assert all(np.any(np.isclose(leak, p.leak[1], rtol=0, atol=1e-15)) for p in plants)
+    assert len({float(p.leak[1]) for p in plants}) == 8  # drawn without replacement
+
+
+def test_an_empty_buffer_is_refused() -> None:
+    with pytest.raises(ValueError, match="empty"):
+        identify(TransitionBuffer())
+
+
+# ------------------------------------------------------------------------------------------------
+# As the controller collects it: a (quickly trained) nominal PPO, actions sampled
+# ------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def nominal_ppo():
+    from service.reuse.ppo import make_ppo
+    from simulator.env import FuelTanksVecEnv
+
+    model = make_ppo(FuelTanksVecEnv(4, seed=0), seed=0)
+    model.learn(2000)
+    return model
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("spec", ["leaks-1", "pumps-4", "valves25-1", "composite"])
+def test_faults_are_identified_from_a_ppo_buffer(nominal_ppo, spec: str) -> None:
+    fault = random_fault(np.random.default_rng(21)) if spec == "composite" else parse_fault(spec)
+    buffer = collect_buffer(nominal_ppo, fault, steps=500, seed=4)
+    ident = identify(buffer)
+    assert_identified(ident, fault, rel=0.02)
+    assert ident.explained
+    noisy = identify(measured(buffer, NOISE, seed=4), settings=IdentificationSettings(sensor_noise=NOISE))
+    assert_identified(noisy, fault, rel=0.15)
+    assert noisy.explained
