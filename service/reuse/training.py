@@ -1,75 +1,27 @@
-"""The one PPO configuration, library training and evaluation (method.md, "PPO settings").
+"""Library training and evaluation with the one PPO configuration (method.md, "PPO settings").
 
 Everything that learns a policy -- the library (``ftc train``), online fine-tuning after a fault, the
-experiments -- builds its PPO with :func:`make_ppo` from :data:`PPO_CONFIG`, so there is exactly one
-configuration. What the paper fixes is kept: separate 6-96-96 tanh actor and
-critic, Adam, gamma 0.99, clip 0.2, entropy 0.01, Monte-Carlo returns (``gae_lambda`` 1), 500 environment
-steps per update and 10 epochs over them. What it leaves to the implementation was tuned once on the
-nominal plant (benchmarks/tune_ppo.py; figures in the README), and explains why the paper's settings at
-40,000 steps do not beat all-valves-closed:
+experiments -- builds its PPO with :func:`make_ppo` from :data:`PPO_CONFIG` (both defined in
+:mod:`service.reuse.ppo` and re-exported here), so there is exactly one configuration: the paper's
+6-96-96 tanh actor and critic, Adam, gamma 0.99, clip 0.2, entropy 0.01, Monte-Carlo returns, 500
+steps per update and 10 epochs, plus what the paper leaves open (reward scale 0.01, 10 plants x 50
+steps per rollout, lr 1e-3, 200,000 steps, closed-by-default valves, checkpoint selection, 2
+restarts). docs/training.md describes the settings; docs/tuning.md records why each has its value.
 
-- ``reward_scale``: every reward is multiplied by :data:`REWARD_SCALE` before PPO sees it (in training
-  *and* in online fine-tuning: :func:`scale_reward`). The plant pays about 1.6 per step, so unscaled
-  discounted returns are ~100: the critic's squared error then dominates the joint loss and SB3's global
-  gradient-norm clip (0.5) shrinks the actor's share of the gradient to almost nothing (one seed of the
-  sweep at lr 3e-4 collapsed to 344; lifting the clip instead returned 380-440). A constant factor changes no
-  optimal policy, and advantages are normalised per minibatch anyway.
-- the rollout layout ``n_envs x n_steps`` = 10 x 50 = 500 (the batched FuelTanksVecEnv): ten plants per
-  update see ten initial states instead of two, the returns are bootstrapped after 50 steps (less
-  variance than whole-episode returns), and it runs about twice as many env-steps/s as one env.
-- the budget ``total_steps`` = 200,000 (the paper's 40,000 is the reference). The gain over closed
-  valves comes from rare, coordinated pairs of open valves (one transfer needs two open valves; the
-  model-predictive reference opens valves on about 1 % of the steps), whose benefit -- wings that run
-  dry together, a centred load -- shows tens of steps later. Six independent Bernoulli valves first
-  learn "closed" (every single opening only costs activity) and only then the pairs: at 40,000 steps 8
-  of the 17 library policies were still below a rule baseline; at 100,000, 15 of 17 (nominal and
-  valves25-1 within about a point of closed valves); at 200,000, 17 of 17 for seed 0 and 16 of 17 for
-  seed 1 (valves25-1: 483.8 against 485.4). On the nominal plant, 7 of 8 seeds beat closed valves at
-  200,000 steps, with the selected checkpoint late (120,000-200,000): learning there is slow, not stuck.
-- entropy: 0.01 is kept; 0.05-0.1 kept the valves random for longer and ended below closed valves.
-- ``initial_open_probability`` = 0.08, "closed by default": SB3 starts each Bernoulli valve at p = 1/2
-  (random valves, which pay activity), so PPO first spends updates unlearning "open".
-  :func:`closed_by_default` sets the actor's output bias to logit(0.08) (its weights keep SB3's
-  orthogonal gain 0.01), so the untrained policy's deterministic action is all valves closed and
-  exploration is occasional openings. Only freshly built policies get it; loaded weights replace it.
-  The entropy bonus pulls p back towards 1/2 (the mean open probability was 0.1-0.35 after 100,000
-  steps); with ``ent_coef`` 0 or a lower learning rate (5e-4) the policies collapsed to closed valves
-  (leaks-1 stayed at 297.6, closed), so 0.01 stays. On its own the prior fixed 1 of the 5 faults that
-  failed at 100,000 steps (valves25-1: 489.1 against closed 485.4; nominal 481.4, valves25-4 475.3,
-  valves50-2 452.3, valves50-4 470.4 still failed).
-- checkpoint selection, ``select_every`` = 5,000 steps: the return of a policy wanders by +-10 between
-  updates (valves50-2: 471.8 at 60,000 steps, 452.3 at 100,000), so training keeps the weights with the
-  best deterministic return on ``select_episodes`` = 10 validation episodes (seeds from
-  :data:`VALIDATION_SEED`, disjoint from the evaluation episodes; the untrained policy is not a
-  candidate). With the prior, it fixed valves25-4 (486.5), valves50-2 (479.7) and valves50-4 (475.6).
-  Nominal and valves25-1 remain within a few points of closed valves and seed-sensitive (nominal
-  483.6 / 485.0 / 487.8 for seeds 0 / 1 / 2, against 485.0 closed): on them closed valves are
-  near-optimal and the gain is a few rare openings.
-- ``restarts`` = 2: each library policy is the better of two runs (seeds ``seed`` and
-  :func:`restart_seed`) by the return of its selected checkpoint on the validation episodes -- model
-  selection on data the evaluation never sees. On faults where closed valves are near-optimal one
-  seed in a few stays a point below them (above), and a second run costs little with the cohort engine.
-- Earlier measurements that led here (benchmarks/library_quality.py, seed 0, 10 evaluation episodes,
-  --workers 2, 100,000 steps): 15 of 17 with the prior and the selection (12 of 17 without), 16 of 17
-  with ``--set ent_coef=0.005`` (margins too small for one seed to decide, so the paper's 0.01 stays)
-  and 16 of 17 with four restarts (nominal 484.8 against 485.0).
-
-Engines: library runs are computed by default as one :class:`~service.reuse.cohort.PPOCohort` per
-worker (``engine="cohort"``): SB3's algorithm with a run axis, checked update for update against SB3's
-``PPO.train()`` and several times the throughput of one ``learn()`` per run; ``engine="sb3"`` keeps
-one SB3 ``learn()`` per run (:func:`train_policy`). Both keep the configuration above; the cohort's
-random numbers come from its own per-run streams, so the two engines give different (equally
-distributed) runs for the same seed, and the library's configuration hash tells them apart.
-
-Evaluation (:func:`evaluate`) is deterministic: a valve is open when the policy's Bernoulli probability
-exceeds 1/2 (SB3's ``deterministic=True``), the same for every fault, over seeded episodes shared by all
-controllers compared (learned policies and the rules of :mod:`service.reuse.rules`).
-
-Library training runs one cohort per worker process (``concurrent.futures`` with the spawn start
-method, ``torch.set_num_threads(1)`` in each; with the sb3 engine one process per policy) or, with a
-Ray address, one Ray task per cohort (:func:`train_many`). Workers return the policy as SB3 zip
-bytes; only the parent writes to the library, one transaction per policy, so an interrupted run
-leaves no half-written policy.
+- :func:`train_policy` trains one policy with SB3's ``learn()``; :func:`train_cohort` trains several
+  (fault, seed) runs at once as one :class:`~service.reuse.cohort.PPOCohort`. Both keep the weights of
+  the best checkpoint on ``select_episodes`` validation episodes (seeds from :data:`VALIDATION_SEED`,
+  disjoint from the evaluation's :data:`EVAL_SEED`); with ``restarts`` > 1 each result is the best of
+  that many runs (seeds :func:`restart_seed`) on the same episodes. Results are ``(PPO, summary)``.
+- :func:`train_many` runs :class:`TrainJob` s (``engine="cohort"``, the default, or ``"sb3"``) on local
+  worker processes (spawn start method, one torch thread each) or, with a Ray address, one Ray task per
+  cohort. Workers return SB3 zip bytes; only the caller writes to the library, one
+  transaction per policy, so an interrupted run leaves no half-written policy.
+- The two engines give different, equally distributed runs for the same seed (the cohort draws from its
+  own per-run streams); the configuration hash tells them apart.
+- :func:`evaluate` is deterministic (a valve is open when its Bernoulli probability exceeds 1/2, as
+  SB3's ``deterministic=True``) over seeded episodes shared by every controller compared, learned
+  policies and the rules of :mod:`service.reuse.rules` alike.
 """
 
 from __future__ import annotations
