@@ -1,17 +1,14 @@
 """A cohort of independent PPO learners advanced in lockstep: many runs for the price of a few.
 
-Training a library (17 policies) or building the F-matrix of the experiments (hundreds of fine-tuning
-runs) with one Stable-Baselines3 ``learn()`` per run spends most of its time in Python overhead on tiny
-tensors: a 6-96-96 MLP evaluated for ten plants at a time, then fifty minibatch steps of 100 samples. A
-:class:`PPOCohort` runs R such learners at once. Each run keeps its own weights, Adam moments, plants,
-random streams, rollout and minibatch order; only the arithmetic is shared, as batched matrix products
-over a leading run axis (``torch.baddbmm``), with one :class:`~simulator.vector.PlantBatch` of
-``R * n_envs`` plants underneath.
+:class:`PPOCohort` runs R PPO learners at once (:class:`CohortRun`: a fault, a seed and optional starting
+weights). Each run keeps its own weights, Adam moments, plants, random streams, rollout and minibatch
+order; only the arithmetic is shared, as batched matrix products over a leading run axis, over one
+:class:`~simulator.vector.PlantBatch` of ``R * n_envs`` plants. Library training and the experiments use
+it by default (docs/training.md; throughput in docs/performance.md).
 
-It is the one PPO configuration (:data:`service.reuse.ppo.PPO_CONFIG`) and SB3's PPO algorithm,
-written out once for a run axis; tests/reuse/test_cohort.py checks one update against SB3's own
-``PPO.train()`` on the same rollout and minibatch order (parameters agree to float32 rounding). Per run,
-as in SB3's ``collect_rollouts`` and ``train``:
+It is the one PPO configuration (:data:`service.reuse.ppo.PPO_CONFIG`) and SB3's PPO algorithm, written
+out once for a run axis; tests/reuse/test_cohort.py checks one update against SB3's own ``PPO.train()``
+on the same rollout and minibatch order. Per run, as in SB3's ``collect_rollouts`` and ``train``:
 
 - actions are sampled from the actor's Bernoulli valves; a time-limit truncation adds
   ``gamma * V(terminal levels)`` to the reward (SB3 issue #633); rewards are scaled by ``reward_scale``;
@@ -19,8 +16,8 @@ as in SB3's ``collect_rollouts`` and ``train``:
 - ``n_epochs`` passes over a fresh permutation of the rollout (flattened plant-major, as SB3's
   ``swap_and_flatten``) in minibatches of ``batch_size``; advantages normalised per minibatch (unbiased
   std + 1e-8); clipped surrogate, unclipped value MSE, entropy bonus; the gradient norm clipped *per run*
-  to ``max_grad_norm`` (``clip_grad_norm_`` on that run's parameters alone); Adam (eps 1e-5), which is
-  elementwise, so one optimiser over the stacked weights is R independent ones.
+  to ``max_grad_norm``; Adam (eps 1e-5), which is elementwise, so one optimiser over the stacked weights
+  is R independent ones.
 
 What differs from R separate SB3 runs is only where random numbers come from: each run draws its action
 samples, minibatch orders and fresh initial weights from its own generators, seeded from the run's seed,
