@@ -7,15 +7,12 @@ level of each tank in metres, the action the commanded valve state (1 = open).
 Two implementations of the same dynamics live here:
 
 * :func:`step_batch` advances N plants at once, each with its own parameters (numpy, batch axis first
-  in its interface, no Python loop over the batch). Internally it works on (6, N) arrays with the tanks
-  in feed order (2, 3, 1, 4, 0, 5), so that each stage of the engine-feed schedule is one contiguous
-  (2, N) block, and on per-thread scratch arrays reused across calls (fresh temporaries of this size
-  cost more in page faults than the arithmetic). Training and the vector environments use it.
-* :func:`step` advances one plant with plain Python floats. The single environment uses it because a
-  numpy call costs more than the whole six-tank arithmetic. It performs the same floating-point
-  operations in the same order as :func:`step_batch`, so both give the same bits; the tests check this
-  step for step on random faults and valves. (Bit equality matters: source tanks are those exactly at
-  the conduit's level, so a one-ulp difference could change which tank a tie draws from.)
+  in its interface, no Python loop over the batch; internally (6, N) arrays in feed order and reused
+  per-thread scratch arrays, see docs/simulator.md). Training and the vector environments use it.
+* :func:`step` advances one plant with plain Python floats; the single environment uses it. It performs
+  the same floating-point operations in the same order as :func:`step_batch`, so both give the same
+  bits (tested step for step on random faults and valves). Bit equality matters: source tanks are those
+  exactly at the conduit's level, so a one-ulp difference could change which tank a tie draws from.
 
 Choices the spec leaves open (a careful process engineer's reading, written down here):
 

@@ -1,9 +1,11 @@
 """The paper's evaluation (tables 2 and 3, figures 4 and 5) with seeds, intervals and extra baselines.
 
-Modules: :mod:`.metrics` (pure functions on per-step curves), :mod:`.protocol` (splits and trials),
-:mod:`.fmatrix` (the cached fine-tuning runs and their
-execution on local processes or Ray), :mod:`.evaluation` (methods from the F-matrix and the scorers),
-:mod:`.pipeline` (one experiment end to end) and :mod:`.report` (markdown, figures, JSON).
+What ``ftc experiment`` runs; docs/experiments.md says how to run it, docs/results/ holds the committed
+report. Modules: :mod:`.protocol` (splits and trials), :mod:`.runs` (the experiment configuration and
+what identifies a run), :mod:`.fmatrix` (the cached fine-tuning runs and their execution on local
+processes or Ray), :mod:`.cohort_runs` (the same runs computed as PPO cohorts, the default engine),
+:mod:`.metrics` (pure functions on per-step curves), :mod:`.evaluation` (methods from the F-matrix and
+the scorers), :mod:`.pipeline` (one experiment end to end) and :mod:`.report` (markdown, figures, JSON).
 """
 
 from service.reuse.experiments.fmatrix import ExperimentConfig, PolicySet, Run, RunCache
