@@ -1,0 +1,249 @@
+"""Fault identification over random composite faults and the catalogue, at noise 0 and 2 mm.
+
+For each fault (``--faults`` random composite faults drawn with ``random_fault`` from seed ``--seed``,
+plus the 16 catalogue faults) a ``--steps`` buffer is collected on the true plant by the behaviour
+(``random``: each valve open with probability 1/2, as the tests' fast behaviour; ``ppo``: a quickly
+trained nominal PPO, sampling, through ``collect_buffer`` as the controller does), sensor noise is
+added consistently to the measured levels, and :func:`~service.reuse.identification.identify` runs on
+it. Printed per noise level:
+
+- exact structure: the share of faults whose set of non-nominal (kind, tank), among the parameters the
+  identification reports excited, equals the truth's among the same;
+- relative error of each excited faulty magnitude (median, 90th percentile);
+- share of faulty parameters flagged unidentified; share of faults explained;
+- out-of-family flagged: the share of ``--out-of-family`` buffers per kind (a 0.01 m bias on one level
+  sensor; one valve whose maximum opening is 0.5) reported unexplained;
+- wall time per identification (median, p90).
+
+With ``--twin`` (needs a library: ``--data-dir`` of a trained FTC_DATA_DIR) every active library policy
+is rolled out deterministically on the twin (the point estimate, and ``--posterior`` samples) and on the
+true plant from the same 10 seeded starts, on the catalogue faults and ``--twin-faults`` random ones at
+noise 0.002; the relative gap of the mean returns is printed.
+
+    .venv/bin/python benchmarks/bench_identify.py [--faults 100] [--noise 0,0.002] [--twin --data-dir D]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from service.reuse.buffer import TransitionBuffer, collect_buffer  # noqa: E402
+from service.reuse.identification import (  # noqa: E402
+    NOMINAL_THETA,
+    PARAMETER_NAMES,
+    IdentificationSettings,
+    fault_to_theta,
+    identify,
+    segments,
+    structure,
+)
+from simulator.episode import MAX_EPISODE_STEPS, random_levels, wings_empty  # noqa: E402
+from simulator.faults import CATALOGUE, Fault, random_fault  # noqa: E402
+from simulator.plant import NOMINAL_PARAMS, PlantParams, step  # noqa: E402
+
+
+def random_valve_buffer(params: PlantParams, steps: int, seed: int) -> TransitionBuffer:
+    """Random valves (p = 1/2) on ``params``, episodes as the env runs them."""
+    rng = np.random.default_rng(seed)
+    buffer = TransitionBuffer()
+    x = random_levels(rng, params.height)
+    t = 0
+    for _ in range(steps):
+        u = (rng.random(6) < 0.5).astype(np.int8)
+        out = step(x, u, params)
+        after = np.array(out.levels)
+        t += 1
+        done = bool(wings_empty(after)) or t >= MAX_EPISODE_STEPS
+        buffer.append(x, u, 0.0, after, done, 0.0, out.supplied)
+        x = after
+        if done:
+            x, t = random_levels(rng, params.height), 0
+    return buffer
+
+
+def measured(
+    buffer: TransitionBuffer, sigma: float, seed: int, bias: tuple[int, float] | None = None
+) -> TransitionBuffer:
+    """Noisy (and optionally biased) level sensors, consistent between levels and next_levels."""
+    rng = np.random.default_rng(seed)
+    levels, next_levels = buffer.levels.copy(), buffer.next_levels.copy()
+    for a, b in segments(buffer):
+        states = np.vstack([buffer.levels[a:b], buffer.next_levels[b - 1 : b]])
+        if sigma > 0:
+            states = states + rng.normal(0.0, sigma, states.shape)
+        if bias is not None:
+            states[:, bias[0]] += bias[1]
+        states = np.clip(states, 0.0, 1.0)
+        levels[a:b], next_levels[a:b] = states[:-1], states[1:]
+    return TransitionBuffer(
+        levels=levels, valves=buffer.valves, rewards=buffer.rewards, next_levels=next_levels,
+        dones=buffer.dones, log_probs=buffer.log_probs, supplied=buffer.supplied,
+    )
+
+
+def _pct(values: list[float], q: float) -> float:
+    return float(np.percentile(values, q)) if values else float("nan")
+
+
+def run_noise(faults: list[Fault], sigma: float, args: argparse.Namespace, behaviour) -> dict:
+    settings = IdentificationSettings(sensor_noise=sigma)
+    exact, explained, walls, errors = 0, 0, [], []
+    faulty_params, flagged = 0, 0
+    failures = []
+    for i, fault in enumerate(faults):
+        buffer = measured(behaviour(fault.apply(), fault, i), sigma, seed=1000 + i)
+        began = time.perf_counter()
+        ident = identify(buffer, settings=settings, seed=i)
+        walls.append(time.perf_counter() - began)
+        truth = fault_to_theta(fault)
+        est = np.array([ident.estimate[n] for n in PARAMETER_NAMES])
+        excited = np.array([n not in ident.unidentified for n in PARAMETER_NAMES])
+        if structure(est, excited) == structure(truth, excited):
+            exact += 1
+        else:
+            failures.append(f"{fault.key} -> {ident.fault.key}")
+        explained += ident.explained
+        faulty = truth != NOMINAL_THETA
+        faulty_params += int(faulty.sum())
+        flagged += int((faulty & ~excited).sum())
+        for p in np.flatnonzero(faulty & excited):
+            errors.append(abs(est[p] - truth[p]) / abs(truth[p]))
+    n = len(faults)
+    return {
+        "n": n, "exact": exact / n, "explained": explained / n,
+        "err_median": _pct(errors, 50), "err_p90": _pct(errors, 90),
+        "unidentified": flagged / max(faulty_params, 1),
+        "wall_median": statistics.median(walls), "wall_p90": _pct(walls, 90),
+        "failures": failures,
+    }
+
+
+def run_out_of_family(sigma: float, count: int, args: argparse.Namespace) -> dict:
+    settings = IdentificationSettings(sensor_noise=sigma)
+    flagged = {"bias": 0, "vmax": 0}
+    for i in range(count):
+        rng = np.random.default_rng(50_000 + i)
+        base = random_fault(rng) if i % 2 else CATALOGUE[0]
+        tank = int(rng.integers(6))
+        clean = random_valve_buffer(base.apply(), args.steps, seed=60_000 + i)
+        biased = measured(clean, sigma, seed=70_000 + i, bias=(tank, 0.01))
+        flagged["bias"] += not identify(biased, settings=settings).explained
+        vmax = np.ones(6)
+        vmax[tank] = 0.5
+        plant = base.apply(NOMINAL_PARAMS.replace(vmax=vmax))
+        throttled = measured(random_valve_buffer(plant, args.steps, 80_000 + i), sigma, seed=90_000 + i)
+        flagged["vmax"] += not identify(throttled, settings=settings).explained
+    return {k: v / count for k, v in flagged.items()}
+
+
+def run_twin(args: argparse.Namespace) -> None:
+    from library_store.store import LibraryStore
+    from service.reuse.twin import Twin, start_levels
+
+    os.environ["FTC_DATA_DIR"] = args.data_dir
+    store = LibraryStore.open(check_schema=False)
+    records = store.list_policies(status="active")
+    models = [store.load_policy(r.id) for r in records]
+    names = [f"{r.id}:{r.name}" for r in records]
+    print(f"\ntwin check: {len(models)} active policies of {args.data_dir}: {', '.join(names)}")
+    sigma = args.twin_noise
+    settings = IdentificationSettings(sensor_noise=sigma)
+    rng = np.random.default_rng(args.seed + 1)
+    faults = list(CATALOGUE[1:]) + [random_fault(rng) for _ in range(args.twin_faults)]
+    starts = start_levels(range(args.episodes))
+    gaps_point, gaps_post = [], []
+    worst = []
+    for i, fault in enumerate(faults):
+        clean = random_valve_buffer(fault.apply(), args.steps, seed=20_000 + i)
+        buffer = measured(clean, sigma, seed=30_000 + i)
+        ident = identify(buffer, settings=settings, seed=i)
+        true = Twin.from_fault(fault).returns(models, starts).mean(axis=(1, 2))
+        point = Twin.from_identification(ident, samples=0).returns(models, starts).mean(axis=(1, 2))
+        posterior = Twin.from_identification(ident, samples=args.posterior, seed=i)
+        post = posterior.returns(models, starts).mean(axis=(1, 2))
+        gp = np.abs(point - true) / np.abs(true)
+        gq = np.abs(post - true) / np.abs(true)
+        gaps_point.extend(gp.tolist())
+        gaps_post.extend(gq.tolist())
+        worst.append((float(gp.max()), fault.key))
+    worst.sort(reverse=True)
+    for label, gaps in (("point estimate", gaps_point), (f"posterior ({args.posterior} samples)", gaps_post)):
+        gaps_a = np.array(gaps)
+        print(
+            f"  {label:28s} |mean return twin - true| / true, {len(faults)} faults x {len(models)} policies: "
+            f"median {np.median(gaps_a):.4f}, p90 {np.percentile(gaps_a, 90):.4f}, max {gaps_a.max():.4f}, "
+            f"share within 2 %: {np.mean(gaps_a <= 0.02):.3f}"
+        )
+    print("  worst point-estimate gaps:", "; ".join(f"{k} {g:.3f}" for g, k in worst[:3]))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--faults", type=int, default=100, help="random composite faults")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--noise", default="0,0.002", help="comma-separated sensor noise levels (m)")
+    parser.add_argument("--steps", type=int, default=500)
+    parser.add_argument("--behaviour", choices=("random", "ppo"), default="random")
+    parser.add_argument("--ppo-steps", type=int, default=4000, help="training of the ppo behaviour")
+    parser.add_argument("--out-of-family", type=int, default=20, help="buffers per out-of-family kind")
+    parser.add_argument("--twin", action="store_true", help="the twin-vs-true-plant return check")
+    parser.add_argument("--data-dir", default=".ftc", help="FTC_DATA_DIR of the library (--twin)")
+    parser.add_argument("--twin-faults", type=int, default=50)
+    parser.add_argument("--twin-noise", type=float, default=0.002)
+    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--posterior", type=int, default=8)
+    parser.add_argument("--only-twin", action="store_true")
+    args = parser.parse_args()
+
+    load = os.getloadavg()
+    print(f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}, {os.cpu_count()} cores (shared machine)")
+    if not args.only_twin:
+        rng = np.random.default_rng(args.seed)
+        faults = [random_fault(rng) for _ in range(args.faults)] + list(CATALOGUE[1:])
+        if args.behaviour == "ppo":
+            from service.reuse.ppo import make_ppo
+            from simulator.env import FuelTanksVecEnv
+
+            model = make_ppo(FuelTanksVecEnv(4, seed=0), seed=0)
+            model.learn(args.ppo_steps)
+
+            def behaviour(params, fault, i):
+                return collect_buffer(model, fault, steps=args.steps, seed=i)
+        else:
+            def behaviour(params, fault, i):
+                return random_valve_buffer(params, args.steps, seed=i)
+        print(
+            f"{args.faults} random composite faults (seed {args.seed}) + 16 catalogue faults, "
+            f"{args.steps}-step buffers, behaviour {args.behaviour}"
+        )
+        for sigma in (float(s) for s in args.noise.split(",")):
+            r = run_noise(faults, sigma, args, behaviour)
+            oof = run_out_of_family(sigma, args.out_of_family, args) if args.out_of_family else {}
+            print(
+                f"noise {sigma:g} m: exact structure {r['exact']:.3f} | "
+                f"rel. error median {r['err_median']:.4f} "
+                f"p90 {r['err_p90']:.4f} | faulty parameters flagged unidentified {r['unidentified']:.3f} | "
+                f"explained {r['explained']:.3f} | "
+                f"out-of-family flagged: bias {oof.get('bias', float('nan')):.2f}, "
+                f"vmax 0.5 {oof.get('vmax', float('nan')):.2f} ({args.out_of_family} each) | "
+                f"wall median {r['wall_median']:.3f} s, p90 {r['wall_p90']:.3f} s"
+            )
+            for line in r["failures"][:6]:
+                print(f"    structure miss: {line}")
+    if args.twin:
+        run_twin(args)
+    load = os.getloadavg()
+    print(f"load average at the end {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
+
+
+if __name__ == "__main__":
+    main()
