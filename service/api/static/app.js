@@ -66,6 +66,21 @@ function policyLink(id) {
   return el('a', { href: `#/library/${id}`, text: `#${id}` });
 }
 
+// Whether what a node shows must change (links stay clickable while the data stay the same).
+function changed(node, key) {
+  const text = JSON.stringify(key);
+  if (node.dataset.shown === text) return false;
+  node.dataset.shown = text;
+  return true;
+}
+
+// Rebuild a node's children only when what they show changed.
+function show(node, key, build) {
+  if (!changed(node, key)) return;
+  const built = build();
+  node.replaceChildren(...(Array.isArray(built) ? built : [built]));
+}
+
 function every(ms, fn) {
   fn();
   state.timers.push(setInterval(fn, ms));
@@ -211,7 +226,7 @@ function fleetView(root) {
       el('table', { id: 'fleet-table' },
         el('thead', {}, el('tr', {},
           ...['plant', 'mode', 'active policy', 'steps', 'episode so far', 'last return', 'adaptation', 'progress']
-            .map((name) => el('th', { text: name })))),
+            .map((name, index) => el('th', { text: name, class: index >= 3 && index <= 5 ? 'num' : null })))),
         body),
       el('p', { id: 'fleet-empty', class: 'muted', text: 'No plant has stepped yet.' })),
     el('div', { class: 'panel' }, el('h2', { text: 'Adaptations' }), el('div', { id: 'adaptations' })));
@@ -234,22 +249,36 @@ function adaptationProgress(plant) {
 
 function renderFleet(body, plants) {
   $('#fleet-empty').hidden = plants.length > 0;
-  body.replaceChildren(...plants.map((plant) => el('tr', { 'data-plant': plant.plant_id },
-    el('td', {}, el('a', { href: `#/plant/${encodeURIComponent(plant.plant_id)}`, text: plant.plant_id })),
-    el('td', { class: 'mode-cell' }, modeBadge(plant.mode)),
-    el('td', {}, policyLink(plant.active_policy_id)),
-    el('td', { class: 'num', text: plant.steps }),
-    el('td', { class: 'num', text: fmt(plant.current_return, 1) }),
-    el('td', { class: 'num', text: fmt(plant.recent_return, 1) }),
-    el('td', {}, plant.adaptation_id !== null && plant.adaptation_id > 0
-      ? el('a', { href: `#/adaptation/${plant.adaptation_id}`, text: `#${plant.adaptation_id}` }) : '–'),
-    el('td', {}, ...adaptationProgress(plant)))));
+  const rows = new Map([...body.children].map((row) => [row.dataset.plant, row]));
+  plants.forEach((plant, index) => {
+    let row = rows.get(plant.plant_id);
+    if (!row) {
+      row = el('tr', { 'data-plant': plant.plant_id },
+        el('td', {}, el('a', { href: `#/plant/${encodeURIComponent(plant.plant_id)}`, text: plant.plant_id })),
+        ...Array.from({ length: 7 }, () => el('td')));
+      row.children[3].className = 'num'; row.children[4].className = 'num'; row.children[5].className = 'num';
+      row.children[1].className = 'mode-cell';
+    }
+    if (body.children[index] !== row) body.insertBefore(row, body.children[index] || null);
+    rows.delete(plant.plant_id);
+    const cells = row.children;
+    show(cells[1], plant.mode, () => modeBadge(plant.mode));
+    show(cells[2], plant.active_policy_id, () => policyLink(plant.active_policy_id));
+    cells[3].textContent = plant.steps;
+    cells[4].textContent = fmt(plant.current_return, 1);
+    cells[5].textContent = fmt(plant.recent_return, 1);
+    show(cells[6], plant.adaptation_id, () => (plant.adaptation_id !== null && plant.adaptation_id > 0
+      ? el('a', { href: `#/adaptation/${plant.adaptation_id}`, text: `#${plant.adaptation_id}` }) : '–'));
+    show(cells[7], [plant.mode, plant.finetune, plant.buffer_fill], () => adaptationProgress(plant));
+  });
+  for (const stale of rows.values()) stale.remove();
 }
 
 async function refreshAdaptations() {
   const box = $('#adaptations');
   if (!box) return;
   const { adaptations } = await apiJson('/v1/adaptations');
+  if (!changed(box, adaptations)) return;
   if (!adaptations.length) { box.replaceChildren(el('p', { class: 'muted', text: 'No fault event yet.' })); return; }
   const rows = adaptations.slice(-15).reverse().map((a) => el('tr', {},
     el('td', {}, el('a', { href: `#/adaptation/${a.id}`, text: `#${a.id}` })),
@@ -315,14 +344,21 @@ function updatePlant(frame) {
   const data = state.plant;
   mergeFrame(data, frame);
   const live = data.live;
-  $('#plant-mode').replaceChildren(modeBadge(live.mode));
+  show($('#plant-mode'), live.mode, () => modeBadge(live.mode));
   const summary = $('#plant-summary');
-  summary.replaceChildren(
-    el('dt', { text: 'active policy' }), el('dd', {}, policyLink(live.active_policy_id)),
-    el('dt', { text: 'steps answered' }), el('dd', { id: 'plant-steps', text: live.steps }),
-    el('dt', { text: 'adaptation' }), el('dd', {}, live.adaptation_id !== null && live.adaptation_id > 0
-      ? el('a', { href: `#/adaptation/${live.adaptation_id}`, id: 'plant-adaptation', text: `#${live.adaptation_id}` })
-      : 'none', ' ', ...adaptationProgress(live)));
+  if (!summary.children.length) {
+    summary.append(
+      el('dt', { text: 'active policy' }), el('dd', { id: 'plant-policy' }),
+      el('dt', { text: 'steps answered' }), el('dd', { id: 'plant-steps' }),
+      el('dt', { text: 'adaptation' }), el('dd', {}, el('span', { id: 'plant-adaptation-link' }), ' ',
+        el('span', { id: 'plant-progress' })));
+  }
+  show($('#plant-policy'), live.active_policy_id, () => policyLink(live.active_policy_id));
+  $('#plant-steps').textContent = live.steps;
+  show($('#plant-adaptation-link'), live.adaptation_id, () => (live.adaptation_id !== null && live.adaptation_id > 0
+    ? el('a', { href: `#/adaptation/${live.adaptation_id}`, id: 'plant-adaptation', text: `#${live.adaptation_id}` })
+    : 'none'));
+  show($('#plant-progress'), [live.mode, live.finetune, live.buffer_fill], () => adaptationProgress(live));
   const last = data.samples[data.samples.length - 1];
   if (last) drawTanks(last);
   drawFuel(data, last);
@@ -333,33 +369,35 @@ function updatePlant(frame) {
 }
 
 function tanksPicture() {
-  const width = 560;
-  const picture = svg('svg', { id: 'tanks', viewBox: `0 0 ${width} 260`, width: '100%' });
-  const wingLabel = (x, text) => { const t = svg('text', { x, y: 14, 'text-anchor': 'middle' }); t.textContent = text; return t; };
-  picture.append(wingLabel(140, 'left wing'), wingLabel(420, 'right wing'));
-  picture.append(svg('path', { class: 'pipe', d: 'M 45 160 H 515' })); // the shared conduit
+  const picture = svg('svg', { id: 'tanks', viewBox: '0 0 560 270', width: '100%' });
+  const text = (x, y, content, cls) => {
+    const node = svg('text', { x, y, 'text-anchor': 'middle' });
+    if (cls) node.setAttribute('class', cls);
+    node.textContent = content;
+    return node;
+  };
+  picture.append(text(145, 11, 'left wing'), text(420, 11, 'right wing'));
+  picture.append(svg('path', { class: 'pipe', d: 'M 45 168 H 520' })); // the shared conduit
   for (let tank = 0; tank < 6; tank += 1) {
     const x = 30 + tank * 85 + (tank >= 3 ? 20 : 0);
     const group = svg('g', { 'data-tank': tank });
-    group.append(svg('rect', { class: 'fuel', x, y: 30, width: 60, height: 100, 'data-role': 'fuel' }));
-    group.append(svg('rect', { class: 'tank-wall', x, y: 30, width: 60, height: 100 }));
-    const label = svg('text', { x: x + 30, y: 26, 'text-anchor': 'middle' });
-    label.textContent = `tank ${tank}`;
-    const value = svg('text', { x: x + 30, y: 84, 'text-anchor': 'middle', class: 'level-value', 'data-tank': tank });
-    value.textContent = '–';
-    group.append(label, value);
-    group.append(svg('path', { class: 'pipe', d: `M ${x + 30} 130 V 152` }));
-    group.append(svg('circle', { class: 'valve closed', cx: x + 30, cy: 160, r: 8, 'data-valve': tank }));
-    // each tank's pump feeds its wing's engine
-    group.append(svg('path', { class: 'pipe', d: `M ${x + 8} 130 V 205` }));
-    group.append(svg('polygon', { class: 'pump', points: `${x + 1},205 ${x + 15},205 ${x + 8},193` }));
+    group.append(svg('rect', { class: 'fuel', x, y: 36, width: 60, height: 100, 'data-role': 'fuel' }));
+    group.append(svg('rect', { class: 'tank-wall', x, y: 36, width: 60, height: 100 }));
+    group.append(text(x + 30, 30, `tank ${tank}`));
+    const value = text(x + 30, 90, '–', 'level-value');
+    value.setAttribute('data-tank', tank);
+    group.append(value);
+    // the valve between the tank and the shared conduit
+    group.append(svg('path', { class: 'pipe', d: `M ${x + 40} 136 V 160` }));
+    group.append(svg('circle', { class: 'valve closed', cx: x + 40, cy: 168, r: 8, 'data-valve': tank }));
+    // the tank's pump feeds its wing's engine
+    group.append(svg('path', { class: 'pipe', d: `M ${x + 14} 136 V 222` }));
+    group.append(svg('polygon', { class: 'pump', points: `${x + 6},206 ${x + 22},206 ${x + 14},192` }));
     picture.append(group);
   }
-  for (const [x, label] of [[140, 'left engine'], [420, 'right engine']]) {
-    picture.append(svg('rect', { class: 'engine', x: x - 70, y: 215, width: 140, height: 36, rx: 6 }));
-    const t = svg('text', { x, y: 238, 'text-anchor': 'middle' });
-    t.textContent = label;
-    picture.append(t);
+  for (const [x, label] of [[30, 'left engine'], [305, 'right engine']]) {
+    picture.append(svg('rect', { class: 'engine', x, y: 222, width: 230, height: 36, rx: 6 }));
+    picture.append(text(x + 115, 245, label));
   }
   return picture;
 }
@@ -369,7 +407,7 @@ function drawTanks(sample) {
     const group = $(`#tanks g[data-tank="${tank}"]`);
     const level = Math.max(0, Math.min(1, sample.levels[tank]));
     const fuel = $('[data-role="fuel"]', group);
-    fuel.setAttribute('y', 30 + 100 * (1 - level));
+    fuel.setAttribute('y', 36 + 100 * (1 - level));
     fuel.setAttribute('height', 100 * level);
     $('.level-value', group).textContent = `${sample.levels[tank].toFixed(3)} m`;
     const valve = $('.valve', group);
@@ -495,7 +533,8 @@ function drawChart(canvas, samples, marks) {
     ctx.fillText(v.toFixed(1), 4, yReward(v) + 4);
   }
   ctx.fillText('reward', left + 2, rewardTop - 4);
-  ctx.fillText(`steps ${samples[0].seq} … ${samples[samples.length - 1].seq}`, right - 150, height - 4);
+  const span = `last ${lastCursor - first + 1} steps, episodes ${samples[0].episode}–${samples[samples.length - 1].episode}`;
+  ctx.fillText(span, right - ctx.measureText(span).width, height - 4);
   // levels, one line per tank (a new episode starts a new segment)
   TANK_COLOURS.forEach((colour, tank) => {
     ctx.strokeStyle = colour; ctx.lineWidth = 1.5; ctx.beginPath();
@@ -515,6 +554,8 @@ function drawChart(canvas, samples, marks) {
   }
   ctx.stroke();
   // marks: the diagnosis and every mode change
+  let previousAt = -Infinity;
+  let stagger = 0;
   for (const mark of marks) {
     if (mark.cursor < first || mark.cursor > lastCursor + 1) continue;
     const at = x(Math.min(mark.cursor, lastCursor));
@@ -523,7 +564,9 @@ function drawChart(canvas, samples, marks) {
     ctx.setLineDash(mark.kind === 'diagnosis' ? [] : [4, 3]);
     ctx.beginPath(); ctx.moveTo(at, levelsTop); ctx.lineTo(at, rewardBottom); ctx.stroke();
     ctx.setLineDash([]);
-    ctx.save(); ctx.translate(at + 3, levelsTop + 4); ctx.rotate(Math.PI / 2);
+    stagger = at - previousAt < 14 ? stagger + 1 : 0; // labels of marks close together do not overlap
+    previousAt = at;
+    ctx.save(); ctx.translate(at + 3, levelsTop + 4 + (stagger % 3) * 115); ctx.rotate(Math.PI / 2);
     ctx.fillText(mark.kind === 'diagnosis' ? `diagnosis ${mark.label}` : mark.label, 0, 0);
     ctx.restore();
   }
@@ -540,7 +583,7 @@ function adaptationView(root, adaptationId) {
       el('div', { class: 'panel' }, el('h3', { text: 'The fault: diagnosis and identification' }), el('div', { id: 'identification' }))),
     el('div', { class: 'panel' }, el('h3', { text: 'Candidates' }), el('div', { id: 'candidates' })),
     el('div', { class: 'grid' },
-      el('div', { class: 'panel' }, el('h3', { text: 'Fine-tuning' }), el('div', { id: 'finetune' }),
+      el('div', { class: 'panel' }, el('h3', { text: 'Fine-tuning (mean reward of each PPO rollout)' }), el('div', { id: 'finetune' }),
         el('canvas', { id: 'curve', width: 600, height: 240 })),
       el('div', { class: 'panel' }, el('h3', { text: 'Rehearsal, gate and live monitor' }), el('div', { id: 'gate' }))),
     el('div', { class: 'panel' }, el('h3', { text: 'Consolidated policy' }), el('div', { id: 'consolidated' })));
@@ -557,8 +600,9 @@ function adaptationView(root, adaptationId) {
 
 function renderAdaptation(a, live) {
   const progress = a.progress || {};
-  $('#adaptation-status').replaceChildren(el('span', { class: 'tag', text: a.status }));
-  $('#adaptation-summary').replaceChildren(
+  show($('#adaptation-status'), a.status, () => el('span', { class: 'tag', text: a.status }));
+  const summaryBox = $('#adaptation-summary');
+  if (changed(summaryBox, [a.status, a.scorer, a.error, progress.extant_policy_id, a.updated_at])) summaryBox.replaceChildren(
     el('dt', { text: 'plant' }), el('dd', {}, el('a', { href: `#/plant/${encodeURIComponent(a.plant_id)}`, text: a.plant_id })),
     el('dt', { text: 'fault event' }), el('dd', { text: progress.event_id || '–' }),
     el('dt', { text: 'scorer' }), el('dd', { text: a.scorer || '–' }),
@@ -570,10 +614,10 @@ function renderAdaptation(a, live) {
   renderCandidates(a);
   renderFinetune(a);
   renderGate(progress);
-  $('#consolidated').replaceChildren(a.resulting_policy_id
+  show($('#consolidated'), [a.resulting_policy_id, a.chosen_policy_id, a.status], () => (a.resulting_policy_id
     ? el('p', {}, 'Consolidated into the library as policy ', policyLink(a.resulting_policy_id),
       ', child of ', policyLink(a.chosen_policy_id), '.')
-    : el('p', { class: 'muted', text: a.status === 'completed' ? 'completed without a consolidated policy' : 'not consolidated yet' }));
+    : el('p', { class: 'muted', text: a.status === 'completed' ? 'completed without a consolidated policy' : 'not consolidated yet' })));
 }
 
 function renderBuffer(a, live, adaptationId) {
@@ -627,10 +671,12 @@ function scoreInterval(entry) {
 function renderCandidates(a) {
   const box = $('#candidates');
   const scores = a.scores || [];
+  if (!changed(box, [scores, a.chosen_policy_id, a.scorer])) return;
   if (!scores.length) { box.replaceChildren(el('p', { class: 'muted', text: a.scorer === 'exact-match' ? 'no ranking: exact match reused' : 'not ranked yet' })); return; }
   const ranked = scores.slice().sort((p, q) => (q.score ?? -Infinity) - (p.score ?? -Infinity));
   const values = ranked.flatMap((e) => [e.score, ...(scoreInterval(e) || [])]).filter((v) => typeof v === 'number');
-  const lo = Math.min(...values); const hi = Math.max(...values);
+  const hi = Math.max(...values);
+  const lo = Math.min(...values) - 0.25 * ((hi - Math.min(...values)) || 1); // the lowest keeps a visible bar
   const span = hi - lo || 1;
   const rows = ranked.map((entry) => {
     const chosen = entry.policy_id === a.chosen_policy_id;
@@ -656,6 +702,7 @@ function renderCandidates(a) {
 
 function renderFinetune(a) {
   const progress = a.progress || {};
+  if (!changed($('#finetune'), [progress.steps, progress.updates, progress.budget, progress.curve, a.chosen_policy_id])) return;
   $('#finetune').replaceChildren(el('p', {}, progressBar(progress.budget ? (progress.steps || 0) / progress.budget : 0),
     ` ${progress.steps ?? 0} of ${progress.budget ?? '?'} steps, ${progress.updates ?? 0} PPO updates, chosen policy `,
     policyLink(a.chosen_policy_id)));
@@ -680,7 +727,7 @@ function drawCurves(canvas, curves, xLabel, yLabel) {
   const y = (v) => bottom - ((v - yMin) / (yMax - yMin)) * (bottom - top);
   ctx.strokeStyle = '#d9dde5'; ctx.fillStyle = '#6b7385';
   ctx.strokeRect(left, top, right - left, bottom - top);
-  ctx.fillText(fmt(yMax, 2), 4, top + 4); ctx.fillText(fmt(yMin, 2), 4, bottom);
+  ctx.fillText(yMax.toPrecision(4), 4, top + 4); ctx.fillText(yMin.toPrecision(4), 4, bottom);
   ctx.fillText(`${xLabel}: ${xMin} … ${xMax}`, left, height - 6); ctx.fillText(yLabel, left + 4, top - 4);
   curves.forEach((curve, index) => {
     const pts = curve.points.filter(([px, py]) => typeof px === 'number' && typeof py === 'number');
@@ -726,6 +773,7 @@ function libraryView(root, selected) {
 }
 
 function renderPolicies(policies, selected) {
+  if (!changed($('#policies'), [policies, selected])) return;
   $('#policies').replaceChildren(el('table', { id: 'policy-table' },
     el('thead', {}, el('tr', {}, ...['id', 'name', 'fault', 'category', 'status', 'parent', 'mean return', 'created']
       .map((n) => el('th', { text: n })))),
@@ -751,7 +799,7 @@ function renderLineage(policies, selected) {
       el('span', { class: 'muted', text: p.fault_name || '' }), ' ', el('span', { class: `tag ${p.status}`, text: p.status }),
       kids.length ? el('ul', {}, ...kids.map(node)) : null);
   };
-  $('#lineage').replaceChildren(...(children.get(null) || []).map(node));
+  if (changed($('#lineage'), [policies, selected])) $('#lineage').replaceChildren(...(children.get(null) || []).map(node));
 }
 
 async function refreshDistances() {
