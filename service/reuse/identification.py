@@ -29,8 +29,9 @@ is above zero -- so a plain descent from the nominal point gets stuck):
    range in the posterior. A parameter whose nominal value does not fit is identified even when its
    magnitude is poorly determined (its posterior is then wide).
 4. **Posterior.** For each identified parameter, a 1-D conditional likelihood ``exp(-chi2 / 2)`` on a
-   grid around the estimate (and the coarse grid) with the others fixed; samples are drawn from these
-   independently (correlations between parameters are ignored: an approximation, stated here).
+   grid around the estimate (and the coarse grid) with the others fixed, under a spike-and-slab prior
+   (1/2 on the nominal value, where the prediction jumps; 1/2 uniform over the range); samples are
+   drawn from these independently (correlations between parameters are ignored: an approximation).
 5. **Explained verdict.** The noise floor is the RMS residual the *fitted* model itself gives on a
    synthetic buffer: the fitted plant replayed from each episode's first measured state with the
    recorded valves, plus seeded sensor noise of the set level. The data is explained when its RMS
@@ -585,6 +586,30 @@ def _sample_conditional(
     return values[cell] + rng.random(n) * (values[cell + 1] - values[cell])
 
 
+def _posterior(
+    values: np.ndarray, costs: np.ndarray, cost: float, p: int, n: int, rng: np.random.Generator
+) -> tuple[np.ndarray, float]:
+    """Samples (n,) and 1-sigma of one parameter's conditional posterior under a spike-and-slab prior:
+    probability 1/2 on the nominal value (the prediction jumps there: a valve at 0 leaves the conduit),
+    1/2 uniform over the range. The spike weighs exp(-chi2_nominal / 2); the slab the likelihood's
+    integral over the non-nominal scan values divided by the range."""
+    nominal = NOMINAL_THETA[p]
+    off = values != nominal
+    floor = min(cost, costs.min())
+    spike = float(np.exp(-0.5 * max(costs[~off][0] - floor, 0.0))) if (~off).any() else 0.0
+    v, cells = _conditional(values[off], costs[off], floor) if off.sum() >= 2 else (values[off], np.zeros(0))
+    slab = float(cells.sum()) / (UPPER[p] - LOWER[p])
+    if spike + slab <= 0:
+        return np.full(n, nominal), 0.0
+    share = spike / (spike + slab)
+    draws = _sample_conditional(v, cells, n, rng) if slab > 0 else np.full(n, nominal)
+    draws = np.where(rng.random(n) < share, nominal, draws)
+    mean_slab, std_slab = _cell_moments(v, cells) if slab > 0 else (nominal, 0.0)
+    mean = share * nominal + (1 - share) * mean_slab
+    second = share * nominal**2 + (1 - share) * (std_slab**2 + mean_slab**2)
+    return draws, float(np.sqrt(max(second - mean**2, 0.0)))
+
+
 def _cell_moments(values: np.ndarray, cells: np.ndarray) -> tuple[float, float]:
     total = cells.sum()
     if total <= 0:
@@ -735,9 +760,7 @@ def identify(
             samples[:, p] = rng.uniform(LOWER[p], UPPER[p], n_samples)
             uncertainty[p] = (UPPER[p] - LOWER[p]) / np.sqrt(12.0)
             continue
-        v, cells = _conditional(values[p], costs[p], scan_cost)
-        samples[:, p] = _sample_conditional(v, cells, n_samples, rng)
-        uncertainty[p] = _cell_moments(v, cells)[1]
+        samples[:, p], uncertainty[p] = _posterior(values[p], costs[p], scan_cost, p, n_samples, rng)
 
     rms_identified = pred.level_rms(theta)
     rms_nominal = pred.level_rms(NOMINAL_THETA)
