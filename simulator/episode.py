@@ -81,11 +81,12 @@ def checked_noise(value: object) -> float:
 
 
 def measure(levels: np.ndarray, sigma: float, rng: np.random.Generator, height: np.ndarray) -> np.ndarray:
-    """What the level sensors read: ``levels + N(0, sigma^2)`` clipped to ``[0, H]``.
+    """What the level sensors read: ``levels + sigma * z`` clipped to ``[0, H]``, z six standard normal
+    draws of ``rng`` (the batched plants draw the same stream in blocks and compute the same way).
 
     With ``sigma == 0`` this is a copy of ``levels`` and nothing is drawn from ``rng``.
     """
     if sigma == 0.0:
         return np.array(levels, dtype=np.float64)
-    noisy = np.asarray(levels, dtype=np.float64) + rng.normal(0.0, sigma, N_TANKS)
+    noisy = np.asarray(levels, dtype=np.float64) + sigma * rng.standard_normal(N_TANKS)
     return np.clip(noisy, 0.0, height)

@@ -38,7 +38,6 @@ from simulator.episode import (
     MAX_EPISODE_STEPS,
     checked_levels,
     checked_noise,
-    measure,
     noise_generator,
     random_levels,
     wings_empty,
@@ -48,6 +47,9 @@ from simulator.plant import N_TANKS, BatchParams, PlantParams, step_batch
 from simulator.reward import COMPONENTS, compute_reward
 
 __all__ = ["PlantBatch", "FuelTanksVecEnv", "FuelTanksVectorEnv", "make_vector_env", "resolve_faults"]
+
+#: Sensor readings whose noise a plant draws from its generator at once.
+NOISE_BLOCK = 64
 
 #: What a plant's reset accepts (as ``FuelTanksEnv.reset``'s options).
 RESET_OPTIONS = ("levels", "fault", "sensor_noise")
@@ -107,6 +109,9 @@ class PlantBatch:
         self.default_sensor_noise = checked_noise(sensor_noise)
         self.sensor_noise = np.full(self.n, self.default_sensor_noise)
         self._noise_rngs: list[np.random.Generator | None] = [None] * self.n
+        # standard normal draws of each plant's noise generator, taken NOISE_BLOCK readings at a time
+        self._noise_draws = np.zeros((self.n, NOISE_BLOCK, N_TANKS))
+        self._noise_next = np.full(self.n, NOISE_BLOCK, dtype=np.intp)  # NOISE_BLOCK: block used up
         self.elapsed = np.zeros(self.n, dtype=np.int64)
         self.valves = np.zeros((self.n, N_TANKS), dtype=np.int8)
         self._overridden = np.zeros(self.n, dtype=bool)  # fault differs from the default this episode
@@ -122,19 +127,34 @@ class PlantBatch:
         """A fresh generator for plant ``row`` (as ``gymnasium.Env.reset(seed=seed)`` makes one)."""
         self._rngs[row] = seeding.np_random(seed)[0]
         self._noise_rngs[row] = None  # derived again from the new seed when first needed
+        self._noise_next[row] = NOISE_BLOCK
+
+    def _noise(self, rows: np.ndarray) -> np.ndarray:
+        """The next standard normal draws ``(len(rows), 6)`` of the given plants' noise generators.
+
+        Each generator's stream is consumed in order, a block of readings at a time, so plant i reads
+        exactly what ``FuelTanksEnv`` with the same seed reads (:func:`simulator.episode.measure`).
+        """
+        for row in rows[self._noise_next[rows] >= NOISE_BLOCK].tolist():
+            rng = self._noise_rngs[row]
+            if rng is None:
+                base = self._rngs[row]
+                if base is None:
+                    base = self._rngs[row] = seeding.np_random(None)[0]
+                rng = self._noise_rngs[row] = noise_generator(base)
+            self._noise_draws[row] = rng.standard_normal((NOISE_BLOCK, N_TANKS))
+            self._noise_next[row] = 0
+        draws = self._noise_draws[rows, self._noise_next[rows]]
+        self._noise_next[rows] += 1
+        return draws
 
     def _measure(self, row: int, levels: np.ndarray) -> np.ndarray:
         """Plant ``row``'s sensor reading of ``levels``."""
         sigma = float(self.sensor_noise[row])
         if sigma == 0.0:
             return np.array(levels, dtype=np.float64)
-        rng = self._noise_rngs[row]
-        if rng is None:
-            base = self._rngs[row]
-            if base is None:
-                base = self._rngs[row] = seeding.np_random(None)[0]
-            rng = self._noise_rngs[row] = noise_generator(base)
-        return measure(levels, sigma, rng, self.params.height[row])
+        noisy = np.asarray(levels, dtype=np.float64) + sigma * self._noise(np.array([row]))[0]
+        return np.clip(noisy, 0.0, self.params.height[row])
 
     def reset_rows(self, rows: Iterable[int], options: Sequence[dict[str, Any] | None] | None = None) -> None:
         """Start a new episode for the given plants; ``options[k]`` as for ``FuelTanksEnv.reset``."""
@@ -180,8 +200,8 @@ class PlantBatch:
         noisy = np.flatnonzero(self.sensor_noise > 0.0)
         if noisy.size:
             self.measured = after.copy()
-            for row in noisy.tolist():
-                self.measured[row] = self._measure(row, after[row])
+            readings = after[noisy] + self.sensor_noise[noisy, None] * self._noise(noisy)
+            self.measured[noisy] = np.clip(readings, 0.0, self.params.height[noisy])
         else:
             self.measured = after  # the readings are the levels (reset_rows separates them before noise)
         self.valves[:] = valves > 0.5

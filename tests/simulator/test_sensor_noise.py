@@ -90,7 +90,7 @@ def test_batched_plants_read_the_same_noise_as_single_plants() -> None:
     np.testing.assert_array_equal(obs, first)
     rng = np.random.default_rng(0)
     dones_seen = 0
-    for _ in range(90):
+    for _ in range(150):  # more readings than one noise block (NOISE_BLOCK = 64) per plant
         actions = rng.integers(0, 2, (len(FAULTS), 6))
         obs, rewards, dones, infos = vec.step(actions)
         for i, env in enumerate(singles):
