@@ -11,6 +11,10 @@
    controller buffers, ranks its library, adapts (online fine-tuning) and consolidates the result.
 5. Print the story -- the candidates and their scores, the chosen policy, the reward before the fault,
    right after it and after the adaptation -- write the telemetry and the figure, stop the controller.
+
+With ``--keep`` the controller is left running after the story, with its dashboard (``/ui``): the command
+prints the dashboard's URL and where the API key is (the key of ``<data dir>/api_key``, mode 0600, or
+``FTC_API_KEY`` when set; never the key itself), and stops the controller on Ctrl-C.
 """
 
 from __future__ import annotations
@@ -22,7 +26,8 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -71,11 +76,19 @@ def wait_until_ready(url: str, process: subprocess.Popen[bytes] | None, timeout_
     raise RuntimeError(f"the controller at {url} was not ready after {timeout_s:.0f} s ({last})")
 
 
+@dataclass(frozen=True)
+class RunningController:
+    """A controller started by :func:`controller_process`."""
+
+    url: str
+    process: subprocess.Popen[bytes]
+
+
 @contextmanager
 def controller_process(
     port: int, env: dict[str, str], log_path: Path, ready_timeout_s: float = 120.0
-) -> Iterator[str]:
-    """Run ``ftc serve`` on 127.0.0.1:``port`` for the duration of the block; yields its URL.
+) -> Iterator[RunningController]:
+    """Run ``ftc serve`` on 127.0.0.1:``port`` for the duration of the block; yields it (URL, process).
 
     Its output goes to ``log_path``. On exit it is asked to stop (SIGINT, as uvicorn expects) and killed
     when it does not within 15 s.
@@ -91,7 +104,7 @@ def controller_process(
         )
         try:
             wait_until_ready(url, process, ready_timeout_s)
-            yield url
+            yield RunningController(url, process)
         finally:
             if process.poll() is None:
                 process.send_signal(signal.SIGINT)
@@ -162,6 +175,11 @@ def register(app: typer.Typer) -> None:
         out_dir: Path = typer.Option(
             None, help="Where the telemetry and figure go (default <data dir>/demo)."
         ),
+        keep: bool = typer.Option(
+            False, "--keep",
+            help="Leave the controller and its dashboard running after the story (Ctrl-C stops it).",
+        ),
+        port: int = typer.Option(0, min=0, max=65535, help="The controller's port (0: a free one)."),
     ) -> None:
         """Train a small library (once), start the controller, fly a leak scenario and tell the story."""
         from service.settings import Settings
@@ -214,8 +232,20 @@ def register(app: typer.Typer) -> None:
 
         _start_on_nominal(database_url, DEMO_PLANT_ID)
 
-        # 3. the controller, with a generated key and a demo-sized fine-tuning budget
-        api_key = secrets.token_urlsafe(24)
+        # 3. the controller, with a generated key and a demo-sized fine-tuning budget; a controller that
+        # stays up (--keep) uses the data directory's key, so that the operator can find it
+        key_place = ""
+        if keep:
+            from service.api.auth import ApiKeyFileError, key_file_path, resolve_api_key
+
+            try:
+                api_key = resolve_api_key(settings)
+            except ApiKeyFileError as exc:
+                typer.echo(f"ftc demo: {exc}", err=True)
+                raise typer.Exit(code=2) from None
+            key_place = "FTC_API_KEY" if settings.api_key else f"the file {key_file_path(settings).resolve()}"
+        else:
+            api_key = secrets.token_urlsafe(24)
         env = {
             **os.environ,
             "FTC_API_KEY": api_key,
@@ -225,9 +255,11 @@ def register(app: typer.Typer) -> None:
             "FTC_BUFFER_STEPS": str(buffer_steps),
             "FTC_LOG_LEVEL": "WARNING",
         }
-        port = _free_port()
+        port = port or _free_port()
         typer.echo(f"[3/5] starting the controller on 127.0.0.1:{port} (log: {out_dir / 'controller.log'})")
-        with controller_process(port, env, out_dir / "controller.log") as url:
+        with ExitStack() as running:
+            controller = running.enter_context(controller_process(port, env, out_dir / "controller.log"))
+            url = controller.url
             # 4. the flight
             typer.echo(f"[4/5] flying scenario {scenario.name!r}: {_describe_events(scenario)}")
             config = RunnerConfig(controller_url=url, api_key=api_key, deadline_s=10.0)
@@ -239,6 +271,7 @@ def register(app: typer.Typer) -> None:
                 )
             progress.close()
             adaptation = _adaptation(url, api_key, result.adaptation_ids)
+            kept = running.pop_all() if keep else ExitStack()  # --keep: the controller outlives the block
 
         # 5. the story
         figure = plot_run(result.records, out_dir / f"{scenario.name}.png", title=scenario.name)
@@ -247,6 +280,21 @@ def register(app: typer.Typer) -> None:
         typer.echo(f"telemetry: {telemetry_path}")
         typer.echo(f"figure:    {figure}")
         typer.echo(f"demo finished in {time.monotonic() - started:.0f} s")
+        with kept:
+            if keep:
+                _keep_serving(controller, key_place)
+
+
+def _keep_serving(controller: RunningController, key_place: str) -> None:
+    """Say where the dashboard and the key are, then wait until the controller stops or Ctrl-C."""
+    typer.echo(f"the controller keeps running: dashboard {controller.url}/ui")
+    typer.echo(f"  API key: {key_place} (the page asks for it once); Ctrl-C stops the controller")
+    try:
+        code = controller.process.wait()
+    except KeyboardInterrupt:
+        typer.echo("stopping the controller")
+        return
+    typer.echo(f"the controller exited with code {code}", err=True)
 
 
 class _Progress:
