@@ -112,7 +112,8 @@ class IdentificationSettings:
     :param explain_margin: relative excess of the RMS residual over the noise floor still explained
     :param explain_atol: absolute excess (m) still explained (covers rounding at zero noise)
     :param residual_floor: smallest residual scale (m) of the chi-square (keeps zero noise finite)
-    :param refine_iterations: Levenberg-Marquardt iterations per refinement
+    :param refine_iterations: Levenberg-Marquardt iterations of the final refinement (a third of them
+        for the refinements inside the search)
     :param screen_stride: steps between window starts when screening candidates (fewer windows)
     :param tries: best screened candidates refined per search round before the search stops
     """
@@ -422,7 +423,7 @@ def _levenberg_marquardt(
                 break
         else:
             lam = lams[-1] * 10.0
-            if lam > 1e12:
+            if lam > 1e8:
                 break
     return theta, cost
 
@@ -493,7 +494,8 @@ def _greedy(
     tau = settings.significance
     theta = start.copy()
     active = [p for p in range(N_PARAMETERS) if theta[p] != NOMINAL_THETA[p]]
-    theta, cost = _refine(pred, theta, active, settings.refine_iterations)
+    quick = max(1, settings.refine_iterations // 3)
+    theta, cost = _refine(pred, theta, active, quick)
     while len(active) < settings.max_parameters:
         candidates, labels = _candidates(theta, active)
         if not len(candidates):
@@ -508,7 +510,7 @@ def _greedy(
             if len(tried) > settings.tries:
                 break
             trial_active = active + [p for p in labels[r] if p not in active]
-            new_theta, new_cost = _refine(pred, candidates[r], trial_active, settings.refine_iterations)
+            new_theta, new_cost = _refine(pred, candidates[r], trial_active, quick)
             if cost - new_cost >= tau:
                 theta, cost, active = new_theta, new_cost, trial_active
                 accepted = True
@@ -526,12 +528,11 @@ def _greedy(
         r = int(np.argmin(costs))
         if costs[r] - cost < tau:
             active.pop(r)
-            theta, cost = _refine(pred, trials[r], active, settings.refine_iterations)
+            theta, cost = _refine(pred, trials[r], active, quick)
             changed = True
-    theta[[p for p in range(N_PARAMETERS) if p not in active]] = NOMINAL_THETA[
-        [p for p in range(N_PARAMETERS) if p not in active]
-    ]
-    return theta, cost
+    absent = [p for p in range(N_PARAMETERS) if p not in active]
+    theta[absent] = NOMINAL_THETA[absent]
+    return _refine(pred, theta, active, settings.refine_iterations)
 
 
 def _scan(
