@@ -33,10 +33,11 @@ Modes of a plant (:class:`Mode`)::
   no ranking, the plant is in this mode only while it loads, and the matched policy flies (and is
   fine-tuned) at once. It still buffers: its first ``N`` transitions while adapting (sampled by the matched
   policy and its fine-tuned versions, with their log-probabilities) are identified as above, off the
-  control path. When the data agree with the diagnosis, the adaptation goes on as it is. When they
-  contradict it (``diagnosis_agrees`` False), the adaptation goes on as for an unknown fault: the matched
-  policy's fine-tuning is dropped (its checkpoints retired), the library plus the extant policy are ranked
-  on that same buffer, and the best is fine-tuned for the whole budget.
+  control path (a budget shorter than ``N`` ends before anything is identified). When the data agree with
+  the diagnosis, the adaptation goes on as it is. When they contradict it (``diagnosis_agrees`` False),
+  the adaptation goes on as for an unknown fault: the matched policy's fine-tuning is dropped (its
+  checkpoints retired), the library plus the extant policy are ranked on that same buffer, and the best
+  is fine-tuned for the whole budget.
   A diagnosis the data contradict is never the consolidated policy's fault, on either path: the policy
   is stored under the ``unknown`` fault of the event.
 * **adapting** -- the chosen policy controls the plant, sampling its actions (PPO is on-policy: the rollout
