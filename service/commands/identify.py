@@ -9,7 +9,8 @@ family explains the data.
 
 Steps are run steps, ``A`` inclusive and ``B`` exclusive (``--from-step 60 --to-step 560`` is 500
 transitions). ``--diagnosis`` takes any fault form ``--fault`` takes (catalogue index or name, a JSON
-``{kind, tanks, magnitude}``, a list of them, or ``{"components": [...]}``). ``--json`` prints one object::
+``{kind, tanks, magnitude}``, a list of them, or ``{"components": [...]}``) and, as scenario files do, a
+catalogue fault in words (``"leak in tank 0"``). ``--json`` prints one object::
 
     {"fault": {"components": [...]}, "uncertainty": {...}, "unidentified": [...], "residuals": {...},
      "explained": true, "diagnosis_agrees": null}
@@ -28,7 +29,8 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from simulator.faults import Fault, FaultSpecError, parse_fault
+from simulator.faults import Fault, FaultSpecError
+from simulator.scenario import resolve_fault
 from simulator.telemetry import TelemetryError, Transitions, read_transitions
 
 if TYPE_CHECKING:
@@ -98,9 +100,8 @@ def format_identification(result: Identification, transitions: Transitions) -> s
 def _diagnosis(text: str | None) -> Fault | None:
     if text is None:
         return None
-    spec: object = int(text) if text.strip().isdigit() else text
     try:
-        fault = parse_fault(spec)
+        fault = resolve_fault(int(text) if text.strip().isdigit() else text)
     except FaultSpecError as exc:
         raise _fail(f"--diagnosis: {exc}") from None
     if fault.is_nominal:

@@ -58,7 +58,8 @@ def test_a_diagnosis_the_data_contradicts_is_reported(leak_csv: Path) -> None:
     answer = json.loads(result.output)
     assert answer["diagnosis_agrees"] is False
     assert [c["tanks"] for c in answer["fault"]["components"]] == [[0]]
-    table = CliRunner().invoke(app, ["identify", "--telemetry", str(leak_csv), "--diagnosis", "leaks-1"])
+    words = ["--diagnosis", "leak in tank 0"]  # a catalogue fault in words, as in scenario files
+    table = CliRunner().invoke(app, ["identify", "--telemetry", str(leak_csv), *words])
     assert table.exit_code == 0, table.output
     assert "identified fault: leak 0.005" in table.output and "agrees with the data" in table.output
     assert "plant standalone: steps 0-" in table.output and "unidentified" in table.output

@@ -174,3 +174,30 @@ def test_figure_shades_the_identifying_mode_and_modes_it_does_not_know(tmp_path:
     records = [_record(step, modes[step // 10]) for step in range(70)]
     figure = plot_run(records, tmp_path / "modes.png")
     assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_flight_command_takes_the_sensor_noise_over_the_scenarios(server: FakeServer, tmp_path: Path) -> None:
+    import typer
+    from typer.testing import CliRunner
+
+    from service.commands.simulate import register
+
+    app = typer.Typer()
+    register(app)
+    app.command("noop", hidden=True)(lambda: None)
+    scenario = tmp_path / "quiet.yaml"
+    scenario.write_text("name: quiet\nseed: 1\nsteps: 120\nsensor_noise: 0.0\n")
+    out = tmp_path / "flight.csv"
+    flight = ["simulate", "--controller", server.url, "--plant-id", "p1", "--scenario", str(scenario),
+              "--api-key", KEY, "--telemetry", str(out)]
+    result = CliRunner().invoke(app, [*flight, "--sensor-noise", "0.004"])
+    assert result.exit_code == 0, result.output
+    assert "sensor noise 0.004 m" in result.output.splitlines()[0]
+    got = read_transitions(out)
+    assert len(got) == 120
+    assert 0.003 < np.std(got.next_levels - got.true_next_levels) < 0.005
+    # without the option the scenario's own (none) holds
+    result = CliRunner().invoke(app, flight)
+    assert result.exit_code == 0, result.output
+    got = read_transitions(out)
+    np.testing.assert_array_equal(got.next_levels, got.true_next_levels)
