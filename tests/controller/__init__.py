@@ -29,13 +29,14 @@ class PlantLoop:
     controller: PlantController
     seed: int = 0
     fault: Any = None
+    sensor_noise: float = 0.0  # standard deviation of the level sensors (m) the controller reads
     seq: int = 0
     episode: int = 0
     replies: list[StepReply] = field(default_factory=list)
     rewards: list[float] = field(default_factory=list)
 
     def __post_init__(self) -> None:
-        self.env = FuelTanksEnv(fault=self.fault)
+        self.env = FuelTanksEnv(fault=self.fault, sensor_noise=self.sensor_noise)
         self.levels, _ = self.env.reset(seed=self.seed)
         self.supplied = 0.0
 

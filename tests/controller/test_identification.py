@@ -110,6 +110,26 @@ def test_the_buffer_after_a_leak_is_identified_and_recorded(
     assert store.get_policy(record.resulting_policy_id).fault_key == LEAK_1.key
 
 
+def test_identification_assumes_the_configured_sensor_noise(
+    store: LibraryStore, library: dict[str, int], hub_factory
+) -> None:
+    """Level sensors with 2 mm of noise (FTC_SENSOR_NOISE): a 500-step buffer still finds the leak."""
+    hub = hub_factory(sensor_noise=0.002, buffer_steps=500, finetune_steps=ROLLOUT)
+    controller = hub.get(_plant_id())
+    loop = PlantLoop(controller, seed=9, sensor_noise=0.002)
+    loop.inject(LEAK_1)
+    adaptation_id = controller.fault_event("noisy-leak", None)
+    loop.run(500 + 10)
+    assert hub.flush(timeout=60)
+    identified = store.get_adaptation(adaptation_id).identification
+    assert identified["sensor_noise"] == 0.002 and identified["diagnosis_agrees"] is None
+    assert identified["explained"] is True
+    [(kind, tanks, magnitude)] = _components(identified)
+    assert (kind, tanks) == ("leak", (1,))
+    assert magnitude == pytest.approx(0.005, rel=0.10)
+    assert identified["residuals"]["noise_floor"] > 0
+
+
 def test_the_identified_parameters_replace_the_diagnosis_in_the_reward(
     store: LibraryStore, library: dict[str, int], hub_factory
 ) -> None:
