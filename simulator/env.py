@@ -185,7 +185,7 @@ class FuelTanksEnv(gym.Env[np.ndarray, np.ndarray]):
         self._fault = fault
         self._params = fault.apply()
 
-    def _observe(self, levels: tuple[float, ...]) -> np.ndarray:
+    def _observe(self, levels: tuple[float, ...] | np.ndarray) -> np.ndarray:
         """The sensors' reading of ``levels`` (the levels themselves when the noise is 0)."""
         if self._sensor_noise == 0.0:
             return np.array(levels, dtype=np.float64)

@@ -93,7 +93,9 @@ def run_standalone(
     run_step = 0
     for episode in range(episodes):
         obs, reset_info = env.reset(seed=None if seed is None else seed + episode)
-        levels, true_levels, valves, rewards = [obs], [reset_info["true_levels"]], [], []
+        levels, true_levels = [obs], [reset_info["true_levels"]]
+        valves: list[np.ndarray] = []
+        rewards: list[float] = []
         components: dict[str, list[float]] = {name: [] for name in COMPONENTS}
         while True:
             if actions == "closed":
@@ -424,11 +426,10 @@ def format_identification_line(identification: dict[str, Any] | None) -> str | N
     except (FaultSpecError, TypeError, ValueError):
         described = str(identification.get("fault"))
     explained = identification.get("explained")
-    verdicts = [
-        {True: "explained by the fault family", False: "NOT explained by the fault family"}.get(
-            explained, "explained: unknown"
-        )
-    ]
+    if explained is None:
+        verdicts = ["explained: unknown"]
+    else:
+        verdicts = ["explained by the fault family" if explained else "NOT explained by the fault family"]
     agrees = identification.get("diagnosis_agrees")
     if agrees is not None:
         verdicts.append("the diagnosis agrees" if agrees else "the data CONTRADICT the diagnosis")
