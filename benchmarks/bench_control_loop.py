@@ -9,7 +9,12 @@ Prints (median over ``--repeats`` runs of ``--steps`` steps each):
   fed the same way; the updates run in the controller's learner process; the measurement starts after the
   first update; the number of updates during the window and the p99 ratios to both earlier phases are
   printed),
-* 50 plants at 10 Hz for ``--duration`` seconds over HTTP: steps, errors, latency p50 / p99 / max.
+* 50 plants at 10 Hz for ``--duration`` seconds over HTTP: steps, errors, latency p50 / p99 / max,
+* with ``--viewers N`` (issue 14), paired runs with and without N dashboards open: a plant steps as fast
+  as it answers over one stream while N push clients (one separate process) watch that plant's view of
+  ``/v1/dashboard/live``; ``--viewer-pairs`` pairs, the order alternating within each pair; per pair the
+  WebSocket step p99 with and without viewers, then the median of the ratios with its spread (min, max)
+  and the frames each viewer got per second. ``--viewers-only`` runs this part alone.
 
 Targets (issue 5): HTTP p50 <= 1.5 ms, p99 <= 5 ms; WebSocket >= 2,000 steps/s; p99 during an update
 <= 2x idle. This script asserts nothing. Each line ends with the machine's load averages (1, 5, 15 min):
@@ -18,6 +23,7 @@ process spent per step it answered (user + system; all plants' steps, the feeder
 less on the client and on other load than the rate.
 
 Usage: ``python benchmarks/bench_control_loop.py [--duration 60] [--steps 2000] [--repeats 3]``
+``[--viewers 5 --viewer-pairs 5 [--viewers-only]]``
 (``--database-url`` to run against PostgreSQL; default is a fresh SQLite file).
 """
 
@@ -283,6 +289,100 @@ async def fleet(server: LiveServer, plants: int, rate_hz: float, duration_s: flo
     )
 
 
+def watch_plant(
+    base_url: str, api_key: str, plant_id: str, viewers: int, ready: Any, stop: Any, counts: Any
+) -> None:
+    """``viewers`` dashboards on one plant's view (one process, one asyncio loop); reports frames each."""
+
+    async def viewer(client: httpx.AsyncClient, frames: list[int], index: int) -> None:
+        ticket = (await client.post("/v1/dashboard/tickets")).json()["ticket"]
+        url = base_url.replace("http://", "ws://") + f"/v1/dashboard/live?ticket={ticket}"
+        async with ws_connect(url) as websocket:
+            await websocket.send(json.dumps({"view": "plant", "plant_id": plant_id}))
+            await websocket.recv()
+            frames[index] = 0
+            while not stop.is_set():
+                try:
+                    await asyncio.wait_for(websocket.recv(), timeout=0.2)
+                except TimeoutError:
+                    continue
+                frames[index] += 1
+
+    async def run() -> None:
+        frames = [-1] * viewers
+        async with httpx.AsyncClient(base_url=base_url, headers={API_KEY_HEADER: api_key}) as client:
+            tasks = [asyncio.create_task(viewer(client, frames, i)) for i in range(viewers)]
+            while min(frames) < 0:
+                await asyncio.sleep(0.05)
+            began = time.monotonic()
+            ready.set()
+            await asyncio.gather(*tasks)
+            counts.put([count / (time.monotonic() - began) for count in frames])
+
+    asyncio.run(run())
+
+
+@contextlib.contextmanager
+def viewing(server: LiveServer, plant_id: str, viewers: int) -> Iterator[list[float]]:
+    """``viewers`` dashboards watch ``plant_id`` while the block runs; the list gets their frames/s."""
+    context = multiprocessing.get_context("spawn")
+    ready, stop, counts = context.Event(), context.Event(), context.Queue()
+    process = context.Process(
+        target=watch_plant,
+        args=(server.base_url, server.api_key, plant_id, viewers, ready, stop, counts),
+        daemon=True,
+    )
+    process.start()
+    rates: list[float] = []
+    try:
+        if not ready.wait(60):
+            raise RuntimeError("the dashboard viewers did not connect within 60 s")
+        time.sleep(0.3)  # their first frames (the plant's history) are sent
+        yield rates
+    finally:
+        stop.set()
+        with contextlib.suppress(Exception):
+            rates.extend(counts.get(timeout=30))
+        process.join(timeout=30)
+        if process.is_alive():
+            process.terminate()
+
+
+def viewer_pairs(server: LiveServer, viewers: int, pairs: int, steps: int) -> None:
+    """Paired WebSocket step runs with and without ``viewers`` dashboards on the stepping plant."""
+    plant_id = "viewed"
+    seq = 0
+    ws_run(server, plant_id, 200, seq)  # warm-up
+    seq += 300
+    ratios: list[float] = []
+    frame_rates: list[float] = []
+    for pair in range(pairs):
+        order = ("without", "with") if pair % 2 == 0 else ("with", "without")
+        p99: dict[str, float] = {}
+        for condition in order:
+            if condition == "with":
+                with viewing(server, plant_id, viewers) as rates:
+                    latencies, _ = ws_run(server, plant_id, steps, seq)
+                frame_rates.extend(rates)
+            else:
+                latencies, _ = ws_run(server, plant_id, steps, seq)
+            seq += steps + 10
+            p99[condition] = percentiles(latencies)[1]
+        ratios.append(p99["with"] / p99["without"])
+        print(
+            f"[{viewers} viewers, pair {pair + 1}] WS step p99 without {p99['without']:6.3f} ms, "
+            f"with {p99['with']:6.3f} ms, ratio {ratios[-1]:.3f}  ({load()})"
+        )
+    time.sleep(0.5)  # the server notices the last viewers leave
+    gauge = counter(server, "ftc_dashboard_viewers")
+    rates = frame_rates or [float("nan")]
+    print(
+        f"[{viewers} viewers] p99 with / without: median {statistics.median(ratios):.3f} over {pairs} pairs "
+        f"(min {min(ratios):.3f}, max {max(ratios):.3f}); frames per viewer per second: median "
+        f"{statistics.median(rates):.1f} (max {max(rates):.1f}); viewers open after: {gauge:.0f}  ({load()})"
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--duration", type=float, default=60.0, help="seconds of the 50-plant run")
@@ -297,6 +397,11 @@ def main() -> None:
         help="steps/s fed to the adapting plant during the update runs (0: as fast as it answers, which "
         "also loads the event loop; e.g. 1000 isolates the interference of the PPO updates)",
     )
+    parser.add_argument(
+        "--viewers", type=int, default=0, help="dashboards for the paired viewer runs (0: none)"
+    )
+    parser.add_argument("--viewer-pairs", type=int, default=5, help="paired runs with and without viewers")
+    parser.add_argument("--viewers-only", action="store_true", help="run only the paired viewer runs")
     args = parser.parse_args()
 
     with tempfile.TemporaryDirectory(prefix="ftc-bench-") as workdir:
@@ -310,6 +415,10 @@ def main() -> None:
         server.start()
         try:
             print(f"controller at {server.base_url}, database {database_url.split('@')[-1]}")
+            if args.viewers:
+                viewer_pairs(server, args.viewers, args.viewer_pairs, args.steps)
+            if args.viewers_only:
+                return
             idle = measure(server, "idle", args.steps, args.repeats, "idle")
             feed = f"fed at {args.feed_rate:.0f} steps/s" if args.feed_rate else "fed as fast as it answers"
 

@@ -210,17 +210,19 @@ class TelemetryRing:
 
 
 def _sample_dict(item: tuple[Any, ...]) -> dict[str, Any]:
+    # the values are plain Python numbers already (the step's validated request, the reply's valve list,
+    # the reward function's floats): copies only, no conversion
     parts = item[_PARTS]
     return {
         "cursor": item[_CURSOR],
         "time": item[_TIME],
         "seq": item[_SEQ],
         "episode": item[_EPISODE],
-        "levels": [float(level) for level in item[_LEVELS]],
-        "supplied": float(item[_SUPPLIED]),
-        "valves": [int(valve) for valve in item[_VALVES]],
+        "levels": list(item[_LEVELS]),
+        "supplied": item[_SUPPLIED],
+        "valves": list(item[_VALVES]),
         "policy_id": item[_POLICY],
         "mode": str(item[_MODE]),
-        "reward": None if item[_REWARD] is None else float(item[_REWARD]),
-        "components": None if parts is None else {name: float(value) for name, value in parts.items()},
+        "reward": item[_REWARD],
+        "components": None if parts is None else dict(parts),
     }

@@ -36,7 +36,7 @@ MAX_TICKETS = 256
 #: Frames a second each viewer gets at most.
 PUSH_HZ = 10.0
 #: Steps a plant frame carries at most (evenly spaced when more are new: the chart keeps its time axis).
-MAX_SAMPLES_PER_FRAME = 60
+MAX_SAMPLES_PER_FRAME = 20
 #: Steps the first frame of a plant view carries at most (its chart's history).
 MAX_SAMPLES_FIRST_FRAME = 600
 

@@ -54,7 +54,7 @@ def app_client(
 
 
 def levels_at(step: int) -> list[float]:
-    return [round(0.9 - 0.002 * step - 0.01 * tank, 6) for tank in range(6)]
+    return [round(0.9 - 0.002 * (step % 400) - 0.01 * tank, 6) for tank in range(6)]
 
 
 def step(client: TestClient, plant: str, seq: int, episode: int = 0, **extra: Any) -> dict[str, Any]:
@@ -224,21 +224,21 @@ def test_plant_view_pushes_new_steps_at_a_bounded_rate(app_client: TestClient) -
         first = websocket.receive_json()
         assert first["type"] == "plant" and first["reset"] is True
         assert [s["seq"] for s in first["samples"]] == [0]
-        frames = 0
         began = time.monotonic()
-        seqs: list[int] = []
         seq = 1
-        while time.monotonic() - began < 1.5:
-            for _ in range(20):  # steps far faster than the push rate
-                step(app_client, "push-1", seq)
-                seq += 1
+        while time.monotonic() - began < 1.5:  # steps far faster than the push rate
+            step(app_client, "push-1", seq)
+            seq += 1
+        frames, seqs = 0, []
+        while not seqs or seqs[-1] < seq - 1:  # the newest step arrives
             frame = websocket.receive_json()
             frames += 1
             assert frame["type"] == "plant" and frame["reset"] is False
             seqs.extend(s["seq"] for s in frame["samples"])
+            assert time.monotonic() - began < 30
         elapsed = time.monotonic() - began
     assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)  # nothing twice, in order
-    assert seqs[-1] >= seq - 21  # it keeps up: the newest steps arrive
+    assert len(seqs) < seq - 1  # a viewer far behind gets evenly spaced steps, not all of them
     assert frames <= math.ceil(elapsed * PUSH_HZ) + 1
 
 
