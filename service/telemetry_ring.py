@@ -60,6 +60,7 @@ class TelemetryRing:
         self._episodes: deque[dict[str, Any]] = deque(maxlen=episodes)
         self._marks: deque[dict[str, Any]] = deque(maxlen=marks)
         self._mark_serial = 0
+        self._episodes_closed = 0
         self._episode: int | None = None
         self._return = 0.0
         self._rewarded = 0
@@ -135,6 +136,7 @@ class TelemetryRing:
         self._policy_ids = []
 
     def _close_episode(self, last_cursor: int, *, ended: bool) -> None:
+        self._episodes_closed += 1
         self._episodes.append(
             {
                 "episode": self._episode,
@@ -155,6 +157,11 @@ class TelemetryRing:
     def written(self) -> int:
         """How many samples were ever recorded (the next sample's cursor)."""
         return self._written
+
+    @property
+    def version(self) -> tuple[int, int, int]:
+        """(samples, marks, episodes) ever recorded: equal versions mean nothing new (a lock-free read)."""
+        return self._written, self._mark_serial, self._episodes_closed
 
     def since(self, cursor: int = -1, limit: int | None = None) -> tuple[list[dict[str, Any]], int]:
         """The samples after ``cursor`` that are still held, oldest first.

@@ -10,12 +10,15 @@ one aggregated frame), built by :func:`fleet_frame` or :func:`plant_frame` from
 :meth:`~service.controller.PlantController.live_view` and the plant's
 :class:`~service.telemetry_ring.TelemetryRing`, neither of which takes the control step's lock. A viewer
 has no queue: one frame is built and sent at a time, the next only after the last was written, so a slow
-viewer gets fewer frames, never a backlog. The gauges below count what is open; a closed viewer leaves
-them where they were before it came.
+viewer gets fewer frames, never a backlog. Viewers wake on a common clock (multiples of the period), so
+the viewers of one plant that are in step share one built frame (:class:`FrameCache`): the work per tick
+grows with the plants watched, not with the viewers. The gauges below count what is open; a closed viewer
+leaves them where they were before it came.
 """
 
 from __future__ import annotations
 
+import json
 import secrets
 import threading
 import time
@@ -176,6 +179,39 @@ class Subscription:
     mark_id: int = -1
     episodes_sent: int = -1
     fresh: bool = True
+
+
+class FrameCache:
+    """The last plant frame built for each plant, reused by every viewer in the same position.
+
+    A frame depends only on what the viewer was sent before (its cursors) and on what the plant's history
+    holds (its version); viewers that agree on both get the same text.
+    """
+
+    def __init__(self) -> None:
+        self._frames: dict[str, tuple[tuple[Any, ...], str | None, tuple[int, int, int]]] = {}
+        self.built = 0
+        self.reused = 0
+
+    def plant_text(self, controller: Any, subscription: Subscription) -> str | None:
+        """The JSON text of the viewer's next plant frame (None: nothing new), advancing its cursors."""
+        if subscription.fresh:
+            frame = plant_frame(controller, subscription)
+            self.built += 1
+            return json.dumps(frame, separators=(",", ":")) if frame is not None else None
+        version = controller.telemetry.version
+        key = (subscription.cursor, subscription.mark_id, subscription.episodes_sent, version)
+        cached = self._frames.get(controller.plant_id)
+        if cached is not None and cached[0] == key:
+            self.reused += 1
+            subscription.cursor, subscription.mark_id, subscription.episodes_sent = cached[2]
+            return cached[1]
+        frame = plant_frame(controller, subscription)
+        self.built += 1
+        text = json.dumps(frame, separators=(",", ":")) if frame is not None else None
+        after = (subscription.cursor, subscription.mark_id, subscription.episodes_sent)
+        self._frames[controller.plant_id] = (key, text, after)
+        return text
 
 
 def plant_summary(controller: Any) -> dict[str, Any]:

@@ -21,7 +21,7 @@ from service.api.deps import require_api_key
 from service.api.errors import install_error_handlers
 from service.api.library_distances import DistanceCache
 from service.api.limits import BodySizeLimit
-from service.api.live import TicketBook, ViewerCount
+from service.api.live import FrameCache, TicketBook, ViewerCount
 from service.api.routes import adaptations, dashboard, faults, health, live, plants, policies, stream, ui
 from service.api.schemas import Problem
 from service.controller import ControllerHub
@@ -72,6 +72,7 @@ def create_app(settings: Settings, hub: ControllerHub | None = None) -> FastAPI:
     app.state.api_key = resolve_api_key(settings)
     app.state.tickets = TicketBook()  # the dashboard's push channel (service.api.live)
     app.state.viewers = ViewerCount()
+    app.state.frames = FrameCache()
     install_error_handlers(app)
     guarded = [Depends(require_api_key)]
     refused: dict[int | str, dict[str, Any]] = {

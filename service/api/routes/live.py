@@ -14,6 +14,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import math
 import re
 from urllib.parse import urlsplit
 
@@ -23,11 +24,11 @@ from service.api.live import (
     FRAMES,
     PUSH_HZ,
     REFUSED,
+    FrameCache,
     Subscription,
     TicketBook,
     ViewerCount,
     fleet_frame,
-    plant_frame,
 )
 from service.api.schemas import PLANT_ID_PATTERN
 from service.controller import UnknownPlantError
@@ -86,6 +87,7 @@ async def _push(
 ) -> None:
     """Send at most one frame per period until the reader ends (the client left)."""
     hub = websocket.app.state.hub
+    frames: FrameCache = websocket.app.state.frames
     period = 1.0 / PUSH_HZ
     loop = asyncio.get_running_loop()
     last_fleet = ""
@@ -101,8 +103,7 @@ async def _push(
                 text = json.dumps({"type": "error", "detail": str(exc)})
                 subscription.view, subscription.plant_id = "none", None
             else:
-                frame = plant_frame(controller, subscription)
-                text = json.dumps(frame, separators=(",", ":")) if frame is not None else None
+                text = frames.plant_text(controller, subscription)
         elif subscription.view == "fleet":
             fleet = json.dumps(fleet_frame(hub.plant_controllers()), separators=(",", ":"))
             if fleet != last_fleet or subscription.fresh:
@@ -112,7 +113,8 @@ async def _push(
             with viewers.frame():
                 await websocket.send_text(text)
             FRAMES.inc()
-        remaining = period - (loop.time() - began)
+        # the next tick of the common clock (at least one period after this frame's: <= PUSH_HZ a second)
+        remaining = (math.floor(began / period + 0.5) + 1) * period - loop.time()
         if remaining > 0:
             await asyncio.wait({reader}, timeout=remaining)  # ends early when the client leaves
 
