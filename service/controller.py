@@ -113,6 +113,7 @@ from library_store import serialization
 from library_store.records import AdaptationRecord, PolicyRecord
 from library_store.store import LibraryStore
 from service import metrics
+from service.reuse import identification as fault_identification
 from service.reuse.buffer import TransitionBuffer
 from service.reuse.learner_process import LearnerProcess
 from service.reuse.online import BehaviourPolicy, Decision, OnlineFineTuner, UpdateReport
@@ -919,10 +920,9 @@ class PlantController:
         params: PlantParams | None = None
         rejected = False
         try:
-            from service.reuse.identification import IdentificationSettings, identify
-
-            result = identify(
-                buffer, adaptation.fault, IdentificationSettings(sensor_noise=settings.sensor_noise), seed=0
+            result = fault_identification.identify(
+                buffer, adaptation.fault,
+                fault_identification.IdentificationSettings(sensor_noise=settings.sensor_noise), seed=0,
             )
             record = _identification_record(result)
             if record["explained"]:
@@ -1396,6 +1396,8 @@ def _identification_record(result: Any) -> dict[str, Any]:
     record["unidentified"] = _plain(list(result.unidentified))
     record["residuals"] = _plain(dict(result.residuals))
     record.pop("error", None)
+    if "wall_s" in record:  # the fit's own time; ``wall_s`` becomes what the adaptation waited
+        record["fit_wall_s"] = record.pop("wall_s")
     return record
 
 

@@ -317,7 +317,10 @@ class IdentificationOut(BaseModel):
     noise_estimate: float | None = Field(default=None, description="Sensor noise the residuals suggest (m).")
     transitions: int | None = Field(default=None, description="Transitions the fit used.")
     buffer_steps: int | None = Field(default=None, description="Transitions in the buffer.")
-    wall_s: float | None = Field(default=None, description="Wall time of the identification (s).")
+    wall_s: float | None = Field(
+        default=None, description="Wall time the adaptation spent identifying (s), off the control path."
+    )
+    fit_wall_s: float | None = Field(default=None, description="Wall time of the fit itself (s).")
     error: str | None = Field(default=None, description="Why identification failed, if it did.")
 
 
