@@ -235,6 +235,14 @@ function fleetView(root) {
   every(3000, refreshAdaptations);
 }
 
+// The active policy, and the candidate being fine-tuned while one flies instead.
+function flying(plant) {
+  const active = policyLink(plant.active_policy_id);
+  if (plant.mode !== 'adapting' || plant.chosen_policy_id === null || plant.chosen_policy_id === undefined) return active;
+  return [active, el('span', { class: 'muted', text: ' flying ' }), policyLink(plant.chosen_policy_id),
+    el('span', { class: 'muted', text: ' (fine-tuned)' })];
+}
+
 function adaptationProgress(plant) {
   if (plant.finetune) {
     const { steps, budget, updates } = plant.finetune;
@@ -263,7 +271,7 @@ function renderFleet(body, plants) {
     rows.delete(plant.plant_id);
     const cells = row.children;
     show(cells[1], plant.mode, () => modeBadge(plant.mode));
-    show(cells[2], plant.active_policy_id, () => policyLink(plant.active_policy_id));
+    show(cells[2], [plant.active_policy_id, plant.chosen_policy_id, plant.mode], () => flying(plant));
     cells[3].textContent = plant.steps;
     cells[4].textContent = fmt(plant.current_return, 1);
     cells[5].textContent = fmt(plant.recent_return, 1);
@@ -353,7 +361,7 @@ function updatePlant(frame) {
       el('dt', { text: 'adaptation' }), el('dd', {}, el('span', { id: 'plant-adaptation-link' }), ' ',
         el('span', { id: 'plant-progress' })));
   }
-  show($('#plant-policy'), live.active_policy_id, () => policyLink(live.active_policy_id));
+  show($('#plant-policy'), [live.active_policy_id, live.chosen_policy_id, live.mode], () => flying(live));
   $('#plant-steps').textContent = live.steps;
   show($('#plant-adaptation-link'), live.adaptation_id, () => (live.adaptation_id !== null && live.adaptation_id > 0
     ? el('a', { href: `#/adaptation/${live.adaptation_id}`, id: 'plant-adaptation', text: `#${live.adaptation_id}` })
