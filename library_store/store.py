@@ -51,6 +51,7 @@ from library_store.records import (
     PolicyRecord,
     as_utc,
 )
+from simulator.backoff import Backoff
 
 if TYPE_CHECKING:
     import gymnasium as gym
@@ -61,6 +62,9 @@ logger = logging.getLogger(__name__)
 T = TypeVar("T")
 
 _WRITE_ATTEMPTS = 8
+#: Waits between attempts of a write that lost a race: 20 ms, doubling, at most 0.5 s.
+_RETRY_FIRST_S = 0.02
+_RETRY_MAX_S = 0.5
 _ADAPTATION_FIELDS = frozenset(
     {
         "status",
@@ -177,6 +181,7 @@ class LibraryStore:
 
         Each failed attempt is rolled back before the next one starts.
         """
+        delays = Backoff(_RETRY_FIRST_S, _RETRY_MAX_S)
         for attempt in range(1, _WRITE_ATTEMPTS + 1):
             session = self._sessions()
             try:
@@ -187,7 +192,7 @@ class LibraryStore:
                 if attempt == _WRITE_ATTEMPTS or not _is_transient(exc):
                     raise
                 logger.debug("write attempt %d failed (%s); retrying", attempt, type(exc.orig).__name__)
-                time.sleep(min(0.01 * 2**attempt, 0.5))
+                time.sleep(delays.next_delay())
             finally:
                 session.close()
         raise AssertionError("unreachable")

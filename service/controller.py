@@ -121,6 +121,7 @@ from service.reuse.scorers import Candidate, get_scorer
 from service.reuse.training import PPO_CONFIG, scale_reward
 from service.settings import Settings
 from service.telemetry_ring import TelemetryRing
+from simulator.backoff import Backoff
 from simulator.plant import NOMINAL_PARAMS, PlantParams
 from simulator.reward import compute_reward_scalar
 
@@ -329,7 +330,7 @@ class Outbox:
             logger.error("outbox closed with %d library writes not applied", self.pending())
 
     def _run(self) -> None:
-        delay = self.retry_initial_s
+        backoff = Backoff(self.retry_initial_s, self.retry_max_s)
         while True:
             with self._cond:
                 while not self._queue and not self._stopping:
@@ -348,8 +349,7 @@ class Outbox:
                     self._queue.appendleft(ticket)
                     self._current = None
                     metrics.PENDING_WRITES.set(self._pending_locked())
-                    self._cond.wait(delay)
-                delay = min(delay * 2, self.retry_max_s)
+                    self._cond.wait(backoff.next_delay())
                 continue
             except Exception as exc:  # noqa: BLE001 - a write that can never succeed is dropped, loudly
                 logger.exception("library write %r failed and is dropped", ticket.label)
@@ -358,7 +358,7 @@ class Outbox:
                 if not self._ok:
                     logger.info("library database reachable again: flushing %d queued writes", self.pending())
                 self.note_database(True)
-                delay = self.retry_initial_s
+                backoff.reset()
             ticket.done.set()
             with self._cond:
                 self._current = None

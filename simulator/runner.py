@@ -52,6 +52,7 @@ from typing import Any, Literal, Protocol
 import httpx
 import numpy as np
 
+from simulator.backoff import Backoff
 from simulator.env import FuelTanksEnv
 from simulator.faults import Fault
 from simulator.plant import N_TANKS, NOMINAL_PARAMS
@@ -400,7 +401,7 @@ class PlantRunner:
         self._run_token = uuid.uuid4().hex[:12]
         self._pending: list[_PendingDiagnosis] = []
         self._adaptations_unsupported = False
-        self._backoff_s = config.backoff_initial_s
+        self._backoff = Backoff(config.backoff_initial_s, config.backoff_max_s)
         self._next_attempt = 0.0
         self._failing = False
         # seq never decreases within a plant's stream, across runs too: start at the run's start time in
@@ -435,7 +436,7 @@ class PlantRunner:
             return None, None
         if self._failing:
             self._failing = False
-            self._backoff_s = self.config.backoff_initial_s
+            self._backoff.reset()
             self.result.reconnects += 1
             self.log.info("plant %s: controller answering again at seq %d", self.plant_id, message["seq"])
         return answer, latency_ms
@@ -449,8 +450,7 @@ class PlantRunner:
             self.log.debug("plant %s: still unavailable (%s)", self.plant_id, reason)
         self._failing = True
         self.channel.reset()
-        self._next_attempt = time.monotonic() + self._backoff_s
-        self._backoff_s = min(self._backoff_s * 2, self.config.backoff_max_s)
+        self._next_attempt = time.monotonic() + self._backoff.next_delay()
 
     def _deliver_diagnoses(self, step: int) -> None:
         """Post every due diagnosis event; those that fail stay pending (the event_id makes retries safe)."""
