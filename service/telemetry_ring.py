@@ -163,16 +163,20 @@ class TelemetryRing:
         """(samples, marks, episodes) ever recorded: equal versions mean nothing new (a lock-free read)."""
         return self._written, self._mark_serial, self._episodes_closed
 
-    def since(self, cursor: int = -1, limit: int | None = None) -> tuple[list[dict[str, Any]], int]:
+    def since(
+        self, cursor: int = -1, limit: int | None = None, upto: int | None = None
+    ) -> tuple[list[dict[str, Any]], int]:
         """The samples after ``cursor`` that are still held, oldest first.
 
         :param limit: at most this many: when more are held, evenly spaced ones, the newest always
             among them (a chart keeps its time axis; a viewer far behind is not sent everything)
+        :param upto: only samples with a cursor below this (a :attr:`version` read earlier: readers
+            that agree on it read the same samples)
         :return: ``(samples, last)``: the samples as JSON-ready dicts, and the cursor to pass next time
             (``cursor`` itself when there is nothing new)
         """
         with self._lock:
-            written = self._written
+            written = self._written if upto is None else min(upto, self._written)
             first = max(cursor + 1, written - self.capacity, 0)
             count = written - first
             stride = 1 if limit is None or count <= limit else -(-count // max(limit, 1))
@@ -210,10 +214,14 @@ class TelemetryRing:
                 "complete": False,
             }
 
-    def marks(self, after: int = -1) -> list[dict[str, Any]]:
-        """The marks still held whose ``id`` is greater than ``after``, oldest first (copies)."""
+    def marks(self, after: int = -1, before: int | None = None) -> list[dict[str, Any]]:
+        """The marks still held with ``after`` < ``id`` (< ``before``, when given), oldest first."""
         with self._lock:
-            return [dict(mark) for mark in self._marks if mark["id"] > after]
+            return [
+                dict(mark)
+                for mark in self._marks
+                if mark["id"] > after and (before is None or mark["id"] < before)
+            ]
 
 
 def _sample_dict(item: tuple[Any, ...]) -> dict[str, Any]:

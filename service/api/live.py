@@ -184,29 +184,37 @@ class Subscription:
 class FrameCache:
     """The last plant frame built for each plant, reused by every viewer in the same position.
 
-    A frame depends only on what the viewer was sent before (its cursors) and on what the plant's history
-    holds (its version); viewers that agree on both get the same text.
+    At each tick of the common clock the first viewer of a plant notes the plant history's version, and
+    every viewer of that tick reads the history only as far as it: a frame then depends only on what the
+    viewer was sent before (its cursors), and viewers that agree on them get the same text. After one tick
+    every viewer of a plant is in step (the same cursors), and stays so.
     """
 
     def __init__(self) -> None:
         self._frames: dict[str, tuple[tuple[Any, ...], str | None, tuple[int, int, int]]] = {}
+        self._ticks: dict[str, tuple[int, tuple[int, int, int]]] = {}
         self.built = 0
         self.reused = 0
 
-    def plant_text(self, controller: Any, subscription: Subscription) -> str | None:
-        """The JSON text of the viewer's next plant frame (None: nothing new), advancing its cursors."""
-        if subscription.fresh:
-            frame = plant_frame(controller, subscription)
-            self.built += 1
-            return json.dumps(frame, separators=(",", ":")) if frame is not None else None
-        version = controller.telemetry.version
-        key = (subscription.cursor, subscription.mark_id, subscription.episodes_sent, version)
+    def plant_text(self, controller: Any, subscription: Subscription, tick: int) -> str | None:
+        """The JSON text of the viewer's next plant frame (None: nothing new), advancing its cursors.
+
+        :param tick: the number of the common clock's tick this frame is for
+        """
+        noted = self._ticks.get(controller.plant_id)
+        if noted is None or noted[0] != tick:
+            noted = (tick, controller.telemetry.version)
+            self._ticks[controller.plant_id] = noted
+        version = noted[1]
+        sent = (subscription.cursor, subscription.mark_id, subscription.episodes_sent, subscription.fresh)
+        key = (*sent, version)
         cached = self._frames.get(controller.plant_id)
         if cached is not None and cached[0] == key:
             self.reused += 1
             subscription.cursor, subscription.mark_id, subscription.episodes_sent = cached[2]
+            subscription.fresh = False
             return cached[1]
-        frame = plant_frame(controller, subscription)
+        frame = plant_frame(controller, subscription, version)
         self.built += 1
         text = json.dumps(frame, separators=(",", ":")) if frame is not None else None
         after = (subscription.cursor, subscription.mark_id, subscription.episodes_sent)
@@ -236,13 +244,22 @@ def fleet_frame(controllers: list[Any]) -> dict[str, Any]:
     return {"type": "fleet", "plants": plants}
 
 
-def plant_frame(controller: Any, subscription: Subscription) -> dict[str, Any] | None:
-    """What is new for a plant viewer since its last frame (None when nothing is), advancing its cursors."""
+def plant_frame(
+    controller: Any, subscription: Subscription, version: tuple[int, int, int] | None = None
+) -> dict[str, Any] | None:
+    """What is new for a plant viewer since its last frame (None when nothing is), advancing its cursors.
+
+    :param version: read the history only as far as this :attr:`TelemetryRing.version` (the same for
+        every viewer of one tick, so that viewers in step build the same frame); None: all of it
+    """
     ring = controller.telemetry
     limit = MAX_SAMPLES_FIRST_FRAME if subscription.fresh else MAX_SAMPLES_PER_FRAME
-    samples, cursor = ring.since(subscription.cursor, limit=limit)
-    marks = ring.marks(subscription.mark_id)
+    upto, marks_before = (version[0], version[1]) if version is not None else (None, None)
+    samples, cursor = ring.since(subscription.cursor, limit=limit, upto=upto)
+    marks = ring.marks(subscription.mark_id, before=marks_before)
     episodes = ring.episodes()
+    if upto is not None:
+        episodes = [episode for episode in episodes if episode["last_cursor"] < upto]
     last_episode = episodes[-1]["last_cursor"] if episodes else -1
     if not samples and not marks and not subscription.fresh and last_episode == subscription.episodes_sent:
         return None

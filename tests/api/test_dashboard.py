@@ -273,12 +273,14 @@ def test_a_viewer_that_leaves_leaves_nothing_behind(app_client: TestClient) -> N
     assert viewers.viewers == 3 and viewers.tasks == 6
     assert metric(app_client, "ftc_dashboard_viewers") == before[0] + 3
     cache = app_client.app.state.frames
-    reused = cache.reused
+    time.sleep(0.3)  # one tick: the three viewers are in step
+    built, reused = cache.built, cache.reused
     for seq in range(1, 50):
         step(app_client, "leave-1", seq)
         time.sleep(0.01)
     time.sleep(0.3)
-    assert cache.reused > reused  # viewers in step share the frame built for the first of them
+    # viewers in step share the frame built for the first of them: one built for two reused, per tick
+    assert cache.reused - reused >= cache.built - built > 0
     for context in contexts:
         context.__exit__(None, None, None)  # the client closes without reading what was pushed
     deadline = time.monotonic() + 10

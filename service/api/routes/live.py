@@ -103,7 +103,7 @@ async def _push(
                 text = json.dumps({"type": "error", "detail": str(exc)})
                 subscription.view, subscription.plant_id = "none", None
             else:
-                text = frames.plant_text(controller, subscription)
+                text = frames.plant_text(controller, subscription, round(began / period))
         elif subscription.view == "fleet":
             fleet = json.dumps(fleet_frame(hub.plant_controllers()), separators=(",", ":"))
             if fleet != last_fleet or subscription.fresh:
