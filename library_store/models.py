@@ -10,6 +10,7 @@ PostgreSQL.
 from __future__ import annotations
 
 from datetime import UTC, datetime
+from enum import StrEnum
 from typing import Any
 
 from sqlalchemy import (
@@ -27,6 +28,8 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
+from simulator.protocol import FINAL_ADAPTATION_STATUSES, AdaptationStatus
+
 NAMING_CONVENTION = {
     "ix": "ix_%(column_0_label)s",
     "uq": "uq_%(table_name)s_%(column_0_N_name)s",
@@ -35,11 +38,20 @@ NAMING_CONVENTION = {
     "pk": "pk_%(table_name)s",
 }
 
-POLICY_STATUSES = ("active", "retired", "checkpoint")
-ADAPTATION_STATUSES = (
-    "buffering", "identifying", "ranking", "adapting", "completed", "superseded", "interrupted", "failed",
-)
-ADAPTATION_FINAL_STATUSES = frozenset({"completed", "superseded", "interrupted", "failed"})
+
+
+class PolicyStatus(StrEnum):
+    """A library policy's status: a candidate (active), kept for lineage only (retired), or a checkpoint
+    an unfinished adaptation can resume from (never a candidate)."""
+
+    ACTIVE = "active"
+    RETIRED = "retired"
+    CHECKPOINT = "checkpoint"
+
+
+POLICY_STATUSES = tuple(status.value for status in PolicyStatus)
+ADAPTATION_STATUSES = tuple(status.value for status in AdaptationStatus)
+ADAPTATION_FINAL_STATUSES = FINAL_ADAPTATION_STATUSES
 
 
 def utcnow() -> datetime:

@@ -102,7 +102,6 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from enum import StrEnum
 from typing import Any
 
 import numpy as np
@@ -123,6 +122,7 @@ from service.settings import Settings
 from service.telemetry_ring import TelemetryRing
 from simulator.backoff import Backoff
 from simulator.plant import NOMINAL_PARAMS, PlantParams
+from simulator.protocol import FINAL_ADAPTATION_STATUSES, Mode
 from simulator.reward import compute_reward_scalar
 
 logger = logging.getLogger(__name__)
@@ -145,19 +145,9 @@ RECENT_STEPS = 100
 SWITCH_INTERVAL_S = 0.0005
 #: Longest wait, at shutdown, for the learner process to stop (it finishes the update it is running).
 LEARNER_JOIN_S = 10.0
-FINAL_STATUSES = frozenset({"completed", "superseded", "interrupted", "failed"})
+FINAL_STATUSES = FINAL_ADAPTATION_STATUSES
 UNKNOWN_FAULT_NAME = "unknown"
 CLOSED_VALVES = [0, 0, 0, 0, 0, 0]
-
-
-class Mode(StrEnum):
-    """What a plant's controller is doing (a ``str``: ``Mode.NOMINAL == "nominal"``)."""
-
-    NOMINAL = "nominal"
-    BUFFERING = "buffering"
-    IDENTIFYING = "identifying"
-    RANKING = "ranking"
-    ADAPTING = "adapting"
 
 
 @dataclass(frozen=True)

@@ -56,16 +56,16 @@ from simulator.backoff import Backoff
 from simulator.env import FuelTanksEnv
 from simulator.faults import Fault
 from simulator.plant import N_TANKS, NOMINAL_PARAMS
+from simulator.protocol import API_KEY_HEADER, FINAL_ADAPTATION_STATUSES
 from simulator.scenario import FaultEvent, Scenario
 from simulator.telemetry import StepRecord, TelemetryWriter
 
 logger = logging.getLogger(__name__)
 
-API_KEY_HEADER = "X-API-Key"
 FALLBACK_VALVES: tuple[int, ...] = (0,) * N_TANKS
 Transport = Literal["http", "ws"]
-#: Adaptation states after which the controller is done with a fault (library_store's final states).
-ADAPTATION_FINAL_STATUSES = frozenset({"completed", "superseded", "interrupted", "failed"})
+#: Adaptation states after which the controller is done with a fault.
+ADAPTATION_FINAL_STATUSES = FINAL_ADAPTATION_STATUSES
 #: Steps between polls of the adaptation's state while the run waits for it to finish.
 ADAPTATION_POLL_STEPS = 100
 

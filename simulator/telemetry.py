@@ -43,16 +43,17 @@ from typing import Any
 import numpy as np
 
 from simulator.plant import N_TANKS
+from simulator.protocol import Mode
 
 COMPONENTS = ("centre", "activity", "spread", "level", "deficit")
 FALLBACK_MODE = "fallback"
 
 MODE_COLOURS = {
-    "nominal": "#d9f2d9",
-    "buffering": "#fff2b3",
-    "ranking": "#ffd9b3",
-    "adapting": "#cce0ff",
-    "identifying": "#e6d9ff",
+    Mode.NOMINAL: "#d9f2d9",
+    Mode.BUFFERING: "#fff2b3",
+    Mode.IDENTIFYING: "#e6d9ff",
+    Mode.RANKING: "#ffd9b3",
+    Mode.ADAPTING: "#cce0ff",
     FALLBACK_MODE: "#e0e0e0",
 }
 #: Colours for modes the table does not know (a newer controller's), in order of appearance.

@@ -15,11 +15,10 @@ import secrets
 from pathlib import Path
 
 from service.settings import Settings
+from simulator.protocol import API_KEY_HEADER  # noqa: F401 - the header name, re-exported
 
 logger = logging.getLogger(__name__)
 
-#: The request header that carries the key.
-API_KEY_HEADER = "X-API-Key"
 #: Name of the generated key's file inside the data directory.
 KEY_FILE_NAME = "api_key"
 

@@ -24,6 +24,7 @@ from pydantic import (
 from pydantic_core import InitErrorDetails, PydanticCustomError
 
 from simulator.plant import N_TANKS, NOMINAL_PARAMS
+from simulator.protocol import Mode
 
 #: Tank heights (m) the levels are checked against; faults never change a tank's height.
 TANK_HEIGHTS: tuple[float, ...] = tuple(float(h) for h in NOMINAL_PARAMS.height)
@@ -39,7 +40,7 @@ MAX_PAGE = 1_000
 
 PLANT_ID_PATTERN = r"^[A-Za-z0-9_.:-]{1,64}$"
 
-ModeName = Literal["nominal", "buffering", "identifying", "ranking", "adapting"]
+ModeName = Mode
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 Level = Annotated[float, Field(allow_inf_nan=False, ge=0.0)]
 

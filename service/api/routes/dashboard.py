@@ -10,7 +10,7 @@ distances`` or ``computing`` (202) while a background thread computes it.
 from __future__ import annotations
 
 import json
-from typing import Annotated, Literal
+from typing import Annotated
 
 from fastapi import APIRouter, Query, Request, Response, status
 
@@ -18,11 +18,12 @@ from service.api.deps import HubDep, PlantIdPath
 from service.api.library_distances import DistanceCache
 from service.api.live import TicketBook
 from service.api.schemas import DistancesOut, HistoryOut, Problem, TicketOut
+from service.vocabulary import DistanceMetric
 
 router = APIRouter(tags=["dashboard"])
 
 #: Metrics of ``service.reuse.distances``.
-MetricName = Literal["jsd", "vector-js", "cosine", "euclidean", "l1"]
+MetricName = DistanceMetric
 
 
 @router.get(

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Path, Query, Request, Response, status
 from starlette.concurrency import run_in_threadpool
 
+from library_store.models import PolicyStatus
 from service.api.deps import StoreDep
 from service.api.schemas import DEFAULT_PAGE, MAX_ID, MAX_PAGE, PolicyList, PolicyOut, Problem
 from simulator.faults import FaultSpecError, parse_fault
@@ -14,7 +15,6 @@ from simulator.faults import FaultSpecError, parse_fault
 router = APIRouter(prefix="/policies", tags=["policies"])
 
 PolicyId = Annotated[int, Path(ge=1, le=MAX_ID, description="The policy's library id.")]
-PolicyStatus = Literal["active", "retired", "checkpoint"]
 
 
 @router.get("", response_model=PolicyList)
