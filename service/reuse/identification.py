@@ -122,10 +122,10 @@ class IdentificationSettings:
     posterior_samples: int = 64
     window: int = 20
     stride: int = 10
-    significance: float = 16.0
+    significance: float = 36.0
     max_parameters: int = 8
     unidentified_share: float = 0.5
-    explain_margin: float = 0.15
+    explain_margin: float = 0.07
     explain_atol: float = 1e-6
     residual_floor: float = 1e-6
     refine_iterations: int = 25
