@@ -16,6 +16,7 @@ import json
 import logging
 import math
 import re
+from typing import Any
 from urllib.parse import urlsplit
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
@@ -91,6 +92,7 @@ async def _push(
     period = 1.0 / PUSH_HZ
     loop = asyncio.get_running_loop()
     last_fleet = ""
+    watched: dict[str, Any] = {}
     while not reader.done():
         began = loop.time()
         text = None
@@ -98,7 +100,11 @@ async def _push(
             text = json.dumps({"type": "error", "detail": errors.pop(0)})
         elif subscription.view == "plant" and subscription.plant_id is not None:
             try:
-                controller = hub.get(subscription.plant_id, create=False)
+                # looked up once per plant viewed (the hub's lock), then held: frames take no lock of the hub
+                controller = watched.get(subscription.plant_id)
+                if controller is None:
+                    controller = hub.get(subscription.plant_id, create=False)
+                    watched = {subscription.plant_id: controller}
             except UnknownPlantError as exc:
                 text = json.dumps({"type": "error", "detail": str(exc)})
                 subscription.view, subscription.plant_id = "none", None
