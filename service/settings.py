@@ -15,6 +15,11 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from library_store.database import DEFAULT_DATA_DIR, resolve_url
 from service.logs import LogFormat
 
+#: N: transitions buffered after a fault event (the paper's 500).
+BUFFER_STEPS = 500
+#: Online fine-tuning budget after a fault (the paper's 40,000 steps).
+FINETUNE_BUDGET = 40_000
+
 
 class Settings(BaseSettings):
     """Everything the processes read from the environment."""
@@ -30,8 +35,12 @@ class Settings(BaseSettings):
     api_key: str | None = Field(default=None, description="API key for /v1 routes; generated when unset.")
     host: str = "127.0.0.1"
     port: int = 8000
-    buffer_steps: int = Field(default=500, ge=1, description="N: transitions buffered after a fault event.")
-    finetune_steps: int = Field(default=40_000, ge=0, description="Online fine-tuning budget after a fault.")
+    buffer_steps: int = Field(
+        default=BUFFER_STEPS, ge=1, description="N: transitions buffered after a fault event."
+    )
+    finetune_steps: int = Field(
+        default=FINETUNE_BUDGET, ge=0, description="Online fine-tuning budget after a fault."
+    )
     scorer: str = "seed-return"
     checkpoint_every: int = Field(default=5, ge=1, description="K: PPO updates between checkpoints.")
     lockstep: bool = Field(default=False, description="Run PPO updates in the control thread (reproducible).")

@@ -7,6 +7,8 @@ vectorization_mode="vector_entry_point")`` the batched :class:`simulator.vector.
 
 from gymnasium.envs.registration import register, registry
 
+from simulator.episode import MAX_EPISODE_STEPS
+
 ENV_ID = "FuelTanks-v0"
 
 if ENV_ID not in registry:
@@ -16,5 +18,5 @@ if ENV_ID not in registry:
         id=ENV_ID,
         entry_point="simulator.env:FuelTanksEnv",
         vector_entry_point="simulator.vector:make_vector_env",
-        max_episode_steps=300,
+        max_episode_steps=MAX_EPISODE_STEPS,
     )

@@ -53,6 +53,8 @@ from typing import NamedTuple
 import numpy as np
 
 N_TANKS = 6
+#: One valve per tank (tank <-> conduit): the action is one command per valve.
+N_VALVES = N_TANKS
 N_WINGS = 2
 LEFT_TANKS = (0, 1, 2)
 RIGHT_TANKS = (3, 4, 5)

@@ -44,8 +44,8 @@ import numpy as np
 
 from simulator.plant import N_TANKS
 from simulator.protocol import Mode
+from simulator.reward import COMPONENTS
 
-COMPONENTS = ("centre", "activity", "spread", "level", "deficit")
 FALLBACK_MODE = "fallback"
 
 MODE_COLOURS = {

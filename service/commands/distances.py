@@ -14,6 +14,7 @@ from typing import Annotated
 
 import typer
 
+from service.settings import BUFFER_STEPS
 from service.vocabulary import DistanceMetric
 
 #: ``--metric``: one of the distances, or ``all`` of them.
@@ -24,7 +25,9 @@ def distances(
     metric: Annotated[MetricChoice, typer.Option(help="The distance, or all of them.")] = MetricChoice.JSD,
     heatmap: Annotated[Path | None, typer.Option(help="Write the heat map (figure 4) here (PNG).")] = None,
     mds: Annotated[Path | None, typer.Option(help="Write the MDS embedding (figure 5) here (PNG).")] = None,
-    steps: Annotated[int, typer.Option(min=1, help="Buffer length (nominal policy, nominal plant).")] = 500,
+    steps: Annotated[
+        int, typer.Option(min=1, help="Buffer length (nominal policy, nominal plant).")
+    ] = BUFFER_STEPS,
     seed: Annotated[int, typer.Option(help="Seed of the buffer's episodes and action sampling.")] = 0,
     as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
 ) -> None:

@@ -15,6 +15,7 @@ from typing import Annotated
 
 import typer
 
+from service.settings import BUFFER_STEPS, FINETUNE_BUDGET
 from service.vocabulary import Engine
 
 app = typer.Typer(no_args_is_help=True, help="Reproduce the paper's experiments (tables 2/3, figures 4/5).")
@@ -175,14 +176,14 @@ def _run(
 def _command(splits: tuple[str, ...]):
     def command(
         seeds: SeedsOpt = 5,
-        steps: StepsOpt = 40_000,
+        steps: StepsOpt = FINETUNE_BUDGET,
         scorers: ScorersOpt = "seed-critic,seed-return",
         workers: WorkersOpt = 2,
         ray_address: RayOpt = None,
         out: OutOpt = Path("results"),
         categories: CategoriesOpt = "valves25,valves50,leaks,pumps",
         targets: TargetsOpt = None,
-        buffer_steps: BufferOpt = 500,
+        buffer_steps: BufferOpt = BUFFER_STEPS,
         database_url: DatabaseOpt = None,
         train_missing: TrainMissingOpt = 0,
         mpc_horizon: HorizonOpt = 10,

@@ -25,10 +25,11 @@ from stable_baselines3.common.torch_layers import FlattenExtractor, MlpExtractor
 from torch import nn
 from torch.nn import functional as F
 
+from simulator.plant import N_VALVES
+
 logger = logging.getLogger(__name__)
 
 
-N_VALVES = 6
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,10 @@ from typing import Any
 
 import numpy as np
 
-N_VALVES = 6
+from simulator.plant import N_VALVES
+
+#: The discount of every return in this project (the paper's PPO setting; PPO_CONFIG["gamma"] is it).
+GAMMA = 0.99
 
 
 def _empty(*shape: int) -> np.ndarray:
@@ -108,7 +111,7 @@ class TransitionBuffer:
     def __len__(self) -> int:
         return len(self.rewards)
 
-    def discounted_returns(self, gamma: float = 0.99) -> np.ndarray:
+    def discounted_returns(self, gamma: float = GAMMA) -> np.ndarray:
         """Monte-Carlo return following each action, reset at episode ends.
 
         ``G[t] = rewards[t] + gamma * (1 - dones[t]) * G[t+1]``; the last row is not bootstrapped (the

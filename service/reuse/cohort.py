@@ -39,12 +39,12 @@ from torch.nn import functional as F
 from service.reuse.ppo import PPO_CONFIG, make_ppo
 from simulator.episode import MAX_EPISODE_STEPS
 from simulator.faults import Fault, parse_fault
+from simulator.plant import N_VALVES
 from simulator.vector import PlantBatch
 
 #: SB3 state-dict names of the actor (``pi``) and critic (``vf``) layers, input to output.
 ACTOR_LAYERS = ("mlp_extractor.policy_net.0", "mlp_extractor.policy_net.2", "action_net")
 CRITIC_LAYERS = ("mlp_extractor.value_net.0", "mlp_extractor.value_net.2", "value_net")
-N_VALVES = 6
 #: Stream labels mixed into a run's seed, so its action samples, minibatch orders and initial weights
 #: are independent streams.
 _ACTIONS, _MINIBATCHES, _WEIGHTS = 1, 2, 3

@@ -19,6 +19,8 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecMonitor
 from torch import nn
 
+from service.reuse.buffer import GAMMA
+
 #: Constant factor applied to every reward PPO learns from (training and online fine-tuning alike).
 REWARD_SCALE = 0.01
 #: Environment steps per PPO update (all parallel environments together), as in the paper.
@@ -29,7 +31,7 @@ PPO_CONFIG: dict[str, Any] = {
     "rollout_steps": ROLLOUT_STEPS,
     "batch_size": 100,
     "n_epochs": 10,
-    "gamma": 0.99,
+    "gamma": GAMMA,
     "gae_lambda": 1.0,
     "clip_range": 0.2,
     "ent_coef": 0.01,

@@ -19,6 +19,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from service.reuse.buffer import GAMMA
 from service.reuse.distances import VALVE_PATTERNS
 
 
@@ -67,7 +68,7 @@ class ModelPredictive:
 
     name = "mpc"
 
-    def __init__(self, fault: Any = None, horizon: int = 10, hold: int = 1, gamma: float = 0.99) -> None:
+    def __init__(self, fault: Any = None, horizon: int = 10, hold: int = 1, gamma: float = GAMMA) -> None:
         from simulator.faults import parse_fault
         from simulator.plant import NOMINAL_PARAMS
 

@@ -28,9 +28,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from torch import nn
 from torch.nn import functional as F
 
-from service.reuse.buffer import TransitionBuffer
-
-GAMMA = 0.99
+from service.reuse.buffer import GAMMA, TransitionBuffer
 
 
 @dataclass(frozen=True)

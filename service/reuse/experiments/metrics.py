@@ -17,10 +17,12 @@ from typing import TypeAlias
 import numpy as np
 from scipy import stats
 
+from service.settings import FINETUNE_BUDGET
+
 #: A sequence of numbers or a numpy array of them.
 Values: TypeAlias = Sequence[float] | np.ndarray
 
-PAPER_BUDGET = 40_000
+PAPER_BUDGET = FINETUNE_BUDGET
 JUMP_START_STEPS = 2_000
 ASYMPTOTE_STEPS = 4_000
 LEARNING_SPEED_FRACTION = 0.98

@@ -26,6 +26,7 @@ from service.reuse.experiments.fmatrix import (
     load_results,
 )
 from service.reuse.experiments.protocol import DEFAULT_CATEGORIES, EXTANT, Trial, make_trials
+from service.settings import FINETUNE_BUDGET
 
 logger = logging.getLogger(__name__)
 
@@ -176,7 +177,7 @@ def run_experiment(
     )
 
 
-def full_protocol_runs(seeds: int = 5, budget: int = 40_000) -> tuple[list[Run], ExperimentConfig]:
+def full_protocol_runs(seeds: int = 5, budget: int = FINETUNE_BUDGET) -> tuple[list[Run], ExperimentConfig]:
     """The runs of the full protocol (both splits, all four categories) for a time estimate."""
     plan = ExperimentPlan(seeds=tuple(range(seeds)), config=ExperimentConfig(budget=budget))
     return runs_for(plan.trials(), plan.seeds), plan.config

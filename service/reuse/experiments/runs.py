@@ -12,7 +12,9 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 from service.reuse.ppo import PPO_CONFIG
+from service.settings import BUFFER_STEPS, FINETUNE_BUDGET
 from service.vocabulary import Engine
+from simulator.episode import MAX_EPISODE_STEPS
 from simulator.reward import COMPONENTS  # noqa: F401 - the reward components the runs record
 
 CACHE_SCHEMA = 1
@@ -38,8 +40,8 @@ class ExperimentConfig:
     :func:`execute_run`); the two draw their random numbers differently, so each has its own cache.
     """
 
-    budget: int = 40_000
-    buffer_steps: int = 500
+    budget: int = FINETUNE_BUDGET
+    buffer_steps: int = BUFFER_STEPS
     zero_shot_episodes: int = 3
     mpc_horizon: int = 10
     plants: int = 0
@@ -89,7 +91,7 @@ class Run:
         if self.kind == "buffer":
             return config.buffer_steps
         if self.kind == "zero-shot":
-            return 300 * config.zero_shot_episodes
+            return MAX_EPISODE_STEPS * config.zero_shot_episodes
         return config.budget
 
     def label(self) -> str:
