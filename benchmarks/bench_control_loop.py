@@ -354,24 +354,29 @@ def viewer_pairs(server: LiveServer, viewers: int, pairs: int, steps: int) -> No
     seq = 0
     ws_run(server, plant_id, 200, seq)  # warm-up
     seq += 300
+    assert server.process is not None
     ratios: list[float] = []
     frame_rates: list[float] = []
+    cpu: dict[str, list[float]] = {"with": [], "without": []}
     for pair in range(pairs):
         order = ("without", "with") if pair % 2 == 0 else ("with", "without")
         p99: dict[str, float] = {}
         for condition in order:
-            if condition == "with":
-                with viewing(server, plant_id, viewers) as rates:
-                    latencies, _ = ws_run(server, plant_id, steps, seq)
-                frame_rates.extend(rates)
-            else:
+            with contextlib.ExitStack() as stack:
+                if condition == "with":
+                    rates = stack.enter_context(viewing(server, plant_id, viewers))
+                cpu_before = cpu_seconds(server.process.pid)
                 latencies, _ = ws_run(server, plant_id, steps, seq)
+                cpu[condition].append((cpu_seconds(server.process.pid) - cpu_before) / steps * 1e6)
+            if condition == "with":
+                frame_rates.extend(rates)
             seq += steps + 10
             p99[condition] = percentiles(latencies)[1]
         ratios.append(p99["with"] / p99["without"])
         print(
             f"[{viewers} viewers, pair {pair + 1}] WS step p99 without {p99['without']:6.3f} ms, "
-            f"with {p99['with']:6.3f} ms, ratio {ratios[-1]:.3f}  ({load()})"
+            f"with {p99['with']:6.3f} ms, ratio {ratios[-1]:.3f}; server CPU per step without "
+            f"{cpu['without'][-1]:.0f} us, with {cpu['with'][-1]:.0f} us  ({load()})"
         )
     time.sleep(0.5)  # the server notices the last viewers leave
     gauge = counter(server, "ftc_dashboard_viewers")
@@ -379,7 +384,9 @@ def viewer_pairs(server: LiveServer, viewers: int, pairs: int, steps: int) -> No
     print(
         f"[{viewers} viewers] p99 with / without: median {statistics.median(ratios):.3f} over {pairs} pairs "
         f"(min {min(ratios):.3f}, max {max(ratios):.3f}); frames per viewer per second: median "
-        f"{statistics.median(rates):.1f} (max {max(rates):.1f}); viewers open after: {gauge:.0f}  ({load()})"
+        f"{statistics.median(rates):.1f} (max {max(rates):.1f}); server CPU per step: median without "
+        f"{statistics.median(cpu['without']):.0f} us, with {statistics.median(cpu['with']):.0f} us; "
+        f"viewers open after: {gauge:.0f}  ({load()})"
     )
 
 
