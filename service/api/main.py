@@ -14,8 +14,10 @@ from contextlib import asynccontextmanager
 from typing import Any
 
 from fastapi import Depends, FastAPI
+from fastapi.routing import APIRoute
 
 from library_store.store import LibraryStore
+from service import __version__
 from service.api.auth import resolve_api_key
 from service.api.deps import require_api_key
 from service.api.errors import install_error_handlers
@@ -30,6 +32,11 @@ from service.settings import Settings
 logger = logging.getLogger(__name__)
 
 API_PREFIX = "/v1"
+
+
+def operation_id(route: APIRoute) -> str:
+    """OpenAPI operation id from the route's tag and name (``plants-get_plant``), for client generators."""
+    return f"{route.tags[0]}-{route.name}" if route.tags else route.name
 
 
 def create_app(settings: Settings, hub: ControllerHub | None = None) -> FastAPI:
@@ -65,8 +72,9 @@ def create_app(settings: Settings, hub: ControllerHub | None = None) -> FastAPI:
     app = FastAPI(
         title="ftc controller",
         summary="Fault-tolerant control of a six-tank fuel system, adapting by policy reuse.",
-        version="0.1.0",
+        version=__version__,
         lifespan=lifespan,
+        generate_unique_id_function=operation_id,
     )
     app.state.settings = settings
     app.state.api_key = resolve_api_key(settings)
