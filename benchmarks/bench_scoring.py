@@ -21,7 +21,7 @@ from torch import nn
 from service.reuse.buffer import collect_buffer
 from service.reuse.scorers import SCORERS, Candidate, get_scorer
 from service.reuse.training import PPO_CONFIG, make_ppo
-from simulator.env import FuelTanksVecEnv
+from service.reuse.vecenv import FuelTanksVecEnv
 
 
 def _policies(n: int, template: ActorCriticPolicy) -> list[ActorCriticPolicy]:

@@ -21,7 +21,8 @@ import torch
 
 from service.reuse.cohort import CohortRun, PPOCohort
 from service.reuse.training import PPO_CONFIG, TrainJob, make_ppo, train_many
-from simulator.env import FuelTanksEnv, FuelTanksVecEnv
+from service.reuse.vecenv import FuelTanksVecEnv
+from simulator.env import FuelTanksEnv
 from simulator.faults import CATALOGUE
 
 

@@ -1,7 +1,8 @@
 """``FuelTanks-v0``: the six-tank fuel-transfer plant as a Gymnasium environment.
 
-The batched forms (:class:`FuelTanksVecEnv` for Stable-Baselines3, :func:`make_vector_env` for a
-Gymnasium ``VectorEnv``) live in :mod:`simulator.vector` and are re-exported here.
+The batched Gymnasium form (:func:`make_vector_env`, a ``VectorEnv``) lives in :mod:`simulator.vector` and
+is re-exported here; Stable-Baselines3's ``VecEnv`` of the plant is
+:class:`service.reuse.vecenv.FuelTanksVecEnv` (the simulator never imports Stable-Baselines3 or torch).
 """
 
 from __future__ import annotations
@@ -24,9 +25,9 @@ from simulator.episode import (
 from simulator.faults import Fault, parse_fault
 from simulator.plant import N_TANKS, PlantParams, step
 from simulator.reward import compute_reward_scalar
-from simulator.vector import FuelTanksVecEnv, FuelTanksVectorEnv, make_vector_env
+from simulator.vector import FuelTanksVectorEnv, make_vector_env
 
-__all__ = ["FuelTanksEnv", "FuelTanksVecEnv", "FuelTanksVectorEnv", "make_vector_env", "RESET_OPTIONS"]
+__all__ = ["FuelTanksEnv", "FuelTanksVectorEnv", "make_vector_env", "RESET_OPTIONS"]
 
 RESET_OPTIONS = ("levels", "fault", "sensor_noise")
 

@@ -34,9 +34,8 @@ FORBIDDEN: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("service.api", ("service.commands", "service.cli")),
 )
 
-# The SB3 VecEnv adapter still lives in simulator/vector.py (issue 11 moves it to service); until then
-# that one module may import Stable-Baselines3 (never torch directly).
-ALLOWED: frozenset[tuple[str, str]] = frozenset({("simulator.vector", "stable_baselines3")})
+#: (module, forbidden prefix) pairs allowed anyway, each with its reason; none today.
+ALLOWED: frozenset[tuple[str, str]] = frozenset()
 
 
 def _modules() -> dict[str, Path]:
@@ -148,3 +147,20 @@ def test_no_import_cycles() -> None:
 
 def test_the_cycle_finder_finds_a_cycle() -> None:
     assert _strongly_connected({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+
+
+def test_the_plant_environment_loads_no_torch() -> None:
+    """``gymnasium.make("FuelTanks-v0")`` and the simulator process's modules run without torch or SB3."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, gymnasium, simulator, simulator.runner, simulator.vector\n"
+        "gymnasium.make('FuelTanks-v0').reset(seed=0)\n"
+        "print(sorted(m for m in ('torch', 'stable_baselines3') if m in sys.modules))\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False
+    )
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "[]"

@@ -369,7 +369,7 @@ class PPOCohort:
 
     def to_sb3(self, run: int, seed: int | None = None) -> Any:
         """Run ``run``'s policy as an SB3 PPO with the one configuration (savable, loadable, usable)."""
-        from simulator.env import FuelTanksVecEnv
+        from service.reuse.vecenv import FuelTanksVecEnv
 
         # only the settings that differ from the one configuration (n_envs is the env's own)
         overrides = {k: v for k, v in self.config.items() if k != "n_envs" and v != PPO_CONFIG.get(k)}

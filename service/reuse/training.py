@@ -216,7 +216,7 @@ def train_policy(
     :return: the model and a JSON-ready summary (fault, seed, steps, config hash, wall time, env-steps/s,
         training curve, deterministic evaluation)
     """
-    from simulator.env import FuelTanksVecEnv
+    from service.reuse.vecenv import FuelTanksVecEnv
 
     overrides = dict(config or {})
     full_config = {**PPO_CONFIG, **overrides}

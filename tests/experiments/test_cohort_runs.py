@@ -18,7 +18,7 @@ CURVES = ("reward", "centre", "activity", "spread", "level", "deficit", "episode
 @pytest.fixture(scope="module")
 def policies() -> PolicySet:
     from service.reuse.training import make_ppo
-    from simulator.env import FuelTanksVecEnv
+    from service.reuse.vecenv import FuelTanksVecEnv
 
     zips = {}
     for seed, name in enumerate(("nominal", "leaks-2", "pumps-2")):

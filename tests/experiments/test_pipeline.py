@@ -30,7 +30,7 @@ CONFIG = ExperimentConfig(budget=1_000, buffer_steps=100, zero_shot_episodes=1)
 def tiny_library() -> PolicySet:
     """Five distinct policies with the one PPO configuration (initialised from different seeds)."""
     from service.reuse.training import make_ppo
-    from simulator.env import FuelTanksVecEnv
+    from service.reuse.vecenv import FuelTanksVecEnv
 
     zips = {}
     for seed, name in enumerate(("nominal", "leaks-1", "leaks-2", "pumps-1", "pumps-2")):

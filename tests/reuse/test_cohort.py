@@ -21,7 +21,7 @@ from service.reuse.training import (
     train_cohort,
     train_many,
 )
-from simulator.env import FuelTanksVecEnv
+from service.reuse.vecenv import FuelTanksVecEnv
 
 
 class _Nothing(BaseCallback):

@@ -23,7 +23,7 @@ from service.reuse.training import (
     train_many,
     train_policy,
 )
-from simulator.env import FuelTanksVecEnv
+from service.reuse.vecenv import FuelTanksVecEnv
 
 
 def test_make_ppo_builds_the_one_configuration() -> None:

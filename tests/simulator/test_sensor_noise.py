@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from service.reuse.vecenv import FuelTanksVecEnv
 from simulator.env import FuelTanksEnv
-from simulator.vector import FuelTanksVecEnv, make_vector_env
+from simulator.vector import make_vector_env
 
 FAULTS = [0, 9, 13, 5]
 

@@ -9,7 +9,8 @@ import torch
 from stable_baselines3 import PPO
 
 import simulator  # noqa: F401
-from simulator.env import FuelTanksEnv, FuelTanksVecEnv, make_vector_env
+from service.reuse.vecenv import FuelTanksVecEnv
+from simulator.env import FuelTanksEnv, make_vector_env
 from simulator.faults import CATALOGUE
 
 from .conftest import random_fault

@@ -129,7 +129,7 @@ class RunCache:
 
 def _make_env(target: str, seed: int, n_envs: int) -> Any:
     """``n_envs`` plants with the target fault, seeded (plant i's first reset draws from seed + i)."""
-    from simulator.env import FuelTanksVecEnv
+    from service.reuse.vecenv import FuelTanksVecEnv
 
     return FuelTanksVecEnv(n_envs, faults=target, seed=seed)
 
