@@ -175,6 +175,8 @@ def run_twin(args: argparse.Namespace) -> None:
         gaps_point.extend(gp.tolist())
         gaps_post.extend(gq.tolist())
         worst.append((float(gp.max()), fault.key))
+        if args.verbose:
+            print(f"    {fault.key}: gap max point {gp.max():.4f}, posterior {gq.max():.4f}", flush=True)
     worst.sort(reverse=True)
     for label, gaps in (("point estimate", gaps_point), (f"posterior ({args.posterior} samples)", gaps_post)):
         gaps_a = np.array(gaps)
@@ -202,6 +204,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--posterior", type=int, default=8)
     parser.add_argument("--only-twin", action="store_true")
+    parser.add_argument("--verbose", action="store_true", help="a line per fault of the twin check")
     args = parser.parse_args()
 
     load = os.getloadavg()
@@ -211,7 +214,7 @@ def main() -> None:
         faults = [random_fault(rng) for _ in range(args.faults)] + list(CATALOGUE[1:])
         if args.behaviour == "ppo":
             from service.reuse.ppo import make_ppo
-            from simulator.env import FuelTanksVecEnv
+            from service.reuse.vecenv import FuelTanksVecEnv
 
             model = make_ppo(FuelTanksVecEnv(4, seed=0), seed=0)
             model.learn(args.ppo_steps)
