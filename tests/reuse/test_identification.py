@@ -199,7 +199,7 @@ def test_an_empty_buffer_is_refused() -> None:
 @pytest.fixture(scope="module")
 def nominal_ppo():
     from service.reuse.ppo import make_ppo
-    from simulator.env import FuelTanksVecEnv
+    from service.reuse.vecenv import FuelTanksVecEnv
 
     model = make_ppo(FuelTanksVecEnv(4, seed=0), seed=0)
     model.learn(2000)
