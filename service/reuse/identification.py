@@ -734,7 +734,7 @@ def identify(
         run(start)
     theta, cost = best_theta, best_cost
 
-    values, costs, curvature, scan_cost = _scan(screen, theta)
+    values, costs, _, scan_cost = _scan(screen, theta)
     tau = settings.significance
     unidentified_mask = np.zeros(N_PARAMETERS, dtype=bool)
     for p in range(N_PARAMETERS):
