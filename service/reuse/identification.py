@@ -120,8 +120,8 @@ class IdentificationSettings:
 
     sensor_noise: float = 0.0
     posterior_samples: int = 64
-    window: int = 40
-    stride: int = 20
+    window: int = 20
+    stride: int = 10
     significance: float = 36.0
     max_parameters: int = 8
     unidentified_share: float = 0.5
@@ -129,7 +129,7 @@ class IdentificationSettings:
     explain_atol: float = 1e-6
     residual_floor: float = 1e-6
     refine_iterations: int = 25
-    screen_stride: int = 40
+    screen_stride: int = 20
     tries: int = 3
 
     def __post_init__(self) -> None:
