@@ -100,7 +100,10 @@ def test_the_openapi_schema_offers_the_three_diagnosis_forms_and_the_identificat
     identification = components["IdentificationOut"]["properties"]
     shown = {"fault", "uncertainty", "residuals", "explained", "unidentified", "diagnosis_agrees", "wall_s"}
     assert shown <= set(identification)
-    assert "identifying" in components["StepOut"]["properties"]["mode"]["enum"]
+    mode = components["StepOut"]["properties"]["mode"]
+    if "$ref" in mode:  # the modes are one named enum (simulator.protocol.Mode)
+        mode = components[mode["$ref"].rsplit("/", 1)[-1]]
+    assert "identifying" in mode["enum"]
 
 
 def _fly(client: httpx.Client, plant_id: str, env: FuelTanksEnv, levels: np.ndarray, seq: int,
