@@ -100,3 +100,28 @@ def test_fault_objects_are_plain_data() -> None:
     assert fault is CATALOGUE[15] and isinstance(fault, Fault)
     assert fault.to_dict()["components"] == [{"kind": "pump", "tanks": [2, 3], "magnitude": 0.1}]
     assert "pump of tanks 2 and 3 at 10 %" in fault.describe()
+
+
+def test_random_fault_is_seeded_composite_and_within_its_ranges() -> None:
+    from simulator.faults import RANDOM_FAULT_RANGES, random_fault
+
+    faults = [random_fault(np.random.default_rng(seed)) for seed in range(200)]
+    assert [f.key for f in faults[:20]] == [random_fault(np.random.default_rng(s)).key for s in range(20)]
+    assert len({f.key for f in faults}) > 190
+    counts = set()
+    for fault in faults:
+        assert parse_fault(fault.to_dict()) == fault
+        tanks_per_kind: dict[str, list[int]] = {}
+        for c in fault.components:
+            low, high = RANDOM_FAULT_RANGES[c.kind]
+            assert low <= c.magnitude <= high
+            tanks_per_kind.setdefault(c.kind, []).extend(c.tanks)
+        assert all(len(t) == len(set(t)) for t in tanks_per_kind.values())
+        counts.add(len(fault.components))
+    assert counts <= {1, 2, 3} and {1, 3} <= counts  # merged equal magnitudes aside, 1-3 components
+    kinds = {c.kind for f in faults for c in f.components}
+    assert kinds == {"valve_stuck", "leak", "pump"}
+    single = [random_fault(np.random.default_rng(s), components=(1, 1)) for s in range(30)]
+    assert all(len(f.components) == 1 for f in single)
+    with pytest.raises(ValueError, match="components"):
+        random_fault(np.random.default_rng(0), components=(0, 2))
