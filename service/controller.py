@@ -767,6 +767,11 @@ class PlantController:
                     fault.name if fault is not None else "unknown fault", status,
                 )
                 self._begin(adaptation, exact)
+        if not self.hub.settings.lockstep:
+            # Start the shared learner process now, if it is not running: its start-up (a fresh
+            # interpreter importing torch, seconds on a loaded machine) then overlaps buffering,
+            # identification and ranking instead of delaying the first PPO update.
+            self.hub.learner_process()
         ticket.wait(self.hub.write_wait_s)
         return ref.id
 

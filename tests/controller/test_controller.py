@@ -654,6 +654,25 @@ def test_closing_the_hub_stops_its_learner_process(
     assert _gone(pid)
 
 
+def test_a_fault_event_starts_the_learner_process_before_the_buffer_is_full(
+    store: LibraryStore, library: dict[str, int], hub_factory
+) -> None:
+    """Its start-up (seconds: a fresh interpreter importing torch) overlaps buffering, not fine-tuning."""
+    hub = hub_factory(lockstep=False, finetune_steps=10 * ROLLOUT)
+    controller = hub.get(_plant_id())
+    loop = PlantLoop(controller, seed=6)
+    loop.run(3)
+    assert hub._learner is None  # nothing learns in nominal flight: no learner process yet
+    loop.inject(LEAK_1)
+    controller.fault_event("warm-learner", LEAK_1.to_dict())
+    assert controller.mode is Mode.BUFFERING
+    learner = hub._learner
+    assert learner is not None and learner.alive and learner.pid != os.getpid()
+    _run_until_adapting(controller, loop)
+    assert controller._adaptation.tuner.learner_pid == learner.pid  # the one the tuner then uses
+    hub.close()
+
+
 def test_a_learner_process_crash_fails_the_adaptation_and_the_plant_keeps_its_active_policy(
     store: LibraryStore, library: dict[str, int], hub_factory
 ) -> None:

@@ -75,7 +75,7 @@ def simulate(controller: LiveServer, *args: str, **popen: object) -> subprocess.
 def test_scenario_fault_diagnosis_and_adaptation_happen(controller: LiveServer, tmp_path: Path) -> None:
     scenario = tmp_path / "leak.yaml"
     scenario.write_text(
-        "name: it-leak\nseed: 3\nafter_adaptation: {episodes: 1, max_steps: 8000}\n"
+        "name: it-leak\nseed: 3\nafter_adaptation: {episodes: 1, max_steps: 30000}\n"
         "events:\n  - step: 60\n    fault: leak in tank 0\n    diagnosis: {delay: 5}\n"
     )
     telemetry, figure = tmp_path / "run.csv", tmp_path / "run.png"
