@@ -1,95 +1,49 @@
 """The per-plant controller state machine and the hub that serves many plants (transport-agnostic).
 
-The API (HTTP and WebSocket) and the experiments drive the same objects: :class:`ControllerHub` keeps one
-:class:`PlantController` per ``plant_id``; each answers control steps and takes fault-diagnosis events.
+:class:`ControllerHub` keeps one :class:`PlantController` per ``plant_id``; the API (HTTP, WebSocket) drives
+them: each answers control steps (:meth:`PlantController.step`) and takes fault-diagnosis events
+(:meth:`PlantController.fault_event`). The narrative, with every case, is docs/protocol.md; the contract:
 
-Modes of a plant (:class:`Mode`)::
+Modes (:class:`simulator.protocol.Mode`)::
 
     NOMINAL --fault event--> BUFFERING --N transitions--> IDENTIFYING --> RANKING --chosen--> ADAPTING
        ^                                                                                        |
        +---------------------- budget spent: fine-tuned policy consolidated --------------------+
 
-* **nominal** -- the plant's active policy answers every step with its *deterministic* action: each
-  valve takes the mode of its Bernoulli (open when its probability is over one half, as SB3's
-  ``predict(deterministic=True)``). A deployed controller flies the plant with the policy's best guess;
-  exploration noise is only worth its cost while something learns from it.
-* **buffering** -- after a fault event, the extant (active) policy keeps control, now *sampling* its
-  actions, and ``N`` (``settings.buffer_steps``) transitions are buffered with the log-probabilities of the
-  actions taken (the scorers weigh the buffer by them, so they must be those of a sampled action).
-  Each transition also carries the fuel supplied over its step (``StepRequest.supplied`` of the step that
-  shows the command's outcome), the second observation fault identification uses.
-* **identifying** -- a worker thread (inline in lockstep) fits the fault's parameters to the buffer
-  (:func:`service.reuse.identification.identify`, with ``settings.sensor_noise``) and records the result in
-  the adaptation's ``identification``: the identified fault, the uncertainties, the residuals, whether the
-  fault family explains the data, the unexcited (unidentified) parameters, whether the diagnosis agrees
-  and the wall time. When the family explains the data, the identified fault's parameters replace the
-  diagnosis's in the controller's reward from then on (the activity term depends on the valves' minimum
-  openings). A failure of identification is recorded (``identification.error``) and the adaptation ranks
-  as without it. The extant policy answers meanwhile, with its deterministic action.
-* **ranking** -- a worker thread scores the library's active policies plus the extant one with the
-  configured scorer (``settings.scorer``) on the buffer, records every score in the adaptation, and loads
-  the best; the extant policy keeps answering meanwhile. When the library holds a policy for exactly the
-  diagnosed fault, that policy is reused directly (the adaptation's scorer reads ``exact-match``): there is
-  no ranking, the plant is in this mode only while it loads, and the matched policy flies (and is
-  fine-tuned) at once. It still buffers: its first ``N`` transitions while adapting (sampled by the matched
-  policy and its fine-tuned versions, with their log-probabilities) are identified as above, off the
-  control path (a budget shorter than ``N`` ends before anything is identified). When the data agree with
-  the diagnosis, the adaptation goes on as it is. When they contradict it (``diagnosis_agrees`` False),
-  the adaptation goes on as for an unknown fault: the matched policy's fine-tuning is dropped (its
-  checkpoints retired), the library plus the extant policy are ranked on that same buffer, and the best
-  is fine-tuned for the whole budget.
-  A diagnosis the data contradict is never the consolidated policy's fault, on either path: the policy
-  is stored under the ``unknown`` fault of the event.
-* **adapting** -- the chosen policy controls the plant, sampling its actions (PPO is on-policy: the rollout
-  must hold actions drawn from the policy whose log-probabilities it stores), and is fine-tuned online
-  (:class:`service.reuse.online.OnlineFineTuner`, the one PPO configuration the policy was trained with)
-  for ``settings.finetune_steps`` transitions. Ranking, and the last steps of an adaptation while it is
-  consolidated (whose transitions feed nothing), answer with the deterministic action, as nominal does.
-  Every ``settings.checkpoint_every`` PPO updates its weights are saved to the library with status
-  ``checkpoint`` (not a candidate) and linked from the adaptation; the checkpoints before the linked one
-  are retired, and once the adaptation ends (consolidated, superseded, interrupted or failed) all of its
-  checkpoints are: a checkpoint only serves to resume an adaptation after a crash.
-  When the budget is spent the fine-tuned policy is consolidated into the library in one transaction
-  (parent = the chosen policy, fault = the diagnosis, or the ``unknown`` fault when the event named none),
-  becomes the plant's active policy, and the plant returns to nominal.
+* nominal, identifying, ranking and the consolidating steps fly the active (or chosen) policy's
+  *deterministic* action; buffering and adapting *sample* it (the scorers and PPO need the
+  log-probabilities of sampled actions). A buffered transition carries the fuel ``supplied`` over its step.
+* identifying fits the fault's parameters to the buffer (:func:`service.reuse.identification.identify`,
+  ``settings.sensor_noise``) and records them; when the fault family explains the data, the identified
+  parameters replace the diagnosis's in the reward. A failed fit is recorded and ranking goes on.
+* ranking scores the active library policies plus the extant one (``settings.scorer``) and records every
+  score. A library policy for exactly the diagnosed fault flies and is fine-tuned at once (``exact-match``);
+  its first N transitions are still identified, and a diagnosis the data contradict drops the match: the
+  library is ranked on that buffer as for an unknown fault.
+* adapting fine-tunes the chosen policy online (:class:`service.reuse.online.OnlineFineTuner`) for
+  ``settings.finetune_steps`` transitions, checkpointing every ``settings.checkpoint_every`` updates, then
+  consolidates it in one transaction (parent = the chosen policy; fault = the diagnosis, or the event's
+  ``unknown`` fault when there was none or the data contradicted it). A new fault event supersedes a
+  running adaptation.
 
-A new fault event while an adaptation runs ends it cleanly: it is recorded as ``superseded``, its learner is
-stopped (an update already running is ignored), and a new adaptation starts from the plant's active policy.
+Control never waits: steps run only a behaviour copy's network; PPO updates run in one learner process the
+plants share (started by the first fault event; :mod:`service.reuse.learner_process`); identification,
+ranking, loading, checkpoints and consolidation run in worker threads; every database write goes through
+the :class:`Outbox` (retried with backoff while the database is away, so control goes on from memory).
+``settings.lockstep`` runs all of it inside the step that triggers it: bit-reproducible runs.
 
-Control never waits: in the default (threaded) mode, steps only run the network of a behaviour copy;
-PPO updates run in a learner process that the plants share (:mod:`service.reuse.learner_process`; a crash
-of it fails the adaptations it was serving, and the plants go back to their active policies); ranking,
-loading, checkpoints and consolidation run in worker threads of the serving process, and every database
-write goes through an :class:`Outbox`. With ``settings.lockstep`` ranking and PPO updates run inside the
-step that triggers them, so a run is bit-reproducible (tests, experiments).
+Step protocol: each step carries the levels measured after the previous command and the fuel supplied
+over it; the reward of that command is computed here (:mod:`simulator.reward`). A transition is formed only
+between consecutive ``seq`` values of one episode; the same ``seq`` again returns the same reply, a lower
+one raises :class:`SeqOutOfOrderError`. After the step that ends an episode, one more step carries the final
+levels with ``terminated`` or ``truncated`` set; its answer is not applied.
 
-Step protocol (what :meth:`PlantController.step` expects; the runner in :mod:`simulator.runner` does this):
-each step carries the levels measured after the previous command and the fuel supplied over it; the reward
-of that previous command is computed here with :mod:`simulator.reward`, using the diagnosed fault's
-parameters (nominal ones while no fault is diagnosed). The first step of an episode carries the reset
-levels; after the step that ends an episode the simulator sends one more step with the final levels and
-``terminated`` or ``truncated`` set, whose answer is not applied. A transition is only formed between
-consecutive ``seq`` values of the same episode (a gap means the command may not have been applied). The same
-``seq`` again returns the same reply; a lower ``seq`` raises :class:`SeqOutOfOrderError`.
+Restart: every plant resumes its active policy; an adaptation that was adapting resumes from its last
+checkpoint (same id, remaining budget), any other unfinished one restarts from buffering under its id.
 
-Restart (``ControllerHub`` start-up): every plant in the library resumes its active policy. An adaptation
-left unfinished by a stopped controller **resumes from its last checkpoint** when it was adapting and had
-one (same adaptation id, the checkpoint's weights and optimizer state, the remaining budget); otherwise
-(it was buffering, identifying or ranking, or no checkpoint was written yet) it is **restarted from
-buffering** under the same adaptation id (``progress.restarts`` counts restarts). An identification
-recorded before the stop still holds (the reward's parameters, a rejected diagnosis, which is then not
-reused as an exact match). Older unfinished adaptations of the same plant are marked ``interrupted``.
-The checkpoint's figures (``progress.checkpoint_steps`` and ``checkpoint_updates``) are kept in memory
-and carried by every later progress write, so a second stop before
-the next checkpoint resumes from the same checkpoint with the same remaining budget.
-
-A plant with no policy at all (an empty library) answers with all valves closed, the runner's safe
-command, and a fault event for it fails at once with an error that says to train a nominal policy.
-
-Database outages: control goes on from memory. Writes queue in the outbox, are retried with backoff, and
-are flushed in order when the database answers again (``database_ok()``, ``pending_writes()``). While the
-database is unreachable a new fault event gets a provisional (negative) adaptation id, and a newly
-consolidated policy answers with ``policy_id`` None, until the outbox has written them.
+Size: the plant's state machine and the hub that owns its caches, learner and outbox stay in one module
+because they share the locks and the adaptation's state; splitting them is part of the adaptation pipeline
+of issue 11.
 """
 
 from __future__ import annotations
