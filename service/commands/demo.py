@@ -33,6 +33,8 @@ from typing import Any
 
 import typer
 
+from service.commands.simulate import format_identification_line
+
 #: Catalogue faults the demo library holds besides the nominal policy: two leaks (the demo's fault, a
 #: leak in tank 0, is left out so that the controller must rank), a pump and a valve fault.
 DEMO_LIBRARY_FAULTS = (0, 10, 11, 13, 5)
@@ -328,6 +330,16 @@ def _adaptation(url: str, api_key: str, adaptation_ids: list[int]) -> dict[str, 
         client.close()
 
 
+def _describe_fault(spec: Any) -> str:
+    """A fault description in words (``leak 0.005 m^3/s in tank 0``), or the spec as given."""
+    from simulator.faults import FaultSpecError, parse_fault
+
+    try:
+        return parse_fault(spec).describe()
+    except (FaultSpecError, TypeError, ValueError):
+        return str(spec)
+
+
 def _sortable(score: float | None) -> float:
     return float("-inf") if score is None else float(score)
 
@@ -347,11 +359,17 @@ def _tell(result: Any, adaptation: dict[str, Any] | None, phases: dict[str, Any]
         typer.echo(
             f"  adaptation {adaptation['id']}: {adaptation['status']}, scorer {adaptation.get('scorer')}"
         )
+        diagnosis = (adaptation.get("progress") or {}).get("diagnosis")
+        if diagnosis is not None:
+            typer.echo(f"  diagnosis: {_describe_fault(diagnosis)}")
+        identified = format_identification_line(adaptation.get("identification"))
+        if identified is not None:
+            typer.echo(f"  from the buffer: {identified}")
         scores = adaptation.get("scores") or []
         if adaptation.get("scorer") == "exact-match":
             typer.echo(
                 "  the library already holds a policy for exactly this fault (consolidated by an earlier"
-                " run): reused without buffering or ranking, then fine-tuned"
+                " run): it flew at once and was fine-tuned, its first transitions identified, no ranking"
             )
         if scores:
             typer.echo("  candidates, best first:")
