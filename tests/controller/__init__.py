@@ -7,14 +7,29 @@ after an episode ends, whose answer is not applied), so the tests exercise what 
 
 from __future__ import annotations
 
+import uuid
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from service.controller import PlantController, StepReply, StepRequest
-from service.reuse.training import make_ppo
+from service.reuse.training import PPO_CONFIG, make_ppo
 from simulator.env import FuelTanksEnv
+from simulator.faults import CATALOGUE
+
+ROLLOUT = int(PPO_CONFIG["rollout_steps"])
+#: N, the transitions a test hub buffers after a fault event
+BUFFER = 100
+LEAK_0 = CATALOGUE[9]  # leak in tank 0, 0.005 m^3/s: the test library holds a policy for it
+LEAK_1 = CATALOGUE[10]  # leak in tank 1
+LEAK_4 = CATALOGUE[11]  # leak in tank 4
+PUMP_1 = CATALOGUE[13]
+
+
+def new_plant_id() -> str:
+    """A fresh plant id (the tests of a module share one database)."""
+    return f"plant-{uuid.uuid4().hex[:8]}"
 
 
 def library_model(seed: int) -> Any:

@@ -27,66 +27,20 @@ from library_store.migrate import upgrade
 from service import metrics
 from service.controller import ControllerHub, Mode, SeqOutOfOrderError, StepRequest, UnknownPlantError
 from service.reuse.scorers import SCORERS, SeedReturnScorer, register_scorer
-from service.reuse.training import PPO_CONFIG
-from service.settings import Settings
 from simulator.faults import CATALOGUE, parse_fault
 from tests.conftest import DEFAULT_ADMIN_URL
-from tests.controller import PlantLoop, library_model, modes
-
-ROLLOUT = int(PPO_CONFIG["rollout_steps"])
-LEAK_0 = CATALOGUE[9]  # leak in tank 0
-LEAK_1 = CATALOGUE[10]  # leak in tank 1
-LEAK_4 = CATALOGUE[11]  # leak in tank 4
-PUMP_1 = CATALOGUE[13]
-
-
-@pytest.fixture(autouse=True)
-def _deterministic() -> None:
-    torch.set_num_threads(1)
-    torch.manual_seed(0)
-    np.random.seed(0)
-
-
-@pytest.fixture
-def library(store: LibraryStore) -> dict[str, int]:
-    """Exactly three active policies: nominal, a leak and a pump fault (fresh ones for every test).
-
-    The database is shared by the tests of the module, so what earlier tests consolidated is retired.
-    """
-    for record in store.list_policies(status="active"):
-        store.retire_policy(record.id)
-    ids = {}
-    for seed, (name, fault) in enumerate([("nominal", "nominal"), ("leak-0", LEAK_0), ("pump-1", PUMP_1)]):
-        ids[name] = store.add_policy(library_model(seed), name=name, fault=fault, seed=seed).id
-    return ids
-
-
-def _settings(tmp_path, **overrides) -> Settings:
-    values = {
-        "data_dir": tmp_path,
-        "buffer_steps": 100,
-        "finetune_steps": 2 * ROLLOUT,
-        "checkpoint_every": 1,
-        "lockstep": True,
-        "scorer": "seed-return",
-    }
-    values.update(overrides)
-    return Settings(**values)
-
-
-@pytest.fixture
-def hub_factory(store: LibraryStore, tmp_path) -> Iterator:
-    hubs: list[ControllerHub] = []
-
-    def make(**overrides) -> ControllerHub:
-        hub = ControllerHub(store, _settings(tmp_path, **overrides))
-        hubs.append(hub)
-        return hub
-
-    yield make
-    for hub in hubs:
-        hub.close()
-
+from tests.controller import (
+    LEAK_0,
+    LEAK_1,
+    LEAK_4,
+    PUMP_1,
+    ROLLOUT,
+    PlantLoop,
+    library_model,
+    modes,
+    new_plant_id,
+)
+from tests.controller.conftest import controller_settings
 
 _COUNTERS = ("ftc_steps_total", "ftc_ppo_updates_total", "ftc_adaptations_total")
 
@@ -96,10 +50,6 @@ def _metric(name: str, **labels: str) -> float:
     if name == "ftc_adaptations_total":
         labels = {"state": "completed"}
     return metrics.REGISTRY.get_sample_value(name, labels) or 0.0
-
-
-def _plant_id() -> str:
-    return f"plant-{uuid.uuid4().hex[:8]}"
 
 
 def _checkpoints(store: LibraryStore, adaptation_id: int) -> dict[int, str]:
@@ -135,7 +85,7 @@ def test_fault_event_buffers_ranks_adapts_and_consolidates(
 ) -> None:
     hub = hub_factory()
     assert hub.nominal_policy_id == library["nominal"]
-    plant_id = _plant_id()
+    plant_id = new_plant_id()
     controller = hub.get(plant_id)
     counters_before = {name: _metric(name) for name in _COUNTERS}
     loop = PlantLoop(controller, seed=1)
@@ -204,7 +154,7 @@ def test_a_fault_the_library_knows_reuses_its_policy_without_ranking(
     store: LibraryStore, library: dict[str, int], hub_factory
 ) -> None:
     hub = hub_factory(finetune_steps=ROLLOUT)
-    controller = hub.get(_plant_id())
+    controller = hub.get(new_plant_id())
     loop = PlantLoop(controller, seed=2)
     loop.run(5)
     loop.inject(LEAK_0)
@@ -224,7 +174,7 @@ def test_an_undiagnosed_fault_is_consolidated_under_an_unknown_fault_record(
     store: LibraryStore, library: dict[str, int], hub_factory
 ) -> None:
     hub = hub_factory(finetune_steps=ROLLOUT)
-    controller = hub.get(_plant_id())
+    controller = hub.get(new_plant_id())
     loop = PlantLoop(controller, seed=3)
     loop.inject(PUMP_1)
     adaptation_id = controller.fault_event("undiagnosed", None)
@@ -242,7 +192,7 @@ def test_steps_and_fault_events_are_idempotent(
     store: LibraryStore, library: dict[str, int], hub_factory
 ) -> None:
     hub = hub_factory()
-    plant_id = _plant_id()
+    plant_id = new_plant_id()
     controller = hub.get(plant_id)
     request = StepRequest(seq=7, episode=0, levels=(0.9,) * 6, supplied=0.0)
     first = controller.step(request)
@@ -272,7 +222,7 @@ def test_a_new_fault_event_supersedes_the_running_adaptation(
     store: LibraryStore, library: dict[str, int], hub_factory
 ) -> None:
     hub = hub_factory()
-    plant_id = _plant_id()
+    plant_id = new_plant_id()
     controller = hub.get(plant_id)
     loop = PlantLoop(controller, seed=4)
     loop.inject(LEAK_1)
@@ -300,7 +250,7 @@ def test_an_adaptation_keeps_only_its_latest_checkpoint_and_none_once_superseded
     store: LibraryStore, library: dict[str, int], hub_factory
 ) -> None:
     hub = hub_factory(finetune_steps=4 * ROLLOUT)
-    controller = hub.get(_plant_id())
+    controller = hub.get(new_plant_id())
     loop = PlantLoop(controller, seed=11)
     loop.inject(LEAK_1)
     adaptation_id = controller.fault_event("checkpoints", LEAK_1.to_dict())
@@ -323,7 +273,7 @@ def test_an_adaptation_keeps_only_its_latest_checkpoint_and_none_once_superseded
 def test_a_restart_interrupts_the_older_unfinished_adaptations_and_retires_their_checkpoints(
     store: LibraryStore, library: dict[str, int], hub_factory
 ) -> None:
-    plant_id = _plant_id()
+    plant_id = new_plant_id()
     store.set_active_policy(plant_id, library["nominal"])
     stale = store.create_adaptation(plant_id, status="adapting", scorer="seed-return")
     checkpoint = store.add_policy(
@@ -345,7 +295,7 @@ def test_a_restart_interrupts_the_older_unfinished_adaptations_and_retires_their
 def test_a_restarted_hub_resumes_plants_and_adaptations_from_their_checkpoint(
     store: LibraryStore, library: dict[str, int], hub_factory
 ) -> None:
-    plant_id = _plant_id()
+    plant_id = new_plant_id()
     first_hub = hub_factory(finetune_steps=3 * ROLLOUT)
     controller = first_hub.get(plant_id)
     loop = PlantLoop(controller, seed=5)
@@ -392,7 +342,7 @@ def test_a_second_crash_before_the_next_checkpoint_resumes_with_the_right_budget
     A resumed adaptation writes its progress as it starts, and every PPO update writes progress; neither
     may lose which steps the checkpoint had done, or a second crash would resume with the wrong budget.
     """
-    plant_id = _plant_id()
+    plant_id = new_plant_id()
     budget = 5 * ROLLOUT
     first_hub = hub_factory(finetune_steps=budget, checkpoint_every=checkpoint_every)
     controller = first_hub.get(plant_id)
@@ -436,7 +386,7 @@ def test_nominal_flies_the_deterministic_action_and_buffering_samples(
 ) -> None:
     """Nominal answers are the policy's mode (SB3's deterministic predict); buffered actions are sampled."""
     hub = hub_factory(buffer_steps=400)
-    controller = hub.get(_plant_id())
+    controller = hub.get(new_plant_id())
     policy = store.load_policy(library["nominal"])
     rng = np.random.default_rng(3)
     levels = rng.uniform(0.05, 0.95, size=(200, 6))
@@ -471,7 +421,7 @@ def test_nominal_flies_the_deterministic_action_and_buffering_samples(
 def test_an_adaptation_interrupted_before_its_first_checkpoint_restarts_from_buffering(
     store: LibraryStore, library: dict[str, int], hub_factory
 ) -> None:
-    plant_id = _plant_id()
+    plant_id = new_plant_id()
     first_hub = hub_factory()
     controller = first_hub.get(plant_id)
     loop = PlantLoop(controller, seed=6)
@@ -495,7 +445,7 @@ def test_without_any_policy_a_plant_answers_closed_valves_and_an_adaptation_fail
         store.retire_policy(record.id)
     hub = hub_factory()
     assert hub.nominal_policy_id is None
-    plant_id = _plant_id()
+    plant_id = new_plant_id()
     controller = hub.get(plant_id)
     reply = controller.step(StepRequest(seq=0, episode=0, levels=(0.9,) * 6, supplied=0.0))
     assert reply.valves == [0] * 6 and reply.policy_id is None
@@ -509,7 +459,7 @@ def test_without_any_policy_a_plant_answers_closed_valves_and_an_adaptation_fail
 def test_parse_of_a_bad_diagnosis_is_refused_before_anything_starts(
     library: dict[str, int], hub_factory
 ) -> None:
-    controller = hub_factory().get(_plant_id())
+    controller = hub_factory().get(new_plant_id())
     with pytest.raises(ValueError):
         controller.fault_event("bad", {"kind": "leak", "tanks": [9], "magnitude": 0.005})
     assert controller.mode is Mode.NOMINAL and controller.adaptation_id is None
@@ -559,10 +509,10 @@ def test_control_goes_on_while_the_database_is_away_and_every_write_lands_after(
     url, reachable = outage_database
     store = LibraryStore.open(url)
     nominal = store.add_policy(library_model(0), name="nominal", fault="nominal").id
-    hub = ControllerHub(store, _settings(tmp_path, finetune_steps=ROLLOUT))
+    hub = ControllerHub(store, controller_settings(tmp_path, finetune_steps=ROLLOUT))
     hub.write_wait_s = 0.5
     try:
-        plant_id = _plant_id()
+        plant_id = new_plant_id()
         controller = hub.get(plant_id)
         loop = PlantLoop(controller, seed=7)
         loop.run(10)
@@ -602,7 +552,7 @@ def test_threaded_controller_adapts_in_the_background(
     store: LibraryStore, library: dict[str, int], hub_factory
 ) -> None:
     hub = hub_factory(lockstep=False, finetune_steps=2 * ROLLOUT)
-    controller = hub.get(_plant_id())
+    controller = hub.get(new_plant_id())
     loop = PlantLoop(controller, seed=8)
     loop.inject(LEAK_1)
     adaptation_id = controller.fault_event("threaded", LEAK_1.to_dict())
@@ -623,7 +573,7 @@ def test_threaded_controller_adapts_in_the_background(
 
 def _adapting_threaded(hub: ControllerHub, event_id: str, seed: int) -> tuple[Any, PlantLoop]:
     """A plant of a threaded hub brought to ADAPTING on a leak (its tuner is in the learner process)."""
-    controller = hub.get(_plant_id())
+    controller = hub.get(new_plant_id())
     loop = PlantLoop(controller, seed=seed)
     loop.inject(LEAK_1)
     controller.fault_event(event_id, LEAK_1.to_dict())
@@ -659,7 +609,7 @@ def test_a_fault_event_starts_the_learner_process_before_the_buffer_is_full(
 ) -> None:
     """Its start-up (seconds: a fresh interpreter importing torch) overlaps buffering, not fine-tuning."""
     hub = hub_factory(lockstep=False, finetune_steps=10 * ROLLOUT)
-    controller = hub.get(_plant_id())
+    controller = hub.get(new_plant_id())
     loop = PlantLoop(controller, seed=6)
     loop.run(3)
     assert hub._learner is None  # nothing learns in nominal flight: no learner process yet
@@ -711,10 +661,10 @@ def test_the_adapted_policy_beats_the_extant_one_on_the_faulty_plant(tmp_path) -
     nominal = store.add_policy(extant, name="nominal-trained", fault="nominal", seed=0).id
     leak = CATALOGUE[12]
     budget = 30 * ROLLOUT
-    settings = _settings(tmp_path, buffer_steps=500, finetune_steps=budget, checkpoint_every=10)
+    settings = controller_settings(tmp_path, buffer_steps=500, finetune_steps=budget, checkpoint_every=10)
     hub = ControllerHub(store, settings)
     try:
-        controller = hub.get(_plant_id())
+        controller = hub.get(new_plant_id())
         loop = PlantLoop(controller, seed=9)
         loop.run(50)
         loop.inject(leak)
@@ -758,7 +708,7 @@ def test_the_extant_policy_keeps_answering_while_the_ranking_runs(
     store: LibraryStore, library: dict[str, int], hub_factory, held_scorer: threading.Event
 ) -> None:
     hub = hub_factory(lockstep=False, scorer="held-seed-return", finetune_steps=ROLLOUT)
-    controller = hub.get(_plant_id())
+    controller = hub.get(new_plant_id())
     loop = PlantLoop(controller, seed=10)
     loop.inject(LEAK_1)
     adaptation_id = controller.fault_event("slow-ranking", LEAK_1.to_dict())

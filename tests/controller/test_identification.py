@@ -8,69 +8,26 @@ that triggers them), so each run is deterministic. The identification is the rea
 from __future__ import annotations
 
 import threading
-import uuid
 from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
 import pytest
-import torch
 
 import service.reuse.identification as identification_module
 from library_store import LibraryStore
-from service.controller import ControllerHub, Mode
-from service.reuse.training import PPO_CONFIG
-from service.settings import Settings
-from simulator.faults import CATALOGUE, parse_fault
-from tests.controller import PlantLoop, library_model, modes
-
-ROLLOUT = int(PPO_CONFIG["rollout_steps"])
-BUFFER = 100
-LEAK_0 = CATALOGUE[9]  # leak in tank 0, 0.005 m^3/s: the library holds a policy for it
-LEAK_1 = CATALOGUE[10]  # leak in tank 1
-LEAK_4 = CATALOGUE[11]  # leak in tank 4
-PUMP_1 = CATALOGUE[13]
-
-
-@pytest.fixture(autouse=True)
-def _deterministic() -> None:
-    torch.set_num_threads(1)
-    torch.manual_seed(0)
-    np.random.seed(0)
-
-
-@pytest.fixture
-def library(store: LibraryStore) -> dict[str, int]:
-    """Exactly three active policies: nominal, leak in tank 0 and a pump fault (retiring earlier ones)."""
-    for record in store.list_policies(status="active"):
-        store.retire_policy(record.id)
-    ids = {}
-    for seed, (name, fault) in enumerate([("nominal", "nominal"), ("leak-0", LEAK_0), ("pump-1", PUMP_1)]):
-        ids[name] = store.add_policy(library_model(seed), name=name, fault=fault, seed=seed).id
-    return ids
-
-
-@pytest.fixture
-def hub_factory(store: LibraryStore, tmp_path) -> Iterator:
-    hubs: list[ControllerHub] = []
-
-    def make(**overrides: Any) -> ControllerHub:
-        values: dict[str, Any] = {
-            "data_dir": tmp_path, "buffer_steps": BUFFER, "finetune_steps": 2 * ROLLOUT,
-            "checkpoint_every": 1, "lockstep": True, "scorer": "seed-return",
-        }
-        values.update(overrides)
-        hub = ControllerHub(store, Settings(**values))
-        hubs.append(hub)
-        return hub
-
-    yield make
-    for hub in hubs:
-        hub.close()
-
-
-def _plant_id() -> str:
-    return f"plant-{uuid.uuid4().hex[:8]}"
+from service.controller import Mode
+from simulator.faults import parse_fault
+from tests.controller import (
+    BUFFER,
+    LEAK_0,
+    LEAK_1,
+    LEAK_4,
+    ROLLOUT,
+    PlantLoop,
+    modes,
+    new_plant_id,
+)
 
 
 def _components(record: dict[str, Any]) -> list[tuple[str, tuple[int, ...], float]]:
@@ -82,7 +39,7 @@ def test_the_buffer_after_a_leak_is_identified_and_recorded(
     store: LibraryStore, library: dict[str, int], hub_factory
 ) -> None:
     hub = hub_factory()
-    controller = hub.get(_plant_id())
+    controller = hub.get(new_plant_id())
     loop = PlantLoop(controller, seed=1)
     loop.run(10)
     loop.inject(LEAK_1)
@@ -115,7 +72,7 @@ def test_identification_assumes_the_configured_sensor_noise(
 ) -> None:
     """Level sensors with 2 mm of noise (FTC_SENSOR_NOISE): a 500-step buffer still finds the leak."""
     hub = hub_factory(sensor_noise=0.002, buffer_steps=500, finetune_steps=ROLLOUT)
-    controller = hub.get(_plant_id())
+    controller = hub.get(new_plant_id())
     loop = PlantLoop(controller, seed=9, sensor_noise=0.002)
     loop.inject(LEAK_1)
     adaptation_id = controller.fault_event("noisy-leak", None)
@@ -137,7 +94,7 @@ def test_the_identified_parameters_replace_the_diagnosis_in_the_reward(
     stuck = parse_fault({"kind": "valve_stuck", "tanks": [2], "magnitude": 0.5})
     diagnosed = {"kind": "valve_stuck", "tanks": [2], "magnitude": 0.1}
     hub = hub_factory()
-    controller = hub.get(_plant_id())
+    controller = hub.get(new_plant_id())
     loop = PlantLoop(controller, seed=4)
     loop.inject(stuck)
     adaptation_id = controller.fault_event("stuck-valve", diagnosed)
@@ -156,7 +113,7 @@ def test_a_diagnosis_the_data_contradict_is_reported_and_ranked_as_an_unknown_fa
     store: LibraryStore, library: dict[str, int], hub_factory
 ) -> None:
     hub = hub_factory(finetune_steps=ROLLOUT)
-    controller = hub.get(_plant_id())
+    controller = hub.get(new_plant_id())
     loop = PlantLoop(controller, seed=2)
     loop.inject(LEAK_1)  # the leak is in tank 1; the diagnosis says tank 4
     adaptation_id = controller.fault_event("wrong-tank", LEAK_4.to_dict())
@@ -178,7 +135,7 @@ def test_an_exact_match_flies_at_once_and_still_buffers_and_identifies(
     store: LibraryStore, library: dict[str, int], hub_factory
 ) -> None:
     hub = hub_factory(finetune_steps=ROLLOUT)
-    controller = hub.get(_plant_id())
+    controller = hub.get(new_plant_id())
     loop = PlantLoop(controller, seed=3)
     loop.run(5)
     loop.inject(LEAK_0)
@@ -202,7 +159,7 @@ def test_an_exact_match_the_data_contradict_is_ranked_on_its_buffer_and_fine_tun
     store: LibraryStore, library: dict[str, int], hub_factory
 ) -> None:
     hub = hub_factory(finetune_steps=ROLLOUT)
-    controller = hub.get(_plant_id())
+    controller = hub.get(new_plant_id())
     loop = PlantLoop(controller, seed=5)
     loop.inject(LEAK_1)  # diagnosed as the leak in tank 0 the library knows
     adaptation_id = controller.fault_event("misdiagnosed", LEAK_0.to_dict())
@@ -235,7 +192,7 @@ def test_a_failed_identification_is_recorded_and_the_adaptation_ranks_as_before(
 
     monkeypatch.setattr(identification_module, "identify", broken)
     hub = hub_factory(finetune_steps=ROLLOUT)
-    controller = hub.get(_plant_id())
+    controller = hub.get(new_plant_id())
     loop = PlantLoop(controller, seed=6)
     loop.inject(LEAK_1)
     adaptation_id = controller.fault_event("broken-fit", LEAK_1.to_dict())
@@ -252,7 +209,7 @@ def test_a_failed_identification_is_recorded_and_the_adaptation_ranks_as_before(
 def test_a_restart_during_identification_restarts_from_buffering(
     store: LibraryStore, library: dict[str, int], hub_factory
 ) -> None:
-    plant_id = _plant_id()
+    plant_id = new_plant_id()
     first_hub = hub_factory()
     controller = first_hub.get(plant_id)
     loop = PlantLoop(controller, seed=7)
@@ -291,7 +248,7 @@ def test_identification_runs_off_the_control_path(
     store: LibraryStore, library: dict[str, int], hub_factory, held_identification: threading.Event
 ) -> None:
     hub = hub_factory(lockstep=False, finetune_steps=ROLLOUT)
-    controller = hub.get(_plant_id())
+    controller = hub.get(new_plant_id())
     loop = PlantLoop(controller, seed=8)
     loop.inject(LEAK_1)
     adaptation_id = controller.fault_event("slow-identification", LEAK_1.to_dict())

@@ -1,0 +1,66 @@
+"""Fixtures of the controller tests: a deterministic torch, a small real library, hubs on it.
+
+A hub from ``hub_factory`` runs in lockstep by default (identification, ranking and PPO updates inside the
+step that triggers them), so each run is deterministic; every hub made is closed after the test.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+from library_store import LibraryStore
+from service.controller import ControllerHub
+from service.settings import Settings
+from tests.controller import BUFFER, LEAK_0, PUMP_1, ROLLOUT, library_model
+
+
+@pytest.fixture(autouse=True)
+def _deterministic() -> None:
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    np.random.seed(0)
+
+
+@pytest.fixture
+def library(store: LibraryStore) -> dict[str, int]:
+    """Exactly three active policies: nominal, the leak in tank 0 and a pump fault (fresh for every test).
+
+    The database is shared by the tests of the module, so what earlier tests consolidated is retired.
+    """
+    for record in store.list_policies(status="active"):
+        store.retire_policy(record.id)
+    ids = {}
+    for seed, (name, fault) in enumerate([("nominal", "nominal"), ("leak-0", LEAK_0), ("pump-1", PUMP_1)]):
+        ids[name] = store.add_policy(library_model(seed), name=name, fault=fault, seed=seed).id
+    return ids
+
+
+def controller_settings(data_dir: Path, **overrides: Any) -> Settings:
+    """The tests' settings: N = BUFFER, two rollouts of fine-tuning, a checkpoint every update, lockstep."""
+    values: dict[str, Any] = {
+        "data_dir": data_dir, "buffer_steps": BUFFER, "finetune_steps": 2 * ROLLOUT,
+        "checkpoint_every": 1, "lockstep": True, "scorer": "seed-return",
+    }
+    values.update(overrides)
+    return Settings(**values)
+
+
+@pytest.fixture
+def hub_factory(store: LibraryStore, tmp_path: Path) -> Iterator[Callable[..., ControllerHub]]:
+    """``make(**settings)``: a hub on the test's library (closed after the test)."""
+    hubs: list[ControllerHub] = []
+
+    def make(**overrides: Any) -> ControllerHub:
+        hub = ControllerHub(store, controller_settings(tmp_path, **overrides))
+        hubs.append(hub)
+        return hub
+
+    yield make
+    for hub in hubs:
+        hub.close()
