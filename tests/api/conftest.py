@@ -40,14 +40,20 @@ def nominal_policy_id(seeded_database: tuple[str, int]) -> int:
 
 
 @pytest.fixture(scope="module")
+def server_env() -> dict[str, str]:
+    """The server's settings (a test module overrides this fixture to change them)."""
+    return SERVER_ENV
+
+
+@pytest.fixture(scope="module")
 def server(
-    seeded_database: tuple[str, int], tmp_path_factory: pytest.TempPathFactory
+    seeded_database: tuple[str, int], tmp_path_factory: pytest.TempPathFactory, server_env: dict[str, str]
 ) -> Iterator[LiveServer]:
     """A running ``ftc serve`` on this module's database."""
     live = LiveServer(
         database_url=seeded_database[0],
         data_dir=Path(tmp_path_factory.mktemp("data")),
-        env_overrides=SERVER_ENV,
+        env_overrides=server_env,
     )
     live.start()
     try:

@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from pathlib import Path
-
 import httpx
 import pytest
 import websockets.sync.client as ws_client
@@ -17,20 +14,9 @@ MAX_PLANTS = 5
 
 
 @pytest.fixture(scope="module")
-def server(
-    seeded_database: tuple[str, int], tmp_path_factory: pytest.TempPathFactory
-) -> Iterator[LiveServer]:
+def server_env() -> dict[str, str]:
     """A server that serves at most MAX_PLANTS plants."""
-    live = LiveServer(
-        database_url=seeded_database[0],
-        data_dir=Path(tmp_path_factory.mktemp("data")),
-        env_overrides={**SERVER_ENV, "FTC_MAX_PLANTS": str(MAX_PLANTS)},
-    )
-    live.start()
-    try:
-        yield live
-    finally:
-        live.stop()
+    return {**SERVER_ENV, "FTC_MAX_PLANTS": str(MAX_PLANTS)}
 
 
 def _step(client: httpx.Client, plant_id: str) -> httpx.Response:
