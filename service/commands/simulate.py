@@ -12,7 +12,8 @@ which ``ftc identify`` reads. The standalone part is :func:`run_standalone`.
 (:mod:`simulator.runner`): the scenario's faults and diagnoses happen at their steps, each step's
 telemetry goes to the CSV, the figure is drawn at the end, and the return of each episode is printed
 before and after the fault. ``--plant-id`` may be given several times (one thread per plant). The key
-comes from ``--api-key``, else ``FTC_API_KEY``, else the key file ``ftc serve`` generated in the data
+comes from ``--api-key`` (with a warning: others can read a command line), else ``FTC_API_KEY``, else
+``--api-key-file``, else the key file ``ftc serve`` generated in the data
 directory. ``--sensor-noise`` there replaces the scenario's ``sensor_noise``.
 
 An option that does nothing is an error (exit code 2), never silence: ``--fault``, ``--episodes``,
@@ -44,6 +45,7 @@ CONTROLLER_OPTIONS = {
     "transport": "--transport",
     "realtime": "--realtime",
     "api_key": "--api-key",
+    "api_key_file": "--api-key-file",
     "deadline": "--deadline",
 }
 
@@ -258,7 +260,15 @@ def simulate(
         typer.Option(min=0.0, help="Pace: 1 = one step per simulated second, 0 = as fast as answered."),
     ] = None,
     api_key: Annotated[
-        str | None, typer.Option(envvar="FTC_API_KEY", show_envvar=True, help="The controller's API key.")
+        str | None,
+        typer.Option(
+            envvar="FTC_API_KEY", show_envvar=True,
+            help="The controller's API key (on the command line other users can see it: prefer FTC_API_KEY "
+            "or --api-key-file).",
+        ),
+    ] = None,
+    api_key_file: Annotated[
+        Path | None, typer.Option(help="A file holding the controller's API key (e.g. the server's api_key).")
     ] = None,
     telemetry: Annotated[
         Path | None,
@@ -285,8 +295,19 @@ def simulate(
                 err=True,
             )
             raise typer.Exit(2)
+        if _given(ctx, {"api_key": "--api-key"}):
+            typer.echo(
+                "warning: a key given with --api-key is visible to other users of this machine (ps); use "
+                "FTC_API_KEY or --api-key-file",
+                err=True,
+            )
+        try:
+            key = _resolve_api_key(api_key, api_key_file)
+        except OSError as exc:
+            typer.echo(f"error: --api-key-file: {exc}", err=True)
+            raise typer.Exit(2) from None
         _run_with_controller(
-            controller, plant_id or [], scenario, transport, realtime, api_key, telemetry, plot, deadline,
+            controller, plant_id or [], scenario, transport, realtime, key, telemetry, plot, deadline,
             sensor_noise,
         )
         return
@@ -325,10 +346,16 @@ def simulate(
         typer.echo(f"figure written to {path}")
 
 
-def _resolve_api_key(api_key: str | None) -> str | None:
-    """``--api-key`` / ``FTC_API_KEY``, else the key ``ftc serve`` generated in the data directory."""
+def _resolve_api_key(api_key: str | None, api_key_file: Path | None = None) -> str | None:
+    """``--api-key`` / ``FTC_API_KEY``, else ``--api-key-file``, else the key ``ftc serve`` generated in the
+    data directory. Raises OSError when ``api_key_file`` cannot be read or is empty."""
     if api_key:
         return api_key
+    if api_key_file is not None:
+        key = api_key_file.read_text(encoding="ascii").strip()
+        if not key:
+            raise OSError(f"{api_key_file} is empty")
+        return key
     from service.api.auth import key_file_path
     from service.settings import Settings
 
@@ -379,7 +406,7 @@ def _run_with_controller(
     try:
         config = RunnerConfig(
             controller_url=controller,
-            api_key=_resolve_api_key(api_key),
+            api_key=api_key,
             transport=transport,  # type: ignore[arg-type]  # RunnerConfig checks it
             realtime=pace,
             deadline_s=deadline,

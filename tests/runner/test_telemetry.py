@@ -189,15 +189,16 @@ def test_flight_command_takes_the_sensor_noise_over_the_scenarios(server: FakeSe
     scenario.write_text("name: quiet\nseed: 1\nsteps: 120\nsensor_noise: 0.0\n")
     out = tmp_path / "flight.csv"
     flight = ["simulate", "--controller", server.url, "--plant-id", "p1", "--scenario", str(scenario),
-              "--api-key", KEY, "--telemetry", str(out)]
-    result = CliRunner().invoke(app, [*flight, "--sensor-noise", "0.004"])
+              "--telemetry", str(out)]
+    key = {"FTC_API_KEY": KEY}  # the key from the environment, as a user should pass it
+    result = CliRunner().invoke(app, [*flight, "--sensor-noise", "0.004"], env=key)
     assert result.exit_code == 0, result.output
     assert "sensor noise 0.004 m" in result.output.splitlines()[0]
     got = read_transitions(out)
     assert len(got) == 120
     assert 0.003 < np.std(got.next_levels - got.true_next_levels) < 0.005
     # without the option the scenario's own (none) holds
-    result = CliRunner().invoke(app, flight)
+    result = CliRunner().invoke(app, flight, env=key)
     assert result.exit_code == 0, result.output
     got = read_transitions(out)
     np.testing.assert_array_equal(got.next_levels, got.true_next_levels)

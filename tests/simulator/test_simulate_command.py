@@ -87,3 +87,26 @@ def test_controller_options_on_a_standalone_run_are_an_error() -> None:
     # the key from the environment is no option given: the run goes on
     result = CliRunner().invoke(app, ["simulate"], env={"FTC_API_KEY": "k"})
     assert result.exit_code == 0, result.output
+
+
+def test_a_key_on_the_command_line_warns_and_a_key_file_is_read(tmp_path: Path) -> None:
+    """--api-key still works but says others can read it; --api-key-file is the quiet way."""
+    from service.commands.simulate import _resolve_api_key
+
+    # no scenario: the flight stops with an error before it connects
+    flight = ["simulate", "--controller", "http://127.0.0.1:9", "--plant-id", "p1"]
+    result = CliRunner().invoke(app, [*flight, "--api-key", "visible"])
+    assert result.exit_code == 2
+    assert "warning: a key given with --api-key is visible to other users" in result.output
+    quiet = CliRunner().invoke(app, flight, env={"FTC_API_KEY": "from-env"})
+    assert quiet.exit_code == 2 and "warning" not in quiet.output
+
+    key_file = tmp_path / "api_key"
+    key_file.write_text("from-file\n")
+    assert _resolve_api_key(None, key_file) == "from-file"
+    assert _resolve_api_key("given", key_file) == "given"  # --api-key / FTC_API_KEY come first
+    missing = CliRunner().invoke(app, [*flight, "--api-key-file", str(tmp_path / "nope")])
+    assert missing.exit_code == 2 and "error: --api-key-file:" in missing.output
+    key_file.write_text("")
+    with pytest.raises(OSError, match="empty"):
+        _resolve_api_key(None, key_file)
