@@ -43,7 +43,7 @@ from service.reuse.identification import (  # noqa: E402
     IdentificationSettings,
     fault_to_theta,
     identify,
-    segments,
+    measured,
     structure,
 )
 from simulator.episode import MAX_EPISODE_STEPS, random_levels, wings_empty  # noqa: E402
@@ -68,26 +68,6 @@ def random_valve_buffer(params: PlantParams, steps: int, seed: int) -> Transitio
         if done:
             x, t = random_levels(rng, params.height), 0
     return buffer
-
-
-def measured(
-    buffer: TransitionBuffer, sigma: float, seed: int, bias: tuple[int, float] | None = None
-) -> TransitionBuffer:
-    """Noisy (and optionally biased) level sensors, consistent between levels and next_levels."""
-    rng = np.random.default_rng(seed)
-    levels, next_levels = buffer.levels.copy(), buffer.next_levels.copy()
-    for a, b in segments(buffer):
-        states = np.vstack([buffer.levels[a:b], buffer.next_levels[b - 1 : b]])
-        if sigma > 0:
-            states = states + rng.normal(0.0, sigma, states.shape)
-        if bias is not None:
-            states[:, bias[0]] += bias[1]
-        states = np.clip(states, 0.0, 1.0)
-        levels[a:b], next_levels[a:b] = states[:-1], states[1:]
-    return TransitionBuffer(
-        levels=levels, valves=buffer.valves, rewards=buffer.rewards, next_levels=next_levels,
-        dones=buffer.dones, log_probs=buffer.log_probs, supplied=buffer.supplied,
-    )
 
 
 def _pct(values: list[float], q: float) -> float:

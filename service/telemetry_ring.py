@@ -135,22 +135,24 @@ class TelemetryRing:
         self._first_cursor = cursor
         self._policy_ids = []
 
+    def _episode_entry(self, last_cursor: int, complete: bool) -> dict[str, Any]:
+        """The running episode's figures (the fields of :meth:`episodes`); the caller holds the lock."""
+        return {
+            "episode": self._episode,
+            "return": self._return,
+            "steps": self._steps,
+            "rewarded_steps": self._rewarded,
+            "supplied": self._supplied,
+            "mean_deficit": self._deficit / self._rewarded if self._rewarded else 0.0,
+            "policy_ids": list(self._policy_ids),
+            "first_cursor": self._first_cursor,
+            "last_cursor": last_cursor,
+            "complete": complete,
+        }
+
     def _close_episode(self, last_cursor: int, *, ended: bool) -> None:
         self._episodes_closed += 1
-        self._episodes.append(
-            {
-                "episode": self._episode,
-                "return": self._return,
-                "steps": self._steps,
-                "rewarded_steps": self._rewarded,
-                "supplied": self._supplied,
-                "mean_deficit": self._deficit / self._rewarded if self._rewarded else 0.0,
-                "policy_ids": list(self._policy_ids),
-                "first_cursor": self._first_cursor,
-                "last_cursor": last_cursor,
-                "complete": ended,
-            }
-        )
+        self._episodes.append(self._episode_entry(last_cursor, ended))
 
     # ------------------------------------------------------------------------------- reading
     @property
@@ -201,18 +203,7 @@ class TelemetryRing:
         with self._lock:
             if self._episode is None:
                 return None
-            return {
-                "episode": self._episode,
-                "return": self._return,
-                "steps": self._steps,
-                "rewarded_steps": self._rewarded,
-                "supplied": self._supplied,
-                "mean_deficit": self._deficit / self._rewarded if self._rewarded else 0.0,
-                "policy_ids": list(self._policy_ids),
-                "first_cursor": self._first_cursor,
-                "last_cursor": self._written - 1,
-                "complete": False,
-            }
+            return self._episode_entry(self._written - 1, False)
 
     def marks(self, after: int = -1, before: int | None = None) -> list[dict[str, Any]]:
         """The marks still held with ``after`` < ``id`` (< ``before``, when given), oldest first."""

@@ -266,6 +266,29 @@ def segments(buffer: TransitionBuffer) -> list[tuple[int, int]]:
     return out
 
 
+def measured(
+    buffer: TransitionBuffer, sigma: float, seed: int = 0, bias: tuple[int, float] | None = None
+) -> TransitionBuffer:
+    """The buffer as level sensors with noise ``sigma`` (m) and an optional ``bias`` (tank, m) report it.
+
+    For tests and benchmarks of identification: each episode's states get one reading each, so a
+    transition's ``next_levels`` stays the next one's ``levels``; readings are clipped to [0, 1] m.
+    """
+    rng = np.random.default_rng(seed)
+    levels, next_levels = buffer.levels.copy(), buffer.next_levels.copy()
+    for a, b in segments(buffer):
+        states = np.vstack([buffer.levels[a:b], buffer.next_levels[b - 1 : b]])
+        states = states + rng.normal(0.0, sigma, states.shape) if sigma > 0 else states.copy()
+        if bias is not None:
+            states[:, bias[0]] += bias[1]
+        states = np.clip(states, 0.0, 1.0)
+        levels[a:b], next_levels[a:b] = states[:-1], states[1:]
+    return TransitionBuffer(
+        levels=levels, valves=buffer.valves, rewards=buffer.rewards, next_levels=next_levels,
+        dones=buffer.dones, log_probs=buffer.log_probs, supplied=buffer.supplied,
+    )
+
+
 @dataclass
 class _Windows:
     start_levels: np.ndarray  # (M, 6)

@@ -19,7 +19,7 @@ from service.reuse.identification import (
     IdentificationSettings,
     fault_to_theta,
     identify,
-    segments,
+    measured,
     structure,
 )
 from simulator.episode import MAX_EPISODE_STEPS, random_levels, wings_empty
@@ -52,25 +52,6 @@ def random_valve_buffer(
         if done:
             x, t = random_levels(rng, params.height), 0
     return buffer
-
-
-def measured(
-    buffer: TransitionBuffer, sigma: float, seed: int = 0, bias: tuple[int, float] | None = None
-) -> TransitionBuffer:
-    """The buffer as noisy (and optionally biased: (tank, metres)) level sensors report it."""
-    rng = np.random.default_rng(seed)
-    levels, next_levels = buffer.levels.copy(), buffer.next_levels.copy()
-    for a, b in segments(buffer):
-        states = np.vstack([buffer.levels[a:b], buffer.next_levels[b - 1 : b]])
-        states = states + rng.normal(0.0, sigma, states.shape) if sigma > 0 else states.copy()
-        if bias is not None:
-            states[:, bias[0]] += bias[1]
-        states = np.clip(states, 0.0, 1.0)
-        levels[a:b], next_levels[a:b] = states[:-1], states[1:]
-    return TransitionBuffer(
-        levels=levels, valves=buffer.valves, rewards=buffer.rewards, next_levels=next_levels,
-        dones=buffer.dones, log_probs=buffer.log_probs, supplied=buffer.supplied,
-    )
 
 
 def excited(ident: Identification) -> np.ndarray:
