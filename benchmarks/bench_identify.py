@@ -193,8 +193,8 @@ def main() -> None:
         rng = np.random.default_rng(args.seed)
         faults = [random_fault(rng) for _ in range(args.faults)] + list(CATALOGUE[1:])
         if args.behaviour == "ppo":
-            from service.reuse.ppo import make_ppo
-            from service.reuse.vecenv import FuelTanksVecEnv
+            from service.rl.ppo import make_ppo
+            from service.rl.vecenv import FuelTanksVecEnv
 
             model = make_ppo(FuelTanksVecEnv(4, seed=0), seed=0)
             model.learn(args.ppo_steps)

@@ -17,7 +17,7 @@ import gymnasium as gym
 import numpy as np
 
 import simulator  # noqa: F401  (registers FuelTanks-v0)
-from service.reuse.vecenv import FuelTanksVecEnv
+from service.rl.vecenv import FuelTanksVecEnv
 from simulator.faults import CATALOGUE
 from simulator.plant import BatchParams, step_batch
 

@@ -20,8 +20,8 @@ from torch import nn
 
 from service.reuse.buffer import collect_buffer
 from service.reuse.scorers import SCORERS, Candidate, get_scorer
-from service.reuse.training import PPO_CONFIG, make_ppo
-from service.reuse.vecenv import FuelTanksVecEnv
+from service.rl.training import PPO_CONFIG, make_ppo
+from service.rl.vecenv import FuelTanksVecEnv
 
 
 def _policies(n: int, template: ActorCriticPolicy) -> list[ActorCriticPolicy]:

@@ -1,8 +1,8 @@
 """Training throughput: env-steps/s of one SB3 PPO run (single env and the batched VecEnv), of PPO
-cohorts of several sizes (service/reuse/cohort.py), and the wall time of the whole library (nominal + 16
+cohorts of several sizes (service/rl/cohort.py), and the wall time of the whole library (nominal + 16
 faults) with local workers.
 
-Every run uses the one configuration (service.reuse.training.PPO_CONFIG); only the rollout layout differs
+Every run uses the one configuration (service.rl.training.PPO_CONFIG); only the rollout layout differs
 in the single-env row (1 env x 500 steps). The cohort rows give a ratio against the SB3 VecEnv run
 measured in the same process. Prints medians over --repeats; asserts nothing.
 
@@ -19,9 +19,9 @@ import time
 
 import torch
 
-from service.reuse.cohort import CohortRun, PPOCohort
-from service.reuse.training import PPO_CONFIG, TrainJob, make_ppo, train_many
-from service.reuse.vecenv import FuelTanksVecEnv
+from service.rl.cohort import CohortRun, PPOCohort
+from service.rl.training import PPO_CONFIG, TrainJob, make_ppo, train_many
+from service.rl.vecenv import FuelTanksVecEnv
 from simulator.env import FuelTanksEnv
 from simulator.faults import CATALOGUE
 

@@ -1,7 +1,7 @@
 """Does the library really learn? Per fault: the learned policy against all-valves-closed, random valves
 (and, with --mpc, the model-predictive reference), each on its own fault, with the step budget.
 
-Every controller runs the same seeded episodes (service.reuse.training.evaluate: episode i reset with
+Every controller runs the same seeded episodes (service.rl.training.evaluate: episode i reset with
 seed EVAL_SEED + i, deterministic actions for the learned policy). Policies are trained here from scratch
 (--steps, --workers) or taken from the library (--from-library: the newest active policy per fault).
 Prints a table; asserts nothing.
@@ -20,7 +20,7 @@ import time
 import torch
 
 from service.reuse.rules import make_rule
-from service.reuse.training import ENGINES, PPO_CONFIG, TrainJob, evaluate, library_faults, train_many
+from service.rl.training import ENGINES, PPO_CONFIG, TrainJob, evaluate, library_faults, train_many
 
 
 def _overrides(pairs: list[str]) -> dict:

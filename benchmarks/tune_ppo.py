@@ -23,7 +23,7 @@ import time
 import torch
 
 from service.reuse.rules import make_rule
-from service.reuse.training import evaluate, train_policy
+from service.rl.training import evaluate, train_policy
 
 
 def _floats(text: str) -> list[float]:

@@ -4,7 +4,7 @@ Library code logs with the standard :mod:`logging` and binds context with ``extr
 ``adaptation_id``, ``policy_id``); the formatters here write those fields into every line, so that an
 operator can follow one plant or one adaptation through the log. Two formats:
 
-* ``text`` (the default): ``2026-12-15 12:00:00,000 INFO service.controller: message [plant_id=p1]``;
+* ``text`` (the default): ``2026-12-15 12:00:00,000 INFO service.control.plant: message [plant_id=p1]``;
 * ``json``: one JSON object per line (``ts``, ``level``, ``logger``, ``message``, the context fields, and
   ``exc_info`` as text), for log shippers in production (``FTC_LOG_FORMAT=json``).
 """

@@ -11,7 +11,7 @@ from enum import StrEnum
 class Engine(StrEnum):
     """How PPO learning runs are computed (library training, the F-matrix)."""
 
-    #: many runs step and update together as batched tensors (service/reuse/cohort.py): the default
+    #: many runs step and update together as batched tensors (service/rl/cohort.py): the default
     COHORT = "cohort"
     #: one Stable-Baselines3 ``learn()`` per run
     SB3 = "sb3"

@@ -2,7 +2,7 @@
 
 The batched Gymnasium form (:func:`make_vector_env`, a ``VectorEnv``) lives in :mod:`simulator.vector` and
 is re-exported here; Stable-Baselines3's ``VecEnv`` of the plant is
-:class:`service.reuse.vecenv.FuelTanksVecEnv` (the simulator never imports Stable-Baselines3 or torch).
+:class:`service.rl.vecenv.FuelTanksVecEnv` (the simulator never imports Stable-Baselines3 or torch).
 """
 
 from __future__ import annotations

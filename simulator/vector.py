@@ -4,7 +4,7 @@
 generator per plant) and steps them all with :func:`simulator.plant.step_batch`, resetting the plants
 whose episode ended on the same call. Two faces share it:
 
-* :class:`service.reuse.vecenv.FuelTanksVecEnv`, a Stable-Baselines3 ``VecEnv`` (it lives in the service
+* :class:`service.rl.vecenv.FuelTanksVecEnv`, a Stable-Baselines3 ``VecEnv`` (it lives in the service
   because the simulator never imports Stable-Baselines3 or torch);
 * :class:`FuelTanksVectorEnv` (from :func:`make_vector_env`), a Gymnasium ``VectorEnv`` in the
   ``SAME_STEP`` autoreset mode (``infos["final_obs"]`` and ``infos["_final_obs"]``).

@@ -5,8 +5,8 @@ dependency (it only hides a cycle). The layers, lowest first::
 
     simulator  <  library_store (and migrations)  <  service
 
-Inside ``service``: ``settings`` and ``metrics`` are leaves; ``reuse`` (learning, scoring, experiments)
-sits below the controller, and the API and the commands sit on top. Nothing imports upward, and the
+Inside ``service``: ``settings``, ``metrics``, ``vocabulary`` and ``logs`` are leaves, then
+``rl < reuse < control < experiments``, and the API and the commands on top. Nothing imports upward, and the
 simulator (the plant, its environments and the simulator process) never imports torch or
 Stable-Baselines3.
 """
@@ -22,15 +22,22 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("simulator", "library_store", "migrations", "service")
 
+_LEAVES = ("service.settings", "service.metrics", "service.vocabulary", "service.logs")
+_TOP = ("service.api", "service.commands", "service.cli")
+_ABOVE_CONTROL = ("service.experiments", *_TOP)
+_ABOVE_REUSE = ("service.control", *_ABOVE_CONTROL)
+_ABOVE_LEAVES = ("service.rl", "service.reuse", *_ABOVE_REUSE)
+
 #: (importer prefix, forbidden prefixes): a module under the importer may import none of these.
 FORBIDDEN: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("simulator", ("library_store", "migrations", "service", "torch", "stable_baselines3")),
     ("library_store", ("service",)),
     ("migrations", ("service",)),
-    ("service.settings", ("service.reuse", "service.controller", "service.api", "service.commands")),
-    ("service.metrics", ("service.reuse", "service.controller", "service.api", "service.commands")),
-    ("service.reuse", ("service.controller", "service.api", "service.commands", "service.cli")),
-    ("service.controller", ("service.api", "service.commands", "service.cli")),
+    *((leaf, _ABOVE_LEAVES) for leaf in _LEAVES),
+    ("service.rl", ("service.reuse", *_ABOVE_REUSE)),
+    ("service.reuse", _ABOVE_REUSE),
+    ("service.control", _ABOVE_CONTROL),
+    ("service.experiments", _TOP),
     ("service.api", ("service.commands", "service.cli")),
 )
 
@@ -52,10 +59,24 @@ def _modules() -> dict[str, Path]:
 MODULES = _modules()
 
 
-def _imports(module: str, path: Path) -> Iterator[str]:
-    """Every name ``module`` imports (absolute), at any depth of its code."""
+def _type_only(tree: ast.Module) -> set[int]:
+    """Ids of the import nodes under ``if TYPE_CHECKING:`` (annotations only, never executed)."""
+    hidden: set[int] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.If) and isinstance(node.test, ast.Name) and node.test.id == "TYPE_CHECKING":
+            hidden.update(id(inner) for stmt in node.body for inner in ast.walk(stmt))
+    return hidden
+
+
+def _imports(module: str, path: Path, runtime: bool = False) -> Iterator[str]:
+    """Every name ``module`` imports (absolute), at any depth of its code; ``runtime`` leaves out the
+    imports made for type annotations only (``if TYPE_CHECKING:``), which cannot form a cycle."""
     package = module if path.name == "__init__.py" else module.rpartition(".")[0]
-    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+    tree = ast.parse(path.read_text(), str(path))
+    skipped = _type_only(tree) if runtime else set()
+    for node in ast.walk(tree):
+        if id(node) in skipped:
+            continue
         if isinstance(node, ast.Import):
             yield from (alias.name for alias in node.names)
         elif isinstance(node, ast.ImportFrom):
@@ -81,7 +102,7 @@ def _under(name: str, prefix: str) -> bool:
 
 
 def test_the_modules_are_found() -> None:
-    expected = {"simulator.plant", "library_store.store", "service.controller", "service.reuse.ppo"}
+    expected = {"simulator.plant", "library_store.store", "service.control.plant", "service.rl.ppo"}
     assert expected <= set(MODULES)
 
 
@@ -138,7 +159,7 @@ def _strongly_connected(graph: dict[str, set[str]]) -> list[list[str]]:
 def test_no_import_cycles() -> None:
     graph: dict[str, set[str]] = {module: set() for module in MODULES}
     for module, path in MODULES.items():
-        for name in _imports(module, path):
+        for name in _imports(module, path, runtime=True):
             target = _resolve(name)
             if target is not None and target != module:
                 graph[module].add(target)

@@ -13,7 +13,7 @@ from service.logs import ContextFormatter, JsonFormatter, configure_logging, for
 
 def _record(**extra: object) -> logging.LogRecord:
     record = logging.LogRecord(
-        "service.controller", logging.INFO, __file__, 1, "plant %s: %s", ("p1", "x"), None
+        "service.control.plant", logging.INFO, __file__, 1, "plant %s: %s", ("p1", "x"), None
     )
     for name, value in extra.items():
         setattr(record, name, value)
@@ -22,14 +22,14 @@ def _record(**extra: object) -> logging.LogRecord:
 
 def test_text_lines_end_with_the_context_fields() -> None:
     line = ContextFormatter().format(_record(plant_id="p1", adaptation_id=7))
-    assert line.endswith("INFO service.controller: plant p1: x [plant_id=p1 adaptation_id=7]")
+    assert line.endswith("INFO service.control.plant: plant p1: x [plant_id=p1 adaptation_id=7]")
     assert "[" not in ContextFormatter().format(_record())
 
 
 def test_json_lines_are_one_object_with_the_context() -> None:
     entry = json.loads(JsonFormatter().format(_record(plant_id="p1", policy_id=3)))
     assert entry["message"] == "plant p1: x"
-    assert entry["level"] == "INFO" and entry["logger"] == "service.controller"
+    assert entry["level"] == "INFO" and entry["logger"] == "service.control.plant"
     assert entry["plant_id"] == "p1" and entry["policy_id"] == 3
     assert "adaptation_id" not in entry
 

@@ -18,7 +18,7 @@ from fastapi.security import APIKeyHeader
 from library_store.store import LibraryStore
 from service.api.auth import API_KEY_HEADER, key_matches
 from service.api.schemas import PLANT_ID_PATTERN
-from service.controller import ControllerHub
+from service.control.hub import ControllerHub
 from service.settings import Settings
 
 api_key_header = APIKeyHeader(

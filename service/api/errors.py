@@ -21,7 +21,8 @@ from library_store.errors import (
     FaultSpecInvalidError,
     PolicyNotFoundError,
 )
-from service.controller import TRANSIENT_DB_ERRORS, PlantLimitError, SeqOutOfOrderError, UnknownPlantError
+from service.control.outbox import TRANSIENT_DB_ERRORS
+from service.control.plant import PlantLimitError, SeqOutOfOrderError, UnknownPlantError
 from simulator.faults import FaultSpecError
 
 logger = logging.getLogger(__name__)

@@ -7,10 +7,10 @@ URL and no cookie is involved.
 
 Each viewer gets at most :data:`PUSH_HZ` frames a second whatever the number of plants (the fleet view is
 one aggregated frame), built by :func:`fleet_frame` or :func:`plant_frame` from
-:meth:`~service.controller.PlantController.live_view` and the plant's
-:class:`~service.telemetry_ring.TelemetryRing`, neither of which takes the control step's lock. A viewer
-has no queue: one frame is built and sent at a time, the next only after the last was written, so a slow
-viewer gets fewer frames, never a backlog. Viewers wake on a common clock (multiples of the period), so
+:meth:`~service.control.plant.PlantController.live_view` and the plant's
+:class:`~service.control.telemetry_ring.TelemetryRing`, neither of which takes the control step's lock. A
+viewer has no queue: one frame is built and sent at a time, the next only after the last was written, so a
+slow viewer gets fewer frames, never a backlog. Viewers wake on a common clock (multiples of the period), so
 the viewers of one plant that are in step share one built frame (:class:`FrameCache`): the work per tick
 grows with the plants watched, not with the viewers. The gauges below count what is open; a closed viewer
 leaves them where they were before it came.

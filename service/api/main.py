@@ -2,7 +2,7 @@
 
 :func:`create_app` builds the app from settings. Its lifespan opens the policy library (refusing a schema
 that is not at head: migrations are an explicit step, ``ftc db upgrade``), builds the
-:class:`~service.controller.ControllerHub` that resumes every known plant, and closes both on shutdown.
+:class:`~service.control.hub.ControllerHub` that resumes every known plant, and closes both on shutdown.
 A hub passed in by the caller (the experiments, tests) is used as it is and left open.
 """
 
@@ -26,7 +26,7 @@ from service.api.limits import BodySizeLimit
 from service.api.live import FrameCache, TicketBook, ViewerCount
 from service.api.routes import adaptations, dashboard, faults, health, live, plants, policies, stream, ui
 from service.api.schemas import Problem
-from service.controller import ControllerHub
+from service.control.hub import ControllerHub
 from service.settings import Settings
 
 logger = logging.getLogger(__name__)

@@ -3,7 +3,7 @@
 The field names are the protocol of DESIGN.md; the OpenAPI schema generated from these classes is the
 contract clients code against. Input classes do the validation that keeps bad input away from the
 controller (finite numbers, six levels within each tank's height), so that the controller only ever sees
-a well-formed :class:`service.controller.StepRequest`.
+a well-formed :class:`service.control.plant.StepRequest`.
 """
 
 from __future__ import annotations
@@ -361,7 +361,7 @@ class AdaptationList(BaseModel):
 
 # ------------------------------------------------------------------------------------- the dashboard
 class SampleOut(BaseModel):
-    """One control step as the plant's history holds it (see :mod:`service.telemetry_ring`)."""
+    """One control step as the plant's history holds it (see :mod:`service.control.telemetry_ring`)."""
 
     cursor: int = Field(description="Position in the plant's history (increases by one per step).")
     time: float = Field(description="When the controller answered it (seconds since the epoch).")

@@ -75,7 +75,7 @@ def _fail(message: str) -> None:
 
 def _policies(names: list[str], database_url: str | None, out: Path, train_steps: int, progress: bool):
     """The named policies from the library; missing ones trained (when asked) and cached under OUT."""
-    from service.reuse.experiments import PolicySet
+    from service.experiments import PolicySet
     from simulator.faults import parse_fault
 
     zips: dict[str, bytes] = {}
@@ -101,7 +101,7 @@ def _policies(names: list[str], database_url: str | None, out: Path, train_steps
         _fail(f"the library has no policy for {', '.join(missing)}; run `ftc train` first "
               "or pass --train-missing STEPS")
     if missing:
-        from service.reuse.training import train_policy
+        from service.rl.training import train_policy
 
         directory = out / "library"
         directory.mkdir(parents=True, exist_ok=True)
@@ -137,8 +137,8 @@ def _run(
     engine: Engine = Engine.COHORT,
     cohort_size: int = 32,
 ) -> None:
-    from service.reuse.experiments import ExperimentConfig, ExperimentPlan, run_experiment, write_report
-    from service.reuse.experiments.pipeline import needed_policies
+    from service.experiments import ExperimentConfig, ExperimentPlan, run_experiment, write_report
+    from service.experiments.pipeline import needed_policies
     from service.reuse.scorers import SCORERS
 
     scorer_names = _split_list(scorers)

@@ -1,6 +1,6 @@
 """``ftc train``: learn the library -- the nominal policy and one policy per requested fault -- and store it.
 
-Each (fault, seed) is PPO from scratch with the one configuration (service.reuse.training): by default
+Each (fault, seed) is PPO from scratch with the one configuration (service.rl.training): by default
 the runs of each worker train together as one cohort (``--engine cohort``), or each in its own SB3
 ``learn()`` (``--engine sb3``); in local worker processes (``--workers``) or on Ray
 (``--ray-address auto|local|ADDR``). A policy already in
@@ -63,7 +63,7 @@ def train(
 ) -> None:
     """Train the nominal policy and one policy per fault, and store them in the library."""
     from library_store import LibraryError, LibraryStore
-    from service.reuse.training import PPO_CONFIG, TrainJob, library_faults, train_many
+    from service.rl.training import PPO_CONFIG, TrainJob, library_faults, train_many
 
     try:
         fault_list = library_faults(faults)

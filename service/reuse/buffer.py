@@ -15,10 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from service.rl.ppo import GAMMA
 from simulator.plant import N_VALVES
-
-#: The discount of every return in this project (the paper's PPO setting; PPO_CONFIG["gamma"] is it).
-GAMMA = 0.99
 
 
 def _empty(*shape: int) -> np.ndarray:

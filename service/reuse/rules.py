@@ -1,7 +1,7 @@
 """Rule baselines a control engineer tries first, and a model-predictive reference.
 
 Every rule maps a batch of levels ``(N, 6)`` to valve commands ``(N, 6)`` (0/1 int8), so that
-:func:`service.reuse.training.evaluate` runs rules and learned policies the same way.
+:func:`service.rl.training.evaluate` runs rules and learned policies the same way.
 
 - ``closed``: all valves closed, always (no transfer; the pumps' fixed schedule does everything).
 - ``random``: each valve open with probability 1/2, independently per step (a seeded generator).
@@ -19,8 +19,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from service.reuse.buffer import GAMMA
 from service.reuse.distances import VALVE_PATTERNS
+from service.rl.ppo import GAMMA
 
 
 class ValveRule(Protocol):

@@ -28,7 +28,8 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from torch import nn
 from torch.nn import functional as F
 
-from service.reuse.buffer import GAMMA, TransitionBuffer
+from service.reuse.buffer import TransitionBuffer
+from service.rl.ppo import GAMMA
 
 
 @dataclass(frozen=True)

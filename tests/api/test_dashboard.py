@@ -23,7 +23,7 @@ from starlette.websockets import WebSocketDisconnect
 from library_store.store import LibraryStore
 from service.api.live import PUSH_HZ, TicketBook
 from service.api.main import create_app
-from service.controller import ControllerHub
+from service.control.hub import ControllerHub
 from service.settings import Settings
 from simulator.plant import NOMINAL_PARAMS
 from simulator.reward import compute_reward_scalar
@@ -309,7 +309,7 @@ def test_the_page_needs_no_key_and_loads_nothing_from_elsewhere(app_client: Test
 def test_library_distances_are_computed_in_the_background_and_cached(
     app_client: TestClient, seeded_database: tuple[str, int]
 ) -> None:
-    from service.reuse.training import make_ppo
+    from service.rl.training import make_ppo
     from simulator.env import FuelTanksEnv
 
     with LibraryStore.open(seeded_database[0]) as store:

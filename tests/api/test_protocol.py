@@ -15,7 +15,7 @@ import pytest
 from websockets.sync.client import connect
 
 from service.api.routes.plants import encode_reply
-from service.controller import Mode, StepReply
+from service.control.plant import Mode, StepReply
 from tests.api.server import LiveServer
 
 NOMINAL_LEVELS = [0.95, 0.9, 0.85, 0.85, 0.9, 0.95]

@@ -1,10 +1,10 @@
-"""The per-plant ring buffer the dashboard reads (service.telemetry_ring): bounded, paged, consistent."""
+"""The per-plant ring buffer the dashboard reads (control.telemetry_ring): bounded, paged, consistent."""
 
 from __future__ import annotations
 
 import threading
 
-from service.telemetry_ring import TelemetryRing
+from service.control.telemetry_ring import TelemetryRing
 
 PARTS = {"centre": 0.0, "activity": 0.5, "spread": 0.3, "level": 0.8, "deficit": 0.25}
 

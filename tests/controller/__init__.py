@@ -1,4 +1,4 @@
-"""Tests of service.controller and service.reuse.online; helpers shared by them.
+"""Tests of service.control.plant and service.rl.online; helpers shared by them.
 
 :class:`PlantLoop` plays the real plant (FuelTanksEnv) against a controller object with the runner's episode
 protocol (reset levels with ``supplied = 0`` first; one extra message with the final levels and the flag
@@ -13,8 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from service.controller import PlantController, StepReply, StepRequest
-from service.reuse.training import PPO_CONFIG, make_ppo
+from service.control.plant import PlantController, StepReply, StepRequest
+from service.rl.training import PPO_CONFIG, make_ppo
 from simulator.env import FuelTanksEnv
 from simulator.faults import CATALOGUE
 

@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from library_store import LibraryStore
-from service.controller import ControllerHub
+from service.control.hub import ControllerHub
 from service.settings import Settings
 from tests.controller import BUFFER, LEAK_0, PUMP_1, ROLLOUT, library_model
 

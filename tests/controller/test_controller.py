@@ -25,7 +25,8 @@ from sqlalchemy.engine import make_url
 from library_store import LibraryStore
 from library_store.migrate import upgrade
 from service import metrics
-from service.controller import ControllerHub, Mode, SeqOutOfOrderError, StepRequest, UnknownPlantError
+from service.control.hub import ControllerHub
+from service.control.plant import Mode, SeqOutOfOrderError, StepRequest, UnknownPlantError
 from service.reuse.scorers import SCORERS, SeedReturnScorer, register_scorer
 from simulator.faults import CATALOGUE, parse_fault
 from tests.conftest import DEFAULT_ADMIN_URL
@@ -652,7 +653,7 @@ def test_the_adapted_policy_beats_the_extant_one_on_the_faulty_plant(tmp_path) -
     A library of its own (only the extant nominal policy, trained briefly), so the adaptation fine-tunes
     the extant policy: what is measured is that online learning happened, not what the scorer picked.
     """
-    from service.reuse.training import evaluate, train_policy
+    from service.rl.training import evaluate, train_policy
 
     url = f"sqlite:///{tmp_path / 'learning.db'}"
     upgrade(url)

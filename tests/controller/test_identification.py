@@ -16,7 +16,7 @@ import pytest
 
 import service.reuse.identification as identification_module
 from library_store import LibraryStore
-from service.controller import Mode
+from service.control.plant import Mode
 from simulator.faults import parse_fault
 from tests.controller import (
     BUFFER,

@@ -15,8 +15,8 @@ from torch import nn
 
 from library_store import serialization
 from service import metrics
-from service.reuse.learner_process import LearnerProcess, LearnerProcessError
-from service.reuse.online import BehaviourPolicy, OnlineFineTuner, _Learner, _Rollout
+from service.rl.learner_process import LearnerProcess, LearnerProcessError
+from service.rl.online import BehaviourPolicy, OnlineFineTuner, _Learner, _Rollout
 from simulator.env import FuelTanksEnv
 
 # A fault that empties both wings in 12-14 steps, and a time limit close to that: the stream holds

@@ -7,9 +7,9 @@ import io
 import numpy as np
 import pytest
 
-from service.reuse.experiments import ExperimentConfig, PolicySet
-from service.reuse.experiments.cohort_runs import COHORT_KINDS, execute_cohort, plan_cohorts
-from service.reuse.experiments.fmatrix import Run, RunCache, compute_runs, execute_run, load_results
+from service.experiments import ExperimentConfig, PolicySet
+from service.experiments.cohort_runs import COHORT_KINDS, execute_cohort, plan_cohorts
+from service.experiments.fmatrix import Run, RunCache, compute_runs, execute_run, load_results
 
 CONFIG = ExperimentConfig(budget=1_000, buffer_steps=100, zero_shot_episodes=1)
 CURVES = ("reward", "centre", "activity", "spread", "level", "deficit", "episode_end")
@@ -17,8 +17,8 @@ CURVES = ("reward", "centre", "activity", "spread", "level", "deficit", "episode
 
 @pytest.fixture(scope="module")
 def policies() -> PolicySet:
-    from service.reuse.training import make_ppo
-    from service.reuse.vecenv import FuelTanksVecEnv
+    from service.rl.training import make_ppo
+    from service.rl.vecenv import FuelTanksVecEnv
 
     zips = {}
     for seed, name in enumerate(("nominal", "leaks-2", "pumps-2")):

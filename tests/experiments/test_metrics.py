@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from service.reuse.experiments import metrics
+from service.experiments import metrics
 
 
 def test_auc_is_the_sum_over_the_budget():

@@ -11,15 +11,15 @@ import json
 import numpy as np
 import pytest
 
-from service.reuse.experiments import (
+from service.experiments import (
     ExperimentConfig,
     ExperimentPlan,
     PolicySet,
     run_experiment,
     write_report,
 )
-from service.reuse.experiments.evaluation import ours, runs_for
-from service.reuse.experiments.fmatrix import Run, RunCache, execute_run, execute_task, load_results, run_hash
+from service.experiments.evaluation import ours, runs_for
+from service.experiments.fmatrix import Run, RunCache, execute_run, execute_task, load_results, run_hash
 
 TABLE = {"leaks": ["leaks-1", "leaks-2"], "pumps": ["pumps-1", "pumps-2"]}
 TARGETS = ("leaks-1", "pumps-1")
@@ -29,8 +29,8 @@ CONFIG = ExperimentConfig(budget=1_000, buffer_steps=100, zero_shot_episodes=1)
 @pytest.fixture(scope="module")
 def tiny_library() -> PolicySet:
     """Five distinct policies with the one PPO configuration (initialised from different seeds)."""
-    from service.reuse.training import make_ppo
-    from service.reuse.vecenv import FuelTanksVecEnv
+    from service.rl.training import make_ppo
+    from service.rl.vecenv import FuelTanksVecEnv
 
     zips = {}
     for seed, name in enumerate(("nominal", "leaks-1", "leaks-2", "pumps-1", "pumps-2")):
@@ -127,7 +127,7 @@ def test_budget_must_split_over_the_plants():
 @pytest.mark.slow
 @pytest.mark.ray
 def test_runs_on_ray_match_runs_in_process(tiny_library, tmp_path):
-    from service.reuse.experiments.fmatrix import compute_runs
+    from service.experiments.fmatrix import compute_runs
 
     runs = [Run("rule", "closed", "leaks-1", 0), Run("buffer", "nominal", "leaks-1", 0)]
     cache = RunCache(tmp_path / "ray")

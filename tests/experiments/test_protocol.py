@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from service.reuse.experiments.protocol import EXTANT, catalogue_categories, make_trials
+from service.experiments.protocol import EXTANT, catalogue_categories, make_trials
 
 TABLE = {
     "valves25": ["valves25-1", "valves25-2", "valves25-3", "valves25-4"],

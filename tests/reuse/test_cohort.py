@@ -9,8 +9,8 @@ from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Logger
 
-from service.reuse.cohort import CohortRollout, CohortRun, PPOCohort, fresh_weights
-from service.reuse.training import (
+from service.rl.cohort import CohortRollout, CohortRun, PPOCohort, fresh_weights
+from service.rl.training import (
     PPO_CONFIG,
     REWARD_SCALE,
     VALIDATION_SEED,
@@ -21,7 +21,7 @@ from service.reuse.training import (
     train_cohort,
     train_many,
 )
-from service.reuse.vecenv import FuelTanksVecEnv
+from service.rl.vecenv import FuelTanksVecEnv
 
 
 class _Nothing(BaseCallback):

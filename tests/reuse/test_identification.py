@@ -179,8 +179,8 @@ def test_an_empty_buffer_is_refused() -> None:
 
 @pytest.fixture(scope="module")
 def nominal_ppo():
-    from service.reuse.ppo import make_ppo
-    from service.reuse.vecenv import FuelTanksVecEnv
+    from service.rl.ppo import make_ppo
+    from service.rl.vecenv import FuelTanksVecEnv
 
     model = make_ppo(FuelTanksVecEnv(4, seed=0), seed=0)
     model.learn(2000)

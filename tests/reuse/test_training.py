@@ -9,7 +9,7 @@ from stable_baselines3.common.vec_env import VecMonitor
 from typer.testing import CliRunner
 
 from service.reuse.rules import ClosedValves, ModelPredictive, RandomValves, make_rule
-from service.reuse.training import (
+from service.rl.training import (
     PPO_CONFIG,
     REWARD_SCALE,
     VALIDATION_SEED,
@@ -23,7 +23,7 @@ from service.reuse.training import (
     train_many,
     train_policy,
 )
-from service.reuse.vecenv import FuelTanksVecEnv
+from service.rl.vecenv import FuelTanksVecEnv
 
 
 def test_make_ppo_builds_the_one_configuration() -> None:

@@ -7,8 +7,8 @@ import pytest
 
 from service.reuse.identification import IdentificationSettings, identify
 from service.reuse.rules import ClosedValves
-from service.reuse.training import evaluate
 from service.reuse.twin import Twin, start_levels
+from service.rl.training import evaluate
 from simulator.faults import CATALOGUE, parse_fault
 from simulator.plant import NOMINAL_PARAMS
 from tests.reuse import constant_policy, make_model

@@ -24,7 +24,7 @@ def seed_demo_library(database_url: str) -> None:
 
     from library_store.migrate import upgrade
     from library_store.store import LibraryStore
-    from service.reuse.training import make_ppo
+    from service.rl.training import make_ppo
     from simulator.env import FuelTanksEnv
 
     torch.set_num_threads(1)

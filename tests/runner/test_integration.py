@@ -34,7 +34,7 @@ def build_library(database_url: str) -> dict[str, int]:
 
     from library_store.migrate import upgrade
     from library_store.store import LibraryStore
-    from service.reuse.training import make_ppo
+    from service.rl.training import make_ppo
     from simulator.env import FuelTanksEnv
 
     torch.set_num_threads(1)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.reuse.vecenv import FuelTanksVecEnv
+from service.rl.vecenv import FuelTanksVecEnv
 from simulator.env import FuelTanksEnv
 from simulator.vector import make_vector_env
 

@@ -9,7 +9,7 @@ import torch
 from stable_baselines3 import PPO
 
 import simulator  # noqa: F401
-from service.reuse.vecenv import FuelTanksVecEnv
+from service.rl.vecenv import FuelTanksVecEnv
 from simulator.env import FuelTanksEnv, make_vector_env
 from simulator.faults import CATALOGUE
 

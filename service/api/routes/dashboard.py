@@ -1,7 +1,7 @@
 """The dashboard's data routes (key required): a plant's history, push-channel tickets, policy distances.
 
-``GET /v1/plants/{plant_id}/history`` reads the plant's :class:`~service.telemetry_ring.TelemetryRing`
-and :meth:`~service.controller.PlantController.live_view`, never the control step's lock.
+``GET /v1/plants/{plant_id}/history`` reads the plant's :class:`~service.control.telemetry_ring.TelemetryRing`
+and :meth:`~service.control.plant.PlantController.live_view`, never the control step's lock.
 ``POST /v1/dashboard/tickets`` gives a single-use ticket for ``/v1/dashboard/live`` (see
 :mod:`service.api.live`). ``GET /v1/library/distances`` answers with the cached matrix of ``ftc library
 distances`` or ``computing`` (202) while a background thread computes it.

@@ -10,7 +10,7 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from library_store.store import LibraryStore
 from service import metrics
-from service.controller import ControllerHub
+from service.control.hub import ControllerHub
 
 logger = logging.getLogger(__name__)
 

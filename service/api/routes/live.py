@@ -32,7 +32,7 @@ from service.api.live import (
     fleet_frame,
 )
 from service.api.schemas import PLANT_ID_PATTERN
-from service.controller import UnknownPlantError
+from service.control.plant import UnknownPlantError
 
 logger = logging.getLogger(__name__)
 

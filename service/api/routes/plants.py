@@ -20,7 +20,8 @@ from service.api.schemas import (
     StepIn,
     StepOut,
 )
-from service.controller import ControllerHub, StepReply, StepRequest
+from service.control.hub import ControllerHub
+from service.control.plant import StepReply, StepRequest
 
 router = APIRouter(prefix="/plants", tags=["plants"])
 

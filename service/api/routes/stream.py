@@ -20,7 +20,7 @@ from starlette.concurrency import run_in_threadpool
 from service.api.auth import API_KEY_HEADER, key_matches
 from service.api.routes.plants import encode_reply, to_step_request
 from service.api.schemas import PLANT_ID_PATTERN, StepIn
-from service.controller import PlantLimitError, SeqOutOfOrderError
+from service.control.plant import PlantLimitError, SeqOutOfOrderError
 
 logger = logging.getLogger(__name__)
 

@@ -1,7 +1,7 @@
 """What identifies an F-matrix run: the experiment's configuration and the run itself.
 
-A leaf shared by the F-matrix (:mod:`service.reuse.experiments.fmatrix`), the cohort executor
-(:mod:`service.reuse.experiments.cohort_runs`) and the evaluation, so that none of them imports another to
+A leaf shared by the F-matrix (:mod:`service.experiments.fmatrix`), the cohort executor
+(:mod:`service.experiments.cohort_runs`) and the evaluation, so that none of them imports another to
 reach these definitions.
 """
 
@@ -11,7 +11,7 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from service.reuse.ppo import PPO_CONFIG
+from service.rl.ppo import PPO_CONFIG
 from service.settings import BUFFER_STEPS, FINETUNE_BUDGET
 from service.vocabulary import Engine
 from simulator.episode import MAX_EPISODE_STEPS
@@ -36,7 +36,7 @@ class ExperimentConfig:
     ``PPO_CONFIG["n_envs"]``, when 0); the budget and the buffer are environment steps over all of
     them together, so both must be multiples of it. ``plants=1`` is one plant, as online.
     ``engine`` says how learning runs are computed: ``cohort`` (many runs at once,
-    :mod:`service.reuse.experiments.cohort_runs`) or ``sb3`` (one SB3 ``learn()`` per run, in
+    :mod:`service.experiments.cohort_runs`) or ``sb3`` (one SB3 ``learn()`` per run, in
     :func:`execute_run`); the two draw their random numbers differently, so each has its own cache.
     """
 

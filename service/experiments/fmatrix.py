@@ -17,7 +17,7 @@ the episode ends), or, for zero-shot runs, the episode returns. Kinds of run:
 Pairing: a seed fixes the plant's resets (the environment is seeded with it) and the PPO randomness
 (``make_ppo(env, seed)``), so every method meets the same initial levels in the same order.
 
-Every fine-tuning uses :data:`service.reuse.training.PPO_CONFIG` through ``make_ppo``; a candidate's
+Every fine-tuning uses :data:`service.rl.training.PPO_CONFIG` through ``make_ppo``; a candidate's
 weights are copied into a fresh model, so the optimiser state starts fresh for every candidate.
 
 Cache: one ``.npz`` per run under ``<out>/cache/``, named by the run and a hash of everything that
@@ -43,8 +43,8 @@ from typing import Any
 
 import numpy as np
 
-from service.reuse.experiments.protocol import EXTANT
-from service.reuse.experiments.runs import (  # noqa: F401 - re-exported for their users
+from service.experiments.protocol import EXTANT
+from service.experiments.runs import (  # noqa: F401 - re-exported for their users
     CACHE_SCHEMA,
     COMPONENTS,
     ENGINES,
@@ -129,7 +129,7 @@ class RunCache:
 
 def _make_env(target: str, seed: int, n_envs: int) -> Any:
     """``n_envs`` plants with the target fault, seeded (plant i's first reset draws from seed + i)."""
-    from service.reuse.vecenv import FuelTanksVecEnv
+    from service.rl.vecenv import FuelTanksVecEnv
 
     return FuelTanksVecEnv(n_envs, faults=target, seed=seed)
 
@@ -248,7 +248,7 @@ def _continue_learning(model: Any, steps: int, curves: _Curves, state: Any) -> N
 
 def _fresh_model(env: Any, seed: int, weights_from: bytes | None) -> Any:
     """A PPO with the one configuration on ``env``; the starting policy's weights copied in."""
-    from service.reuse.training import make_ppo
+    from service.rl.training import make_ppo
 
     model = make_ppo(env, seed=seed)
     if weights_from is not None:
@@ -273,7 +273,7 @@ def execute_run(run: Run, config: ExperimentConfig, policies: Mapping[str, bytes
     started = time.perf_counter()
     out: dict[str, np.ndarray] = {}
     if run.kind == "zero-shot":
-        from service.reuse.training import evaluate
+        from service.rl.training import evaluate
 
         evaluation = evaluate(load_model(policies[run.start]), run.target,
                               episodes=config.zero_shot_episodes, seed=ZERO_SHOT_SEED)
@@ -341,7 +341,7 @@ def _tasks(pending: Sequence[Run], config: ExperimentConfig, cohort_size: int) -
     """What the workers compute: cohorts of learning runs (cohort engine) and single runs, longest first
     so that the workers finish together."""
     if config.engine == "cohort":
-        from service.reuse.experiments.cohort_runs import COHORT_KINDS, plan_cohorts
+        from service.experiments.cohort_runs import COHORT_KINDS, plan_cohorts
 
         tasks = plan_cohorts(pending, cohort_size) + [[r] for r in pending if r.kind not in COHORT_KINDS]
     else:
@@ -352,7 +352,7 @@ def _tasks(pending: Sequence[Run], config: ExperimentConfig, cohort_size: int) -
 def execute_task(task: Sequence[Run], config: ExperimentConfig, policies: Mapping[str, bytes]
                  ) -> list[tuple[Run, dict[str, np.ndarray]]]:
     """One worker's job: a cohort of runs (cohort engine) or a single run."""
-    from service.reuse.experiments.cohort_runs import COHORT_KINDS, execute_cohort
+    from service.experiments.cohort_runs import COHORT_KINDS, execute_cohort
 
     if config.engine == "cohort" and task[0].kind in COHORT_KINDS:
         return list(zip(task, execute_cohort(task, config, policies), strict=True))

@@ -26,9 +26,9 @@ from typing import Any
 
 import numpy as np
 
-import service.reuse.experiments.metrics as metrics
-from service.reuse.experiments.fmatrix import COMPONENTS, Run
-from service.reuse.experiments.protocol import Trial
+import service.experiments.metrics as metrics
+from service.experiments.fmatrix import COMPONENTS, Run
+from service.experiments.protocol import Trial
 
 RULE_METHODS = {"closed": "Closed", "random": "Random", "mpc": "MPC"}
 

@@ -1,7 +1,7 @@
 """The one PPO configuration: the settings, the reward scale and the constructor every learner uses.
 
-Library training (:mod:`service.reuse.training`, the cohort engine), online fine-tuning
-(:mod:`service.reuse.online`) and the experiments all build their PPO from :data:`PPO_CONFIG` through
+Library training (:mod:`service.rl.training`, the cohort engine), online fine-tuning
+(:mod:`service.rl.online`) and the experiments all build their PPO from :data:`PPO_CONFIG` through
 :func:`make_ppo`, so a policy trained offline and fine-tuned online sees the same hyperparameters and
 the same reward scale. A leaf module: it imports no other module of this project's service.
 """
@@ -19,8 +19,8 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecMonitor
 from torch import nn
 
-from service.reuse.buffer import GAMMA
-
+#: The discount of every return in this project (the paper's PPO setting).
+GAMMA = 0.99
 #: Constant factor applied to every reward PPO learns from (training and online fine-tuning alike).
 REWARD_SCALE = 0.01
 #: Environment steps per PPO update (all parallel environments together), as in the paper.

@@ -19,7 +19,7 @@ Two roles:
   the version that chose them (one batch per version; the fast path's agree only to float32 rounding),
   fills SB3's rollout buffer, bootstraps from the value of the last observation, runs ``model.train()``
   and makes the next version. Outside lockstep it runs in a separate process
-  (:mod:`service.reuse.learner_process`, nice +5, one torch thread), so an update shares no interpreter
+  (:mod:`service.rl.learner_process`, nice +5, one torch thread), so an update shares no interpreter
   lock with the steps: the rollout is sent to it, and it sends back the new weights, the optimizer state
   and the update's report; a receiver thread in the serving process builds and publishes the new
   behaviour copy and keeps the state, which :attr:`OnlineFineTuner.model` loads when read (checkpoints,
@@ -54,9 +54,9 @@ from stable_baselines3 import PPO
 
 from library_store import serialization
 from service import metrics
-from service.reuse.behaviour import N_VALVES, BehaviourPolicy, Decision  # noqa: F401 - re-exported
-from service.reuse.learner_process import LearnerProcess
-from service.reuse.ppo_update import (  # noqa: F401 - re-exported for their users
+from service.rl.behaviour import N_VALVES, BehaviourPolicy, Decision  # noqa: F401 - re-exported
+from service.rl.learner_process import LearnerProcess
+from service.rl.ppo_update import (  # noqa: F401 - re-exported for their users
     LEARNER_NICE,
     UpdateReport,
     _Learner,
@@ -153,7 +153,7 @@ class OnlineFineTuner:
             )
             self._behaviour = self._learner.behaviour
             return
-        from service.reuse.learner_process import LearnerProcess
+        from service.rl.learner_process import LearnerProcess
 
         _prepare_model(model, self.n_steps)
         self._behaviour = BehaviourPolicy(model.policy, 0, policy_id, exact=False, seed=self._seed)

@@ -3,7 +3,7 @@
 :class:`TelemetryRing` keeps the last ``capacity`` control steps of a plant (levels measured, valves
 commanded, fuel supplied, the reward of the previous command and its components, the mode and the policy
 that answered), the returns of its last episodes, and marks (the fault diagnosis, each mode change), each
-bounded. It is written by :meth:`service.controller.PlantController.step` and read by the API's history
+bounded. It is written by :meth:`service.control.plant.PlantController.step` and read by the API's history
 route and the dashboard's push channel.
 
 Contract: the ring has its own small lock, held only to append one sample (O(1)) or to copy a slice of

@@ -1,7 +1,7 @@
 """One experiment end to end: trials -> F-matrix runs (cached) -> scorer picks -> unit outcomes.
 
 :func:`run_experiment` is what ``ftc experiment`` calls; the report is written separately by
-:func:`service.reuse.experiments.report.write_report` from the :class:`ExperimentResult`.
+:func:`service.experiments.report.write_report` from the :class:`ExperimentResult`.
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from service.reuse.experiments.evaluation import UnitOutcome, evaluate_unit, runs_for
-from service.reuse.experiments.fmatrix import (
+from service.experiments.evaluation import UnitOutcome, evaluate_unit, runs_for
+from service.experiments.fmatrix import (
     ExperimentConfig,
     PolicySet,
     Run,
@@ -25,7 +25,7 @@ from service.reuse.experiments.fmatrix import (
     load_model,
     load_results,
 )
-from service.reuse.experiments.protocol import DEFAULT_CATEGORIES, EXTANT, Trial, make_trials
+from service.experiments.protocol import DEFAULT_CATEGORIES, EXTANT, Trial, make_trials
 from service.settings import FINETUNE_BUDGET
 
 logger = logging.getLogger(__name__)

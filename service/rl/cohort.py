@@ -6,7 +6,7 @@ order; only the arithmetic is shared, as batched matrix products over a leading 
 :class:`~simulator.vector.PlantBatch` of ``R * n_envs`` plants. Library training and the experiments use
 it by default (docs/training.md; throughput in docs/performance.md).
 
-It is the one PPO configuration (:data:`service.reuse.ppo.PPO_CONFIG`) and SB3's PPO algorithm, written
+It is the one PPO configuration (:data:`service.rl.ppo.PPO_CONFIG`) and SB3's PPO algorithm, written
 out once for a run axis; tests/reuse/test_cohort.py checks one update against SB3's own ``PPO.train()``
 on the same rollout and minibatch order. Per run, as in SB3's ``collect_rollouts`` and ``train``:
 
@@ -36,7 +36,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from service.reuse.ppo import PPO_CONFIG, make_ppo
+from service.rl.ppo import PPO_CONFIG, make_ppo
 from simulator.episode import MAX_EPISODE_STEPS
 from simulator.faults import Fault, parse_fault
 from simulator.plant import N_VALVES
@@ -117,7 +117,7 @@ class PPOCohort:
     """R PPO learners on their own plants, stepped and updated together (see the module docstring).
 
     :param runs: the learners
-    :param config: overrides of :data:`service.reuse.ppo.PPO_CONFIG`
+    :param config: overrides of :data:`service.rl.ppo.PPO_CONFIG`
     :param n_envs: plants per run (default the configuration's ``n_envs``); a rollout is
         ``rollout_steps // n_envs`` steps of each
     :param max_episode_steps: the plants' time limit (the environment's 300)
@@ -369,7 +369,7 @@ class PPOCohort:
 
     def to_sb3(self, run: int, seed: int | None = None) -> Any:
         """Run ``run``'s policy as an SB3 PPO with the one configuration (savable, loadable, usable)."""
-        from service.reuse.vecenv import FuelTanksVecEnv
+        from service.rl.vecenv import FuelTanksVecEnv
 
         # only the settings that differ from the one configuration (n_envs is the env's own)
         overrides = {k: v for k, v in self.config.items() if k != "n_envs" and v != PPO_CONFIG.get(k)}
@@ -382,7 +382,7 @@ class PPOCohort:
     @torch.no_grad()
     def evaluate(self, episodes: int, seed: int, faults: Sequence[Fault] | None = None) -> np.ndarray:
         """Mean deterministic return of each run's policy over ``episodes`` episodes seeded ``seed + i``
-        on its own fault (or ``faults[r]``), as :func:`service.reuse.training.evaluate` computes it."""
+        on its own fault (or ``faults[r]``), as :func:`service.rl.training.evaluate` computes it."""
         R = self.n_runs
         faults = list(faults) if faults is not None else [run.fault_obj for run in self.runs]
         plants = PlantBatch(R * episodes, [f for f in faults for _ in range(episodes)])

@@ -1,8 +1,8 @@
 """F-matrix runs computed as PPO cohorts: the default engine of the experiments.
 
-:func:`service.reuse.experiments.fmatrix.execute_run` computes one run with SB3's ``learn()``. Here the
+:func:`service.experiments.fmatrix.execute_run` computes one run with SB3's ``learn()``. Here the
 learning runs (``buffer``, ``finetune``, ``vanilla``, ``scratch``) of one kind are computed many at a
-time by one :class:`~service.reuse.cohort.PPOCohort`, which runs SB3's algorithm with a run axis, so
+time by one :class:`~service.rl.cohort.PPOCohort`, which runs SB3's algorithm with a run axis, so
 the full protocol fits one machine. Each run's result has exactly the fields and layout of
 ``execute_run``'s (per-step curves in environment-step order, the buffer's transitions), and each
 run's randomness comes from its own seed only, so a result does not depend on which runs shared its
@@ -32,9 +32,9 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from service.reuse.cohort import ACTOR_LAYERS, N_VALVES, CohortRun, PPOCohort, random_stream
-from service.reuse.experiments.protocol import EXTANT
-from service.reuse.experiments.runs import COMPONENTS, ExperimentConfig, Run
+from service.experiments.protocol import EXTANT
+from service.experiments.runs import COMPONENTS, ExperimentConfig, Run
+from service.rl.cohort import ACTOR_LAYERS, N_VALVES, CohortRun, PPOCohort, random_stream
 
 #: Run kinds this engine computes (the rest -- rules and zero-shot -- run one by one).
 COHORT_KINDS = ("buffer", "finetune", "vanilla", "scratch")
@@ -93,7 +93,7 @@ def _buffer_phase(cohort: PPOCohort, extant: Mapping[str, torch.Tensor], steps: 
     """The extant policy samples the valves of every run's plants for ``steps`` environment steps.
 
     Returns each run's transitions ordered plant by plant, the last row of each plant's segment flagged
-    as an end (as :func:`service.reuse.experiments.fmatrix._buffer_phase` stores them).
+    as an end (as :func:`service.experiments.fmatrix._buffer_phase` stores them).
     """
     R, E = cohort.n_runs, cohort.n_envs
     streams = [random_stream(run.seed, _BUFFER_STREAM) for run in cohort.runs]

@@ -4,7 +4,7 @@
 and keeps the critic's value and the action's log-probability, as PPO needs them. In its exact mode it runs
 SB3's torch operations (bit-identical to ``policy.forward``, for lockstep runs); otherwise a numpy copy of
 the small MLP answers in a few tens of microseconds. A copy is never mutated: each PPO update makes a new
-one with the next *weights version* (see :mod:`service.reuse.online`).
+one with the next *weights version* (see :mod:`service.rl.online`).
 """
 
 from __future__ import annotations

@@ -18,7 +18,7 @@ Protocol: one duplex pipe, pickled tuples, in order.
 * serving process -> learner: ``("open", channel, archive, config)`` (an SB3 zip: weights *and* optimizer
   state), ``("rollout", channel, rollout)``, ``("close", channel, discard)``, ``("stop",)``;
 * learner -> serving process: ``("update", channel, report, state)`` with ``state`` the policy weights,
-  optimizer state and counters as numpy arrays (:func:`service.reuse.ppo_update.model_state`), plus the SB3
+  optimizer state and counters as numpy arrays (:func:`service.rl.ppo_update.model_state`), plus the SB3
   archive after the updates the channel asked for (``archive_every``: the controller's checkpoints),
   ``("error", channel, traceback)`` when an update raised, ``("closed", channel)``.
 
@@ -29,7 +29,7 @@ before each update, so a channel closed with ``discard`` skips its rollouts not 
 The learner never outlives the server: it is a daemon process (terminated at interpreter exit), and when
 the serving process dies without a word (SIGKILL), the learner's end of the pipe reads end-of-file and it
 exits. If the learner dies, every tuner it served is told (``"died"``) and fails with
-:class:`LearnerProcessError`; the next tuner gets a new process (:class:`service.controller.ControllerHub`).
+:class:`LearnerProcessError`; the next tuner gets a new process (:class:`service.control.hub.ControllerHub`).
 """
 
 from __future__ import annotations
@@ -74,11 +74,11 @@ class LearnerProcess:
 
     :param name: process name (shown by ``ps``)
     :param nice_increment: how much lower than the serving process's its priority is (default
-        ``service.reuse.ppo_update.LEARNER_NICE``)
+        ``service.rl.ppo_update.LEARNER_NICE``)
     """
 
     def __init__(self, name: str = "ftc-learner", nice_increment: int | None = None) -> None:
-        from service.reuse.ppo_update import LEARNER_NICE
+        from service.rl.ppo_update import LEARNER_NICE
 
         increment = LEARNER_NICE if nice_increment is None else nice_increment
         try:
@@ -250,7 +250,7 @@ def _serve(conn: Connection, nice: int) -> None:
     # other cores to the serving process.
     torch.set_num_threads(1)
     from library_store import serialization
-    from service.reuse.ppo_update import _Learner, model_state
+    from service.rl.ppo_update import _Learner, model_state
 
     learners: dict[int, _Learner] = {}
     configs: dict[int, dict[str, Any]] = {}

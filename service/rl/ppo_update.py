@@ -3,8 +3,8 @@
 :class:`_Learner` fills SB3's ``RolloutBuffer`` from a rollout of streamed transitions, bootstraps from the
 last observation's value, runs ``PPO.train()`` and makes the next behaviour copy;
 :func:`model_state` / :func:`load_model_state` carry what an update changed (weights, optimizer state,
-counters) across a process boundary as numpy. A leaf below :mod:`service.reuse.online` and
-:mod:`service.reuse.learner_process`, so neither imports the other to reach it.
+counters) across a process boundary as numpy. A leaf below :mod:`service.rl.online` and
+:mod:`service.rl.learner_process`, so neither imports the other to reach it.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.buffers import RolloutBuffer
 from stable_baselines3.common.logger import Logger
 
-from service.reuse.behaviour import N_VALVES, BehaviourPolicy
+from service.rl.behaviour import N_VALVES, BehaviourPolicy
 
 logger = logging.getLogger(__name__)
 
@@ -132,7 +132,7 @@ class _Learner:
     """The update half of online PPO: the model and the behaviour copies of the versions it published.
 
     Used in the control thread in lockstep, and inside the learner process otherwise (see
-    :mod:`service.reuse.learner_process`), so both run the very same update.
+    :mod:`service.rl.learner_process`), so both run the very same update.
 
     :param model: the PPO model it trains in place
     :param n_steps: transitions per rollout

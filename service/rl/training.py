@@ -2,14 +2,14 @@
 
 Everything that learns a policy -- the library (``ftc train``), online fine-tuning after a fault, the
 experiments -- builds its PPO with :func:`make_ppo` from :data:`PPO_CONFIG` (both defined in
-:mod:`service.reuse.ppo` and re-exported here), so there is exactly one configuration: the paper's
+:mod:`service.rl.ppo` and re-exported here), so there is exactly one configuration: the paper's
 6-96-96 tanh actor and critic, Adam, gamma 0.99, clip 0.2, entropy 0.01, Monte-Carlo returns, 500
 steps per update and 10 epochs, plus what the paper leaves open (reward scale 0.01, 10 plants x 50
 steps per rollout, lr 1e-3, 200,000 steps, closed-by-default valves, checkpoint selection, 2
 restarts). docs/training.md describes the settings; docs/tuning.md records why each has its value.
 
 - :func:`train_policy` trains one policy with SB3's ``learn()``; :func:`train_cohort` trains several
-  (fault, seed) runs at once as one :class:`~service.reuse.cohort.PPOCohort`. Both keep the weights of
+  (fault, seed) runs at once as one :class:`~service.rl.cohort.PPOCohort`. Both keep the weights of
   the best checkpoint on ``select_episodes`` validation episodes (seeds from :data:`VALIDATION_SEED`,
   disjoint from the evaluation's :data:`EVAL_SEED`); with ``restarts`` > 1 each result is the best of
   that many runs (seeds :func:`restart_seed`) on the same episodes. Results are ``(PPO, summary)``.
@@ -42,8 +42,8 @@ import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
-from service.reuse.cohort import CohortRun, PPOCohort
-from service.reuse.ppo import (  # noqa: F401 - the one configuration, re-exported for its users
+from service.rl.cohort import CohortRun, PPOCohort
+from service.rl.ppo import (  # noqa: F401 - the one configuration, re-exported for its users
     _PPO_KEYS,
     PPO_CONFIG,
     REWARD_SCALE,
@@ -64,7 +64,7 @@ EVAL_SEED = 10_000
 EVAL_EPISODES = 10
 #: Seeds of the validation episodes that pick a training checkpoint (disjoint from the EVAL_SEED ones).
 VALIDATION_SEED = 20_000
-#: How library runs are computed: ``cohort`` trains many runs in lockstep (service/reuse/cohort.py, the
+#: How library runs are computed: ``cohort`` trains many runs in lockstep (service/rl/cohort.py, the
 #: default: several times the throughput), ``sb3`` one Stable-Baselines3 ``learn()`` per run.
 ENGINES = tuple(Engine)
 
@@ -216,7 +216,7 @@ def train_policy(
     :return: the model and a JSON-ready summary (fault, seed, steps, config hash, wall time, env-steps/s,
         training curve, deterministic evaluation)
     """
-    from service.reuse.vecenv import FuelTanksVecEnv
+    from service.rl.vecenv import FuelTanksVecEnv
 
     overrides = dict(config or {})
     full_config = {**PPO_CONFIG, **overrides}
@@ -293,7 +293,7 @@ def train_cohort(
     evaluate_episodes: int = EVAL_EPISODES,
 ) -> list[tuple[PPO, dict[str, Any]]]:
     """:func:`train_policy` for several (fault, seed) runs at once, as one cohort
-    (:class:`~service.reuse.cohort.PPOCohort`).
+    (:class:`~service.rl.cohort.PPOCohort`).
 
     Same configuration, budget, checkpoint selection (every ``select_every`` steps, on the validation
     episodes, the best weights of each run kept) and final evaluation (:func:`evaluate` of the SB3

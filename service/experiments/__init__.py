@@ -8,15 +8,15 @@ processes or Ray), :mod:`.cohort_runs` (the same runs computed as PPO cohorts, t
 the scorers), :mod:`.pipeline` (one experiment end to end) and :mod:`.report` (markdown, figures, JSON).
 """
 
-from service.reuse.experiments.fmatrix import ExperimentConfig, PolicySet, Run, RunCache
-from service.reuse.experiments.pipeline import (
+from service.experiments.fmatrix import ExperimentConfig, PolicySet, Run, RunCache
+from service.experiments.pipeline import (
     ExperimentPlan,
     ExperimentResult,
     policies_from_store,
     run_experiment,
 )
-from service.reuse.experiments.protocol import Trial, make_trials
-from service.reuse.experiments.report import write_report
+from service.experiments.protocol import Trial, make_trials
+from service.experiments.report import write_report
 
 __all__ = [
     "ExperimentConfig",

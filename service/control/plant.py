@@ -20,14 +20,14 @@ Modes (:class:`simulator.protocol.Mode`)::
   score. A library policy for exactly the diagnosed fault flies and is fine-tuned at once (``exact-match``);
   its first N transitions are still identified, and a diagnosis the data contradict drops the match: the
   library is ranked on that buffer as for an unknown fault.
-* adapting fine-tunes the chosen policy online (:class:`service.reuse.online.OnlineFineTuner`) for
+* adapting fine-tunes the chosen policy online (:class:`service.rl.online.OnlineFineTuner`) for
   ``settings.finetune_steps`` transitions, checkpointing every ``settings.checkpoint_every`` updates, then
   consolidates it in one transaction (parent = the chosen policy; fault = the diagnosis, or the event's
   ``unknown`` fault when there was none or the data contradicted it). A new fault event supersedes a
   running adaptation.
 
 Control never waits: steps run only a behaviour copy's network; PPO updates run in one learner process the
-plants share (started by the first fault event; :mod:`service.reuse.learner_process`); identification,
+plants share (started by the first fault event; :mod:`service.rl.learner_process`); identification,
 ranking, loading, checkpoints and consolidation run in worker threads; every database write goes through
 the :class:`Outbox` (retried with backoff while the database is away, so control goes on from memory).
 ``settings.lockstep`` runs all of it inside the step that triggers it: bit-reproducible runs.
@@ -41,66 +41,57 @@ levels with ``terminated`` or ``truncated`` set; its answer is not applied.
 Restart: every plant resumes its active policy; an adaptation that was adapting resumes from its last
 checkpoint (same id, remaining budget), any other unfinished one restarts from buffering under its id.
 
-Size: the plant's state machine and the hub that owns its caches, learner and outbox stay in one module
-because they share the locks and the adaptation's state; splitting them is part of the adaptation pipeline
-of issue 11.
+The hub is :mod:`service.control.hub`, the write-behind queue :mod:`service.control.outbox`, an
+adaptation's in-memory state :mod:`service.control.adaptation`.
 """
 
 from __future__ import annotations
 
 import itertools
 import logging
-import sys
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from sqlalchemy.exc import InterfaceError, OperationalError
-from sqlalchemy.exc import TimeoutError as PoolTimeoutError
 
-from library_store import serialization
 from library_store.records import AdaptationRecord, PolicyRecord
 from library_store.store import LibraryStore
 from service import metrics
+from service.control.adaptation import (
+    UNKNOWN_FAULT_NAME,
+    Adaptation,
+    PendingCommand,
+    UnknownFault,
+    buffer_summary,
+    fault_of,
+    finetune_summary,
+    identification_record,
+    retire_checkpoints_work,
+)
+from service.control.outbox import TRANSIENT_DB_ERRORS, IdRef
+from service.control.telemetry_ring import TelemetryRing
 from service.reuse import identification as fault_identification
 from service.reuse.buffer import TransitionBuffer
-from service.reuse.learner_process import LearnerProcess
-from service.reuse.online import BehaviourPolicy, Decision, OnlineFineTuner, UpdateReport
 from service.reuse.scorers import Candidate, get_scorer
-from service.reuse.training import PPO_CONFIG, scale_reward
-from service.settings import Settings
-from service.telemetry_ring import TelemetryRing
-from simulator.backoff import Backoff
+from service.rl.online import BehaviourPolicy, OnlineFineTuner, UpdateReport
+from service.rl.training import scale_reward
 from simulator.plant import NOMINAL_PARAMS, PlantParams
-from simulator.protocol import FINAL_ADAPTATION_STATUSES, Mode
+from simulator.protocol import Mode
 from simulator.reward import compute_reward_scalar
+
+if TYPE_CHECKING:
+    from service.control.hub import ControllerHub
 
 logger = logging.getLogger(__name__)
 
-#: Errors that mean "the database is not reachable now" (retried by the outbox).
-TRANSIENT_DB_ERRORS: tuple[type[BaseException], ...] = (
-    OperationalError,
-    InterfaceError,
-    PoolTimeoutError,
-    ConnectionError,
-)
 #: How long a fault event (or a consolidation) waits for the database to record it before going on with
 #: a provisional id (the write stays queued).
 WRITE_WAIT_S = 5.0
 RECENT_STEPS = 100
-#: Interpreter switch interval of the serving process (Python's default is 5 ms). PPO updates run in the
-#: learner process, but the serving process still does some work beside the steps (publishing the weights
-#: of each update, writing checkpoints); with the default a step can wait a whole interval for such a
-#: thread. Lowering it is process-wide and costs those threads a little throughput (more GIL hand-offs).
-SWITCH_INTERVAL_S = 0.0005
-#: Longest wait, at shutdown, for the learner process to stop (it finishes the update it is running).
-LEARNER_JOIN_S = 10.0
-FINAL_STATUSES = FINAL_ADAPTATION_STATUSES
-UNKNOWN_FAULT_NAME = "unknown"
 CLOSED_VALVES = [0, 0, 0, 0, 0, 0]
 
 
@@ -156,301 +147,6 @@ class PlantLimitError(RuntimeError):
         )
 
 
-# ============================================================================================ outbox
-class IdRef:
-    """An id that the database assigns later: provisional (negative) until the outbox has written it."""
-
-    _provisional = itertools.count(-1, -1)
-    _lock = threading.Lock()
-
-    def __init__(self, value: int | None = None) -> None:
-        with IdRef._lock:
-            self.provisional = next(IdRef._provisional)
-        self.value = value
-
-    @property
-    def id(self) -> int:
-        """The real id when known, else the provisional one."""
-        return self.value if self.value is not None else self.provisional
-
-
-class OutboxTicket:
-    """One queued write; ``done`` is set once it has been applied (or has failed for good)."""
-
-    def __init__(self, label: str, work: Callable[[LibraryStore], Any], key: str | None) -> None:
-        self.label = label
-        self.work = work
-        self.key = key
-        self.done = threading.Event()
-        self.result: Any = None
-        self.error: BaseException | None = None
-
-    def wait(self, timeout: float | None = None) -> bool:
-        """Wait for the write; True if it was applied or failed for good within ``timeout``."""
-        return self.done.wait(timeout)
-
-
-class Outbox:
-    """Ordered, retried writes to the library, applied by one writer thread.
-
-    A write that fails because the database is unreachable (:data:`TRANSIENT_DB_ERRORS`) stays at the head
-    of the queue and is retried with exponential backoff; the writes behind it wait, so their order is
-    kept. Any other error is logged and that write is dropped (it would fail again). Writes submitted with
-    a ``key`` replace a still-queued write with the same key (used for checkpoints and progress, where only
-    the latest matters), which bounds the queue during a long outage.
-
-    :param store: the library
-    :param retry_initial_s: first retry delay
-    :param retry_max_s: longest retry delay
-    """
-
-    def __init__(
-        self, store: LibraryStore, *, retry_initial_s: float = 0.1, retry_max_s: float = 2.0
-    ) -> None:
-        self.store = store
-        self.retry_initial_s = retry_initial_s
-        self.retry_max_s = retry_max_s
-        self._queue: deque[OutboxTicket] = deque()
-        self._current: OutboxTicket | None = None
-        self._cond = threading.Condition()
-        self._ok = True
-        self._stopping = False
-        metrics.DATABASE_UP.set(1)
-        self._thread = threading.Thread(target=self._run, name="ftc-outbox", daemon=True)
-        self._thread.start()
-
-    def submit(
-        self, label: str, work: Callable[[LibraryStore], Any], *, key: str | None = None
-    ) -> OutboxTicket:
-        """Queue ``work(store)``; returns its ticket (a queued write with the same ``key`` is replaced)."""
-        with self._cond:
-            if key is not None:
-                for ticket in self._queue:
-                    if ticket.key == key:
-                        ticket.work, ticket.label = work, label
-                        return ticket
-            ticket = OutboxTicket(label, work, key)
-            self._queue.append(ticket)
-            metrics.PENDING_WRITES.set(self._pending_locked())
-            self._cond.notify_all()
-            return ticket
-
-    def _pending_locked(self) -> int:
-        return len(self._queue) + (1 if self._current is not None else 0)
-
-    def pending(self) -> int:
-        """Writes not yet applied."""
-        with self._cond:
-            return self._pending_locked()
-
-    def database_ok(self) -> bool:
-        """False while the last attempted write failed because the database was unreachable."""
-        return self._ok
-
-    def note_database(self, ok: bool) -> None:
-        """Record what a read found about the database (a failed read marks it down until a write works)."""
-        self._ok = ok
-        metrics.DATABASE_UP.set(1 if ok else 0)
-
-    def flush(self, timeout: float | None = None) -> bool:
-        """Wait until every queued write is applied; True if the queue emptied within ``timeout``."""
-        deadline = None if timeout is None else time.monotonic() + timeout
-        with self._cond:
-            while self._pending_locked():
-                remaining = None if deadline is None else deadline - time.monotonic()
-                if remaining is not None and remaining <= 0:
-                    return False
-                self._cond.wait(remaining)
-            return True
-
-    def close(self, timeout: float = 10.0) -> None:
-        """Flush for up to ``timeout`` seconds, then stop the writer (what is left is logged as lost)."""
-        flushed = self.flush(timeout)
-        with self._cond:
-            self._stopping = True
-            self._cond.notify_all()
-        self._thread.join(timeout=max(1.0, self.retry_max_s * 2))
-        if not flushed:
-            logger.error("outbox closed with %d library writes not applied", self.pending())
-
-    def _run(self) -> None:
-        backoff = Backoff(self.retry_initial_s, self.retry_max_s)
-        while True:
-            with self._cond:
-                while not self._queue and not self._stopping:
-                    self._cond.wait()
-                if self._stopping:
-                    return
-                ticket = self._queue.popleft()
-                self._current = ticket
-            try:
-                ticket.result = ticket.work(self.store)
-            except TRANSIENT_DB_ERRORS as exc:
-                if self._ok:
-                    logger.warning("library database unreachable (%s): writes are queued", type(exc).__name__)
-                self.note_database(False)
-                with self._cond:
-                    self._queue.appendleft(ticket)
-                    self._current = None
-                    metrics.PENDING_WRITES.set(self._pending_locked())
-                    self._cond.wait(backoff.next_delay())
-                continue
-            except Exception as exc:  # noqa: BLE001 - a write that can never succeed is dropped, loudly
-                logger.exception("library write %r failed and is dropped", ticket.label)
-                ticket.error = exc
-            else:
-                if not self._ok:
-                    logger.info("library database reachable again: flushing %d queued writes", self.pending())
-                self.note_database(True)
-                backoff.reset()
-            ticket.done.set()
-            with self._cond:
-                self._current = None
-                metrics.PENDING_WRITES.set(self._pending_locked())
-                self._cond.notify_all()
-
-
-# ====================================================================================== plant state
-@dataclass
-class _Pending:
-    """The last command sent, waiting for the measurement that shows its outcome."""
-
-    seq: int
-    episode: int
-    levels: np.ndarray
-    decision: Decision
-    from_tuner: bool
-    sampled: bool = True  # drawn from the policy's distribution (not its deterministic action)
-
-
-@dataclass
-class _Adaptation:
-    """In-memory state of one adaptation (the database row mirrors it through the outbox)."""
-
-    ref: IdRef
-    event_id: str
-    diagnosis: dict[str, Any] | None
-    fault: Any  # simulator.faults.Fault | None
-    reward_params: PlantParams
-    token: int
-    budget: int
-    extant_policy_id: int | None
-    levels: list[np.ndarray] = field(default_factory=list)
-    valves: list[np.ndarray] = field(default_factory=list)
-    rewards: list[float] = field(default_factory=list)
-    next_levels: list[np.ndarray] = field(default_factory=list)
-    dones: list[float] = field(default_factory=list)
-    log_probs: list[float] = field(default_factory=list)
-    supplied: list[float] = field(default_factory=list)
-    #: the identification's record (the adaptation's ``identification`` column), once identified
-    identification: dict[str, Any] | None = None
-    #: the data contradicted the diagnosis: the adaptation goes on as for an unknown fault
-    diagnosis_rejected: bool = False
-    #: exact match: still buffering the matched policy's transitions for the identification
-    identify_pending: bool = False
-    #: an identification job is running (exact match, while adapting)
-    identifying: bool = False
-    #: bumped when a tuner's fine-tuning is dropped: its checkpoints still queued are not written
-    generation: int = 0
-    scorer: str | None = None
-    ranking: list[dict[str, Any]] | None = None
-    chosen_policy_id: int | None = None
-    tuner: OnlineFineTuner | None = None
-    steps: int = 0
-    steps_offset: int = 0  # fine-tuning steps done before a restart (resumed from a checkpoint)
-    updates_offset: int = 0
-    curve: list[dict[str, float]] = field(default_factory=list)
-    finishing: bool = False
-    restarts: int = 0
-    checkpoint_ref: IdRef | None = None
-    #: fine-tuning steps and updates of the checkpoint the library row links to (None: no checkpoint yet);
-    #: set by the outbox's writer once that checkpoint is written, and carried by every progress write
-    checkpoint_steps: int | None = None
-    checkpoint_updates: int | None = None
-    #: superseded or failed: it will never resume, so a checkpoint of it still queued is not written
-    ended: bool = False
-
-    @property
-    def buffer_fill(self) -> int:
-        return len(self.rewards)
-
-    def buffer(self) -> TransitionBuffer:
-        return TransitionBuffer.from_arrays(
-            self.levels, self.valves, self.rewards, self.next_levels, self.dones, self.log_probs,
-            supplied=self.supplied,
-        )
-
-    def record(
-        self, levels: np.ndarray, valves: np.ndarray, reward: float, next_levels: np.ndarray, done: bool,
-        log_prob: float, supplied: float,
-    ) -> None:
-        """Buffer one transition (``supplied``: the fuel delivered over its step, m^3)."""
-        self.levels.append(levels)
-        self.valves.append(valves.astype(np.float64))
-        self.rewards.append(float(reward))
-        self.next_levels.append(next_levels)
-        self.dones.append(float(done))
-        self.log_probs.append(log_prob)
-        self.supplied.append(float(supplied))
-
-    def progress(self) -> dict[str, Any]:
-        """The adaptation's ``progress`` JSON (what a restart resumes from: budget, checkpoint figures)."""
-        tuner = self.tuner
-        progress = {
-            "event_id": self.event_id,
-            "diagnosis": self.diagnosis,
-            "extant_policy_id": self.extant_policy_id,
-            "budget": self.budget,
-            "steps": self.steps_offset + self.steps,
-            "updates": self.updates_offset + (tuner.updates if tuner else 0),
-            "weights_version": tuner.version if tuner else 0,
-            "dropped_transitions": tuner.dropped_transitions if tuner else 0,
-            "restarts": self.restarts,
-            "curve": list(self.curve),
-        }
-        if self.checkpoint_steps is not None:
-            progress["checkpoint_steps"] = self.checkpoint_steps
-            progress["checkpoint_updates"] = self.checkpoint_updates
-        return progress
-
-
-@dataclass(frozen=True)
-class UnknownFault:
-    """The library's record of a fault that was never diagnosed: one per fault event.
-
-    Its key (``unknown:<plant_id>:<event_id>``) matches no catalogue or user fault, so a policy adapted to
-    it is never taken for an exact match (nor for the nominal policy); it has no components.
-    """
-
-    plant_id: str
-    event_id: str
-
-    @property
-    def name(self) -> str:
-        return f"{UNKNOWN_FAULT_NAME}-{self.event_id}"
-
-    @property
-    def category(self) -> str:
-        return UNKNOWN_FAULT_NAME
-
-    @property
-    def key(self) -> str:
-        return f"{UNKNOWN_FAULT_NAME}:{self.plant_id}:{self.event_id}"
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "name": self.name, "category": self.category, "index": None, "key": self.key, "components": [],
-        }
-
-
-def _fault_of(diagnosis: dict[str, Any] | None) -> Any:
-    if diagnosis is None:
-        return None
-    from simulator.faults import parse_fault
-
-    return parse_fault(diagnosis)
-
-
 class PlantController:
     """The controller of one plant: answers steps, takes fault events, adapts. Thread-safe.
 
@@ -473,11 +169,11 @@ class PlantController:
         self._actor = actor
         self._last_seq: int | None = None
         self._last_reply: StepReply | None = None
-        self._pending: _Pending | None = None
+        self._pending: PendingCommand | None = None
         #: (reward, components) of the last steps
         self._recent: deque[tuple[float, dict[str, float]]] = deque(maxlen=RECENT_STEPS)
         self._reward_params: PlantParams = NOMINAL_PARAMS
-        self._adaptation: _Adaptation | None = None
+        self._adaptation: Adaptation | None = None
         self._events: dict[str, IdRef] = {}
         self._tokens = itertools.count(1)
         self.steps = 0
@@ -661,7 +357,7 @@ class PlantController:
         else:
             return StepReply(req.seq, list(CLOSED_VALVES), None, self._mode)
         if not (req.terminated or req.truncated):
-            self._pending = _Pending(req.seq, req.episode, levels, decision, from_tuner, sampled)
+            self._pending = PendingCommand(req.seq, req.episode, levels, decision, from_tuner, sampled)
         return StepReply(req.seq, decision.valves.tolist(), policy_id, self._mode)
 
     def _set_mode(self, mode: Mode) -> None:
@@ -678,7 +374,7 @@ class PlantController:
         The same ``event_id`` again returns the same adaptation id and starts nothing. An adaptation that
         is running is superseded. Raises ``simulator.faults.FaultSpecError`` for a bad diagnosis.
         """
-        fault = _fault_of(diagnosis)
+        fault = fault_of(diagnosis)
         with self._events_lock:
             known = self._events.get(event_id)
             if known is not None:
@@ -692,7 +388,7 @@ class PlantController:
                 ref = IdRef()
                 self._events[event_id] = ref
                 self._supersede()
-                adaptation = _Adaptation(
+                adaptation = Adaptation(
                     ref=ref,
                     event_id=event_id,
                     diagnosis=diagnosis,
@@ -729,7 +425,7 @@ class PlantController:
         ticket.wait(self.hub.write_wait_s)
         return ref.id
 
-    def _begin(self, adaptation: _Adaptation, exact: PolicyRecord | None) -> None:
+    def _begin(self, adaptation: Adaptation, exact: PolicyRecord | None) -> None:
         """Reuse the policy of exactly the diagnosed fault (load it), or start buffering for a ranking."""
         if exact is not None:
             adaptation.scorer = "exact-match"
@@ -758,7 +454,7 @@ class PlantController:
         diagnosis: dict[str, Any] | None,
         status: str,
         scorer: str,
-        adaptation: _Adaptation,
+        adaptation: Adaptation,
     ) -> Callable[[LibraryStore], int]:
         plant_id = self.plant_id
 
@@ -792,7 +488,7 @@ class PlantController:
         metrics.ADAPTATIONS.labels(state="superseded").inc()
         logger.info("plant %s: adaptation %d superseded", self.plant_id, adaptation.ref.id)
 
-    def _update_adaptation(self, adaptation: _Adaptation, *, key: str | None = None, **fields: Any) -> None:
+    def _update_adaptation(self, adaptation: Adaptation, *, key: str | None = None, **fields: Any) -> None:
         ref = adaptation.ref
 
         def work(store: LibraryStore) -> AdaptationRecord | None:
@@ -803,10 +499,10 @@ class PlantController:
         self.hub.outbox.submit(f"adaptation {ref.id} of {self.plant_id}", work, key=key)
 
     # -------------------------------------------------------------------------- ranking and loading
-    def _current(self, adaptation: _Adaptation) -> bool:
+    def _current(self, adaptation: Adaptation) -> bool:
         return self._adaptation is adaptation and adaptation.token > 0
 
-    def _launch(self, adaptation: _Adaptation, job: Callable[[], None]) -> None:
+    def _launch(self, adaptation: Adaptation, job: Callable[[], None]) -> None:
         """Run ``job`` now (lockstep) or in a worker thread; a failure ends the adaptation as failed."""
 
         def guarded() -> None:
@@ -823,7 +519,7 @@ class PlantController:
         else:
             threading.Thread(target=guarded, name=f"adaptation-{self.plant_id}", daemon=True).start()
 
-    def _fail(self, adaptation: _Adaptation, exc: BaseException) -> None:
+    def _fail(self, adaptation: Adaptation, exc: BaseException) -> None:
         self._adaptation = None
         adaptation.token = -1
         adaptation.ended = True
@@ -835,17 +531,17 @@ class PlantController:
         metrics.ADAPTATIONS.labels(state="failed").inc()
         self._set_mode(Mode.NOMINAL)
 
-    def _start_ranking(self, adaptation: _Adaptation) -> None:
+    def _start_ranking(self, adaptation: Adaptation) -> None:
         """The buffer is full: identify the fault, then rank (a worker thread; inline in lockstep)."""
         self._set_mode(Mode.IDENTIFYING)
         metrics.ADAPTATIONS.labels(state="identifying").inc()
         buffer = adaptation.buffer()
-        self._update_adaptation(adaptation, status="identifying", buffer_summary=_buffer_summary(buffer))
+        self._update_adaptation(adaptation, status="identifying", buffer_summary=buffer_summary(buffer))
         extant = self._actor
         self._launch(adaptation, lambda: self._identify_and_rank(adaptation, buffer, extant))
 
     def _identify_and_rank(
-        self, adaptation: _Adaptation, buffer: TransitionBuffer, extant: BehaviourPolicy | None
+        self, adaptation: Adaptation, buffer: TransitionBuffer, extant: BehaviourPolicy | None
     ) -> None:
         """IDENTIFYING, then RANKING on the same buffer."""
         self._identify(adaptation, buffer)
@@ -857,7 +553,7 @@ class PlantController:
         self._update_adaptation(adaptation, status="ranking")
         self._rank(adaptation, buffer, extant)
 
-    def _identify(self, adaptation: _Adaptation, buffer: TransitionBuffer) -> dict[str, Any] | None:
+    def _identify(self, adaptation: Adaptation, buffer: TransitionBuffer) -> dict[str, Any] | None:
         """Identify the fault from ``buffer`` and record it; never raises (a failure is recorded).
 
         Once the fault family explains the data, the identified fault's parameters are the reward's. A
@@ -873,7 +569,7 @@ class PlantController:
                 buffer, adaptation.fault,
                 fault_identification.IdentificationSettings(sensor_noise=settings.sensor_noise), seed=0,
             )
-            record = _identification_record(result)
+            record = identification_record(result)
             if record["explained"]:
                 params = result.fault.apply()
             rejected = adaptation.fault is not None and record["diagnosis_agrees"] is False
@@ -906,17 +602,17 @@ class PlantController:
         )
         return record
 
-    def _start_checking_diagnosis(self, adaptation: _Adaptation) -> None:
+    def _start_checking_diagnosis(self, adaptation: Adaptation) -> None:
         """An exact match's buffer is full: identify it while the matched policy goes on adapting."""
         adaptation.identify_pending = False
         adaptation.identifying = True
         buffer = adaptation.buffer()
-        self._update_adaptation(adaptation, buffer_summary=_buffer_summary(buffer))
+        self._update_adaptation(adaptation, buffer_summary=buffer_summary(buffer))
         extant = self._actor
         self._launch(adaptation, lambda: self._check_diagnosis(adaptation, buffer, extant))
 
     def _check_diagnosis(
-        self, adaptation: _Adaptation, buffer: TransitionBuffer, extant: BehaviourPolicy | None
+        self, adaptation: Adaptation, buffer: TransitionBuffer, extant: BehaviourPolicy | None
     ) -> None:
         """Identify an exact match's buffer; when the data contradict the diagnosis, drop the matched
         policy's fine-tuning and rank the library on that buffer, as for an unknown fault."""
@@ -951,7 +647,7 @@ class PlantController:
         self._retire_checkpoints(adaptation)  # none is linked now: every one of the matched policy's
         self._rank(adaptation, buffer, extant)
 
-    def _unlink_checkpoint(self, adaptation: _Adaptation, *, scorer: str | None) -> None:
+    def _unlink_checkpoint(self, adaptation: Adaptation, *, scorer: str | None) -> None:
         """Queue the write that makes the adaptation a ranking one again, with no checkpoint to resume from
         (the in-memory checkpoint figures are cleared by the writer, in order with the checkpoint writes)."""
         ref = adaptation.ref
@@ -968,7 +664,7 @@ class PlantController:
         self.hub.outbox.submit(f"adaptation {ref.id} of {self.plant_id} ranks again", work)
 
     def _rank(
-        self, adaptation: _Adaptation, buffer: TransitionBuffer, extant: BehaviourPolicy | None
+        self, adaptation: Adaptation, buffer: TransitionBuffer, extant: BehaviourPolicy | None
     ) -> None:
         """Score the library plus the extant policy on the buffer, record every score, adapt the best."""
         records = [r for r in self.hub.active_policies() if r.id != adaptation.extant_policy_id]
@@ -1004,7 +700,7 @@ class PlantController:
         self._prepare_tuner(adaptation, best.policy_id)
 
     def _prepare_tuner(
-        self, adaptation: _Adaptation, chosen_id: int | None, *, checkpoint_policy_id: int | None = None
+        self, adaptation: Adaptation, chosen_id: int | None, *, checkpoint_policy_id: int | None = None
     ) -> None:
         """Load a fresh copy of the chosen policy (or of a checkpoint), wrap it in a tuner, start ADAPTING."""
         source_id = checkpoint_policy_id if checkpoint_policy_id is not None else chosen_id
@@ -1042,7 +738,7 @@ class PlantController:
                 self._start_finish(adaptation)
 
     # ------------------------------------------------------------------------------------ fine-tuning
-    def _on_update(self, adaptation: _Adaptation, token: int, report: UpdateReport) -> None:
+    def _on_update(self, adaptation: Adaptation, token: int, report: UpdateReport) -> None:
         """After each PPO update (learner process's receiver thread, or the step in lockstep): curve,
         progress, checkpoints."""
         if adaptation.token != token:
@@ -1055,7 +751,7 @@ class PlantController:
         if updates % self.hub.settings.checkpoint_every == 0 and adaptation.tuner is not None:
             self._checkpoint(adaptation, adaptation.tuner, updates, report.timesteps)
 
-    def _write_progress(self, adaptation: _Adaptation) -> None:
+    def _write_progress(self, adaptation: Adaptation) -> None:
         """Queue a progress write built when the writer applies it (so it names the latest checkpoint).
 
         Queued progress writes replace one another (only the latest matters). Building the JSON at apply
@@ -1074,7 +770,7 @@ class PlantController:
         )
 
     def _checkpoint(
-        self, adaptation: _Adaptation, tuner: OnlineFineTuner, updates: int, timesteps: int
+        self, adaptation: Adaptation, tuner: OnlineFineTuner, updates: int, timesteps: int
     ) -> None:
         """Save the weights just updated as a ``checkpoint`` policy and link it from the adaptation."""
         content = tuner.model_bytes()  # written by the learner process when it runs apart
@@ -1093,7 +789,7 @@ class PlantController:
                 return None
             record = store.add_policy(
                 content, name=name, fault=fault, parent_id=parent, status="checkpoint", load_check=False,
-                training={"plant_id": plant_id, "adaptation_id": ref.value, **_summary(progress)},
+                training={"plant_id": plant_id, "adaptation_id": ref.value, **finetune_summary(progress)},
             )
             store.update_adaptation(ref.value, checkpoint_policy_id=record.id, progress=progress)
             # from now on every progress write names this checkpoint (the writer applies them in order)
@@ -1105,8 +801,9 @@ class PlantController:
         )
         self._retire_checkpoints(adaptation)  # the ones before this one
 
-    def _retire_checkpoints(self, adaptation: _Adaptation, *, final: bool = False) -> None:
-        """Queue the retirement of the adaptation's checkpoints it no longer needs (see ``_retire_work``).
+    def _retire_checkpoints(self, adaptation: Adaptation, *, final: bool = False) -> None:
+        """Queue the retirement of the adaptation's checkpoints it no longer needs
+        (see :func:`~service.control.adaptation.retire_checkpoints_work`).
 
         Queued after the write that makes them unneeded (a newer checkpoint, or the final status), so the
         writer, which applies writes in order, finds that write done. ``final``: queued after the final
@@ -1114,26 +811,27 @@ class PlantController:
         """
         key = f"retire-{'final' if final else 'older'}-{id(adaptation)}"
         self.hub.outbox.submit(
-            f"retire checkpoints of adaptation {adaptation.ref.id}", _retire_work(adaptation.ref), key=key
+            f"retire checkpoints of adaptation {adaptation.ref.id}", retire_checkpoints_work(adaptation.ref),
+            key=key,
         )
 
-    def _library_fault(self, adaptation: _Adaptation) -> Any:
+    def _library_fault(self, adaptation: Adaptation) -> Any:
         """The fault a policy of this adaptation is stored under: the diagnosis, unless there was none or
         the data contradicted it (then the event's ``unknown`` fault)."""
         if adaptation.fault is not None and not adaptation.diagnosis_rejected:
             return adaptation.fault
         return UnknownFault(self.plant_id, adaptation.event_id)
 
-    def _policy_name(self, adaptation: _Adaptation) -> str:
+    def _policy_name(self, adaptation: Adaptation) -> str:
         known = adaptation.fault is not None and not adaptation.diagnosis_rejected
         fault_name = adaptation.fault.name if known else UNKNOWN_FAULT_NAME
         return f"{self.plant_id}-{fault_name}"
 
-    def _start_finish(self, adaptation: _Adaptation) -> None:
+    def _start_finish(self, adaptation: Adaptation) -> None:
         adaptation.finishing = True
         self._launch(adaptation, lambda: self._finish(adaptation))
 
-    def _finish(self, adaptation: _Adaptation) -> None:
+    def _finish(self, adaptation: Adaptation) -> None:
         """Budget spent: wait for the last update, consolidate, make the fine-tuned policy active."""
         tuner = adaptation.tuner
         assert tuner is not None
@@ -1156,7 +854,7 @@ class PlantController:
             store.update_adaptation(ref.value, progress=progress)
             record = store.consolidate(
                 ref.value, content, name=name, fault=fault, parent_id=parent, plant_id=plant_id,
-                training={"plant_id": plant_id, "adaptation_id": ref.value, **_summary(progress)},
+                training={"plant_id": plant_id, "adaptation_id": ref.value, **finetune_summary(progress)},
             )
             policy_ref.value = record.id
             final_actor.policy_id = record.id
@@ -1208,8 +906,8 @@ class PlantController:
         """Pick up an adaptation a stopped controller left unfinished (see the module docstring)."""
         progress = dict(record.progress or {})
         diagnosis = progress.get("diagnosis")
-        fault = _fault_of(diagnosis)
-        adaptation = _Adaptation(
+        fault = fault_of(diagnosis)
+        adaptation = Adaptation(
             ref=IdRef(record.id),
             event_id=str(progress.get("event_id", "")),
             diagnosis=diagnosis,
@@ -1231,7 +929,7 @@ class PlantController:
                 fault is not None and record.identification.get("diagnosis_agrees") is False
             )
             if record.identification.get("reward_params") == "identified":
-                adaptation.reward_params = _fault_of(record.identification["fault"]).apply()
+                adaptation.reward_params = fault_of(record.identification["fault"]).apply()
         self._reward_params = adaptation.reward_params
         self._adaptation = adaptation
         if record.status == "adapting" and record.checkpoint_policy_id is not None:
@@ -1280,326 +978,3 @@ class PlantController:
         return None
 
 
-def _retire_work(ref: IdRef) -> Callable[[LibraryStore], list[int]]:
-    """The write that retires the checkpoint policies of adaptation ``ref`` it no longer needs.
-
-    Decided when the writer applies it, from the adaptation's row: once the adaptation has a final status
-    (completed and consolidated, superseded, interrupted, failed) none of its checkpoints is needed; while
-    it may still resume, only the one its row links to is. Retired policies stay in the library with
-    their artifacts (lineage); the consolidated policy's parent is the chosen policy, not a checkpoint.
-    """
-
-    def work(store: LibraryStore) -> list[int]:
-        if ref.value is None:
-            return []
-        row = store.get_adaptation(ref.value)
-        keep = None if row.status in FINAL_STATUSES else row.checkpoint_policy_id
-        retired = []
-        for record in store.list_policies(status="checkpoint"):
-            if (record.training or {}).get("adaptation_id") == ref.value and record.id != keep:
-                store.retire_policy(record.id)
-                retired.append(record.id)
-        if retired:
-            logger.info("adaptation %d: retired checkpoint policies %s", ref.value, retired)
-        return retired
-
-    return work
-
-
-def _buffer_summary(buffer: TransitionBuffer) -> dict[str, Any]:
-    """The adaptation's ``buffer_summary``: transitions, their mean reward, the episode ends among them."""
-    return {
-        "steps": len(buffer),
-        "mean_reward": float(np.mean(buffer.rewards)) if len(buffer) else None,
-        "episode_ends": int(buffer.dones.sum()),
-    }
-
-
-def _plain(value: Any) -> Any:
-    """``value`` as JSON both databases take: numpy scalars and arrays as numbers and lists, tuples as
-    lists, non-finite floats as None (PostgreSQL's JSON has no NaN)."""
-    if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_plain(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _plain(value.tolist())
-    if isinstance(value, np.bool_ | bool):
-        return bool(value)
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, float | np.floating):
-        return float(value) if np.isfinite(value) else None
-    return value
-
-
-def _identification_record(result: Any) -> dict[str, Any]:
-    """The adaptation's ``identification`` from a ``service.reuse.identification.Identification``: its own
-    JSON record, with the identified fault in the form the fault routes take and the verdicts as booleans
-    (``diagnosis_agrees`` None when there was no diagnosis)."""
-    record = _plain(dict(result.to_dict()))
-    record["fault"] = _plain(result.fault.to_dict())
-    record["explained"] = bool(result.explained)
-    agrees = result.diagnosis_agrees
-    record["diagnosis_agrees"] = None if agrees is None else bool(agrees)
-    record["unidentified"] = _plain(list(result.unidentified))
-    record["residuals"] = _plain(dict(result.residuals))
-    record.pop("error", None)
-    if "wall_s" in record:  # the fit's own time; ``wall_s`` becomes what the adaptation waited
-        record["fit_wall_s"] = record.pop("wall_s")
-    return record
-
-
-def _summary(progress: dict[str, Any]) -> dict[str, Any]:
-    """The fine-tuning figures recorded with a policy (no curve)."""
-    return {k: v for k, v in progress.items() if k in ("steps", "updates", "budget", "event_id", "restarts")}
-
-
-# ============================================================================================== hub
-class ControllerHub:
-    """All the plants one controller process serves, the library they share, and its write outbox.
-
-    :param store: the policy library (its schema at head)
-    :param settings: buffer size N, fine-tuning budget, scorer, checkpoint period K, lockstep
-    """
-
-    def __init__(self, store: LibraryStore, settings: Settings) -> None:
-        self.store = store
-        self.settings = settings
-        if not settings.lockstep and sys.getswitchinterval() > SWITCH_INTERVAL_S:
-            sys.setswitchinterval(SWITCH_INTERVAL_S)
-        self.outbox = Outbox(store)
-        #: longest wait for a write whose id the controller wants to show (then it goes on provisionally)
-        self.write_wait_s = WRITE_WAIT_S
-        #: transitions per PPO update online (the one configuration's rollout size, on one stream)
-        self.rollout_steps = int(PPO_CONFIG["rollout_steps"])
-        self._lock = threading.RLock()
-        self._plants: dict[str, PlantController] = {}
-        self._actors: dict[int, BehaviourPolicy] = {}
-        self._artifacts: dict[int, bytes] = {}
-        self._scoring: dict[int, Any] = {}
-        self._records: dict[int, PolicyRecord] = {}
-        self._active_records: list[PolicyRecord] = []
-        self._unknown_fault: Any = None
-        self._learner: LearnerProcess | None = None
-        self._learner_lock = threading.Lock()
-        self.nominal_policy_id: int | None = self._find_nominal()
-        self.active_policies()  # remembered, so ranking and exact matches work while the database is away
-        self._resume_plants()
-
-    # ---------------------------------------------------------------------------------- database
-    def _read(self, query: Callable[[LibraryStore], Any], default: Any = None) -> Any:
-        """Run a read; when the database is unreachable, note it and return ``default``."""
-        try:
-            result = query(self.store)
-        except TRANSIENT_DB_ERRORS as exc:
-            logger.warning("library read failed (%s): going on from memory", type(exc).__name__)
-            self.outbox.note_database(False)
-            return default
-        return result
-
-    def database_ok(self) -> bool:
-        """Whether the library database is reachable (reads and writes are getting through)."""
-        if not self.outbox.database_ok():
-            return False
-        return True
-
-    def pending_writes(self) -> int:
-        """Library writes waiting in the outbox."""
-        return self.outbox.pending()
-
-    def flush(self, timeout: float | None = None) -> bool:
-        """Wait until every queued library write is applied; True if done within ``timeout``."""
-        return self.outbox.flush(timeout)
-
-    # ------------------------------------------------------------------------------------ policies
-    def _find_nominal(self) -> int | None:
-        from library_store.fault_keys import canonical_fault
-
-        nominal = canonical_fault("nominal")
-        record = self._read(lambda store: store.find_policy_for_fault(nominal.key)) if nominal else None
-        if record is None:
-            logger.warning("the library holds no nominal policy: new plants answer with closed valves")
-            return None
-        self._records[record.id] = record
-        try:
-            self.actor_for(record.id)
-        except TRANSIENT_DB_ERRORS:
-            return None
-        return record.id
-
-    def policy_record(self, policy_id: int | None) -> PolicyRecord | None:
-        """The library record of a policy (cached), None if unknown or unreachable."""
-        if policy_id is None:
-            return None
-        if policy_id not in self._records:
-            record = self._read(lambda store: store.get_policy(policy_id))
-            if record is None:
-                return None
-            self._records[policy_id] = record
-        return self._records[policy_id]
-
-    def active_policies(self) -> list[PolicyRecord]:
-        """The library's active policies (the last list read, while the database is away)."""
-        records = self._read(lambda store: store.list_policies(status="active"))
-        if records is not None:
-            with self._lock:
-                self._active_records = list(records)
-                for record in records:
-                    self._records[record.id] = record
-        return list(self._active_records)
-
-    def find_exact_policy(self, fault: Any) -> PolicyRecord | None:
-        """The active policy learned for exactly ``fault`` (cached list while the database is away)."""
-        key = fault.key
-        record = self._read(lambda store: store.find_policy_for_fault(key), default=False)
-        if record is False:
-            matches = [r for r in self._active_records if r.fault_key == key]
-            return matches[-1] if matches else None
-        return record
-
-    def _artifact(self, policy_id: int) -> bytes:
-        with self._lock:
-            content = self._artifacts.get(policy_id)
-        if content is None:
-            content = self.store.load_artifact(policy_id)  # sha256 checked
-            with self._lock:
-                self._artifacts[policy_id] = content
-        return content
-
-    def fresh_model(self, policy_id: int) -> Any:
-        """A new PPO model of the policy (to be fine-tuned: never shared); from the cache when seen before."""
-        content = self._artifact(policy_id)
-        model = serialization.load_ppo(content)
-        serialization.check_spaces(
-            model.observation_space, model.action_space, self.store.expected_spaces, f"policy {policy_id}"
-        )
-        return model
-
-    def scoring_policy(self, policy_id: int) -> Any:
-        """The policy network of a library policy, for scoring (cached, read-only)."""
-        with self._lock:
-            model = self._scoring.get(policy_id)
-        if model is None:
-            model = self.fresh_model(policy_id)
-            with self._lock:
-                self._scoring[policy_id] = model
-        return model.policy
-
-    def actor_for(self, policy_id: int) -> BehaviourPolicy:
-        """The shared behaviour copy answering for a library policy."""
-        with self._lock:
-            actor = self._actors.get(policy_id)
-        if actor is None:
-            actor = BehaviourPolicy(
-                self.scoring_policy(policy_id), policy_id=policy_id, exact=self.settings.lockstep
-            )
-            with self._lock:
-                self._actors[policy_id] = actor
-        return actor
-
-    def remember_actor(
-        self, policy_id: int, actor: BehaviourPolicy, content: bytes, record: PolicyRecord
-    ) -> None:
-        """Cache a policy the controller itself consolidated (no need to read it back)."""
-        with self._lock:
-            self._actors[policy_id] = actor
-            self._artifacts[policy_id] = content
-            self._records[policy_id] = record
-
-    def learner_process(self) -> LearnerProcess:
-        """The learner process the plants' online fine-tuning shares: started on first use, and started
-        again when it has died (the tuners it served have failed; see service.reuse.learner_process)."""
-        with self._learner_lock:
-            if self._learner is None or not self._learner.alive:
-                self._learner = LearnerProcess(name="ftc-learner")
-            return self._learner
-
-    # -------------------------------------------------------------------------------------- plants
-    def _resume_plants(self) -> None:
-        plants = self._read(lambda store: store.list_plants(), default=[])
-        for plant in plants:
-            actor = None
-            if plant.active_policy_id is not None:
-                try:
-                    actor = self.actor_for(plant.active_policy_id)
-                except Exception:  # noqa: BLE001 - a broken policy must not stop the other plants
-                    logger.exception(
-                        "plant %s: cannot load its active policy %d", plant.plant_id, plant.active_policy_id
-                    )
-            controller = PlantController(self, plant.plant_id, IdRef(plant.active_policy_id), actor)
-            self._plants[plant.plant_id] = controller
-            unfinished = [
-                a for a in self._read(lambda store, p=plant.plant_id: store.list_adaptations(plant_id=p), [])
-                if a.status not in FINAL_STATUSES
-            ]
-            for stale in unfinished[:-1]:
-                stub = _stub_adaptation(stale)
-                controller._update_adaptation(
-                    stub, status="interrupted", error="left unfinished by a restart"
-                )
-                controller._retire_checkpoints(stub, final=True)
-            if unfinished:
-                try:
-                    controller._resume(unfinished[-1])
-                except Exception as exc:  # noqa: BLE001
-                    logger.exception(
-                        "plant %s: cannot resume adaptation %d", plant.plant_id, unfinished[-1].id
-                    )
-                    controller._fail(controller._adaptation or _stub_adaptation(unfinished[-1]), exc)
-
-    def get(self, plant_id: str, create: bool = True) -> PlantController:
-        """The controller of ``plant_id``; a new plant starts on the nominal policy (when ``create``).
-
-        :raises UnknownPlantError: when the plant is unknown and ``create`` is False
-        :raises PlantLimitError: when it is new and the controller already serves ``settings.max_plants``
-        """
-        with self._lock:
-            controller = self._plants.get(plant_id)
-            if controller is not None:
-                return controller
-            if not create:
-                raise UnknownPlantError(plant_id)
-            if len(self._plants) >= self.settings.max_plants:
-                raise PlantLimitError(plant_id, self.settings.max_plants)
-            nominal = self.nominal_policy_id
-            actor = self._actors.get(nominal) if nominal is not None else None
-            controller = PlantController(self, plant_id, IdRef(nominal), actor)
-            self._plants[plant_id] = controller
-        if nominal is not None:
-            self.outbox.submit(
-                f"new plant {plant_id}",
-                lambda store: store.set_active_policy(plant_id, nominal)
-                if store.get_active_policy(plant_id) is None else None,
-            )
-        return controller
-
-    def plants(self) -> list[str]:
-        """Every plant id this controller serves, sorted."""
-        with self._lock:
-            return sorted(self._plants)
-
-    def plant_controllers(self) -> list[PlantController]:
-        """Every plant's controller, without taking the hub's lock (a copy of the dict's values, atomic in
-        CPython): for the dashboard's reads, which must not wait on the step path's locks."""
-        return list(self._plants.values())
-
-    def close(self, timeout: float = 10.0) -> None:
-        """Stop the plants' background work and flush the outbox (for up to ``timeout`` seconds)."""
-        with self._lock:
-            plants = list(self._plants.values())
-        for controller in plants:
-            controller.close()
-        with self._learner_lock:
-            learner, self._learner = self._learner, None
-        if learner is not None:
-            learner.stop(LEARNER_JOIN_S)  # what it was learning is dropped; checkpoints are in the library
-        self.outbox.close(timeout)
-
-
-def _stub_adaptation(record: AdaptationRecord) -> _Adaptation:
-    """A minimal in-memory adaptation standing for a row (to update it through the outbox)."""
-    return _Adaptation(
-        ref=IdRef(record.id), event_id="", diagnosis=None, fault=None, reward_params=NOMINAL_PARAMS,
-        token=-1, budget=0, extant_policy_id=None,
-    )

@@ -1,0 +1,248 @@
+"""The in-memory state of one adaptation and the JSON records the controller writes for it."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from library_store.records import AdaptationRecord
+from library_store.store import LibraryStore
+from service.control.outbox import IdRef
+from service.reuse.buffer import TransitionBuffer
+from service.rl.online import Decision, OnlineFineTuner
+from simulator.plant import NOMINAL_PARAMS, PlantParams
+from simulator.protocol import FINAL_ADAPTATION_STATUSES
+
+logger = logging.getLogger(__name__)
+
+FINAL_STATUSES = FINAL_ADAPTATION_STATUSES
+UNKNOWN_FAULT_NAME = "unknown"
+
+@dataclass
+class PendingCommand:
+    """The last command sent, waiting for the measurement that shows its outcome."""
+
+    seq: int
+    episode: int
+    levels: np.ndarray
+    decision: Decision
+    from_tuner: bool
+    sampled: bool = True  # drawn from the policy's distribution (not its deterministic action)
+
+
+@dataclass
+class Adaptation:
+    """In-memory state of one adaptation (the database row mirrors it through the outbox)."""
+
+    ref: IdRef
+    event_id: str
+    diagnosis: dict[str, Any] | None
+    fault: Any  # simulator.faults.Fault | None
+    reward_params: PlantParams
+    token: int
+    budget: int
+    extant_policy_id: int | None
+    levels: list[np.ndarray] = field(default_factory=list)
+    valves: list[np.ndarray] = field(default_factory=list)
+    rewards: list[float] = field(default_factory=list)
+    next_levels: list[np.ndarray] = field(default_factory=list)
+    dones: list[float] = field(default_factory=list)
+    log_probs: list[float] = field(default_factory=list)
+    supplied: list[float] = field(default_factory=list)
+    #: the identification's record (the adaptation's ``identification`` column), once identified
+    identification: dict[str, Any] | None = None
+    #: the data contradicted the diagnosis: the adaptation goes on as for an unknown fault
+    diagnosis_rejected: bool = False
+    #: exact match: still buffering the matched policy's transitions for the identification
+    identify_pending: bool = False
+    #: an identification job is running (exact match, while adapting)
+    identifying: bool = False
+    #: bumped when a tuner's fine-tuning is dropped: its checkpoints still queued are not written
+    generation: int = 0
+    scorer: str | None = None
+    ranking: list[dict[str, Any]] | None = None
+    chosen_policy_id: int | None = None
+    tuner: OnlineFineTuner | None = None
+    steps: int = 0
+    steps_offset: int = 0  # fine-tuning steps done before a restart (resumed from a checkpoint)
+    updates_offset: int = 0
+    curve: list[dict[str, float]] = field(default_factory=list)
+    finishing: bool = False
+    restarts: int = 0
+    checkpoint_ref: IdRef | None = None
+    #: fine-tuning steps and updates of the checkpoint the library row links to (None: no checkpoint yet);
+    #: set by the outbox's writer once that checkpoint is written, and carried by every progress write
+    checkpoint_steps: int | None = None
+    checkpoint_updates: int | None = None
+    #: superseded or failed: it will never resume, so a checkpoint of it still queued is not written
+    ended: bool = False
+
+    @property
+    def buffer_fill(self) -> int:
+        return len(self.rewards)
+
+    def buffer(self) -> TransitionBuffer:
+        return TransitionBuffer.from_arrays(
+            self.levels, self.valves, self.rewards, self.next_levels, self.dones, self.log_probs,
+            supplied=self.supplied,
+        )
+
+    def record(
+        self, levels: np.ndarray, valves: np.ndarray, reward: float, next_levels: np.ndarray, done: bool,
+        log_prob: float, supplied: float,
+    ) -> None:
+        """Buffer one transition (``supplied``: the fuel delivered over its step, m^3)."""
+        self.levels.append(levels)
+        self.valves.append(valves.astype(np.float64))
+        self.rewards.append(float(reward))
+        self.next_levels.append(next_levels)
+        self.dones.append(float(done))
+        self.log_probs.append(log_prob)
+        self.supplied.append(float(supplied))
+
+    def progress(self) -> dict[str, Any]:
+        """The adaptation's ``progress`` JSON (what a restart resumes from: budget, checkpoint figures)."""
+        tuner = self.tuner
+        progress = {
+            "event_id": self.event_id,
+            "diagnosis": self.diagnosis,
+            "extant_policy_id": self.extant_policy_id,
+            "budget": self.budget,
+            "steps": self.steps_offset + self.steps,
+            "updates": self.updates_offset + (tuner.updates if tuner else 0),
+            "weights_version": tuner.version if tuner else 0,
+            "dropped_transitions": tuner.dropped_transitions if tuner else 0,
+            "restarts": self.restarts,
+            "curve": list(self.curve),
+        }
+        if self.checkpoint_steps is not None:
+            progress["checkpoint_steps"] = self.checkpoint_steps
+            progress["checkpoint_updates"] = self.checkpoint_updates
+        return progress
+
+
+@dataclass(frozen=True)
+class UnknownFault:
+    """The library's record of a fault that was never diagnosed: one per fault event.
+
+    Its key (``unknown:<plant_id>:<event_id>``) matches no catalogue or user fault, so a policy adapted to
+    it is never taken for an exact match (nor for the nominal policy); it has no components.
+    """
+
+    plant_id: str
+    event_id: str
+
+    @property
+    def name(self) -> str:
+        return f"{UNKNOWN_FAULT_NAME}-{self.event_id}"
+
+    @property
+    def category(self) -> str:
+        return UNKNOWN_FAULT_NAME
+
+    @property
+    def key(self) -> str:
+        return f"{UNKNOWN_FAULT_NAME}:{self.plant_id}:{self.event_id}"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name, "category": self.category, "index": None, "key": self.key, "components": [],
+        }
+
+
+def fault_of(diagnosis: dict[str, Any] | None) -> Any:
+    if diagnosis is None:
+        return None
+    from simulator.faults import parse_fault
+
+    return parse_fault(diagnosis)
+
+
+
+
+def retire_checkpoints_work(ref: IdRef) -> Callable[[LibraryStore], list[int]]:
+    """The write that retires the checkpoint policies of adaptation ``ref`` it no longer needs.
+
+    Decided when the writer applies it, from the adaptation's row: once the adaptation has a final status
+    (completed and consolidated, superseded, interrupted, failed) none of its checkpoints is needed; while
+    it may still resume, only the one its row links to is. Retired policies stay in the library with
+    their artifacts (lineage); the consolidated policy's parent is the chosen policy, not a checkpoint.
+    """
+
+    def work(store: LibraryStore) -> list[int]:
+        if ref.value is None:
+            return []
+        row = store.get_adaptation(ref.value)
+        keep = None if row.status in FINAL_STATUSES else row.checkpoint_policy_id
+        retired = []
+        for record in store.list_policies(status="checkpoint"):
+            if (record.training or {}).get("adaptation_id") == ref.value and record.id != keep:
+                store.retire_policy(record.id)
+                retired.append(record.id)
+        if retired:
+            logger.info("adaptation %d: retired checkpoint policies %s", ref.value, retired)
+        return retired
+
+    return work
+
+
+def buffer_summary(buffer: TransitionBuffer) -> dict[str, Any]:
+    """The adaptation's ``buffer_summary``: transitions, their mean reward, the episode ends among them."""
+    return {
+        "steps": len(buffer),
+        "mean_reward": float(np.mean(buffer.rewards)) if len(buffer) else None,
+        "episode_ends": int(buffer.dones.sum()),
+    }
+
+
+def plain_json(value: Any) -> Any:
+    """``value`` as JSON both databases take: numpy scalars and arrays as numbers and lists, tuples as
+    lists, non-finite floats as None (PostgreSQL's JSON has no NaN)."""
+    if isinstance(value, dict):
+        return {str(k): plain_json(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [plain_json(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return plain_json(value.tolist())
+    if isinstance(value, np.bool_ | bool):
+        return bool(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, float | np.floating):
+        return float(value) if np.isfinite(value) else None
+    return value
+
+
+def identification_record(result: Any) -> dict[str, Any]:
+    """The adaptation's ``identification`` from a ``service.reuse.identification.Identification``: its own
+    JSON record, with the identified fault in the form the fault routes take and the verdicts as booleans
+    (``diagnosis_agrees`` None when there was no diagnosis)."""
+    record = plain_json(dict(result.to_dict()))
+    record["fault"] = plain_json(result.fault.to_dict())
+    record["explained"] = bool(result.explained)
+    agrees = result.diagnosis_agrees
+    record["diagnosis_agrees"] = None if agrees is None else bool(agrees)
+    record["unidentified"] = plain_json(list(result.unidentified))
+    record["residuals"] = plain_json(dict(result.residuals))
+    record.pop("error", None)
+    if "wall_s" in record:  # the fit's own time; ``wall_s`` becomes what the adaptation waited
+        record["fit_wall_s"] = record.pop("wall_s")
+    return record
+
+
+def finetune_summary(progress: dict[str, Any]) -> dict[str, Any]:
+    """The fine-tuning figures recorded with a policy (no curve)."""
+    return {k: v for k, v in progress.items() if k in ("steps", "updates", "budget", "event_id", "restarts")}
+
+
+
+def stub_adaptation(record: AdaptationRecord) -> Adaptation:
+    """A minimal in-memory adaptation standing for a row (to update it through the outbox)."""
+    return Adaptation(
+        ref=IdRef(record.id), event_id="", diagnosis=None, fault=None, reward_params=NOMINAL_PARAMS,
+        token=-1, budget=0, extant_policy_id=None,
+    )
