@@ -2,7 +2,12 @@
 
 Every scorer maps ``(candidates, buffer) -> ScoreResult(scores, diagnostics)``, one score per
 candidate, higher is better. Scorers are registered by name in :data:`SCORERS`; adding one is a single
-subclass of :class:`Scorer` decorated with :func:`register_scorer`.
+subclass of :class:`Scorer` decorated with :func:`register_scorer`. The ``twin`` scorer lives in
+:mod:`service.reuse.twin_scorer` and is registered when :mod:`service.reuse` is imported (which any
+import of this module does first), so :func:`get_scorer` always knows it.
+
+Candidates are PPO policies or rules (:class:`Candidate` ``kind``); the paper's two scorers below need
+action probabilities, so they raise ValueError for a rule.
 
 All candidates are evaluated in one torch no-grad pass: :class:`PolicyStack` stacks the candidates'
 actor and critic weights (``(C, out, in)`` tensors) and runs batched matrix products, so scoring
@@ -31,22 +36,53 @@ from torch.nn import functional as F
 from service.reuse.buffer import TransitionBuffer
 from service.rl.ppo import GAMMA
 
+#: What a candidate is: a PPO policy (stored or the extant) or a rule (service/reuse/rules.py).
+CANDIDATE_KINDS = ("policy", "rule")
+
 
 @dataclass(frozen=True)
 class Candidate:
-    """A library policy offered to the scorer (``policy_id`` None for one not stored, e.g. the extant)."""
+    """A controller offered to the scorer.
+
+    ``kind`` "policy": ``policy`` is an SB3 PPO model or ``ActorCriticPolicy``; ``policy_id`` is its
+    library id, None for one not stored (e.g. the extant). ``kind`` "rule": ``policy`` is a rule with
+    ``act(levels (N, 6)) -> valves (N, 6)`` (all valves closed, MPC on the twin); a rule is never a
+    library policy, so its ``policy_id`` is None. Only scorers that roll controllers out (``twin``)
+    score rules; the paper's scorers need action probabilities and refuse them.
+    """
 
     policy_id: int | None
-    policy: ActorCriticPolicy
+    policy: Any
     name: str
+    kind: str = "policy"
+
+    def __post_init__(self) -> None:
+        if self.kind not in CANDIDATE_KINDS:
+            raise ValueError(f"candidate kind must be one of {CANDIDATE_KINDS}, got {self.kind!r}")
+        if self.kind == "rule":
+            if self.policy_id is not None:
+                raise ValueError(f"rule candidate {self.name!r} cannot have a policy id ({self.policy_id})")
+            if not callable(getattr(self.policy, "act", None)):
+                raise ValueError(f"rule candidate {self.name!r} has no act(levels) method")
+
+    @property
+    def is_rule(self) -> bool:
+        """True for a rule (no network, no library id)."""
+        return self.kind == "rule"
 
 
 @dataclass
 class ScoreResult:
-    """One score per candidate (in the candidates' order) and what the scorer wants to show about it."""
+    """One score per candidate (in the candidates' order) and what the scorer wants to show about it.
+
+    ``intervals``, when the scorer gives them, holds one ``(low, high)`` per candidate around its
+    score (the ``twin`` scorer: its confidence interval of the predicted return, the score being the
+    lower end); None for scorers without one (the paper's).
+    """
 
     scores: list[float]
     diagnostics: dict[str, Any] = field(default_factory=dict)
+    intervals: list[tuple[float, float]] | None = None
 
     def best_index(self) -> int:
         """Index of the highest-scoring candidate (the first one on ties)."""
@@ -238,6 +274,16 @@ def get_scorer(name: str, **options: Any) -> Scorer:
     return cls(**options)
 
 
+def refuse_rules(candidates: Sequence[Candidate], what: str) -> None:
+    """ValueError naming the rule candidates, for a scorer (``what``) that can only score PPO policies."""
+    rules = [c.name for c in candidates if c.is_rule]
+    if rules:
+        raise ValueError(
+            f"{what} scores PPO policies only (it needs their action probabilities); rule candidate(s) "
+            f"{', '.join(rules)} can be scored by the twin scorer"
+        )
+
+
 def _diagnostics(
     candidates: Sequence[Candidate], started: float, **per_candidate: np.ndarray
 ) -> dict[str, Any]:
@@ -272,6 +318,7 @@ class SeedCriticScorer(Scorer):
 
     def score(self, candidates: Sequence[Candidate], buffer: TransitionBuffer) -> ScoreResult:
         self._check(candidates, buffer)
+        refuse_rules(candidates, f"the {self.name} scorer")
         started = time.perf_counter()
         stack, probs = _stack_and_buffered_action_probs(candidates, buffer)
         values = stack.values(buffer.levels)
@@ -300,6 +347,7 @@ class SeedReturnScorer(Scorer):
 
     def score(self, candidates: Sequence[Candidate], buffer: TransitionBuffer) -> ScoreResult:
         self._check(candidates, buffer)
+        refuse_rules(candidates, f"the {self.name} scorer")
         started = time.perf_counter()
         _, probs = _stack_and_buffered_action_probs(candidates, buffer)
         returns = buffer.discounted_returns(self.gamma)
