@@ -44,6 +44,10 @@ class Settings(BaseSettings):
     scorer: str = "seed-return"
     checkpoint_every: int = Field(default=5, ge=1, description="K: PPO updates between checkpoints.")
     lockstep: bool = Field(default=False, description="Run PPO updates in the control thread (reproducible).")
+    seed: int | None = Field(
+        default=None,
+        description="In lockstep: seed of every adaptation's random streams (seeded at the fault event).",
+    )
     sensor_noise: float = Field(
         default=0.0,
         ge=0.0,

@@ -29,6 +29,10 @@ class AdaptationStatus(StrEnum):
     BUFFERING = "buffering"
     IDENTIFYING = "identifying"
     RANKING = "ranking"
+    #: fine-tuning candidates on the twin, off the live plant (issue 13)
+    REHEARSING = "rehearsing"
+    #: choosing what flies among the rehearsed policy, the rules and the extant policy (issue 13)
+    GATING = "gating"
     ADAPTING = "adapting"
     COMPLETED = "completed"
     SUPERSEDED = "superseded"

@@ -12,10 +12,11 @@ import numpy as np
 from library_store.records import AdaptationRecord
 from library_store.store import LibraryStore
 from service.control.outbox import IdRef
+from service.control.pipeline import BufferStage, Identified
 from service.reuse.buffer import TransitionBuffer
 from service.rl.online import Decision, OnlineFineTuner
 from simulator.plant import NOMINAL_PARAMS, PlantParams
-from simulator.protocol import FINAL_ADAPTATION_STATUSES
+from simulator.protocol import FINAL_ADAPTATION_STATUSES, AdaptationStatus
 
 logger = logging.getLogger(__name__)
 
@@ -46,13 +47,12 @@ class Adaptation:
     token: int
     budget: int
     extant_policy_id: int | None
-    levels: list[np.ndarray] = field(default_factory=list)
-    valves: list[np.ndarray] = field(default_factory=list)
-    rewards: list[float] = field(default_factory=list)
-    next_levels: list[np.ndarray] = field(default_factory=list)
-    dones: list[float] = field(default_factory=list)
-    log_probs: list[float] = field(default_factory=list)
-    supplied: list[float] = field(default_factory=list)
+    #: where the adaptation is (its row's ``status``; see :data:`service.control.pipeline.STAGES`)
+    state: AdaptationStatus = AdaptationStatus.BUFFERING
+    #: the transitions buffered after the event (the identify and rank stages' input)
+    collected: BufferStage = field(default_factory=BufferStage)
+    #: the identify stage's output, once it has run
+    identified: Identified | None = None
     #: the identification's record (the adaptation's ``identification`` column), once identified
     identification: dict[str, Any] | None = None
     #: the data contradicted the diagnosis: the adaptation goes on as for an unknown fault
@@ -83,26 +83,17 @@ class Adaptation:
 
     @property
     def buffer_fill(self) -> int:
-        return len(self.rewards)
+        return len(self.collected)
 
     def buffer(self) -> TransitionBuffer:
-        return TransitionBuffer.from_arrays(
-            self.levels, self.valves, self.rewards, self.next_levels, self.dones, self.log_probs,
-            supplied=self.supplied,
-        )
+        return self.collected.buffer()
 
     def record(
         self, levels: np.ndarray, valves: np.ndarray, reward: float, next_levels: np.ndarray, done: bool,
         log_prob: float, supplied: float,
     ) -> None:
         """Buffer one transition (``supplied``: the fuel delivered over its step, m^3)."""
-        self.levels.append(levels)
-        self.valves.append(valves.astype(np.float64))
-        self.rewards.append(float(reward))
-        self.next_levels.append(next_levels)
-        self.dones.append(float(done))
-        self.log_probs.append(log_prob)
-        self.supplied.append(float(supplied))
+        self.collected.add(levels, valves, reward, next_levels, done, log_prob, supplied)
 
     def progress(self) -> dict[str, Any]:
         """The adaptation's ``progress`` JSON (what a restart resumes from: budget, checkpoint figures)."""
@@ -197,41 +188,6 @@ def buffer_summary(buffer: TransitionBuffer) -> dict[str, Any]:
         "mean_reward": float(np.mean(buffer.rewards)) if len(buffer) else None,
         "episode_ends": int(buffer.dones.sum()),
     }
-
-
-def plain_json(value: Any) -> Any:
-    """``value`` as JSON both databases take: numpy scalars and arrays as numbers and lists, tuples as
-    lists, non-finite floats as None (PostgreSQL's JSON has no NaN)."""
-    if isinstance(value, dict):
-        return {str(k): plain_json(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [plain_json(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return plain_json(value.tolist())
-    if isinstance(value, np.bool_ | bool):
-        return bool(value)
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, float | np.floating):
-        return float(value) if np.isfinite(value) else None
-    return value
-
-
-def identification_record(result: Any) -> dict[str, Any]:
-    """The adaptation's ``identification`` from a ``service.reuse.identification.Identification``: its own
-    JSON record, with the identified fault in the form the fault routes take and the verdicts as booleans
-    (``diagnosis_agrees`` None when there was no diagnosis)."""
-    record = plain_json(dict(result.to_dict()))
-    record["fault"] = plain_json(result.fault.to_dict())
-    record["explained"] = bool(result.explained)
-    agrees = result.diagnosis_agrees
-    record["diagnosis_agrees"] = None if agrees is None else bool(agrees)
-    record["unidentified"] = plain_json(list(result.unidentified))
-    record["residuals"] = plain_json(dict(result.residuals))
-    record.pop("error", None)
-    if "wall_s" in record:  # the fit's own time; ``wall_s`` becomes what the adaptation waited
-        record["fit_wall_s"] = record.pop("wall_s")
-    return record
 
 
 def finetune_summary(progress: dict[str, Any]) -> dict[str, Any]:

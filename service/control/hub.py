@@ -38,9 +38,12 @@ class ControllerHub:
     :param settings: buffer size N, fine-tuning budget, scorer, checkpoint period K, lockstep
     """
 
-    def __init__(self, store: LibraryStore, settings: Settings) -> None:
+    def __init__(self, store: LibraryStore, settings: Settings, *, pick: str | None = None) -> None:
         self.store = store
         self.settings = settings
+        #: the candidate (by library name) every ranking picks whatever the scores: the experiments
+        #: fine-tune each candidate of a trial in its own run (None: the best score, as in service)
+        self.pick: str | None = pick
         if not settings.lockstep and sys.getswitchinterval() > SWITCH_INTERVAL_S:
             sys.setswitchinterval(SWITCH_INTERVAL_S)
         self.outbox = Outbox(store)

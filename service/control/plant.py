@@ -69,18 +69,25 @@ from service.control.adaptation import (
     buffer_summary,
     fault_of,
     finetune_summary,
-    identification_record,
     retire_checkpoints_work,
 )
 from service.control.outbox import TRANSIENT_DB_ERRORS, IdRef
+from service.control.pipeline import (
+    ConsolidateStage,
+    FineTuneStage,
+    Identified,
+    IdentifyStage,
+    RankStage,
+    StageInput,
+    seed_everything,
+)
 from service.control.telemetry_ring import TelemetryRing
-from service.reuse import identification as fault_identification
 from service.reuse.buffer import TransitionBuffer
-from service.reuse.scorers import Candidate, get_scorer
+from service.reuse.scorers import Candidate
 from service.rl.online import BehaviourPolicy, OnlineFineTuner, UpdateReport
 from service.rl.training import scale_reward
 from simulator.plant import NOMINAL_PARAMS, PlantParams
-from simulator.protocol import Mode
+from simulator.protocol import AdaptationStatus, Mode
 from simulator.reward import compute_reward_scalar
 
 if TYPE_CHECKING:
@@ -400,7 +407,7 @@ class PlantController:
                 )
                 self._reward_params = adaptation.reward_params
                 self._adaptation = adaptation
-                status = "ranking" if exact is not None else "buffering"
+                status = AdaptationStatus.RANKING if exact is not None else AdaptationStatus.BUFFERING
                 scorer = "exact-match" if exact is not None else self.hub.settings.scorer
                 adaptation.scorer = scorer
                 ticket = self.hub.outbox.submit(
@@ -426,7 +433,13 @@ class PlantController:
         return ref.id
 
     def _begin(self, adaptation: Adaptation, exact: PolicyRecord | None) -> None:
-        """Reuse the policy of exactly the diagnosed fault (load it), or start buffering for a ranking."""
+        """Reuse the policy of exactly the diagnosed fault (load it), or start buffering for a ranking.
+
+        In lockstep with ``settings.seed``, the global generators are seeded with it here (the pipeline's
+        random streams, :mod:`service.control.pipeline`).
+        """
+        if self.hub.settings.lockstep and self.hub.settings.seed is not None:
+            seed_everything(self.hub.settings.seed)
         if exact is not None:
             adaptation.scorer = "exact-match"
             adaptation.ranking = [{"policy_id": exact.id, "name": exact.name, "score": None}]
@@ -483,13 +496,18 @@ class PlantController:
         if adaptation.tuner is not None:
             adaptation.tuner.close(wait=False)
         self._pending = None
-        self._update_adaptation(adaptation, status="superseded", progress=adaptation.progress())
+        self._update_adaptation(
+            adaptation, status=AdaptationStatus.SUPERSEDED, progress=adaptation.progress()
+        )
         self._retire_checkpoints(adaptation, final=True)
         metrics.ADAPTATIONS.labels(state="superseded").inc()
         logger.info("plant %s: adaptation %d superseded", self.plant_id, adaptation.ref.id)
 
     def _update_adaptation(self, adaptation: Adaptation, *, key: str | None = None, **fields: Any) -> None:
+        """Queue a write of ``fields`` to the adaptation's row; a ``status`` is its new state too."""
         ref = adaptation.ref
+        if "status" in fields:
+            adaptation.state = AdaptationStatus(fields["status"])
 
         def work(store: LibraryStore) -> AdaptationRecord | None:
             if ref.value is None:
@@ -526,7 +544,9 @@ class PlantController:
         if adaptation.tuner is not None:
             adaptation.tuner.close(wait=False)
         self._pending = None
-        self._update_adaptation(adaptation, status="failed", error=f"{type(exc).__name__}: {exc}")
+        self._update_adaptation(
+            adaptation, status=AdaptationStatus.FAILED, error=f"{type(exc).__name__}: {exc}"
+        )
         self._retire_checkpoints(adaptation, final=True)
         metrics.ADAPTATIONS.labels(state="failed").inc()
         self._set_mode(Mode.NOMINAL)
@@ -536,7 +556,9 @@ class PlantController:
         self._set_mode(Mode.IDENTIFYING)
         metrics.ADAPTATIONS.labels(state="identifying").inc()
         buffer = adaptation.buffer()
-        self._update_adaptation(adaptation, status="identifying", buffer_summary=buffer_summary(buffer))
+        self._update_adaptation(
+            adaptation, status=AdaptationStatus.IDENTIFYING, buffer_summary=buffer_summary(buffer)
+        )
         extant = self._actor
         self._launch(adaptation, lambda: self._identify_and_rank(adaptation, buffer, extant))
 
@@ -550,7 +572,7 @@ class PlantController:
                 return
             self._set_mode(Mode.RANKING)
         metrics.ADAPTATIONS.labels(state="ranking").inc()
-        self._update_adaptation(adaptation, status="ranking")
+        self._update_adaptation(adaptation, status=AdaptationStatus.RANKING)
         self._rank(adaptation, buffer, extant)
 
     def _identify(self, adaptation: Adaptation, buffer: TransitionBuffer) -> dict[str, Any] | None:
@@ -560,36 +582,18 @@ class PlantController:
         diagnosis the data contradict (``diagnosis_agrees`` False) marks the adaptation as one of an
         unknown fault. Returns the record, or None when the adaptation ended meanwhile.
         """
-        settings = self.hub.settings
-        started = time.perf_counter()
-        params: PlantParams | None = None
-        rejected = False
-        try:
-            result = fault_identification.identify(
-                buffer, adaptation.fault,
-                fault_identification.IdentificationSettings(sensor_noise=settings.sensor_noise), seed=0,
-            )
-            record = identification_record(result)
-            if record["explained"]:
-                params = result.fault.apply()
-            rejected = adaptation.fault is not None and record["diagnosis_agrees"] is False
-        except Exception as exc:  # noqa: BLE001 - the adaptation goes on without it
-            logger.exception(
-                "plant %s: identification failed for adaptation %d", self.plant_id, adaptation.ref.id
-            )
-            record = {"error": f"{type(exc).__name__}: {exc}"}
-        if params is not None:
-            source = "identified"
-        else:
-            source = "diagnosis" if adaptation.fault is not None else "nominal"
-        record.update(
-            reward_params=source, sensor_noise=settings.sensor_noise, buffer_steps=len(buffer),
-            wall_s=round(time.perf_counter() - started, 6),
+        identified = IdentifyStage(self.hub.settings.sensor_noise).run(
+            StageInput(buffer, diagnosis=adaptation.fault)
         )
+        record, params, rejected = identified.record, identified.reward_params, identified.diagnosis_rejected
+        if "error" in record:
+            logger.error("plant %s: identification failed for adaptation %d: %s", self.plant_id,
+                         adaptation.ref.id, record["error"])
         with self._lock:
             if not self._current(adaptation):
                 return None
             adaptation.identification = record
+            adaptation.identified = identified
             if params is not None:
                 adaptation.reward_params = params
                 self._reward_params = params
@@ -657,8 +661,8 @@ class PlantController:
                 return None
             adaptation.checkpoint_steps = adaptation.checkpoint_updates = None
             return store.update_adaptation(
-                ref.value, status="ranking", scorer=scorer, chosen_policy_id=None, checkpoint_policy_id=None,
-                progress=adaptation.progress(),
+                ref.value, status=AdaptationStatus.RANKING, scorer=scorer, chosen_policy_id=None,
+                checkpoint_policy_id=None, progress=adaptation.progress(),
             )
 
         self.hub.outbox.submit(f"adaptation {ref.id} of {self.plant_id} ranks again", work)
@@ -680,20 +684,17 @@ class PlantController:
                 logger.warning("plant %s: policy %d unavailable for ranking", self.plant_id, record.id)
         if not candidates:
             raise RuntimeError("no policy to adapt: the library is empty and the plant has no active policy")
-        scorer = get_scorer(adaptation.scorer or self.hub.settings.scorer)
-        result = scorer.score(candidates, buffer)
-        ranking = [
-            {"policy_id": c.policy_id, "name": c.name, "score": float(s)}
-            for c, s in zip(candidates, result.scores, strict=True)
-        ]
-        best = candidates[result.best_index()]
+        stage = RankStage(adaptation.scorer or self.hub.settings.scorer, pick=self.hub.pick)
+        identification = adaptation.identified.result if adaptation.identified is not None else None
+        ranking = stage.run(StageInput(buffer, adaptation.fault, identification), candidates)
+        best = ranking.chosen
         with self._lock:
             if not self._current(adaptation):
                 return
-            adaptation.ranking = ranking
+            adaptation.ranking = ranking.records
         logger.info(
             "plant %s: ranked %d candidates with %s, chose %s (policy %s)", self.plant_id, len(candidates),
-            scorer.name, best.name, best.policy_id,
+            ranking.scorer, best.name, best.policy_id,
         )
         if best.policy_id is None:
             raise RuntimeError("the chosen (extant) policy is not in the library, so it cannot be fine-tuned")
@@ -708,16 +709,18 @@ class PlantController:
             raise RuntimeError("no policy to fine-tune")
         model = self.hub.fresh_model(source_id)
         token = adaptation.token
-        tuner = OnlineFineTuner(
+        settings = self.hub.settings
+        stage = FineTuneStage(adaptation.budget, self.hub.rollout_steps, settings.lockstep)
+        tuner = stage.tuner(
             model,
-            lockstep=self.hub.settings.lockstep,
-            total_timesteps=max(adaptation.budget - adaptation.steps_offset, 1),
+            steps_done=adaptation.steps_offset,
+            resumed=checkpoint_policy_id is not None,
+            seed=settings.seed,
             on_update=lambda report: self._on_update(adaptation, token, report),
             plant_id=self.plant_id,
             policy_id=chosen_id,
-            n_steps=self.hub.rollout_steps,
-            learner=None if self.hub.settings.lockstep else self.hub.learner_process(),
-            archive_every=self.hub.settings.checkpoint_every,
+            learner=None if settings.lockstep else self.hub.learner_process(),
+            archive_every=settings.checkpoint_every,
             archive_offset=adaptation.updates_offset,
         )
         with self._lock:
@@ -729,7 +732,7 @@ class PlantController:
             self._pending = None
             self._set_mode(Mode.ADAPTING)
             metrics.ADAPTATIONS.labels(state="adapting").inc()
-            fields: dict[str, Any] = {"status": "adapting", "chosen_policy_id": chosen_id}
+            fields: dict[str, Any] = {"status": AdaptationStatus.ADAPTING, "chosen_policy_id": chosen_id}
             if adaptation.ranking is not None and adaptation.scorer != "exact-match":
                 fields["scores"] = adaptation.ranking
             fields["progress"] = adaptation.progress()
@@ -816,15 +819,14 @@ class PlantController:
         )
 
     def _library_fault(self, adaptation: Adaptation) -> Any:
-        """The fault a policy of this adaptation is stored under: the diagnosis, unless there was none or
-        the data contradicted it (then the event's ``unknown`` fault)."""
-        if adaptation.fault is not None and not adaptation.diagnosis_rejected:
-            return adaptation.fault
-        return UnknownFault(self.plant_id, adaptation.event_id)
+        """The fault a policy of this adaptation is stored under (:meth:`ConsolidateStage.fault`)."""
+        return ConsolidateStage.fault(
+            adaptation.fault, adaptation.identified, UnknownFault(self.plant_id, adaptation.event_id)
+        )
 
     def _policy_name(self, adaptation: Adaptation) -> str:
-        known = adaptation.fault is not None and not adaptation.diagnosis_rejected
-        fault_name = adaptation.fault.name if known else UNKNOWN_FAULT_NAME
+        fault = self._library_fault(adaptation)
+        fault_name = UNKNOWN_FAULT_NAME if isinstance(fault, UnknownFault) else fault.name
         return f"{self.plant_id}-{fault_name}"
 
     def _start_finish(self, adaptation: Adaptation) -> None:
@@ -930,9 +932,12 @@ class PlantController:
             )
             if record.identification.get("reward_params") == "identified":
                 adaptation.reward_params = fault_of(record.identification["fault"]).apply()
+            adaptation.identified = Identified(
+                record=adaptation.identification, diagnosis_rejected=adaptation.diagnosis_rejected
+            )
         self._reward_params = adaptation.reward_params
         self._adaptation = adaptation
-        if record.status == "adapting" and record.checkpoint_policy_id is not None:
+        if record.status == AdaptationStatus.ADAPTING and record.checkpoint_policy_id is not None:
             # an exact match resumed before its buffer was identified buffers again
             adaptation.identify_pending = record.scorer == "exact-match" and adaptation.identification is None
             adaptation.steps_offset = int(progress.get("checkpoint_steps", 0))
@@ -955,7 +960,7 @@ class PlantController:
         adaptation.restarts += 1
         known = fault is not None and not adaptation.diagnosis_rejected  # a rejected diagnosis is not reused
         exact = self.hub.find_exact_policy(fault) if known else None
-        status = "ranking" if exact is not None else "buffering"
+        status = AdaptationStatus.RANKING if exact is not None else AdaptationStatus.BUFFERING
         logger.info("plant %s: restarting adaptation %d (%s)", self.plant_id, record.id, status)
         scorer = "exact-match" if exact is not None else self.hub.settings.scorer
         self._update_adaptation(adaptation, status=status, scorer=scorer, progress=adaptation.progress())

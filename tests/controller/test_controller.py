@@ -22,6 +22,7 @@ import torch
 from psycopg import sql
 from sqlalchemy.engine import make_url
 
+import service.reuse.identification as identification_module
 from library_store import LibraryStore
 from library_store.migrate import upgrade
 from service import metrics
@@ -171,7 +172,7 @@ def test_a_fault_the_library_knows_reuses_its_policy_without_ranking(
     assert store.get_policy(record.resulting_policy_id).parent_id == library["leak-0"]
 
 
-def test_an_undiagnosed_fault_is_consolidated_under_an_unknown_fault_record(
+def test_an_undiagnosed_fault_is_consolidated_under_the_identified_fault(
     store: LibraryStore, library: dict[str, int], hub_factory
 ) -> None:
     hub = hub_factory(finetune_steps=ROLLOUT)
@@ -182,7 +183,28 @@ def test_an_undiagnosed_fault_is_consolidated_under_an_unknown_fault_record(
     loop.run(101 + ROLLOUT + 10)
     assert hub.flush(timeout=60)
     record = store.get_adaptation(adaptation_id)
-    assert record.status == "completed"
+    assert record.status == "completed" and record.identification["explained"]
+    result = store.get_policy(record.resulting_policy_id)
+    assert result.fault_key == parse_fault(record.identification["fault"]).key == parse_fault(PUMP_1).key
+    assert result.parent_id == record.chosen_policy_id
+
+
+def test_an_unidentified_undiagnosed_fault_is_consolidated_under_an_unknown_fault_record(
+    store: LibraryStore, library: dict[str, int], hub_factory, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def fails(*args: object, **kwargs: object) -> None:
+        raise RuntimeError("no fit")
+
+    monkeypatch.setattr(identification_module, "identify", fails)
+    hub = hub_factory(finetune_steps=ROLLOUT)
+    controller = hub.get(new_plant_id())
+    loop = PlantLoop(controller, seed=3)
+    loop.inject(PUMP_1)
+    adaptation_id = controller.fault_event("undiagnosed", None)
+    loop.run(101 + ROLLOUT + 10)
+    assert hub.flush(timeout=60)
+    record = store.get_adaptation(adaptation_id)
+    assert record.status == "completed" and "error" in record.identification
     result = store.get_policy(record.resulting_policy_id)
     assert result.fault_name == "unknown-undiagnosed" and result.category == "unknown"
     assert result.fault_key not in {fault.key for fault in CATALOGUE}
@@ -416,7 +438,7 @@ def test_nominal_flies_the_deterministic_action_and_buffering_samples(
         obs = torch.as_tensor(levels[:-1])
         taken = torch.as_tensor(np.asarray(buffered[:-1], dtype=np.float32))
         expected_log_probs = policy.policy.get_distribution(obs).log_prob(taken).numpy()
-    np.testing.assert_allclose(adaptation.log_probs, expected_log_probs, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(adaptation.buffer().log_probs, expected_log_probs, rtol=1e-5, atol=1e-6)
 
 
 def test_an_adaptation_interrupted_before_its_first_checkpoint_restarts_from_buffering(

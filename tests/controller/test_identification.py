@@ -109,7 +109,7 @@ def test_the_identified_parameters_replace_the_diagnosis_in_the_reward(
     assert ("valve_stuck", (2,)) in [(kind, tanks) for kind, tanks, _ in _components(identified)]
 
 
-def test_a_diagnosis_the_data_contradict_is_reported_and_ranked_as_an_unknown_fault(
+def test_a_diagnosis_the_data_contradict_is_reported_ranked_and_stored_under_the_identified_fault(
     store: LibraryStore, library: dict[str, int], hub_factory
 ) -> None:
     hub = hub_factory(finetune_steps=ROLLOUT)
@@ -127,8 +127,8 @@ def test_a_diagnosis_the_data_contradict_is_reported_and_ranked_as_an_unknown_fa
     residuals = record.identification["residuals"]
     assert residuals["identified"] < residuals["diagnosis"]
     result = store.get_policy(record.resulting_policy_id)
-    assert result.category == "unknown" and result.fault_key != LEAK_4.key
-    assert result.parent_id == record.chosen_policy_id
+    assert result.fault_key == parse_fault(record.identification["fault"]).key != LEAK_4.key
+    assert result.category == "leaks" and result.parent_id == record.chosen_policy_id
 
 
 def test_an_exact_match_flies_at_once_and_still_buffers_and_identifies(
@@ -180,8 +180,9 @@ def test_an_exact_match_the_data_contradict_is_ranked_on_its_buffer_and_fine_tun
     )
     # the whole budget again for the ranked choice (the matched policy's steps were dropped)
     assert record.progress["steps"] == ROLLOUT and record.progress["updates"] == 1
-    result = store.get_policy(record.resulting_policy_id)
-    assert result.category == "unknown" and result.parent_id == record.chosen_policy_id
+    result = store.get_policy(record.resulting_policy_id)  # under what the data say, not the diagnosis
+    assert result.fault_key == parse_fault(record.identification["fault"]).key != LEAK_0.key
+    assert result.parent_id == record.chosen_policy_id
 
 
 def test_a_failed_identification_is_recorded_and_the_adaptation_ranks_as_before(

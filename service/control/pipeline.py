@@ -1,0 +1,356 @@
+"""The adaptation pipeline: the stages between a fault event and a consolidated policy.
+
+One adaptation goes through these stages; its state is an :class:`~simulator.protocol.AdaptationStatus`
+(:data:`STAGES` lists them in order)::
+
+    BUFFERING    BufferStage       the extant policy flies, sampled; N transitions -> TransitionBuffer
+    IDENTIFYING  IdentifyStage     StageInput -> Identified (the fault's parameters, the verdicts)
+    RANKING      RankStage         StageInput + candidates -> Ranking (every score, the pick)
+    REHEARSING   (issue 13)        fine-tune on the twin, off the live plant
+    GATING       (issue 13)        choose what flies among the rehearsed policy, the rules, the extant
+    ADAPTING     FineTuneStage     the pick's PPO model -> an OnlineFineTuner, for the budget
+    COMPLETED    ConsolidateStage  the fine-tuned policy, stored under the fault the data support
+
+Each stage is a small object with explicit inputs and outputs and no transport: the controller
+(:class:`service.control.plant.PlantController`) drives them from a live stream of measurements, in
+worker threads or, with ``settings.lockstep``, inside the step that completes a stage; the experiments
+drive a lockstep controller on a simulated plant (:mod:`service.experiments.live`, the ``sb3`` engine),
+or execute the same stages many runs at a time as PPO cohorts (:mod:`service.experiments.cohort_runs`,
+the ``cohort`` engine: a faster executor, checked against SB3 update by update, with its own random
+streams). What the report measures is what the service does.
+
+Where the controller and the experiments used to differ, one behaviour holds for both (the service is
+the reference):
+
+- **Plants per run:** one live stream. An experiment's learning run has one plant, like the service; a
+  PPO update trains on ``rollout_steps`` consecutive transitions of it.
+- **Budget:** the buffer's N steps fly the extant policy, then the pick is fine-tuned for
+  ``finetune_steps``: an adaptation spans N + budget steps from the fault event, and the experiments'
+  curves cover the same span (every method, rules and Vanilla included, is measured over it).
+- **Optimiser state:** a new adaptation starts Adam fresh (:func:`fresh_optimizer`): the moments a library
+  policy carries belong to the task it was trained for. A restart that resumes from a checkpoint restores
+  the checkpoint's, since it continues the same fine-tuning.
+- **Random streams:** in lockstep, actions are drawn from the global torch generator by SB3's own
+  operations (the behaviour copy's exact path), seeded :func:`seed_everything` (``seed``) at the event and
+  ``seed + 1`` when fine-tuning starts, so a run is a function of its seed and of nothing that ran before.
+  Outside lockstep each behaviour copy draws from its own numpy generator (same distribution, another
+  stream); the cohort engine draws from per-run numpy streams.
+- **Episode ends:** only the plant's own. The buffer is N consecutive transitions of one stream, its last
+  row not forced to an end; fine-tuning continues from the plant state the buffer left, its first
+  transition marked as an episode start (as SB3 marks the first step of ``learn``).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from service.reuse import identification as fault_identification
+from service.reuse.buffer import TransitionBuffer
+from service.reuse.scorers import Candidate, ScoreResult, get_scorer
+from simulator.plant import PlantParams
+from simulator.protocol import AdaptationStatus
+
+logger = logging.getLogger(__name__)
+
+#: The stages of an adaptation, in the order it goes through them (the bracketed ones of the module
+#: docstring are issue 13's and are skipped until they exist).
+STAGES: tuple[AdaptationStatus, ...] = (
+    AdaptationStatus.BUFFERING,
+    AdaptationStatus.IDENTIFYING,
+    AdaptationStatus.RANKING,
+    AdaptationStatus.REHEARSING,
+    AdaptationStatus.GATING,
+    AdaptationStatus.ADAPTING,
+    AdaptationStatus.COMPLETED,
+)
+
+
+def seed_everything(seed: int) -> None:
+    """Seed Python's, numpy's and torch's global generators (SB3's ``set_random_seed``)."""
+    from stable_baselines3.common.utils import set_random_seed
+
+    set_random_seed(int(seed))
+
+
+@dataclass(frozen=True)
+class StageInput:
+    """What a stage after buffering works on: the buffer, and what is known of the fault.
+
+    ``diagnosis`` is the event's (a :class:`~simulator.faults.Fault`, or None for an unknown fault);
+    ``identification`` is the identify stage's result once it has run (None before, or when it failed).
+    """
+
+    buffer: TransitionBuffer
+    diagnosis: Any = None
+    identification: Any = None
+
+
+class BufferStage:
+    """N consecutive transitions of the extant policy, sampled (the scorers and PPO need their
+    log-probabilities), each with the fuel supplied over its step (identification's second sensor)."""
+
+    def __init__(self, size: int | None = None) -> None:
+        if size is not None and size < 1:
+            raise ValueError(f"the buffer needs at least one transition, got {size}")
+        self.size = size
+        self._rows: dict[str, list[Any]] = {k: [] for k in
+                                            ("levels", "valves", "rewards", "next_levels", "dones",
+                                             "log_probs", "supplied")}
+
+    def __len__(self) -> int:
+        return len(self._rows["rewards"])
+
+    @property
+    def full(self) -> bool:
+        """Whether ``size`` transitions are kept (never, without a size: the caller decides)."""
+        return self.size is not None and len(self) >= self.size
+
+    def add(
+        self, levels: np.ndarray, valves: np.ndarray, reward: float, next_levels: np.ndarray, done: bool,
+        log_prob: float, supplied: float,
+    ) -> bool:
+        """Keep one transition (levels as measured); True once the buffer is full."""
+        rows = self._rows
+        rows["levels"].append(np.asarray(levels, dtype=np.float64))
+        rows["valves"].append(np.asarray(valves, dtype=np.float64))
+        rows["rewards"].append(float(reward))
+        rows["next_levels"].append(np.asarray(next_levels, dtype=np.float64))
+        rows["dones"].append(float(done))
+        rows["log_probs"].append(float(log_prob))
+        rows["supplied"].append(float(supplied))
+        return self.full
+
+    def buffer(self) -> TransitionBuffer:
+        """The transitions kept so far, as the scorers and identification take them."""
+        rows = self._rows
+        return TransitionBuffer.from_arrays(
+            rows["levels"], rows["valves"], rows["rewards"], rows["next_levels"], rows["dones"],
+            rows["log_probs"], supplied=rows["supplied"],
+        )
+
+
+def plain_json(value: Any) -> Any:
+    """``value`` as JSON both databases take: numpy scalars and arrays as numbers and lists, tuples as
+    lists, non-finite floats as None (PostgreSQL's JSON has no NaN)."""
+    if isinstance(value, dict):
+        return {str(k): plain_json(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [plain_json(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return plain_json(value.tolist())
+    if isinstance(value, np.bool_ | bool):
+        return bool(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, float | np.floating):
+        return float(value) if np.isfinite(value) else None
+    return value
+
+
+def identification_record(result: Any) -> dict[str, Any]:
+    """The adaptation's ``identification`` from a ``service.reuse.identification.Identification``: its own
+    JSON record, with the identified fault in the form the fault routes take and the verdicts as booleans
+    (``diagnosis_agrees`` None when there was no diagnosis)."""
+    record = plain_json(dict(result.to_dict()))
+    record["fault"] = plain_json(result.fault.to_dict())
+    record["explained"] = bool(result.explained)
+    agrees = result.diagnosis_agrees
+    record["diagnosis_agrees"] = None if agrees is None else bool(agrees)
+    record["unidentified"] = plain_json(list(result.unidentified))
+    record["residuals"] = plain_json(dict(result.residuals))
+    record.pop("error", None)
+    if "wall_s" in record:  # the fit's own time; ``wall_s`` becomes what the adaptation waited
+        record["fit_wall_s"] = record.pop("wall_s")
+    return record
+
+
+@dataclass
+class Identified:
+    """The identify stage's output.
+
+    ``record`` is the adaptation's ``identification`` JSON (or ``{"error": ...}`` when the fit failed);
+    ``reward_params`` are the parameters the reward uses from now on (the identified fault's when the
+    family explains the data, else None: keep the diagnosis's); ``diagnosis_rejected`` says the data
+    contradict the diagnosis (the adaptation goes on as for an unknown fault).
+    """
+
+    record: dict[str, Any]
+    result: Any = None
+    reward_params: PlantParams | None = None
+    diagnosis_rejected: bool = False
+
+    @property
+    def fault(self) -> Any:
+        """The identified fault (a :class:`~simulator.faults.Fault`) when the family explains the data, else
+        None; from the record when the result itself is gone (an adaptation resumed after a restart)."""
+        if not self.record.get("explained"):
+            return None
+        if self.result is not None:
+            return self.result.fault
+        from simulator.faults import parse_fault
+
+        described = self.record.get("fault")
+        return parse_fault(described) if described else None
+
+
+class IdentifyStage:
+    """Fit the fault family's parameters to the buffer (:func:`service.reuse.identification.identify`).
+
+    Never raises: a failed fit is recorded as ``{"error": ...}`` and the adaptation goes on without it.
+    """
+
+    def __init__(self, sensor_noise: float = 0.0, seed: int = 0) -> None:
+        self.settings = fault_identification.IdentificationSettings(sensor_noise=sensor_noise)
+        self.sensor_noise = float(sensor_noise)
+        self.seed = int(seed)
+
+    def run(self, inputs: StageInput) -> Identified:
+        started = time.perf_counter()
+        out = Identified(record={})
+        try:
+            result = fault_identification.identify(inputs.buffer, inputs.diagnosis, self.settings,
+                                                   seed=self.seed)
+            out.result = result
+            out.record = identification_record(result)
+            if out.record["explained"]:
+                out.reward_params = result.fault.apply()
+            out.diagnosis_rejected = inputs.diagnosis is not None and out.record["diagnosis_agrees"] is False
+        except Exception as exc:  # noqa: BLE001 - the adaptation goes on without it
+            logger.exception("identification failed")
+            out.record = {"error": f"{type(exc).__name__}: {exc}"}
+        if out.reward_params is not None:
+            source = "identified"
+        else:
+            source = "diagnosis" if inputs.diagnosis is not None else "nominal"
+        out.record.update(
+            reward_params=source, sensor_noise=self.sensor_noise, buffer_steps=len(inputs.buffer),
+            wall_s=round(time.perf_counter() - started, 6),
+        )
+        return out
+
+
+@dataclass
+class Ranking:
+    """The rank stage's output: every candidate's score (the adaptation's ``scores``) and the pick."""
+
+    candidates: list[Candidate]
+    result: ScoreResult | None
+    chosen: Candidate
+    scorer: str
+    records: list[dict[str, Any]] = field(default_factory=list)
+
+
+class RankStage:
+    """Score the candidates on the buffer with a registered scorer and pick the best.
+
+    ``pick`` names a candidate to take whatever the scores (the experiments fine-tune every candidate of
+    a trial, one run each; the scores are still computed and recorded); None takes the best score.
+    """
+
+    def __init__(self, scorer: str, pick: str | None = None) -> None:
+        self.scorer = scorer
+        self.pick = pick
+
+    def run(self, inputs: StageInput, candidates: Sequence[Candidate]) -> Ranking:
+        if not candidates:
+            raise RuntimeError("no policy to adapt: the library is empty and the plant has no active policy")
+        candidates = list(candidates)
+        scorer = get_scorer(self.scorer)
+        result = scorer.score(candidates, inputs.buffer)
+        records = [
+            {"policy_id": c.policy_id, "name": c.name, "score": float(s)}
+            for c, s in zip(candidates, result.scores, strict=True)
+        ]
+        chosen = candidates[result.best_index()]
+        if self.pick is not None:
+            named = [c for c in candidates if c.name == self.pick]
+            if not named:
+                raise ValueError(f"the pick {self.pick!r} is not a candidate: {[c.name for c in candidates]}")
+            chosen = named[0]
+        return Ranking(candidates, result, chosen, scorer.name, records)
+
+
+def fresh_optimizer(model: Any) -> None:
+    """Replace ``model``'s optimiser by a new one of the same class and settings (zero moments)."""
+    policy = model.policy
+    policy.optimizer = policy.optimizer_class(
+        policy.parameters(), lr=model.lr_schedule(1.0), **policy.optimizer_kwargs
+    )
+
+
+class FineTuneStage:
+    """The pick's PPO model, prepared for online fine-tuning for the rest of the budget.
+
+    :param budget: fine-tuning steps of an adaptation (after the buffer)
+    :param rollout_steps: transitions per PPO update (one stream: the configuration's rollout size)
+    :param lockstep: updates run in the calling thread (reproducible; see the module docstring)
+    """
+
+    def __init__(self, budget: int, rollout_steps: int, lockstep: bool) -> None:
+        self.budget = int(budget)
+        self.rollout_steps = int(rollout_steps)
+        self.lockstep = bool(lockstep)
+
+    def tuner(
+        self, model: Any, *, steps_done: int = 0, resumed: bool = False, seed: int | None = None,
+        **options: Any,
+    ) -> Any:
+        """An :class:`~service.rl.online.OnlineFineTuner` of ``model`` for ``budget - steps_done`` steps.
+
+        A new adaptation (``resumed`` False) starts Adam fresh; a resumed one keeps the checkpoint's. In
+        lockstep with a ``seed``, the global generators are seeded ``seed + 1`` first. ``options`` go to
+        the tuner (``on_update``, ``plant_id``, ``policy_id``, ``learner``, ``archive_every``, ...).
+        """
+        from service.rl.online import OnlineFineTuner
+
+        if not resumed:
+            fresh_optimizer(model)
+        if self.lockstep and seed is not None:
+            seed_everything(seed + 1)
+        return OnlineFineTuner(
+            model, lockstep=self.lockstep, total_timesteps=max(self.budget - steps_done, 1),
+            n_steps=self.rollout_steps, **options,
+        )
+
+
+@dataclass(frozen=True)
+class Consolidation:
+    """What the consolidate stage stores: the fine-tuned policy's archive, its name and fault, its parent
+    (the pick), and the fine-tuning figures recorded with it."""
+
+    content: bytes
+    name: str
+    fault: Any
+    parent_id: int | None
+    training: dict[str, Any]
+
+
+class ConsolidateStage:
+    """The fine-tuned policy of an adaptation, under the fault the data support.
+
+    The fault is the diagnosis when the data do not contradict it (its key is what the next exact match
+    looks up); else the identified fault when the family explains the data; else the event's own unknown
+    fault, so an unexplained fault's policy is never taken for another fault's exact match.
+    """
+
+    @staticmethod
+    def fault(diagnosis: Any, identified: Identified | None, unknown: Any) -> Any:
+        rejected = identified is not None and identified.diagnosis_rejected
+        if diagnosis is not None and not rejected:
+            return diagnosis
+        fault = identified.fault if identified is not None else None
+        if fault is not None and fault.components:
+            return fault
+        return unknown
+
+    @staticmethod
+    def run(tuner: Any, *, name: str, fault: Any, parent_id: int | None, training: dict[str, Any]
+            ) -> Consolidation:
+        tuner.wait_idle()
+        return Consolidation(tuner.model_bytes(), name, fault, parent_id, dict(training))
