@@ -32,13 +32,20 @@ is above zero -- so a plain descent from the nominal point gets stuck):
    grid around the estimate (and the coarse grid) with the others fixed, under a spike-and-slab prior
    (1/2 on the nominal value, where the prediction jumps; 1/2 uniform over the range); samples are
    drawn from these independently (correlations between parameters are ignored: an approximation).
-5. **Explained verdict.** The noise floor is the RMS residual the *fitted* model itself gives on a
-   synthetic buffer: the fitted plant replayed from each episode's first measured state with the
-   recorded valves, plus seeded sensor noise of the set level. The data is explained when its RMS
-   level residual is within ``explain_margin`` of that floor (plus ``explain_atol``).
+5. **Explained verdict.** The noise floor is the RMS residual the *fitted* model itself gives on
+   synthetic buffers: the fitted plant replayed from each episode's first measured state with the
+   recorded valves, plus seeded sensor noise of the set level (``floor_replays`` replays, mean square).
+   The data is explained when its RMS level residual (raw, not whitened: whitening would absorb a
+   sensor's offset) is within ``explain_margin`` of that floor (plus ``explain_atol``). The margin is
+   set from bench_identify: the in-family ratio reached 1.05 over 30 random faults at 2 mm.
 
-The chi-square uses ``2 sigma^2 + floor^2`` per level residual (the window's start and end are both
-measured) and divides by the mean number of windows a transition appears in.
+The chi-square accounts for the noise on each window's measured start (errors in variables): the
+residuals of one window and tank share the start's error, so they are whitened by removing a share of
+their sum (generalised least squares for covariance ``sigma^2 (I + 1 1^T)``), which leaves ``sigma^2 +
+floor^2`` per residual; it divides by the mean number of windows a transition appears in. With noise, a
+level read within 3 sigma of empty or full is left out (the sensor clips there). The start's error is
+taken to carry through a window unchanged, exact for a tank outside the conduit and an approximation
+inside it (which is why longer windows do not help: 40 steps made stuck-valve sizes worse).
 """
 
 from __future__ import annotations
@@ -111,6 +118,7 @@ class IdentificationSettings:
         scan grid is unidentified
     :param explain_margin: relative excess of the RMS residual over the noise floor still explained
     :param explain_atol: absolute excess (m) still explained (covers rounding at zero noise)
+    :param floor_replays: seeded noisy replays of the fitted plant averaged into the noise floor
     :param residual_floor: smallest residual scale (m) of the chi-square (keeps zero noise finite)
     :param refine_iterations: Levenberg-Marquardt iterations of the final refinement (a third of them
         for the refinements inside the search)
@@ -125,9 +133,10 @@ class IdentificationSettings:
     significance: float = 36.0
     max_parameters: int = 8
     unidentified_share: float = 0.5
-    explain_margin: float = 0.07
+    explain_margin: float = 0.06
     explain_atol: float = 1e-6
     residual_floor: float = 1e-6
+    floor_replays: int = 4
     refine_iterations: int = 25
     screen_stride: int = 20
     tries: int = 3
@@ -135,8 +144,8 @@ class IdentificationSettings:
     def __post_init__(self) -> None:
         if self.sensor_noise < 0 or not np.isfinite(self.sensor_noise):
             raise ValueError(f"sensor_noise must be a finite number >= 0, got {self.sensor_noise}")
-        if self.window < 1 or self.stride < 1 or self.posterior_samples < 1:
-            raise ValueError("window, stride and posterior_samples must be >= 1")
+        if min(self.window, self.stride, self.posterior_samples, self.floor_replays) < 1:
+            raise ValueError("window, stride, posterior_samples and floor_replays must be >= 1")
 
 
 @dataclass(frozen=True)
@@ -296,6 +305,7 @@ class _Windows:
     target_levels: np.ndarray  # (k, M, 6)
     target_supplied: np.ndarray  # (k, M), 0 where unknown
     level_mask: np.ndarray  # (k, M) window step holds a transition
+    level_valid: np.ndarray  # (k, M, 6) ... and its measured level is off the sensor's clipped ends
     supply_mask: np.ndarray  # (k, M) ... and its supply is known
     overlap: float  # mean number of windows per transition
 
@@ -308,7 +318,13 @@ class _Windows:
         return self.valves.shape[0]
 
 
-def _windows(buffer: TransitionBuffer, window: int, stride: int) -> _Windows:
+def _windows(buffer: TransitionBuffer, window: int, stride: int, sigma: float = 0.0) -> _Windows:
+    """Windows of ``window`` steps every ``stride`` steps of each episode.
+
+    With sensor noise ``sigma`` a level read within 3 sigma of 0 or H is left out of the fit: the
+    sensor clips there, so its error is not the zero-mean noise the chi-square assumes (a spurious weak
+    pump could otherwise be fitted to the readings of an empty tank).
+    """
     starts, lengths = [], []
     for a, b in segments(buffer):
         for s in range(a, b, stride):
@@ -328,7 +344,13 @@ def _windows(buffer: TransitionBuffer, window: int, stride: int) -> _Windows:
     supply_mask = mask & np.isfinite(supplied)
     supplied = np.where(supply_mask, supplied, 0.0)
     overlap = float(mask.sum()) / max(len(buffer), 1)
-    return _Windows(buffer.levels[starts].copy(), valves, target, supplied, mask, supply_mask, overlap)
+    valid = np.repeat(mask[:, :, None], N_TANKS, axis=2)
+    if sigma > 0:
+        margin = 3.0 * sigma
+        valid &= (target > margin) & (target < NOMINAL_PARAMS.height[None, None, :] - margin)
+    return _Windows(
+        buffer.levels[starts].copy(), valves, target, supplied, mask, valid, supply_mask, overlap
+    )
 
 
 def _batch_params(thetas: np.ndarray, repeat: int) -> BatchParams:
@@ -357,15 +379,24 @@ class _Predictor:
 
     def __init__(self, windows: _Windows, sigma: float, floor: float) -> None:
         self.w = windows
-        self.variance = 2.0 * sigma**2 + floor**2
+        # each window's measured start carries its own sensor noise, shared by all its predictions: the
+        # level residuals of one window and tank have covariance sigma^2 (I + 1 1^T); whitening by
+        # (I - a 1 1^T), a = (1 - 1 / sqrt(k + 1)) / k, makes them independent with variance sigma^2
+        # (the start's error is taken to carry through unchanged: exact for a tank outside the conduit)
+        self.variance = sigma**2 + floor**2
+        steps = windows.level_valid.sum(axis=0).astype(np.float64)  # (M, 6)
+        self._offset_weight = np.where(
+            steps > 0, (1.0 - 1.0 / np.sqrt(steps + 1.0)) / np.maximum(steps, 1.0), 0.0
+        )
         self.evaluations = 0
         #: observations per transition-scale chi-square (its expected value at the truth)
         self.observations = float(
-            (windows.level_mask.sum() * N_TANKS + windows.supply_mask.sum()) / windows.overlap
+            (windows.level_valid.sum() + windows.supply_mask.sum()) / windows.overlap
         )
 
-    def residuals(self, thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Level residuals (C, k, M, 6) and supply residuals (C, k, M), zero where masked."""
+    def residuals(self, thetas: np.ndarray, whiten: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """Level residuals (C, k, M, 6), whitened for the start's noise unless ``whiten`` is False, and
+        supply residuals (C, k, M); zero where masked."""
         w = self.w
         thetas = np.atleast_2d(np.clip(thetas, LOWER, UPPER))
         c, m = thetas.shape[0], w.m
@@ -376,8 +407,11 @@ class _Predictor:
         for j in range(w.k):
             out = step_batch(x, np.tile(w.valves[j], (c, 1)), params)
             x = out.levels
-            level_res[:, j] = (x.reshape(c, m, N_TANKS) - w.target_levels[j]) * w.level_mask[j][:, None]
+            level_res[:, j] = (x.reshape(c, m, N_TANKS) - w.target_levels[j]) * w.level_valid[j]
             supply_res[:, j] = (out.supplied.reshape(c, m) - w.target_supplied[j]) * w.supply_mask[j]
+        if whiten:
+            offset = level_res.sum(axis=1) * self._offset_weight[None]  # (C, M, 6)
+            level_res -= offset[:, None] * w.level_valid[None]
         self.evaluations += c
         return level_res, supply_res
 
@@ -395,9 +429,10 @@ class _Predictor:
         return flat / np.sqrt(self.variance * self.w.overlap)
 
     def level_rms(self, theta: np.ndarray) -> float:
-        """RMS level residual (m) of one candidate over all window steps."""
-        level_res, _ = self.residuals(theta[None])
-        count = self.w.level_mask.sum() * N_TANKS
+        """RMS level residual (m) of one candidate's multi-step prediction over all window steps (not
+        whitened: a sensor's offset shows in the raw residuals, while whitening absorbs it)."""
+        level_res, _ = self.residuals(theta[None], whiten=False)
+        count = self.w.level_valid.sum()
         return float(np.sqrt((level_res**2).sum() / max(count, 1)))
 
 
@@ -732,10 +767,10 @@ def identify(
     if diagnosis is not None:
         diagnosis = parse_fault(diagnosis)
     sigma_noise = settings.sensor_noise
-    windows = _windows(buffer, settings.window, settings.stride)
+    windows = _windows(buffer, settings.window, settings.stride, sigma_noise)
     pred = _Predictor(windows, sigma_noise, settings.residual_floor)
     screen = _Predictor(
-        _windows(buffer, settings.window, max(settings.screen_stride, settings.stride)),
+        _windows(buffer, settings.window, max(settings.screen_stride, settings.stride), sigma_noise),
         sigma_noise,
         settings.residual_floor,
     )
@@ -792,9 +827,15 @@ def identify(
     noise_floor = 0.0
     noise_estimate = None
     if sigma_noise > 0:
-        synthetic = _synthetic_buffer(buffer, theta, sigma_noise, seed)
-        synthetic_pred = _Predictor(_windows(synthetic, settings.window, settings.stride), sigma_noise, 0.0)
-        noise_floor = synthetic_pred.level_rms(theta)
+        # the mean square over a few seeded replays: one replay's own scatter would widen the margin
+        floors = []
+        for replay in range(settings.floor_replays):
+            synthetic = _synthetic_buffer(buffer, theta, sigma_noise, seed * settings.floor_replays + replay)
+            synthetic_pred = _Predictor(
+                _windows(synthetic, settings.window, settings.stride, sigma_noise), sigma_noise, 0.0
+            )
+            floors.append(synthetic_pred.level_rms(theta) ** 2)
+        noise_floor = float(np.sqrt(np.mean(floors)))
         if noise_floor > 0:
             noise_estimate = sigma_noise * rms_identified / noise_floor
     explained = rms_identified <= noise_floor * (1.0 + settings.explain_margin) + settings.explain_atol
