@@ -564,6 +564,7 @@ class PlantRunner:
         period = NOMINAL_PARAMS.dt / pace if pace > 0 else 0.0
         started = time.monotonic()
         step = 0
+        known = False  # the controller has answered a step of this plant
         limit = scenario.step_limit
         mode = "nominal"
         self.log.info(
@@ -595,7 +596,9 @@ class PlantRunner:
                     )
             if t == 0:
                 episode_start_fault = active_fault is not None
-            if self._pending:
+            if self._pending and known:
+                # (only once the controller has answered a step: before that it does not know the plant,
+                # and a fault event naming it would be refused; a diagnosis due earlier waits for it)
                 before = len(self.result.diagnosis_steps)
                 self._deliver_diagnoses(step)
                 diagnosed = diagnosed or len(self.result.diagnosis_steps) > before
@@ -608,6 +611,7 @@ class PlantRunner:
                 self.result.fallback_steps += 1
                 episode_fallbacks += 1
             else:
+                known = True
                 valves = tuple(int(v) for v in answer["valves"])
                 policy_id = answer.get("policy_id")
                 mode = str(answer.get("mode", "nominal"))

@@ -53,7 +53,7 @@ TrainMissingOpt = Annotated[
 ]
 PlantsOpt = Annotated[
     int,
-    typer.Option("--plants", min=0, help="Plants learning in parallel (0: the PPO configuration's n_envs)."),
+    typer.Option("--plants", min=0, max=1, help="Kept for old command lines: one plant per run (0 or 1)."),
 ]
 HorizonOpt = Annotated[int, typer.Option("--mpc-horizon", min=1, help="MPC look-ahead in steps.")]
 EngineOpt = Annotated[

@@ -270,6 +270,11 @@ class PlantController:
                 "steps": self.steps,
             }
 
+    def buffered(self) -> TransitionBuffer | None:
+        """The transitions the current (or last running) adaptation buffered after its event, if any."""
+        adaptation = self._adaptation
+        return adaptation.buffer() if adaptation is not None else None
+
     # ------------------------------------------------------------------------------------ stepping
     def step(self, req: StepRequest) -> StepReply:
         """Answer one measurement with a valve command (see the module docstring for the protocol)."""

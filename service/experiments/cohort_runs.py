@@ -8,17 +8,20 @@ the full protocol fits one machine. Each run's result has exactly the fields and
 run's randomness comes from its own seed only, so a result does not depend on which runs shared its
 cohort (up to float rounding of batched products) and the cache stays valid across cohort sizes.
 
-Per run (target fault f, seed s):
+Per run (target fault f, seed s), the stages of :mod:`service.control.pipeline` on one plant:
 
-- the plants are ``n_envs`` plants with f, plant i seeded ``s + i`` (as ``FuelTanksVecEnv``);
-- ``buffer`` / ``finetune``: first the extant policy controls the plants for the buffer's steps,
-  valves sampled from the run's own buffer stream (seeded by s alone), its actor evaluated run by run
-  so the buffer is the same bits in the ``buffer`` run and in every ``finetune`` run of (f, s); then
-  (finetune) the candidate's weights learn, with a fresh optimiser, from the plant states the buffer
-  left, for the rest of the budget;
-- ``vanilla``: the extant policy's weights learn from fault onset for the whole budget;
+- the plant has f, seeded s (as ``FuelTanksVecEnv``);
+- ``buffer`` / ``finetune`` / ``vanilla``: first the extant policy controls the plant for the buffer's
+  steps, valves sampled from the run's own buffer stream (seeded by s alone), its actor evaluated run by
+  run so the buffer is the same bits in the ``buffer`` run and in every learning run of (f, s); then the
+  candidate's weights (the extant policy's, for ``vanilla``) learn, with a fresh optimiser, from the
+  plant state the buffer left, for the budget;
 - ``scratch``: a fresh policy (the configuration's initialisation, valves closed by default) learns
-  for the whole budget.
+  from the fault event for the span (buffer + budget).
+
+What differs from the ``sb3`` engine (the controller itself): the random streams (per-run numpy streams
+here, the global torch generator there), and the reward PPO learns from (the plant's true reward here;
+the controller's, with the identified fault's parameters once identification explains the data).
 """
 
 from __future__ import annotations
@@ -90,15 +93,24 @@ class _Recorder:
 
 def _buffer_phase(cohort: PPOCohort, extant: Mapping[str, torch.Tensor], steps: int, recorder: _Recorder
                   ) -> list[dict[str, np.ndarray]]:
-    """The extant policy samples the valves of every run's plants for ``steps`` environment steps.
+    """The extant policy samples the valves of every run's plant for ``steps`` steps.
 
-    Returns each run's transitions ordered plant by plant, the last row of each plant's segment flagged
-    as an end (as :func:`service.experiments.fmatrix._buffer_phase` stores them).
+    Before them, the plant takes one step under the extant policy's deterministic action, unrecorded (the
+    controller answers a plant's first step before any fault event can name it:
+    :mod:`service.experiments.live`).
+
+    Returns each run's transitions in step order, with the plant's own episode ends only (no forced end
+    at the buffer's last row, as the controller buffers them) and the fuel supplied over each step.
     """
     R, E = cohort.n_runs, cohort.n_envs
     streams = [random_stream(run.seed, _BUFFER_STREAM) for run in cohort.runs]
     cohort.reset()
-    keys = ("levels", "valves", "rewards", "next_levels", "dones", "log_probs")
+    with torch.no_grad():  # the plant's first step, before the event: the extant's deterministic action
+        levels, _ = cohort.state()
+        by_run = torch.as_tensor(levels.reshape(R, E, N_VALVES), dtype=torch.float32)
+        logits = torch.stack([_actor_logits(extant, by_run[r]) for r in range(R)])
+        cohort.step_plants((logits > 0).numpy().astype(np.float32))
+    keys = ("levels", "valves", "rewards", "next_levels", "dones", "log_probs", "supplied")
     rows: dict[str, list[np.ndarray]] = {k: [] for k in keys}
     with torch.no_grad():
         for _ in range(steps // E):
@@ -120,8 +132,8 @@ def _buffer_phase(cohort: PPOCohort, extant: Mapping[str, torch.Tensor], steps: 
             rows["next_levels"].append(after)
             rows["dones"].append((out["terminated"] | out["truncated"]).astype(np.float64))
             rows["log_probs"].append(log_prob.reshape(R * E).astype(np.float64))
+            rows["supplied"].append(np.asarray(out["supplied"], dtype=np.float64))
     stacked = {k: np.stack(v, axis=1) for k, v in rows.items()}  # (R*E, T, ...)
-    stacked["dones"][:, -1] = 1.0
     buffers = []
     for r in range(R):
         plants = slice(r * E, (r + 1) * E)
@@ -153,8 +165,8 @@ def execute_cohort(runs: Sequence[Run], config: ExperimentConfig, policies: Mapp
     cohort = PPOCohort(members, n_envs=config.plants)
     recorder = _Recorder()
     results: list[dict[str, np.ndarray]] = [{} for _ in runs]
-    length = config.budget
-    if kind in ("buffer", "finetune"):
+    length = config.span
+    if kind in ("buffer", "finetune", "vanilla"):
         buffers = _buffer_phase(cohort, extant, config.buffer_steps, recorder)
         if kind == "buffer":
             length = config.buffer_steps
@@ -162,10 +174,10 @@ def execute_cohort(runs: Sequence[Run], config: ExperimentConfig, policies: Mapp
                 result.update(buffer)
         else:
             cohort.reset(cohort.state())
-            cohort.learn(config.budget - config.buffer_steps, on_step=recorder)
+            cohort.learn(config.budget, on_step=recorder)
     else:
         cohort.reset()
-        cohort.learn(config.budget, on_step=recorder)
+        cohort.learn(length, on_step=recorder)
     seconds = (time.perf_counter() - started) / len(runs)
     for r, result in enumerate(results):
         result.update(recorder.arrays(r, cohort.n_envs, length))

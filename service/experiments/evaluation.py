@@ -28,7 +28,7 @@ import numpy as np
 
 import service.experiments.metrics as metrics
 from service.experiments.fmatrix import COMPONENTS, Run
-from service.experiments.protocol import Trial
+from service.experiments.protocol import EXTANT, Trial
 
 RULE_METHODS = {"closed": "Closed", "random": "Random", "mpc": "MPC"}
 
@@ -125,7 +125,7 @@ def evaluate_unit(
     aucs = [candidate_auc[n] for n in names]
     oracle_index = int(np.argmax(aucs))
 
-    vanilla_run = results[Run("vanilla", "nominal", target, seed)]
+    vanilla_run = candidate_runs[EXTANT]  # the pipeline with the extant policy picked: no reuse
     chosen: dict[str, Mapping[str, np.ndarray]] = {"Vanilla": vanilla_run}
     for scorer, (index, _) in picks.items():
         chosen[ours(scorer)] = candidate_runs[names[index]]
@@ -180,7 +180,6 @@ def runs_for(trials: Sequence[Trial], seeds: Sequence[int]) -> list[Run]:
         for seed in seeds:
             t = trial.target
             wanted[Run("buffer", "nominal", t, seed)] = None
-            wanted[Run("vanilla", "nominal", t, seed)] = None
             wanted[Run("scratch", "random-init", t, seed)] = None
             for rule in RULE_METHODS:
                 wanted[Run("rule", rule, t, seed)] = None

@@ -1,24 +1,23 @@
-"""The F-matrix: every fine-tuning run the tables need, run once, cached on disk, looked up after.
+"""The F-matrix: every run the tables need, run once, cached on disk, looked up after.
 
 A *run* is one :class:`Run` (what starts, on which target fault, with which seed); its result is a set
-of per-step curves over the whole budget from fault onset (total reward, each reward component, and
-the episode ends), or, for zero-shot runs, the episode returns. Kinds of run:
+of per-step curves over :attr:`ExperimentConfig.span` steps from the fault event (total reward, each
+reward component, and the episode ends), or, for zero-shot runs, the episode returns. Every learning
+run is the adaptation pipeline of the service (:mod:`service.control.pipeline`) on one plant:
 
-- ``buffer``: the extant policy on the faulty plant for N steps; the transitions the scorers rank on.
-- ``finetune``: the buffer's N steps (the same steps, replayed from the same seed), then candidate
-  ``start`` fine-tuned with PPO for the rest of the budget from the plant state the buffer left. This
-  is what the controller does after picking ``start``: the buffer's steps count in the budget.
-- ``vanilla``: the extant policy fine-tuned from fault onset for the whole budget (no buffer, no
-  choice: the paper's Vanilla).
-- ``scratch``: a randomly initialised policy trained from fault onset for the whole budget.
-- ``rule``: a non-learning controller (``closed``, ``random``, ``mpc``) for the whole budget.
+- ``buffer``: the extant policy, sampled, for the buffer's N steps; the transitions the scorers rank on.
+- ``finetune``: the same N steps, then candidate ``start`` fine-tuned online for the budget from the
+  plant state the buffer left: what the controller does when its ranking picks ``start``.
+- ``vanilla``: the same with the extant policy picked (the paper's Vanilla: no reuse).
+- ``scratch``: a randomly initialised policy trained from the fault event for the span.
+- ``rule``: a non-learning controller (``closed``, ``random``, ``mpc``) for the span.
 - ``zero-shot``: a candidate, deterministic, unchanged, for a few episodes: J0[l, f].
 
-Pairing: a seed fixes the plant's resets (the environment is seeded with it) and the PPO randomness
-(``make_ppo(env, seed)``), so every method meets the same initial levels in the same order.
-
-Every fine-tuning uses :data:`service.rl.training.PPO_CONFIG` through ``make_ppo``; a candidate's
-weights are copied into a fresh model, so the optimiser state starts fresh for every candidate.
+Engines: ``sb3`` computes ``buffer``, ``finetune`` and ``vanilla`` with the lockstep controller itself
+(:mod:`service.experiments.live`) and ``scratch`` with SB3's ``learn()``; ``cohort`` computes the
+learning runs many at a time (:mod:`service.experiments.cohort_runs`). Pairing: a seed fixes the plant's
+resets and the learning's random streams, so every method meets the same initial levels in the same
+order.
 
 Cache: one ``.npz`` per run under ``<out>/cache/``, named by the run and a hash of everything that
 determines its result (budget, buffer size, PPO configuration, the sha256 of the starting and the
@@ -189,71 +188,11 @@ def _recorder(curves: _Curves) -> Any:
     return CurveRecorder()
 
 
-def _buffer_phase(model: Any, extant: Any, steps: int, seed: int, curves: _Curves) -> tuple[dict, Any]:
-    """The extant policy controls the faulty plants for ``steps`` environment steps (sampled, seeded).
-
-    Steps go through ``model.env`` (the PPO's own wrapped environment), so fine-tuning can continue
-    from exactly the plant states the buffer left. The transitions are ordered plant by plant; the
-    last row of each plant's segment is flagged as an end (the buffer stops there), so the buffer's
-    discounted returns never run from one plant into the next.
-    """
-    import torch
-
-    env = model.env
-    n = env.num_envs
-    torch.manual_seed(seed)
-    policy = extant.policy
-    obs = env.reset()
-    dones = np.zeros(n, dtype=bool)
-    keys = ("levels", "valves", "rewards", "next_levels", "dones", "log_probs")
-    per_plant: list[dict[str, list]] = [{k: [] for k in keys} for _ in range(n)]
-    for _ in range(steps // n):
-        obs_t = torch.as_tensor(np.asarray(obs, dtype=np.float32))
-        with torch.no_grad():
-            dist = policy.get_distribution(obs_t)
-            action = dist.sample()
-            log_prob = dist.log_prob(action).reshape(n).cpu().numpy()
-        valves = action.cpu().numpy().astype(np.int8).reshape(n, 6)
-        next_obs, _, dones, infos = env.step(valves)
-        curves.record(dones)
-        rewards = curves.reward[-1]
-        for i in range(n):
-            after = infos[i]["terminal_observation"] if dones[i] else next_obs[i]
-            rows = per_plant[i]
-            rows["levels"].append(np.asarray(obs[i], dtype=np.float64))
-            rows["valves"].append(valves[i].astype(np.float64))
-            rows["rewards"].append(float(rewards[i]))
-            rows["next_levels"].append(np.asarray(after, dtype=np.float64))
-            rows["dones"].append(float(dones[i]))
-            rows["log_probs"].append(float(log_prob[i]))
-        obs = next_obs
-    for rows in per_plant:
-        if rows["dones"]:
-            rows["dones"][-1] = 1.0
-    buffer = {
-        f"buffer_{key}": np.concatenate([np.asarray(rows[key], dtype=np.float64) for rows in per_plant])
-        for key in per_plant[0]
-    }
-    return buffer, (obs, np.asarray(dones, dtype=bool))
-
-
-def _continue_learning(model: Any, steps: int, curves: _Curves, state: Any) -> None:
-    """PPO learn() for ``steps`` environment steps from the plant states ``state`` = (obs, dones)."""
-    obs, dones = state
-    model._last_obs = obs
-    model._last_episode_starts = dones
-    model.num_timesteps = 0
-    model.learn(total_timesteps=steps, callback=_recorder(curves), reset_num_timesteps=False)
-
-
-def _fresh_model(env: Any, seed: int, weights_from: bytes | None) -> Any:
-    """A PPO with the one configuration on ``env``; the starting policy's weights copied in."""
+def _scratch_model(env: Any, seed: int) -> Any:
+    """A PPO of the one configuration, freshly initialised, on ``env``."""
     from service.rl.training import make_ppo
 
-    model = make_ppo(env, seed=seed)
-    if weights_from is not None:
-        model.policy.load_state_dict(load_model(weights_from).policy.state_dict())
-    return model
+    return make_ppo(env, seed=seed)
 
 
 def _rule(rule: str, target: str, config: ExperimentConfig, seed: int) -> Any:
@@ -280,27 +219,23 @@ def execute_run(run: Run, config: ExperimentConfig, policies: Mapping[str, bytes
         out["returns"] = np.asarray(evaluation["returns"], dtype=np.float64)
         out["seconds"] = np.array(time.perf_counter() - started)
         return out
+    if run.kind in ("buffer", "finetune", "vanilla"):
+        from service.experiments.live import execute_live
+
+        out.update(execute_live(run, config, policies))
+        out["seconds"] = np.array(time.perf_counter() - started)
+        return out
     n_envs = config.plants
     env = _make_env(run.target, run.seed, n_envs)
     curves = _Curves(env)
-    length = config.budget
-    if run.kind in ("buffer", "finetune"):
-        weights = policies[run.start] if run.kind == "finetune" else None
-        model = _fresh_model(env, run.seed, weights)
-        extant = load_model(policies[EXTANT])
-        buffer, state = _buffer_phase(model, extant, config.buffer_steps, run.seed, curves)
-        if run.kind == "buffer":
-            out.update(buffer)
-            length = config.buffer_steps
-        else:
-            _continue_learning(model, config.budget - config.buffer_steps, curves, state)
-    elif run.kind in ("vanilla", "scratch"):
-        model = _fresh_model(env, run.seed, policies[EXTANT] if run.kind == "vanilla" else None)
-        model.learn(total_timesteps=config.budget, callback=_recorder(curves))
+    length = config.span
+    if run.kind == "scratch":
+        model = _scratch_model(env, run.seed)
+        model.learn(total_timesteps=length, callback=_recorder(curves))
     else:  # rule
         controller = _rule(run.start, run.target, config, run.seed)
         obs = env.reset()
-        for _ in range(config.budget // n_envs):
+        for _ in range(length // n_envs):
             valves = np.asarray(controller.act(np.asarray(obs, dtype=np.float64)), dtype=np.int8)
             obs, _, dones, _ = env.step(valves.reshape(n_envs, 6))
             curves.record(dones)

@@ -111,6 +111,7 @@ def _buffer_from(result: Mapping[str, np.ndarray]) -> Any:
         next_levels=result["buffer_next_levels"],
         dones=result["buffer_dones"],
         log_probs=result["buffer_log_probs"],
+        supplied=result["buffer_supplied"] if "buffer_supplied" in result else None,
     )
 
 

@@ -17,7 +17,7 @@ from service.vocabulary import Engine
 from simulator.episode import MAX_EPISODE_STEPS
 from simulator.reward import COMPONENTS  # noqa: F401 - the reward components the runs record
 
-CACHE_SCHEMA = 1
+CACHE_SCHEMA = 2  # 2: one plant per run, the buffer before the budget (the service's pipeline)
 ENGINES = tuple(Engine)
 RULES = ("closed", "random", "mpc")
 RUN_KINDS = ("buffer", "finetune", "vanilla", "scratch", "rule", "zero-shot")
@@ -32,36 +32,40 @@ ZERO_SHOT_SEED = 10_000
 class ExperimentConfig:
     """Everything that determines a run's result besides the run itself and the policies.
 
-    ``plants`` is how many plants learn in parallel (the rollout layout of the one PPO configuration,
-    ``PPO_CONFIG["n_envs"]``, when 0); the budget and the buffer are environment steps over all of
-    them together, so both must be multiples of it. ``plants=1`` is one plant, as online.
+    A learning run is what the service does after a fault event (:mod:`service.control.pipeline`): one
+    plant, ``buffer_steps`` steps of the extant policy, then ``budget`` steps of fine-tuning, so its
+    curves span :attr:`span` steps from the event; every other method (rules, Scratch) is measured over
+    the same span. ``plants`` is kept for the command line's old form: 0 or 1, both one plant (runs of
+    ten plants learning together, the old layout, are gone: the service flies one stream).
     ``engine`` says how learning runs are computed: ``cohort`` (many runs at once,
-    :mod:`service.experiments.cohort_runs`) or ``sb3`` (one SB3 ``learn()`` per run, in
-    :func:`execute_run`); the two draw their random numbers differently, so each has its own cache.
+    :mod:`service.experiments.cohort_runs`) or ``sb3`` (the lockstep controller itself,
+    :mod:`service.experiments.live`); the two draw their random numbers differently, so each has its
+    own cache.
     """
 
     budget: int = FINETUNE_BUDGET
     buffer_steps: int = BUFFER_STEPS
     zero_shot_episodes: int = 3
     mpc_horizon: int = 10
-    plants: int = 0
+    plants: int = 1
     engine: str = "cohort"
 
     def __post_init__(self) -> None:
         if self.engine not in ENGINES:
             raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {self.engine!r}")
-        if self.plants == 0:
-            object.__setattr__(self, "plants", int(PPO_CONFIG["n_envs"]))
-        if self.plants < 1:
-            raise ValueError(f"plants must be >= 1, got {self.plants}")
+        if self.plants not in (0, 1):
+            raise ValueError(f"a learning run flies one plant, as the service does: plants must be 1, got "
+                             f"{self.plants}")
+        object.__setattr__(self, "plants", 1)
         if self.buffer_steps < 1:
             raise ValueError("buffer_steps must be >= 1")
-        if self.budget <= self.buffer_steps:
-            raise ValueError(f"budget ({self.budget}) must exceed the buffer ({self.buffer_steps} steps)")
-        for name in ("budget", "buffer_steps"):
-            value = getattr(self, name)
-            if value % self.plants:
-                raise ValueError(f"{name} ({value}) must be a multiple of plants ({self.plants})")
+        if self.budget < 1:
+            raise ValueError(f"the fine-tuning budget must be >= 1 step, got {self.budget}")
+
+    @property
+    def span(self) -> int:
+        """Steps from the fault event that every method's curve covers: the buffer, then the budget."""
+        return self.buffer_steps + self.budget
 
     def fingerprint(self) -> dict[str, Any]:
         """What goes into every run's cache hash: this configuration and the PPO configuration.
@@ -92,7 +96,7 @@ class Run:
             return config.buffer_steps
         if self.kind == "zero-shot":
             return MAX_EPISODE_STEPS * config.zero_shot_episodes
-        return config.budget
+        return config.span
 
     def label(self) -> str:
         """File-name-safe description."""

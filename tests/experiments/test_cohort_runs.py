@@ -1,4 +1,4 @@
-"""F-matrix runs computed as cohorts: the same results, shapes and pairing as one run at a time."""
+"""F-matrix runs computed as cohorts: the same layout, stages and pairing as the controller's runs."""
 
 from __future__ import annotations
 
@@ -33,21 +33,22 @@ def test_cohort_results_have_the_layout_of_single_runs(policies):
     runs = [Run("finetune", "leaks-2", "leaks-1", 0), Run("finetune", "pumps-2", "pumps-1", 1)]
     cohort = execute_cohort(runs, CONFIG, policies.zips)
     single = execute_run(runs[0], CONFIG, policies.zips)
-    for key in CURVES:
-        assert cohort[0][key].shape == single[key].shape == (CONFIG.budget,)
+    for key in CURVES:  # the buffer, then the budget: the span from the fault event
+        assert cohort[0][key].shape == single[key].shape == (CONFIG.buffer_steps + CONFIG.budget,)
         assert cohort[0][key].dtype == single[key].dtype
-    assert int(cohort[0]["n_envs"]) == int(single["n_envs"]) == 10
+    assert int(cohort[0]["n_envs"]) == int(single["n_envs"]) == 1
     assert not np.array_equal(cohort[0]["reward"], cohort[1]["reward"])  # two different plants
     buffer = execute_cohort([Run("buffer", "nominal", "leaks-1", 0)], CONFIG, policies.zips)[0]
     reference = execute_run(Run("buffer", "nominal", "leaks-1", 0), CONFIG, policies.zips)
     for key in ("buffer_levels", "buffer_valves", "buffer_rewards", "buffer_next_levels", "buffer_dones",
-                "buffer_log_probs"):
+                "buffer_log_probs", "buffer_supplied"):
         assert buffer[key].shape == reference[key].shape, key
-    # plant by plant, each plant's segment ends the buffer's returns
-    assert buffer["buffer_dones"].reshape(10, -1)[:, -1].all()
-    # the same initial levels as the one-run engine (the plants are seeded alike)
-    np.testing.assert_array_equal(buffer["buffer_levels"].reshape(10, 10, 6)[:, 0],
-                                  reference["buffer_levels"].reshape(10, 10, 6)[:, 0])
+    # one stream of N consecutive transitions, ended only where the plant's episode ended
+    np.testing.assert_array_equal(buffer["buffer_dones"], buffer["episode_end"].astype(np.float64))
+    np.testing.assert_array_equal(buffer["buffer_levels"][1:], buffer["buffer_next_levels"][:-1])
+    # the same initial levels as the controller's run (the plants are seeded alike)
+    np.testing.assert_array_equal(buffer["buffer_levels"][0], reference["buffer_levels"][0])
+    assert (buffer["buffer_supplied"] >= 0).all() and (reference["buffer_supplied"] >= 0).all()
     # log-probabilities are those of the sampled valves under the extant policy's Bernoullis
     assert (buffer["buffer_log_probs"] < 0).all()
 

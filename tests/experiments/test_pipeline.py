@@ -72,7 +72,7 @@ def test_tiny_experiment_produces_every_output_and_resumes(tiny_library, tmp_pat
         buffer = results[Run("buffer", "nominal", target, 0)]
         for name in unit.trial.candidates:
             curve = results[Run("finetune", name, target, 0)]["reward"]
-            assert curve.shape == (CONFIG.budget,)
+            assert curve.shape == (CONFIG.span,) == (CONFIG.buffer_steps + CONFIG.budget,)
             np.testing.assert_array_equal(curve[: CONFIG.buffer_steps], buffer["reward"])
         for scorer, selection in unit.selection.items():
             assert unit.methods[ours(scorer)]["auc"] == pytest.approx(unit.candidate_auc[selection["pick"]])
@@ -81,6 +81,8 @@ def test_tiny_experiment_produces_every_output_and_resumes(tiny_library, tmp_pat
         library_aucs = [unit.candidate_auc[n] for n in unit.trial.library]
         assert unit.methods["Average"]["auc"] == pytest.approx(np.mean(library_aucs), rel=1e-6)
         assert unit.methods["Vanilla"]["diff_auc"] == 0.0
+        # Vanilla is the pipeline that picks the extant policy
+        assert unit.methods["Vanilla"]["auc"] == pytest.approx(unit.candidate_auc["nominal"])
 
     # a second invocation computes nothing and gives the same numbers
     again = run_experiment(plan, tiny_library, tmp_path, workers=1, progress=False, faults_by_category=TABLE)
@@ -117,11 +119,12 @@ def test_cache_keys_follow_the_policies_and_the_configuration(tiny_library):
     assert run_hash(run, CONFIG, other) == digest
 
 
-def test_budget_must_split_over_the_plants():
-    with pytest.raises(ValueError, match="multiple of plants"):
-        ExperimentConfig(budget=1_005, buffer_steps=100, plants=10)
-    with pytest.raises(ValueError, match="exceed the buffer"):
-        ExperimentConfig(budget=500, buffer_steps=500)
+def test_a_learning_run_flies_one_plant_for_the_buffer_then_the_budget():
+    with pytest.raises(ValueError, match="one plant"):
+        ExperimentConfig(budget=1_000, buffer_steps=100, plants=10)
+    with pytest.raises(ValueError, match="budget"):
+        ExperimentConfig(budget=0, buffer_steps=500)
+    assert ExperimentConfig(budget=500, buffer_steps=500, plants=0).span == 1_000  # 0: the old default
 
 
 @pytest.mark.slow
