@@ -58,7 +58,13 @@ DEFAULT_RULES = ("closed", "mpc")
 
 @dataclass(frozen=True)
 class TwinScoreSettings:
-    """Knobs of the ``twin`` scorer; the defaults rank 31 candidates in about a second on one core.
+    """Knobs of the ``twin`` scorer.
+
+    The defaults rank 31 candidates (29 policies, closed valves, MPC) in 0.6-1.2 s on one core of the
+    loaded 2-core machine, MPC's roll-outs being most of it (docs/performance.md, "Ranking on the
+    twin"): 8 samples rank as 16 do at noise 0 and 2 mm, for half the cost; a 100-step horizon ranks
+    the library better (the short horizon favours doing little: the pay-off of a transfer comes later
+    than its activity cost) at about twice the cost.
 
     :param horizon: steps each candidate flies on the twin from each start
     :param samples: posterior plants of the twin (0: the point estimate only)
@@ -71,7 +77,7 @@ class TwinScoreSettings:
     """
 
     horizon: int = 50
-    samples: int = 16
+    samples: int = 8
     starts: int = 4
     recent: int = 100
     k: float = 1.0
