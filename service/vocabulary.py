@@ -25,3 +25,8 @@ class DistanceMetric(StrEnum):
     COSINE = "cosine"
     EUCLIDEAN = "euclidean"
     L1 = "l1"
+
+
+#: Learning runs per cohort by default (the cohort engine): 320 one-plant runs step as many plants
+#: together as the 32 ten-plant runs of the old layout did, so the batched arithmetic stays as efficient.
+DEFAULT_COHORT_SIZE = 320

@@ -45,6 +45,7 @@ Choices the spec leaves open (a careful process engineer's reading, written down
 
 from __future__ import annotations
 
+import itertools
 import threading
 from dataclasses import dataclass, field, fields
 from functools import cached_property
@@ -55,6 +56,8 @@ import numpy as np
 N_TANKS = 6
 #: One valve per tank (tank <-> conduit): the action is one command per valve.
 N_VALVES = N_TANKS
+#: The 64 joint valve patterns, one per row (valve 0 first; ``itertools.product((0, 1), repeat=6)`` order).
+VALVE_PATTERNS = np.array(list(itertools.product((0, 1), repeat=N_VALVES)), dtype=np.float64)
 N_WINGS = 2
 LEFT_TANKS = (0, 1, 2)
 RIGHT_TANKS = (3, 4, 5)

@@ -16,7 +16,7 @@ from typing import Annotated
 import typer
 
 from service.settings import BUFFER_STEPS, FINETUNE_BUDGET
-from service.vocabulary import Engine
+from service.vocabulary import DEFAULT_COHORT_SIZE, Engine
 
 app = typer.Typer(no_args_is_help=True, help="Reproduce the paper's experiments (tables 2/3, figures 4/5).")
 
@@ -135,7 +135,7 @@ def _run(
     plants: int,
     progress: bool,
     engine: Engine = Engine.COHORT,
-    cohort_size: int = 32,
+    cohort_size: int = DEFAULT_COHORT_SIZE,
 ) -> None:
     from service.experiments import ExperimentConfig, ExperimentPlan, run_experiment, write_report
     from service.experiments.pipeline import needed_policies
@@ -190,7 +190,7 @@ def _command(splits: tuple[str, ...]):
         plants: PlantsOpt = 0,
         progress: ProgressOpt = True,
         engine: EngineOpt = Engine.COHORT,
-        cohort_size: CohortOpt = 32,
+        cohort_size: CohortOpt = DEFAULT_COHORT_SIZE,
     ) -> None:
         _run(splits, seeds, steps, scorers, workers, ray_address, out, categories, targets, buffer_steps,
              database_url, train_missing, mpc_horizon, plants, progress, engine, cohort_size)

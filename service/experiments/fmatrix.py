@@ -46,6 +46,7 @@ from service.experiments.protocol import EXTANT
 from service.experiments.runs import (  # noqa: F401 - re-exported for their users
     CACHE_SCHEMA,
     COMPONENTS,
+    DEFAULT_COHORT_SIZE,
     ENGINES,
     NOT_IN_FINGERPRINT,
     RULES,
@@ -302,7 +303,7 @@ def compute_runs(
     workers: int = 2,
     ray_address: str | None = None,
     progress: bool = True,
-    cohort_size: int = 32,
+    cohort_size: int = DEFAULT_COHORT_SIZE,
 ) -> dict[str, float]:
     """Compute every run whose result is not cached yet; returns timing figures.
 

@@ -26,6 +26,7 @@ from service.experiments.fmatrix import (
     load_results,
 )
 from service.experiments.protocol import DEFAULT_CATEGORIES, EXTANT, Trial, make_trials
+from service.experiments.runs import DEFAULT_COHORT_SIZE
 from service.settings import FINETUNE_BUDGET
 
 logger = logging.getLogger(__name__)
@@ -124,7 +125,7 @@ def run_experiment(
     progress: bool = True,
     faults_by_category: Mapping[str, Sequence[str]] | None = None,
     command: str = "",
-    cohort_size: int = 32,
+    cohort_size: int = DEFAULT_COHORT_SIZE,
 ) -> ExperimentResult:
     """Compute what is missing of the F-matrix, then every unit's outcome.
 

@@ -159,12 +159,12 @@ def _binned_curves(units: Sequence[UnitOutcome], method: str, bins: int) -> np.n
 
 
 def plot_learning_curves(result: ExperimentResult, directory: Path) -> dict[str, Any]:
-    """One PNG per (split, category): mean and 95 % band of the per-step reward over the budget."""
+    """One PNG per (split, category): mean and 95 % band of the per-step reward over the span."""
     plt = pyplot()
 
-    budget = result.plan.config.budget
-    bins = max(10, min(80, budget // 250))
-    x = (np.arange(bins) + 0.5) * budget / bins
+    span = result.plan.config.span
+    bins = max(10, min(80, span // 250))
+    x = (np.arange(bins) + 0.5) * span / bins
     shown = ["Vanilla", *[ours(s) for s in result.plan.scorers], "Oracle"]
     stored: dict[str, Any] = {}
     directory.mkdir(parents=True, exist_ok=True)
@@ -184,7 +184,7 @@ def plot_learning_curves(result: ExperimentResult, directory: Path) -> dict[str,
                                                       "low": low.tolist(), "high": high.tolist(),
                                                       "diff_to_vanilla": d_mean.tolist()}
         for method, style in (("MPC", ":"), ("Closed", "--")):
-            level = float(np.mean([u.methods[method]["auc"] for u in units])) / budget
+            level = float(np.mean([u.methods[method]["auc"] for u in units])) / span
             ax.axhline(level, color="grey", ls=style, lw=1, label=f"{method} (mean)")
         for axis in (ax, diff_ax):
             axis.axvline(result.plan.config.buffer_steps, color="black", lw=0.6, alpha=0.5)
@@ -265,18 +265,19 @@ def _markdown(result: ExperimentResult, summary: dict[str, Any], estimate: dict[
         f"- command: `{result.command or 'n/a'}`",
         f"- splits: {', '.join(plan.splits)}; categories: {', '.join(plan.categories)}; "
         f"targets: {', '.join(plan.targets) if plan.targets else 'all'}",
-        f"- seeds: {len(plan.seeds)} ({', '.join(map(str, plan.seeds))}); budget {cfg.budget:,} steps from "
-        f"fault onset, of which the buffer's N = {cfg.buffer_steps} steps under the extant policy",
+        f"- seeds: {len(plan.seeds)} ({', '.join(map(str, plan.seeds))}); every learning run is the "
+        f"service's adaptation pipeline (service/control/pipeline.py) on one plant: the buffer's "
+        f"N = {cfg.buffer_steps} steps under the extant policy, then {cfg.budget:,} steps of fine-tuning; "
+        f"every method's curve spans those {cfg.span:,} steps from the fault event (Vanilla = the "
+        f"pipeline picking the extant policy)",
         f"- windows: jump-start = first {jump:,} steps, asymptote = last {asym:,} steps (the paper's 2,000 "
         f"and 4,000 at 40,000 steps, scaled to the budget); learning speed = steps until the "
         f"{speed:,}-step moving average (at least one episode of every plant) reaches 98 % of "
         f"Vanilla's final moving average",
-        f"- {cfg.plants} plant(s) learn in parallel (the rollout layout of the one PPO configuration); "
-        f"budget and buffer count environment steps over all of them",
         f"- engine: {cfg.engine}"
         + (" (learning runs computed many at a time as PPO cohorts, service/rl/cohort.py; each "
            "run's randomness from its own seed)" if cfg.engine == "cohort" else
-           " (one Stable-Baselines3 learn() per run)"),
+           " (each learning run flown by the lockstep controller itself, service/experiments/live.py)"),
         f"- scorers: {', '.join(plan.scorers)}; MPC = service.reuse.rules.ModelPredictive (true fault, "
         f"64 patterns, horizon {cfg.mpc_horizon}); zero-shot J0 over {cfg.zero_shot_episodes} episodes",
         f"- F-matrix: {int(result.timing['runs'])} runs, {int(result.timing['computed'])} computed in "
@@ -288,7 +289,7 @@ def _markdown(result: ExperimentResult, summary: dict[str, Any], estimate: dict[
     ]
     lines += ["## Ours vs Vanilla (the paper's tables 2 and 3)", "",
               "Total-reward AuC difference to Vanilla in percent of Vanilla's AuC. `sum` = the sum of the "
-              "per-step reward over the budget; `trapezoid` = the paper's form (per-episode returns "
+              "per-step reward over the span; `trapezoid` = the paper's form (per-episode returns "
               "integrated over the episode index).", ""]
     header = "| split | category | units | Vanilla AuC (sum) |"
     rule = "|---|---|---|---|"

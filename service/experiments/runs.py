@@ -13,7 +13,7 @@ from typing import Any
 
 from service.rl.ppo import PPO_CONFIG
 from service.settings import BUFFER_STEPS, FINETUNE_BUDGET
-from service.vocabulary import Engine
+from service.vocabulary import DEFAULT_COHORT_SIZE, Engine  # noqa: F401 - re-exported
 from simulator.episode import MAX_EPISODE_STEPS
 from simulator.reward import COMPONENTS  # noqa: F401 - the reward components the runs record
 

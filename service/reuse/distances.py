@@ -19,7 +19,6 @@ MDS of it, and :func:`plot_heatmap` / :func:`plot_mds` draw the figures with fau
 
 from __future__ import annotations
 
-import itertools
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -32,10 +31,8 @@ from torch.nn import functional as F
 from service.reuse.buffer import TransitionBuffer
 from service.reuse.scorers import PolicyStack
 from service.vocabulary import DistanceMetric
+from simulator.plant import VALVE_PATTERNS
 from simulator.plotting import pyplot
-
-#: The 64 joint valve patterns, one per row (valve 0 first; itertools.product order).
-VALVE_PATTERNS = np.array(list(itertools.product((0, 1), repeat=6)), dtype=np.float64)
 
 VECTOR_METRICS = tuple(m.value for m in DistanceMetric if m is not DistanceMetric.JSD)
 METRICS = tuple(m.value for m in DistanceMetric)

@@ -19,8 +19,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from service.reuse.distances import VALVE_PATTERNS
 from service.rl.ppo import GAMMA
+from simulator.plant import VALVE_PATTERNS
 
 
 class ValveRule(Protocol):
