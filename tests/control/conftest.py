@@ -17,7 +17,7 @@ import torch
 from library_store import LibraryStore
 from service.control.hub import ControllerHub
 from service.settings import Settings
-from tests.controller import BUFFER, LEAK_0, PUMP_1, ROLLOUT, library_model
+from tests.control import BUFFER, LEAK_0, PUMP_1, ROLLOUT, library_model
 
 
 @pytest.fixture(autouse=True)

@@ -31,7 +31,7 @@ from service.control.plant import Mode, SeqOutOfOrderError, StepRequest, Unknown
 from service.reuse.scorers import SCORERS, SeedReturnScorer, register_scorer
 from simulator.faults import CATALOGUE, parse_fault
 from tests.conftest import DEFAULT_ADMIN_URL
-from tests.controller import (
+from tests.control import (
     LEAK_0,
     LEAK_1,
     LEAK_4,
@@ -42,7 +42,7 @@ from tests.controller import (
     modes,
     new_plant_id,
 )
-from tests.controller.conftest import controller_settings
+from tests.control.conftest import controller_settings
 
 _COUNTERS = ("ftc_steps_total", "ftc_ppo_updates_total", "ftc_adaptations_total")
 

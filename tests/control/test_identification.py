@@ -18,7 +18,7 @@ import service.reuse.identification as identification_module
 from library_store import LibraryStore
 from service.control.plant import Mode
 from simulator.faults import parse_fault
-from tests.controller import (
+from tests.control import (
     BUFFER,
     LEAK_0,
     LEAK_1,

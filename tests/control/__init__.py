@@ -1,4 +1,4 @@
-"""Tests of service.control.plant and service.rl.online; helpers shared by them.
+"""Tests of service.control (the plant state machine, the hub, the pipeline); helpers shared by them.
 
 :class:`PlantLoop` plays the real plant (FuelTanksEnv) against a controller object with the runner's episode
 protocol (reset levels with ``supplied = 0`` first; one extra message with the final levels and the flag
