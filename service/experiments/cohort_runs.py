@@ -37,6 +37,7 @@ from torch.nn import functional as F
 
 from service.experiments.protocol import EXTANT
 from service.experiments.runs import COMPONENTS, ExperimentConfig, Run
+from service.rl import kernel
 from service.rl.cohort import ACTOR_LAYERS, N_VALVES, CohortRun, PPOCohort, random_stream
 
 #: Run kinds this engine computes (the rest -- rules and zero-shot -- run one by one).
@@ -52,12 +53,7 @@ def _state_dict(zip_bytes: bytes) -> dict[str, torch.Tensor]:
 
 
 def _actor_logits(weights: Mapping[str, torch.Tensor], levels: torch.Tensor) -> torch.Tensor:
-    x = levels
-    for k, layer in enumerate(ACTOR_LAYERS):
-        x = F.linear(x, weights[f"{layer}.weight"], weights[f"{layer}.bias"])
-        if k < len(ACTOR_LAYERS) - 1:
-            x = torch.tanh(x)
-    return x
+    return kernel.forward(kernel.layers_of(weights, ACTOR_LAYERS), levels)
 
 
 class _Recorder:

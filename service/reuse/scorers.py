@@ -34,6 +34,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from service.reuse.buffer import TransitionBuffer
+from service.rl import kernel
 from service.rl.ppo import GAMMA
 
 #: What a candidate is: a PPO policy (stored or the extant) or a rule (service/reuse/rules.py).
@@ -124,7 +125,8 @@ def _stackable(policy: ActorCriticPolicy) -> bool:
 
 
 class _StackedMLP:
-    """Weights of C same-shaped Sequentials (Linear + parameter-free activations) stacked on axis 0."""
+    """Weights of C same-shaped Sequentials (Linear + parameter-free activations) stacked on axis 0,
+    evaluated with the batched kernel (:func:`service.rl.kernel.linear`)."""
 
     def __init__(self, nets: Sequence[nn.Module]) -> None:
         self.steps: list[tuple[torch.Tensor, torch.Tensor] | nn.Module] = []
@@ -132,8 +134,8 @@ class _StackedMLP:
         columns = [list(n) if isinstance(n, nn.Sequential) else [n] for n in nets]
         for k, module in enumerate(first):
             if isinstance(module, nn.Linear):
-                weight = torch.stack([c[k].weight.detach() for c in columns]).transpose(1, 2)  # (C, in, out)
-                bias = torch.stack([c[k].bias.detach() for c in columns]).unsqueeze(1)  # (C, 1, out)
+                weight = torch.stack([c[k].weight.detach() for c in columns])  # (C, out, in)
+                bias = torch.stack([c[k].bias.detach() for c in columns])  # (C, out)
                 self.steps.append((weight, bias))
             else:
                 self.steps.append(module)
@@ -142,14 +144,7 @@ class _StackedMLP:
         """``x`` (T, in) shared, or (C, T, in) per candidate -> (C, T, out) for the candidates ``rows``."""
         for step in self.steps:
             if isinstance(step, tuple):
-                weight, bias = step[0][rows], step[1][rows]
-                if x.dim() == 3:
-                    x = torch.baddbmm(bias, x, weight)
-                else:
-                    # shared input: one (T, in) x (in, C * out) product instead of C small ones
-                    c, n_in, n_out = weight.shape
-                    flat = weight.permute(1, 0, 2).reshape(n_in, c * n_out)
-                    x = (x @ flat).reshape(-1, c, n_out).transpose(0, 1) + bias
+                x = kernel.linear(x, step[0][rows], step[1][rows])
             elif isinstance(step, nn.Tanh):
                 x = x.tanh_()  # in place: the activations are the largest tensors here
             elif isinstance(step, nn.ReLU):
