@@ -7,7 +7,7 @@ order; only the arithmetic is shared, as batched matrix products over a leading 
 it by default (docs/training.md; throughput in docs/performance.md).
 
 It is the one PPO configuration (:data:`service.rl.ppo.PPO_CONFIG`) and SB3's PPO algorithm, written
-out once for a run axis; tests/reuse/test_cohort.py checks one update against SB3's own ``PPO.train()``
+out once for a run axis; tests/rl/test_cohort.py checks one update against SB3's own ``PPO.train()``
 on the same rollout and minibatch order. Per run, as in SB3's ``collect_rollouts`` and ``train``:
 
 - actions are sampled from the actor's Bernoulli valves; a time-limit truncation adds
@@ -39,7 +39,7 @@ from torch.nn import functional as F
 from service.rl.ppo import PPO_CONFIG, make_ppo
 from simulator.episode import MAX_EPISODE_STEPS
 from simulator.faults import Fault, parse_fault
-from simulator.plant import N_VALVES
+from simulator.plant import N_VALVES, PlantParams
 from simulator.vector import PlantBatch
 
 #: SB3 state-dict names of the actor (``pi``) and critic (``vf``) layers, input to output.
@@ -58,15 +58,25 @@ class CohortRun:
     as SB3 builds it (orthogonal, gains sqrt(2) / 0.01 / 1, zero biases) with the "closed by default"
     prior of the configuration. Plant i of the run is seeded ``seed + i``, exactly as
     ``FuelTanksVecEnv(n_envs, faults=fault, seed=seed)``.
+
+    ``plant_params`` (optional) gives each plant of the run its own parameters: one entry per plant (the
+    cohort's ``n_envs``), a :class:`~simulator.plant.PlantParams` (a posterior draw of an
+    identification, say) or anything :func:`~simulator.faults.parse_fault` takes. Plant i then runs with
+    entry i for the whole of training, resets included, instead of ``fault``'s parameters; ``fault``
+    stays the run's label (:meth:`PPOCohort.to_sb3`, and :meth:`PPOCohort.evaluate`'s default).
     """
 
     fault: Any
     seed: int
     weights: dict[str, Any] | None = None
+    plant_params: Sequence[Any] | None = None
     fault_obj: Fault = field(init=False)
 
     def __post_init__(self) -> None:
         self.fault_obj = parse_fault(self.fault)
+        if self.plant_params is not None:
+            self.plant_params = [p if isinstance(p, PlantParams) else parse_fault(p).apply()
+                                 for p in self.plant_params]
 
 
 @dataclass
@@ -162,6 +172,14 @@ class PPOCohort:
         self.minibatch_rngs = [random_stream(run.seed, _MINIBATCHES) for run in self.runs]
         faults = [run.fault_obj for run in self.runs for _ in range(self.n_envs)]
         self.plants = PlantBatch(self.n_runs * self.n_envs, faults, max_episode_steps)
+        for r, run in enumerate(self.runs):
+            if run.plant_params is None:
+                continue
+            if len(run.plant_params) != self.n_envs:
+                raise ValueError(f"run {r}: plant_params must hold one entry per plant ({self.n_envs}), "
+                                 f"got {len(run.plant_params)}")
+            for i, params in enumerate(run.plant_params):  # kept across resets: no fault override
+                self.plants.params.set_row(r * self.n_envs + i, params)
         self.num_timesteps = 0  # environment steps per run
         self.updates = 0
         self._last_levels: np.ndarray | None = None

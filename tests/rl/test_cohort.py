@@ -143,6 +143,30 @@ def test_a_run_does_not_depend_on_its_cohort() -> None:
     np.testing.assert_allclose(alone.state()[0], together.state()[0][10:20])
 
 
+def test_per_plant_parameters_reach_the_plants_and_last_across_resets() -> None:
+    from simulator.faults import parse_fault
+
+    leaky = parse_fault("leaks-2").apply()  # leak in tank 1
+    per_plant = [leaky if i % 2 else None for i in range(4)]
+    cohort = PPOCohort([CohortRun(None, 3, plant_params=per_plant), CohortRun(None, 4)], n_envs=4,
+                       max_episode_steps=5)
+    np.testing.assert_array_equal(cohort.plants.params.leak[:, 1], [0, 0.005, 0, 0.005, 0, 0, 0, 0])
+    cohort.reset()
+    start = cohort.state()[0]
+    seen: list[dict] = []
+    closed = np.zeros((2, 4, 6), dtype=np.float32)
+    for _ in range(12):  # two resets of the 5-step episodes on the way
+        seen.append(cohort.step_plants(closed))
+    leaked = np.sum([out["leaked"] for out in seen], axis=0)
+    assert np.all(leaked[[1, 3]] > 0.02) and np.all(leaked[[0, 2, 4, 5, 6, 7]] == 0.0)
+    # valves closed, tank 2 feeding the left engine: tank 1 holds on the nominal plants, leaks on the others
+    drop = start[:4, 1] - seen[0]["obs"][:4, 1]
+    np.testing.assert_allclose(drop, [0.0, 0.005, 0.0, 0.005], atol=1e-12)
+    assert cohort.plants.params.leak[1, 1] == 0.005  # kept by the resets
+    with pytest.raises(ValueError, match="one entry per plant"):
+        PPOCohort([CohortRun(None, 0, plant_params=[leaky])], n_envs=4)
+
+
 def test_fresh_weights_are_closed_by_default_and_leave_as_an_sb3_policy() -> None:
     weights = fresh_weights(0, [96, 96], 0.08)
     w = weights["mlp_extractor.policy_net.2.weight"]
