@@ -4,6 +4,9 @@ Every method runs in its own short transaction and returns frozen records. Write
 other processes (new policy versions, new faults, fault events, plants) use insert-or-ignore plus a row
 lock, and a failed attempt is rolled back before it is retried, so concurrent writers on SQLite (WAL, busy
 timeout) and PostgreSQL get distinct versions and never reuse one.
+
+Size: one class over six tables, kept in one module because every method shares its session, retry and
+record-building helpers; the models, the records and the serialisation live beside it.
 """
 
 from __future__ import annotations

@@ -41,6 +41,9 @@ Choices the spec leaves open (a careful process engineer's reading, written down
 6. ``supplied`` and ``leaked`` are volumes (m^3) over the step: dt times the mean of the two
    evaluations' rates, as the spec says for supply; leaked uses the same rule so that
    ``sum(A x') - sum(A x) == -supplied - leaked``.
+
+Size: the scalar and the batched form stay in one module, next to each other, so they can be read (and
+kept) operation for operation alike.
 """
 
 from __future__ import annotations

@@ -42,7 +42,10 @@ Restart: every plant resumes its active policy; an adaptation that was adapting 
 checkpoint (same id, remaining budget), any other unfinished one restarts from buffering under its id.
 
 The hub is :mod:`service.control.hub`, the write-behind queue :mod:`service.control.outbox`, an
-adaptation's in-memory state :mod:`service.control.adaptation`.
+adaptation's in-memory state :mod:`service.control.adaptation`, the stages themselves
+:mod:`service.control.pipeline`. Size: what is left here is one state machine, every transition of which
+runs under the plant's lock and checks that the adaptation it belongs to is still the current one; its
+parts (stepping, events, ranking, fine-tuning, consolidation, restart) read as sections of one class.
 """
 
 from __future__ import annotations
