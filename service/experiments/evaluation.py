@@ -34,8 +34,9 @@ RULE_METHODS = {"closed": "Closed", "random": "Random", "mpc": "MPC"}
 
 
 def ours(scorer: str) -> str:
-    """The method name of a scorer's pick."""
-    return f"Ours ({scorer})"
+    """The method name of a scorer's pick: the paper's scorers are "Ours (name)"; the twin scorer's pick,
+    fine-tuned live as the others, is issue 13's "Twin-rank"."""
+    return "Twin-rank" if scorer == "twin" else f"Ours ({scorer})"
 
 
 @dataclass

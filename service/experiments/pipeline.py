@@ -151,13 +151,20 @@ def run_experiment(
     loaded = {name: load_model(policies.zips[name]).policy for name in needed_policies(trials)}
     buffers = {(r.target, r.seed): _buffer_from(res) for r, res in results.items() if r.kind == "buffer"}
     units: list[UnitOutcome] = []
+    identified: dict[tuple[str, int], Any] = {}  # one identification per buffer, for the twin scorer
     for trial in trials:
         candidates = [Candidate(policies.ids.get(n), loaded[n], n) for n in trial.candidates]
         for seed in plan.seeds:
             buffer = buffers[(trial.target, seed)]
             picks = {}
             for name, scorer in scorers.items():
-                scored = scorer.score(candidates, buffer)
+                options: dict[str, Any] = {}
+                if hasattr(scorer, "identification_for"):  # identifies the fault from the buffer alone
+                    key = (trial.target, seed)
+                    if key not in identified:
+                        identified[key] = scorer.identification_for(buffer)
+                    options["identification"] = identified[key]
+                scored = scorer.score(candidates, buffer, **options)
                 picks[name] = (scored.best_index(), list(scored.scores))
             units.append(evaluate_unit(trial, seed, results, picks, plan.config.budget))
 

@@ -139,3 +139,17 @@ def test_runs_on_ray_match_runs_in_process(tiny_library, tmp_path):
     for run, result in load_results(runs, CONFIG, tiny_library, cache).items():
         [(_, expected)] = execute_task([run], CONFIG, tiny_library.zips)
         np.testing.assert_array_equal(result["reward"], expected["reward"])
+
+
+@pytest.mark.slow
+def test_the_twin_scorer_ranks_from_the_buffer_alone_and_is_the_twin_rank_row(tiny_library, tmp_path):
+    plan = ExperimentPlan(seeds=(0,), scorers=("seed-return", "twin"), categories=("leaks",),
+                          targets=("leaks-1",), splits=("single-mode",), config=CONFIG)
+    result = run_experiment(plan, tiny_library, tmp_path, workers=1, progress=False, faults_by_category=TABLE)
+    (unit,) = result.units
+    selection = unit.selection["twin"]
+    assert selection["pick"] in unit.trial.candidates
+    assert len(selection["scores"]) == len(unit.trial.candidates)
+    # the pick is fine-tuned live like any other: its row is the pick's fine-tuning run
+    assert unit.methods["Twin-rank"]["auc"] == pytest.approx(unit.candidate_auc[selection["pick"]])
+    assert "Twin-rank" in write_report(result, tmp_path)["report"].read_text()
