@@ -1,0 +1,124 @@
+"""Rehearsal on the twin: per-plant posterior plants, the step and wall bounds, a bad start improves, and
+what comes out is an SB3 policy of the project's spaces."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+import torch
+
+from library_store.serialization import (
+    check_signature,
+    expected_spaces,
+    inspect_artifact,
+    load_ppo,
+    model_to_bytes,
+    signature_of,
+)
+from service.control.rehearsal import RehearsalSettings, StateDictActor, rehearse
+from service.reuse.buffer import collect_buffer
+from service.reuse.identification import PARAMETER_NAMES, Identification, fault_to_theta
+from service.reuse.twin import Twin
+from service.rl.cohort import CohortRun, PPOCohort, fresh_weights
+from simulator.faults import parse_fault
+
+#: A deliberately bad start: every valve open with probability 0.6 (deterministically all open).
+OPEN_PRIOR = 0.6
+
+
+def perfect_identification(fault: object, thetas: np.ndarray | None = None) -> Identification:
+    """An identification that knows ``fault`` (every posterior sample is the fault), or whose posterior
+    samples are the given parameter vectors."""
+    fault = parse_fault(fault)
+    theta = fault_to_theta(fault)
+    samples = np.tile(theta, (4, 1)) if thetas is None else np.asarray(thetas, dtype=np.float64)
+    return Identification(
+        fault=fault, estimate={n: float(theta[p]) for p, n in enumerate(PARAMETER_NAMES)},
+        uncertainty={n: 0.0 for n in PARAMETER_NAMES}, unidentified=(), residuals={}, explained=True,
+        diagnosis_agrees=None, samples=samples,
+    )
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> None:
+    torch.set_num_threads(1)
+
+
+def test_posterior_draws_reach_the_plants_of_one_run() -> None:
+    thetas = np.tile(fault_to_theta(None), (2, 1))
+    thetas[0, 6 + 1], thetas[1, 6 + 1] = 0.002, 0.02  # two leaks of tank 1
+    identification = perfect_identification("leaks-2", thetas)
+    draws = Twin.from_identification(identification, samples=2, seed=0).params
+    cohort = PPOCohort([CohortRun(identification.fault, 0, plant_params=draws)], n_envs=2)
+    cohort.reset()
+    start = cohort.state()[0]
+    out = cohort.step_plants(np.zeros((1, 2, 6), dtype=np.float32))
+    drop = start[:, 1] - out["obs"][:, 1]
+    np.testing.assert_allclose(np.sort(drop), [0.002, 0.02], atol=1e-12)  # each plant its own leak
+    assert sorted(out["leaked"]) == pytest.approx([0.002, 0.02])
+
+
+def test_the_step_bound_counts_every_learner_in_whole_rollouts() -> None:
+    identification = perfect_identification("pumps-2")
+    settings = RehearsalSettings(steps=2_600, plants=5, samples=2, eval_horizon=20, select_every=0,
+                                 wall_s=1e6)
+    result = rehearse([None, fresh_weights(3, [96, 96], 0.3)], identification, settings)
+    assert result.learners == 2 and result.steps_per_learner == 1_000 and result.steps == 2_000
+    assert result.updates == 2 and result.stopped_by == "steps"
+    assert result.steps <= settings.steps
+    assert [h["stage"] for h in result.history] == ["start", "start", "ppo", "ppo"]
+    assert result.after.low >= result.before.low  # never below the best start on its twin
+    assert result.to_dict()["steps"] == 2_000
+
+
+def test_the_wall_bound_is_checked_between_rollouts() -> None:
+    identification = perfect_identification("valves50-1")
+    settings = RehearsalSettings(steps=100_000, plants=5, samples=1, eval_horizon=10, select_every=0,
+                                 wall_s=0.0)
+    ticks = itertools.count()
+    stopped = rehearse(None, identification, settings, clock=lambda: float(next(ticks)))
+    assert stopped.updates == 0 and stopped.steps == 0 and stopped.stopped_by == "wall"
+    assert stopped.checkpoint == 0 and stopped.after == stopped.before  # the start itself comes back
+    # a fake clock of 1 s per reading: about three rollouts fit in 10 s, never the 200 the steps allow
+    ticks = itertools.count()
+    bounded = rehearse(None, identification, RehearsalSettings(**{**settings.__dict__, "wall_s": 10.0}),
+                       clock=lambda: float(next(ticks)))
+    assert bounded.stopped_by == "wall" and 1 <= bounded.updates <= 5
+    assert bounded.steps == bounded.updates * 500
+
+
+def test_rehearsing_a_bad_start_on_a_perfect_twin_improves_its_twin_return() -> None:
+    identification = perfect_identification("leaks-1")
+    bad = fresh_weights(0, [96, 96], OPEN_PRIOR)
+    settings = RehearsalSettings(steps=2_000, plants=10, samples=2, select_every=1_000, wall_s=1e6)
+    result = rehearse(bad, identification, settings)
+    assert result.improved and result.after.mean > result.before.mean + 5.0
+    assert result.checkpoint > 0 and result.history[0]["stage"] == "start"
+    # the kept checkpoint's twin evaluation is what its deterministic actions score on the twin
+    twin = Twin.from_identification(identification, samples=settings.samples, seed=settings.seed + 1)
+    again = twin.returns([result.model], result.start_levels, settings.eval_horizon).mean()
+    assert again == pytest.approx(result.after.mean, abs=1e-6)
+    kept = StateDictActor(result.policy_state).act(result.start_levels)
+    predicted, _ = result.model.predict(result.start_levels, deterministic=True)
+    np.testing.assert_array_equal(kept, predicted)
+
+
+def test_the_result_is_an_sb3_policy_of_the_project_spaces_and_starts_from_the_buffer() -> None:
+    start = PPOCohort([CohortRun(None, 0)]).to_sb3(0)
+    buffer = collect_buffer(start, "valves25-1", steps=60, seed=2)
+    settings = RehearsalSettings(steps=500, plants=10, samples=2, eval_horizon=30, eval_starts=3,
+                                 imitation=True, imitation_steps=20, imitation_epochs=2, wall_s=1e6)
+    result = rehearse(start, perfect_identification("valves25-1"), settings, buffer=buffer)
+    np.testing.assert_array_equal(result.start_levels[-1], buffer.levels[-1])  # the most recent state
+    assert result.imitation_steps == 20 * 10 and result.steps == 500
+    observation, action = expected_spaces()
+    assert result.model.observation_space == observation and result.model.action_space == action
+    content = model_to_bytes(result.model)
+    check_signature(inspect_artifact(content).spaces, signature_of(observation, action))
+    loaded = load_ppo(content)
+    for name, tensor in result.policy_state.items():
+        np.testing.assert_array_equal(loaded.policy.state_dict()[name].numpy(), tensor.numpy())
+    with pytest.raises(ValueError, match="not a policy of the one configuration"):
+        rehearse({"action_net.bias": torch.zeros(6)}, perfect_identification("valves25-1"), settings)
