@@ -74,11 +74,21 @@ def _pct(values: list[float], q: float) -> float:
     return float(np.percentile(values, q)) if values else float("nan")
 
 
+def _coverage(ident, truth: np.ndarray, mask: np.ndarray) -> list[bool]:
+    """Per parameter in ``mask``: the truth inside the central 90 % interval of the posterior samples."""
+    low = np.percentile(ident.samples, 5, axis=0)
+    high = np.percentile(ident.samples, 95, axis=0)
+    tol = 1e-12
+    return [bool(low[p] - tol <= truth[p] <= high[p] + tol) for p in np.flatnonzero(mask)]
+
+
 def run_noise(faults: list[Fault], sigma: float, args: argparse.Namespace, behaviour) -> dict:
     settings = IdentificationSettings(sensor_noise=sigma)
     exact, explained, walls, errors = 0, 0, [], []
     faulty_params, flagged = 0, 0
-    failures = []
+    failures, unexplained, ratios = [], [], []
+    cover_faulty: list[bool] = []
+    cover_excited: list[bool] = []
     for i, fault in enumerate(faults):
         buffer = measured(behaviour(fault.apply(), fault, i), sigma, seed=1000 + i)
         began = time.perf_counter()
@@ -92,36 +102,65 @@ def run_noise(faults: list[Fault], sigma: float, args: argparse.Namespace, behav
         else:
             failures.append(f"{fault.key} -> {ident.fault.key}")
         explained += ident.explained
+        floor = ident.residuals["noise_floor"] or 0.0
+        ratios.append(ident.residuals["identified"] / floor if floor > 0 else float("nan"))
+        if not ident.explained:
+            alternatives = ident.out_of_family.items()
+            why = ", ".join(
+                f"{k} {a['gain']:.0f}/{a['replay_gain']:.0f}" for k, a in alternatives if a["flagged"]
+            )
+            unexplained.append(f"{fault.key}: rms/floor {ratios[-1]:.3f} {why}")
         faulty = truth != NOMINAL_THETA
         faulty_params += int(faulty.sum())
         flagged += int((faulty & ~excited).sum())
         for p in np.flatnonzero(faulty & excited):
             errors.append(abs(est[p] - truth[p]) / abs(truth[p]))
+        cover_faulty += _coverage(ident, truth, faulty & excited)
+        cover_excited += _coverage(ident, truth, excited)
+        if args.verbose:
+            print(f"    {fault.key} -> {ident.fault.key} explained {ident.explained} {walls[-1]:.2f} s",
+                  flush=True)
     n = len(faults)
     return {
         "n": n, "exact": exact / n, "explained": explained / n,
         "err_median": _pct(errors, 50), "err_p90": _pct(errors, 90),
         "unidentified": flagged / max(faulty_params, 1),
         "wall_median": statistics.median(walls), "wall_p90": _pct(walls, 90),
-        "failures": failures,
+        "failures": failures, "unexplained": unexplained,
+        "ratio_max": float(np.nanmax(ratios)) if sigma > 0 else float("nan"),
+        "cover_faulty": float(np.mean(cover_faulty)) if cover_faulty else float("nan"),
+        "cover_excited": float(np.mean(cover_excited)) if cover_excited else float("nan"),
     }
 
 
 def run_out_of_family(sigma: float, count: int, args: argparse.Namespace) -> dict:
+    """Shares flagged per out-of-family kind: by the verdict, and by the RMS test alone."""
     settings = IdentificationSettings(sensor_noise=sigma)
-    flagged = {"bias": 0, "vmax": 0}
+    flagged = {"bias": 0, "vmax": 0, "bias_rms": 0, "vmax_rms": 0}
+
+    def rms_flag(ident) -> bool:
+        r = ident.residuals
+        margin = r["noise_floor"] * (1.0 + settings.explain_margin) + settings.explain_atol
+        return r["identified"] > margin
+
     for i in range(count):
         rng = np.random.default_rng(50_000 + i)
         base = random_fault(rng) if i % 2 else CATALOGUE[0]
         tank = int(rng.integers(6))
         clean = random_valve_buffer(base.apply(), args.steps, seed=60_000 + i)
-        biased = measured(clean, sigma, seed=70_000 + i, bias=(tank, 0.01))
-        flagged["bias"] += not identify(biased, settings=settings).explained
+        biased = identify(measured(clean, sigma, seed=70_000 + i, bias=(tank, 0.01)), settings=settings)
+        flagged["bias"] += not biased.explained
+        flagged["bias_rms"] += rms_flag(biased)
         vmax = np.ones(6)
         vmax[tank] = 0.5
         plant = base.apply(NOMINAL_PARAMS.replace(vmax=vmax))
         throttled = measured(random_valve_buffer(plant, args.steps, 80_000 + i), sigma, seed=90_000 + i)
-        flagged["vmax"] += not identify(throttled, settings=settings).explained
+        half_open = identify(throttled, settings=settings)
+        flagged["vmax"] += not half_open.explained
+        flagged["vmax_rms"] += rms_flag(half_open)
+        if args.verbose:
+            print(f"    oof {i} tank {tank} base {base.key}: bias {not biased.explained} "
+                  f"vmax {not half_open.explained} {half_open.out_of_family}", flush=True)
     return {k: v / count for k, v in flagged.items()}
 
 
@@ -129,12 +168,16 @@ def run_twin(args: argparse.Namespace) -> None:
     from library_store.store import LibraryStore
     from service.reuse.twin import Twin, start_levels
 
-    os.environ["FTC_DATA_DIR"] = args.data_dir
-    store = LibraryStore.open(check_schema=False)
+    if args.library:
+        store = LibraryStore.open(args.library, check_schema=False)
+        where = args.library
+    else:
+        os.environ["FTC_DATA_DIR"] = args.data_dir
+        store = LibraryStore.open(check_schema=False)
+        where = args.data_dir
     records = store.list_policies(status="active")
     models = [store.load_policy(r.id) for r in records]
-    names = [f"{r.id}:{r.name}" for r in records]
-    print(f"\ntwin check: {len(models)} active policies of {args.data_dir}: {', '.join(names)}")
+    print(f"\ntwin check: {len(models)} active policies of {where}", flush=True)
     sigma = args.twin_noise
     settings = IdentificationSettings(sensor_noise=sigma)
     rng = np.random.default_rng(args.seed + 1)
@@ -179,6 +222,8 @@ def main() -> None:
     parser.add_argument("--out-of-family", type=int, default=20, help="buffers per out-of-family kind")
     parser.add_argument("--twin", action="store_true", help="the twin-vs-true-plant return check")
     parser.add_argument("--data-dir", default=".ftc", help="FTC_DATA_DIR of the library (--twin)")
+    parser.add_argument("--library", default="",
+                        help="database URL of the library (--twin; overrides --data-dir)")
     parser.add_argument("--twin-faults", type=int, default=50)
     parser.add_argument("--twin-noise", type=float, default=0.002)
     parser.add_argument("--episodes", type=int, default=10)
@@ -220,8 +265,17 @@ def main() -> None:
                 f"vmax 0.5 {oof.get('vmax', float('nan')):.2f} ({args.out_of_family} each) | "
                 f"wall median {r['wall_median']:.3f} s, p90 {r['wall_p90']:.3f} s"
             )
+            print(
+                f"    out-of-family by the RMS test alone: bias {oof.get('bias_rms', float('nan')):.2f}, "
+                f"vmax 0.5 {oof.get('vmax_rms', float('nan')):.2f} | "
+                f"in-family max rms/floor {r['ratio_max']:.3f} | "
+                f"90 % posterior interval holds the truth: faulty excited {r['cover_faulty']:.3f}, "
+                f"all excited {r['cover_excited']:.3f}", flush=True
+            )
             for line in r["failures"][:6]:
                 print(f"    structure miss: {line}")
+            for line in r["unexplained"][:6]:
+                print(f"    unexplained: {line}")
     if args.twin:
         run_twin(args)
     load = os.getloadavg()

@@ -124,6 +124,9 @@ class IdentificationSettings:
         for the refinements inside the search)
     :param screen_stride: steps between window starts when screening candidates (fewer windows)
     :param tries: best screened candidates refined per search round before the search stops
+    :param alternative_factor: with sensor noise, an out-of-family alternative flags the data when its
+        chi-square drop exceeds this multiple of the largest drop it gives on the noise-floor replays of
+        the fitted plant, plus ``significance``
     """
 
     sensor_noise: float = 0.0
@@ -140,6 +143,7 @@ class IdentificationSettings:
     refine_iterations: int = 25
     screen_stride: int = 20
     tries: int = 3
+    alternative_factor: float = 2.0
 
     def __post_init__(self) -> None:
         if self.sensor_noise < 0 or not np.isfinite(self.sensor_noise):
@@ -157,7 +161,10 @@ class Identification:
     buffer did not excite, ``residuals`` the RMS multi-step level-prediction error (m) of the
     identified, nominal and diagnosed plants and the noise floor, ``explained`` whether the family
     explains the data, ``diagnosis_agrees`` whether the diagnosis has the identified structure (None
-    without one), ``samples`` (S, 18) posterior samples.
+    without one), ``samples`` (S, 18) posterior samples, ``out_of_family`` per alternative kind
+    (``valve_max``, ``sensor_offset``; empty at zero noise) the tank and value that fit best, the
+    chi-square drop on the data and on the noise-floor replays, and whether it flags the data (a
+    flagged alternative makes ``explained`` False).
     """
 
     fault: Fault
@@ -173,6 +180,7 @@ class Identification:
     noise_estimate: float | None = None
     transitions: int = 0
     wall_s: float = 0.0
+    out_of_family: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     @property
     def params(self) -> PlantParams:
@@ -205,6 +213,7 @@ class Identification:
             "noise_estimate": self.noise_estimate,
             "transitions": self.transitions,
             "wall_s": self.wall_s,
+            "out_of_family": {kind: dict(a) for kind, a in self.out_of_family.items()},
         }
 
 
@@ -353,8 +362,9 @@ def _windows(buffer: TransitionBuffer, window: int, stride: int, sigma: float = 
     )
 
 
-def _batch_params(thetas: np.ndarray, repeat: int) -> BatchParams:
-    """BatchParams of C candidates, each repeated ``repeat`` times (candidate-major rows)."""
+def _batch_params(thetas: np.ndarray, repeat: int, vmax: np.ndarray | None = None) -> BatchParams:
+    """BatchParams of C candidates, each repeated ``repeat`` times (candidate-major rows); ``vmax``
+    (C, 6), the valves' maximum openings (an out-of-family alternative), nominal when None."""
     c = thetas.shape[0]
     n = c * repeat
     base = NOMINAL_PARAMS
@@ -365,7 +375,7 @@ def _batch_params(thetas: np.ndarray, repeat: int) -> BatchParams:
         area=tile(base.area),
         resistance=tile(base.resistance),
         vmin=rep(thetas[:, :N_TANKS]),
-        vmax=tile(base.vmax),
+        vmax=tile(base.vmax) if vmax is None else rep(vmax),
         pump=rep(thetas[:, 2 * N_TANKS :] * base.pump),
         leak=rep(thetas[:, N_TANKS : 2 * N_TANKS]),
         engine_demand=tile(base.engine_demand),
@@ -394,30 +404,60 @@ class _Predictor:
             (windows.level_valid.sum() + windows.supply_mask.sum()) / windows.overlap
         )
 
-    def residuals(self, thetas: np.ndarray, whiten: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    def residuals(
+        self,
+        thetas: np.ndarray,
+        whiten: bool = True,
+        vmax: np.ndarray | None = None,
+        offset: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Level residuals (C, k, M, 6), whitened for the start's noise unless ``whiten`` is False, and
-        supply residuals (C, k, M); zero where masked."""
+        supply residuals (C, k, M); zero where masked.
+
+        Out-of-family alternatives: ``vmax`` (C, 6) the valves' maximum openings; ``offset`` (C, 6) a
+        constant offset (m) of each level sensor (the plant runs from the reading minus the offset,
+        clipped to [0, H], and its predictions are read plus the offset).
+        """
         w = self.w
         thetas = np.atleast_2d(np.clip(thetas, LOWER, UPPER))
         c, m = thetas.shape[0], w.m
-        params = _batch_params(thetas, m)
-        x = np.tile(w.start_levels, (c, 1))
+        params = _batch_params(thetas, m, vmax)
+        x0 = np.tile(w.start_levels, (c, 1))
+        shift = None
+        if offset is not None:
+            shift = np.asarray(offset, dtype=np.float64)[:, None, :]  # (C, 1, 6)
+            x0 = np.clip(x0 - np.repeat(offset, m, axis=0), 0.0, NOMINAL_PARAMS.height)
+        level_res, supply_res = self._simulate(x0, params, c, shift)
+        if whiten:
+            start_error = level_res.sum(axis=1) * self._offset_weight[None]  # (C, M, 6)
+            level_res -= start_error[:, None] * w.level_valid[None]
+        self.evaluations += c
+        return level_res, supply_res
+
+    def _simulate(
+        self, x: np.ndarray, params: BatchParams, c: int, shift: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Raw level (C, k, M, 6) and supply (C, k, M) residuals of the windows run from ``x``."""
+        w = self.w
+        m = w.m
         level_res = np.empty((c, w.k, m, N_TANKS))
         supply_res = np.empty((c, w.k, m))
         for j in range(w.k):
             out = step_batch(x, np.tile(w.valves[j], (c, 1)), params)
             x = out.levels
-            level_res[:, j] = (x.reshape(c, m, N_TANKS) - w.target_levels[j]) * w.level_valid[j]
+            read = x.reshape(c, m, N_TANKS) if shift is None else x.reshape(c, m, N_TANKS) + shift
+            level_res[:, j] = (read - w.target_levels[j]) * w.level_valid[j]
             supply_res[:, j] = (out.supplied.reshape(c, m) - w.target_supplied[j]) * w.supply_mask[j]
-        if whiten:
-            offset = level_res.sum(axis=1) * self._offset_weight[None]  # (C, M, 6)
-            level_res -= offset[:, None] * w.level_valid[None]
-        self.evaluations += c
         return level_res, supply_res
 
-    def chi2(self, thetas: np.ndarray) -> np.ndarray:
+    def chi2(
+        self,
+        thetas: np.ndarray,
+        vmax: np.ndarray | None = None,
+        offset: np.ndarray | None = None,
+    ) -> np.ndarray:
         """Chi-square of each candidate (C,), in units of the noise, per transition (overlap removed)."""
-        level_res, supply_res = self.residuals(thetas)
+        level_res, supply_res = self.residuals(thetas, vmax=vmax, offset=offset)
         ssr = (level_res**2).sum(axis=(1, 2, 3)) + (supply_res**2).sum(axis=(1, 2))
         return ssr / self.variance / self.w.overlap
 
@@ -681,6 +721,57 @@ def _cell_moments(values: np.ndarray, cells: np.ndarray) -> tuple[float, float]:
 
 
 # --------------------------------------------------------------------------------------------------
+# Out-of-family alternatives
+# --------------------------------------------------------------------------------------------------
+
+#: Out-of-family alternatives: one extra parameter per tank, each tried over a coarse grid with the fault
+#: at its estimate, then around the best value: a valve's maximum opening, a level sensor's offset (m).
+ALTERNATIVES = ("valve_max", "sensor_offset")
+_VMAX_GRID = np.array([0.2, 0.35, 0.5, 0.65, 0.8, 0.9])
+_OFFSET_GRID = np.array([1.0, 2.5, 5.0, 10.0, 20.0]) * 1e-3
+_LOCAL_MOVES = np.array([-0.3, -0.15, -0.05, 0.05, 0.15, 0.3])
+
+
+def _alternative_rows(kind: str, tank: int, values: np.ndarray) -> np.ndarray:
+    """The vmax or offset rows (n, 6) of one alternative at ``values`` (the others nominal)."""
+    rows = np.tile(NOMINAL_PARAMS.vmax if kind == "valve_max" else np.zeros(N_TANKS), (len(values), 1))
+    rows[:, tank] = values
+    return rows
+
+
+def _alternative_chi2(pred: _Predictor, theta: np.ndarray, kind: str, rows: np.ndarray) -> np.ndarray:
+    thetas = np.repeat(theta[None], len(rows), axis=0)
+    if kind == "valve_max":
+        return pred.chi2(thetas, vmax=rows)
+    return pred.chi2(thetas, offset=rows)
+
+
+def _alternative_gains(
+    pred: _Predictor, theta: np.ndarray, cost: float
+) -> dict[str, tuple[float, int, float]]:
+    """Per alternative kind: the largest chi-square drop over the fault held at ``theta`` (cost
+    ``cost``), the tank and the value that give it."""
+    out: dict[str, tuple[float, int, float]] = {}
+    for kind in ALTERNATIVES:
+        grid = _VMAX_GRID if kind == "valve_max" else np.concatenate([-_OFFSET_GRID, _OFFSET_GRID])
+        rows = np.vstack([_alternative_rows(kind, tank, grid) for tank in range(N_TANKS)])
+        costs = _alternative_chi2(pred, theta, kind, rows)
+        best = int(np.argmin(costs))
+        tank, value = best // len(grid), float(grid[best % len(grid)])
+        span = (1.0 - value) if kind == "valve_max" else abs(value)
+        local = value + _LOCAL_MOVES * span
+        if kind == "valve_max":
+            local = np.clip(local, 0.05, 0.99)
+        local_costs = _alternative_chi2(pred, theta, kind, _alternative_rows(kind, tank, local))
+        if local_costs.min() < costs[best]:
+            value, best_cost = float(local[int(np.argmin(local_costs))]), float(local_costs.min())
+        else:
+            best_cost = float(costs[best])
+        out[kind] = (max(cost - best_cost, 0.0), tank, value)
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
 # Noise floor
 # --------------------------------------------------------------------------------------------------
 
@@ -826,19 +917,36 @@ def identify(
     rms_diagnosis = None if diagnosis is None else pred.level_rms(fault_to_theta(diagnosis))
     noise_floor = 0.0
     noise_estimate = None
+    replay_gains: dict[str, list[float]] = {kind: [] for kind in ALTERNATIVES}
     if sigma_noise > 0:
         # the mean square over a few seeded replays: one replay's own scatter would widen the margin
         floors = []
         for replay in range(settings.floor_replays):
             synthetic = _synthetic_buffer(buffer, theta, sigma_noise, seed * settings.floor_replays + replay)
             synthetic_pred = _Predictor(
-                _windows(synthetic, settings.window, settings.stride, sigma_noise), sigma_noise, 0.0
+                _windows(synthetic, settings.window, settings.stride, sigma_noise), sigma_noise,
+                settings.residual_floor,
             )
             floors.append(synthetic_pred.level_rms(theta) ** 2)
+            synthetic_cost = float(synthetic_pred.chi2(theta[None])[0])
+            for kind, (gain, _, _) in _alternative_gains(synthetic_pred, theta, synthetic_cost).items():
+                replay_gains[kind].append(gain)
         noise_floor = float(np.sqrt(np.mean(floors)))
         if noise_floor > 0:
             noise_estimate = sigma_noise * rms_identified / noise_floor
-    explained = rms_identified <= noise_floor * (1.0 + settings.explain_margin) + settings.explain_atol
+    out_of_family: dict[str, dict[str, Any]] = {}
+    if sigma_noise > 0:
+        # at zero noise any misfit above explain_atol is already unexplained; the alternatives add nothing
+        cost_here = float(pred.chi2(theta[None])[0])
+        for kind, (gain, tank, value) in _alternative_gains(pred, theta, cost_here).items():
+            replay = max(replay_gains[kind])
+            threshold = settings.alternative_factor * replay + settings.significance
+            out_of_family[kind] = {
+                "tank": tank, "value": value, "gain": gain, "replay_gain": replay,
+                "flagged": bool(gain > threshold),
+            }
+    rms_explained = rms_identified <= noise_floor * (1.0 + settings.explain_margin) + settings.explain_atol
+    explained = rms_explained and not any(a["flagged"] for a in out_of_family.values())
     agrees = None if diagnosis is None else _diagnosis_agrees(diagnosis, theta, uncertainty, excited)
     wall = time.perf_counter() - began
     logger.debug(
@@ -864,4 +972,5 @@ def identify(
         noise_estimate=noise_estimate,
         transitions=len(buffer),
         wall_s=wall,
+        out_of_family=out_of_family,
     )
