@@ -14,6 +14,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from library_store.database import DEFAULT_DATA_DIR, resolve_url
 from service.logs import LogFormat
+from service.vocabulary import AdaptationMethod
 
 #: N: transitions buffered after a fault event (the paper's 500).
 BUFFER_STEPS = 500
@@ -42,6 +43,18 @@ class Settings(BaseSettings):
         default=FINETUNE_BUDGET, ge=0, description="Online fine-tuning budget after a fault."
     )
     scorer: str = "seed-return"
+    adaptation: AdaptationMethod = Field(
+        default=AdaptationMethod.PAPER,
+        description="paper: rank with FTC_SCORER and fine-tune the pick; twin: rank policies and rules on "
+        "the identified twin, then gate what flies.",
+    )
+    gate_margin: float = Field(
+        default=0.02, ge=0.0, le=1.0, allow_inf_nan=False,
+        description="twin: a PPO policy flies unless a rule's twin score beats it by more than this share.",
+    )
+    max_mpc_plants: int = Field(
+        default=50, ge=0, description="twin: most plants that fly MPC at once (each MPC step costs 1-4 ms)."
+    )
     checkpoint_every: int = Field(default=5, ge=1, description="K: PPO updates between checkpoints.")
     lockstep: bool = Field(default=False, description="Run PPO updates in the control thread (reproducible).")
     seed: int | None = Field(

@@ -17,6 +17,16 @@ class Engine(StrEnum):
     SB3 = "sb3"
 
 
+class AdaptationMethod(StrEnum):
+    """How the controller answers a fault (``FTC_ADAPTATION``)."""
+
+    #: the paper's method: rank the library with ``FTC_SCORER``, fine-tune the pick online
+    PAPER = "paper"
+    #: rank the library and the rules (all valves closed, MPC on the identified twin) on the twin, then
+    #: a gate chooses what flies (issue 13's first stages; rehearsal and the live monitor are to come)
+    TWIN = "twin"
+
+
 class DistanceMetric(StrEnum):
     """Policy distances (service/reuse/distances.py; figures 4 and 5 of the paper)."""
 

@@ -77,6 +77,11 @@ class StepOut(BaseModel):
     valves: list[Literal[0, 1]] = Field(description="Commanded valve state per tank (1 = open).")
     policy_id: int | None = Field(description="Library id of the policy that chose the command.")
     mode: ModeName = Field(description="The plant's controller mode.")
+    flying: str = Field(
+        default="policy",
+        description="What answered: 'policy' (policy_id names it) or a rule's name ('mpc', 'closed'), "
+        "which FTC_ADAPTATION=twin's gate may choose; policy_id is null for a rule.",
+    )
 
 
 class DiagnosisIn(BaseModel):

@@ -67,6 +67,10 @@ class Adaptation:
     ranking: list[dict[str, Any]] | None = None
     chosen_policy_id: int | None = None
     tuner: OnlineFineTuner | None = None
+    #: the rule the gate chose to fly instead of a policy (``FTC_ADAPTATION=twin``), if any
+    rule: Any = None
+    #: the gate's decision and its numbers (``FTC_ADAPTATION=twin``)
+    gate: dict[str, Any] | None = None
     steps: int = 0
     steps_offset: int = 0  # fine-tuning steps done before a restart (resumed from a checkpoint)
     updates_offset: int = 0
@@ -110,6 +114,8 @@ class Adaptation:
             "restarts": self.restarts,
             "curve": list(self.curve),
         }
+        if self.gate is not None:
+            progress["gate"] = dict(self.gate)
         if self.checkpoint_steps is not None:
             progress["checkpoint_steps"] = self.checkpoint_steps
             progress["checkpoint_updates"] = self.checkpoint_updates

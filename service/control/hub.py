@@ -257,6 +257,10 @@ class ControllerHub:
         with self._lock:
             return sorted(self._plants)
 
+    def mpc_plants(self) -> int:
+        """Plants flying MPC now (``FTC_MAX_MPC_PLANTS`` caps them: each MPC step costs milliseconds)."""
+        return sum(1 for controller in self.plant_controllers() if controller.flying == "mpc")
+
     def plant_controllers(self) -> list[PlantController]:
         """Every plant's controller, without taking the hub's lock (a copy of the dict's values, atomic in
         CPython): for the dashboard's reads, which must not wait on the step path's locks."""

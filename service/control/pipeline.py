@@ -251,29 +251,108 @@ class RankStage:
 
     ``pick`` names a candidate to take whatever the scores (the experiments fine-tune every candidate of
     a trial, one run each; the scores are still computed and recorded); None takes the best score.
+    ``rules`` adds rule candidates (``closed``, ``mpc`` on the identified twin) to the PPO policies; only a
+    scorer that rolls controllers out on the twin (``twin``) can score them. A scorer that takes an
+    identification gets the identify stage's (or makes one from the buffer alone).
     """
 
-    def __init__(self, scorer: str, pick: str | None = None) -> None:
+    def __init__(self, scorer: str, pick: str | None = None, rules: Sequence[str] = (),
+                 mpc_horizon: int = 10) -> None:
         self.scorer = scorer
         self.pick = pick
+        self.rules = tuple(rules)
+        self.mpc_horizon = int(mpc_horizon)
 
     def run(self, inputs: StageInput, candidates: Sequence[Candidate]) -> Ranking:
         if not candidates:
             raise RuntimeError("no policy to adapt: the library is empty and the plant has no active policy")
         candidates = list(candidates)
         scorer = get_scorer(self.scorer)
-        result = scorer.score(candidates, inputs.buffer)
-        records = [
-            {"policy_id": c.policy_id, "name": c.name, "score": float(s)}
-            for c, s in zip(candidates, result.scores, strict=True)
-        ]
-        chosen = candidates[result.best_index()]
+        options: dict[str, Any] = {}
+        if hasattr(scorer, "identification_for"):
+            identification = inputs.identification
+            if identification is None:
+                identification = scorer.identification_for(inputs.buffer, diagnosis=inputs.diagnosis)
+            options["identification"] = identification
+            if self.rules:
+                from service.reuse.twin_scorer import rule_candidates
+
+                candidates += rule_candidates(identification, self.rules, mpc_horizon=self.mpc_horizon)
+        elif self.rules:
+            raise ValueError(f"the {scorer.name} scorer cannot score rules; rank rules with the twin scorer")
+        result = scorer.score(candidates, inputs.buffer, **options)
+        intervals = result.intervals or [None] * len(candidates)
+        records = []
+        for c, score, interval in zip(candidates, result.scores, intervals, strict=True):
+            record: dict[str, Any] = {"policy_id": c.policy_id, "name": c.name, "score": float(score)}
+            if c.kind != "policy":
+                record["kind"] = c.kind
+            if interval is not None:
+                record["interval"] = [float(interval[0]), float(interval[1])]
+            records.append(record)
+        policies = [(i, c) for i, c in enumerate(candidates) if c.kind == "policy"]
+        chosen = max(policies, key=lambda item: result.scores[item[0]])[1] if policies else candidates[0]
         if self.pick is not None:
-            named = [c for c in candidates if c.name == self.pick]
+            named = [c for c in candidates if c.name == self.pick and c.kind == "policy"]
             if not named:
                 raise ValueError(f"the pick {self.pick!r} is not a candidate: {[c.name for c in candidates]}")
             chosen = named[0]
         return Ranking(candidates, result, chosen, scorer.name, records)
+
+
+@dataclass
+class Gate:
+    """The gate stage's decision: what flies after ranking (a PPO policy or a rule) and its numbers."""
+
+    choice: Candidate
+    record: dict[str, Any]
+
+
+class GateStage:
+    """Choose what flies among the ranked PPO policies and rules by their pessimistic twin scores.
+
+    The best policy flies unless the best rule's score beats it by more than ``margin`` (relative to the
+    rule's score): a PPO policy is preferred within the margin, because it can go on learning. ``mpc``
+    is left out when ``allow_mpc`` is False (the controller caps the plants that fly MPC at once).
+    """
+
+    def __init__(self, margin: float = 0.02, allow_mpc: bool = True) -> None:
+        if margin < 0:
+            raise ValueError(f"the gate's margin must be >= 0, got {margin}")
+        self.margin = float(margin)
+        self.allow_mpc = allow_mpc
+
+    def run(self, ranking: Ranking) -> Gate:
+        if ranking.result is None:
+            raise ValueError("the gate needs a ranking with scores")
+        scores = ranking.result.scores
+        policies = [(scores[i], c) for i, c in enumerate(ranking.candidates) if c.kind == "policy"]
+        rules = [(scores[i], c) for i, c in enumerate(ranking.candidates)
+                 if c.kind == "rule" and (self.allow_mpc or c.name != "mpc")]
+        best_policy = max(policies, key=lambda item: item[0]) if policies else None
+        best_rule = max(rules, key=lambda item: item[0]) if rules else None
+        if best_policy is None and best_rule is None:
+            raise RuntimeError("nothing to fly: the ranking has no candidate the gate may choose")
+        if best_rule is None:
+            choice = best_policy[1]  # type: ignore[index]
+        elif best_policy is None:
+            choice = best_rule[1]
+        else:
+            threshold = best_rule[0] - self.margin * abs(best_rule[0])
+            choice = best_policy[1] if best_policy[0] >= threshold else best_rule[1]
+        record = {
+            "choice": choice.name,
+            "kind": choice.kind,
+            "policy_id": choice.policy_id,
+            "best_policy": None if best_policy is None else {"name": best_policy[1].name,
+                                                            "policy_id": best_policy[1].policy_id,
+                                                            "score": float(best_policy[0])},
+            "best_rule": None if best_rule is None else {"name": best_rule[1].name,
+                                                        "score": float(best_rule[0])},
+            "margin": self.margin,
+            "mpc_allowed": self.allow_mpc,
+        }
+        return Gate(choice, record)
 
 
 def fresh_optimizer(model: Any) -> None:

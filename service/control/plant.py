@@ -78,6 +78,7 @@ from service.control.outbox import TRANSIENT_DB_ERRORS, IdRef
 from service.control.pipeline import (
     ConsolidateStage,
     FineTuneStage,
+    GateStage,
     Identified,
     IdentifyStage,
     RankStage,
@@ -87,8 +88,9 @@ from service.control.pipeline import (
 from service.control.telemetry_ring import TelemetryRing
 from service.reuse.buffer import TransitionBuffer
 from service.reuse.scorers import Candidate
-from service.rl.online import BehaviourPolicy, OnlineFineTuner, UpdateReport
+from service.rl.online import BehaviourPolicy, Decision, OnlineFineTuner, UpdateReport
 from service.rl.training import scale_reward
+from service.vocabulary import AdaptationMethod
 from simulator.plant import NOMINAL_PARAMS, PlantParams
 from simulator.protocol import AdaptationStatus, Mode
 from simulator.reward import compute_reward_scalar
@@ -103,6 +105,9 @@ logger = logging.getLogger(__name__)
 WRITE_WAIT_S = 5.0
 RECENT_STEPS = 100
 CLOSED_VALVES = [0, 0, 0, 0, 0, 0]
+#: ``FTC_ADAPTATION=twin``: the scorer, and the rules it ranks beside the library's policies
+TWIN_SCORER = "twin"
+TWIN_RULES = ("closed", "mpc")
 
 
 @dataclass(frozen=True)
@@ -119,12 +124,14 @@ class StepRequest:
 
 @dataclass(frozen=True)
 class StepReply:
-    """The valve command for a step, the policy that chose it and the plant's mode."""
+    """The valve command for a step, the policy that chose it, the plant's mode, and what flies:
+    ``"policy"`` (``policy_id`` names it) or a rule's name (``"mpc"``, ``"closed"``; ``policy_id`` None)."""
 
     seq: int
     valves: list[int]
     policy_id: int | None
     mode: Mode
+    flying: str = "policy"
 
 
 class SeqOutOfOrderError(ValueError):
@@ -184,6 +191,8 @@ class PlantController:
         self._recent: deque[tuple[float, dict[str, float]]] = deque(maxlen=RECENT_STEPS)
         self._reward_params: PlantParams = NOMINAL_PARAMS
         self._adaptation: Adaptation | None = None
+        #: a rule (a gate's choice) that goes on flying after its adaptation ended, until the next event
+        self._rule: Any = None
         self._events: dict[str, IdRef] = {}
         self._tokens = itertools.count(1)
         self.steps = 0
@@ -235,8 +244,16 @@ class PlantController:
             "buffer_size": self.hub.settings.buffer_steps,
             "chosen_policy_id": adaptation.chosen_policy_id if adaptation is not None else None,
             "finetune": finetune,
+            "flying": self.flying,
             "steps": self.steps,
         }
+
+    @property
+    def flying(self) -> str:
+        """What answers the steps now: ``"policy"`` or the name of the rule the gate chose."""
+        adaptation = self._adaptation
+        rule = adaptation.rule if adaptation is not None and adaptation.rule is not None else self._rule
+        return rule.name if rule is not None else "policy"
 
     def snapshot(self) -> dict[str, Any]:
         """The plant's state as plain data (for ``GET /v1/plants/{plant_id}``)."""
@@ -325,6 +342,10 @@ class PlantController:
             )
             if adaptation.buffer_fill >= self.hub.settings.buffer_steps:
                 self._start_ranking(adaptation)
+        elif self._mode is Mode.ADAPTING and adaptation.rule is not None:
+            adaptation.steps += 1  # a rule flies: nothing learns live; the budget still runs
+            if adaptation.steps >= adaptation.budget and not adaptation.finishing:
+                self._finish_rule(adaptation)
         elif self._mode is Mode.ADAPTING and pending.from_tuner and adaptation.tuner is not None:
             if adaptation.finishing:
                 return
@@ -356,6 +377,13 @@ class PlantController:
 
     def _command(self, req: StepRequest, levels: np.ndarray) -> StepReply:
         adaptation = self._adaptation
+        rule = adaptation.rule if adaptation is not None else self._rule
+        if rule is not None and (adaptation is None or self._mode is Mode.ADAPTING):
+            valves = np.asarray(rule.policy.act(levels.reshape(1, -1)), dtype=np.int8).reshape(-1)
+            decision = Decision(valves, valves.astype(np.float32), 0.0, 0.0, 0)
+            if not (req.terminated or req.truncated):
+                self._pending = PendingCommand(req.seq, req.episode, levels, decision, False, False)
+            return StepReply(req.seq, valves.tolist(), None, self._mode, rule.name)
         tuner = adaptation.tuner if adaptation is not None and self._mode is Mode.ADAPTING else None
         if tuner is not None and not adaptation.finishing:  # type: ignore[union-attr]
             decision, from_tuner, sampled = tuner.act(levels), True, True  # PPO learns from it
@@ -370,7 +398,7 @@ class PlantController:
             from_tuner = False
             policy_id = self._active_policy.value
         else:
-            return StepReply(req.seq, list(CLOSED_VALVES), None, self._mode)
+            return StepReply(req.seq, list(CLOSED_VALVES), None, self._mode, "closed")
         if not (req.terminated or req.truncated):
             self._pending = PendingCommand(req.seq, req.episode, levels, decision, from_tuner, sampled)
         return StepReply(req.seq, decision.valves.tolist(), policy_id, self._mode)
@@ -403,6 +431,7 @@ class PlantController:
                 ref = IdRef()
                 self._events[event_id] = ref
                 self._supersede()
+                self._rule = None  # a rule a gate chose for the last fault stops: the extant policy buffers
                 adaptation = Adaptation(
                     ref=ref,
                     event_id=event_id,
@@ -416,7 +445,7 @@ class PlantController:
                 self._reward_params = adaptation.reward_params
                 self._adaptation = adaptation
                 status = AdaptationStatus.RANKING if exact is not None else AdaptationStatus.BUFFERING
-                scorer = "exact-match" if exact is not None else self.hub.settings.scorer
+                scorer = "exact-match" if exact is not None else self._scorer_name()
                 adaptation.scorer = scorer
                 ticket = self.hub.outbox.submit(
                     f"fault event {event_id} of {self.plant_id}",
@@ -463,7 +492,7 @@ class PlantController:
                 ),
             )
         else:
-            adaptation.scorer = self.hub.settings.scorer
+            adaptation.scorer = self._scorer_name()
             adaptation.ranking = None
             self._set_mode(Mode.BUFFERING)
             metrics.ADAPTATIONS.labels(state="buffering").inc()
@@ -641,7 +670,7 @@ class PlantController:
                 adaptation.steps = adaptation.steps_offset = adaptation.updates_offset = 0
                 adaptation.curve = []
                 adaptation.chosen_policy_id = None
-                adaptation.scorer = self.hub.settings.scorer
+                adaptation.scorer = self._scorer_name()
                 adaptation.ranking = None
                 self._pending = None
                 self._set_mode(Mode.RANKING)
@@ -692,21 +721,73 @@ class PlantController:
                 logger.warning("plant %s: policy %d unavailable for ranking", self.plant_id, record.id)
         if not candidates:
             raise RuntimeError("no policy to adapt: the library is empty and the plant has no active policy")
-        stage = RankStage(adaptation.scorer or self.hub.settings.scorer, pick=self.hub.pick)
+        settings = self.hub.settings
+        twin = settings.adaptation is AdaptationMethod.TWIN and self.hub.pick is None
+        stage = RankStage(adaptation.scorer or self._scorer_name(), pick=self.hub.pick,
+                          rules=TWIN_RULES if twin else ())
         identification = adaptation.identified.result if adaptation.identified is not None else None
         ranking = stage.run(StageInput(buffer, adaptation.fault, identification), candidates)
         best = ranking.chosen
+        gate = None
+        if twin:
+            gate = GateStage(settings.gate_margin, allow_mpc=self.hub.mpc_plants() < settings.max_mpc_plants
+                             ).run(ranking)
+            best = gate.choice
         with self._lock:
             if not self._current(adaptation):
                 return
             adaptation.ranking = ranking.records
+            if gate is not None:
+                adaptation.gate = gate.record
         logger.info(
-            "plant %s: ranked %d candidates with %s, chose %s (policy %s)", self.plant_id, len(candidates),
-            ranking.scorer, best.name, best.policy_id,
+            "plant %s: ranked %d candidates with %s, chose %s (%s)", self.plant_id, len(ranking.candidates),
+            ranking.scorer, best.name, f"policy {best.policy_id}" if best.kind == "policy" else "a rule",
         )
+        if best.kind == "rule":
+            self._fly_rule(adaptation, best)
+            return
         if best.policy_id is None:
             raise RuntimeError("the chosen (extant) policy is not in the library, so it cannot be fine-tuned")
         self._prepare_tuner(adaptation, best.policy_id)
+
+    def _scorer_name(self) -> str:
+        """The scorer a ranking uses: the twin's under ``FTC_ADAPTATION=twin``, else ``FTC_SCORER``."""
+        settings = self.hub.settings
+        return TWIN_SCORER if settings.adaptation is AdaptationMethod.TWIN else settings.scorer
+
+    def _fly_rule(self, adaptation: Adaptation, rule: Any) -> None:
+        """The gate chose a rule: it flies the plant for the budget (nothing learns live meanwhile)."""
+        with self._lock:
+            if not self._current(adaptation):
+                return
+            adaptation.rule = rule
+            adaptation.chosen_policy_id = None
+            self._pending = None
+            self._set_mode(Mode.ADAPTING)
+            self.telemetry.mark("gate", rule.name, dict(adaptation.gate or {}))
+            metrics.ADAPTATIONS.labels(state="adapting").inc()
+            self._update_adaptation(
+                adaptation, status=AdaptationStatus.ADAPTING, chosen_policy_id=None,
+                scores=adaptation.ranking, progress=adaptation.progress(),
+            )
+            if adaptation.budget <= 0:
+                self._finish_rule(adaptation)
+
+    def _finish_rule(self, adaptation: Adaptation) -> None:
+        """Budget spent under a rule: the adaptation completes with no new policy (a rule is never stored)
+        and the rule goes on flying the plant until the next fault event."""
+        adaptation.finishing = True
+        self._adaptation = None
+        self._rule = adaptation.rule
+        adaptation.token = -1
+        self._pending = None
+        self._set_mode(Mode.NOMINAL)
+        self._update_adaptation(
+            adaptation, status=AdaptationStatus.COMPLETED, progress=adaptation.progress()
+        )
+        metrics.ADAPTATIONS.labels(state="completed").inc()
+        logger.info("plant %s: adaptation %d completed under the rule %s (no new policy)", self.plant_id,
+                    adaptation.ref.id, adaptation.rule.name)
 
     def _prepare_tuner(
         self, adaptation: Adaptation, chosen_id: int | None, *, checkpoint_policy_id: int | None = None
@@ -970,7 +1051,7 @@ class PlantController:
         exact = self.hub.find_exact_policy(fault) if known else None
         status = AdaptationStatus.RANKING if exact is not None else AdaptationStatus.BUFFERING
         logger.info("plant %s: restarting adaptation %d (%s)", self.plant_id, record.id, status)
-        scorer = "exact-match" if exact is not None else self.hub.settings.scorer
+        scorer = "exact-match" if exact is not None else self._scorer_name()
         self._update_adaptation(adaptation, status=status, scorer=scorer, progress=adaptation.progress())
         self._retire_checkpoints(adaptation)  # fine-tuning starts afresh: none of its checkpoints is needed
         self._begin(adaptation, exact)

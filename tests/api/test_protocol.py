@@ -355,12 +355,16 @@ def test_health_readiness_and_metrics(server: LiveServer, client: httpx.Client, 
 
 @pytest.mark.parametrize("policy_id", [None, 1, 2**31 - 1])
 @pytest.mark.parametrize("mode", list(Mode))
-def test_the_fast_reply_encoding_is_the_json_of_the_reply(policy_id: int | None, mode: Mode) -> None:
+@pytest.mark.parametrize("flying", ["policy", "mpc", 'a "quoted" rule'])
+def test_the_fast_reply_encoding_is_the_json_of_the_reply(
+    policy_id: int | None, mode: Mode, flying: str
+) -> None:
     """The hand-formatted reply of the hot path is exactly what json.dumps writes for it."""
     for seq, valves in [(0, [0] * 6), (2**63 - 1, [1, 0, 1, 1, 0, 0]), (17, [1] * 6)]:
-        reply = StepReply(seq, valves, policy_id, mode)
+        reply = StepReply(seq, valves, policy_id, mode, flying)
         expected = json.dumps(
-            {"seq": seq, "valves": valves, "policy_id": policy_id, "mode": mode.value}, separators=(",", ":")
+            {"seq": seq, "valves": valves, "policy_id": policy_id, "mode": mode.value, "flying": flying},
+            separators=(",", ":"),
         )
         assert encode_reply(reply) == expected
         assert_valid_reply(json.loads(encode_reply(reply)), seq)

@@ -40,7 +40,11 @@ def to_step_request(step: StepIn) -> StepRequest:
 
 #: The JSON text of a :class:`StepOut` with six valves: ``%d`` of each int, ``null`` or the id, and the
 #: mode's name give the same text as ``json.dumps(..., separators=(",", ":"))``, at a fraction of its cost.
-_REPLY_FORMAT = '{"seq":%d,"valves":[%d,%d,%d,%d,%d,%d],"policy_id":%s,"mode":"%s"}'
+_REPLY_FORMAT = '{"seq":%d,"valves":[%d,%d,%d,%d,%d,%d],"policy_id":%s,"mode":"%s","flying":%s}'
+
+
+#: The JSON text of the usual ``flying`` values, encoded once.
+_FLYING = {name: json.dumps(name) for name in ("policy", "mpc", "closed")}
 
 
 def encode_reply(reply: StepReply) -> str:
@@ -48,13 +52,15 @@ def encode_reply(reply: StepReply) -> str:
     valves = reply.valves
     if len(valves) == 6:
         policy_id = "null" if reply.policy_id is None else str(int(reply.policy_id))
-        return _REPLY_FORMAT % (reply.seq, *valves, policy_id, reply.mode.value)
+        flying = _FLYING.get(reply.flying) or json.dumps(reply.flying)
+        return _REPLY_FORMAT % (reply.seq, *valves, policy_id, reply.mode.value, flying)
     return json.dumps(
         {
             "seq": reply.seq,
             "valves": [int(v) for v in valves],
             "policy_id": reply.policy_id,
             "mode": reply.mode.value,
+            "flying": reply.flying,
         },
         separators=(",", ":"),
     )
