@@ -238,6 +238,10 @@ function fleetView(root) {
 // The active policy, and the candidate being fine-tuned while one flies instead.
 function flying(plant) {
   const active = policyLink(plant.active_policy_id);
+  if (plant.flying && plant.flying !== 'policy') {
+    return [el('span', { text: `rule ${plant.flying}` }), el('span', { class: 'muted', text: ' (chosen by the gate; the active policy ' }),
+      active, el('span', { class: 'muted', text: ' waits)' })];
+  }
   if (plant.mode !== 'adapting' || plant.chosen_policy_id === null || plant.chosen_policy_id === undefined) return active;
   return [active, el('span', { class: 'muted', text: ' flying ' }), policyLink(plant.chosen_policy_id),
     el('span', { class: 'muted', text: ' (fine-tuned)' })];
@@ -271,7 +275,7 @@ function renderFleet(body, plants) {
     rows.delete(plant.plant_id);
     const cells = row.children;
     show(cells[1], plant.mode, () => modeBadge(plant.mode));
-    show(cells[2], [plant.active_policy_id, plant.chosen_policy_id, plant.mode], () => flying(plant));
+    show(cells[2], [plant.active_policy_id, plant.chosen_policy_id, plant.mode, plant.flying], () => flying(plant));
     cells[3].textContent = plant.steps;
     cells[4].textContent = fmt(plant.current_return, 1);
     cells[5].textContent = fmt(plant.recent_return, 1);
@@ -361,7 +365,7 @@ function updatePlant(frame) {
       el('dt', { text: 'adaptation' }), el('dd', {}, el('span', { id: 'plant-adaptation-link' }), ' ',
         el('span', { id: 'plant-progress' })));
   }
-  show($('#plant-policy'), [live.active_policy_id, live.chosen_policy_id, live.mode], () => flying(live));
+  show($('#plant-policy'), [live.active_policy_id, live.chosen_policy_id, live.mode, live.flying], () => flying(live));
   $('#plant-steps').textContent = live.steps;
   show($('#plant-adaptation-link'), live.adaptation_id, () => (live.adaptation_id !== null && live.adaptation_id > 0
     ? el('a', { href: `#/adaptation/${live.adaptation_id}`, id: 'plant-adaptation', text: `#${live.adaptation_id}` })
