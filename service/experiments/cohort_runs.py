@@ -40,8 +40,11 @@ from service.experiments.runs import COMPONENTS, ExperimentConfig, Run
 from service.rl import kernel
 from service.rl.cohort import ACTOR_LAYERS, N_VALVES, CohortRun, PPOCohort, random_stream
 
-#: Run kinds this engine computes (the rest -- rules and zero-shot -- run one by one).
-COHORT_KINDS = ("buffer", "finetune", "vanilla", "scratch")
+#: Learning run kinds this engine computes as PPO cohorts.
+LEARNING_KINDS = ("buffer", "finetune", "vanilla", "scratch")
+#: Run kinds this engine computes many at a time: the learning runs, and the rule runs (one rule's runs
+#: on all their plants at once: MPC plans every plant in one batched call). Zero-shot runs go one by one.
+COHORT_KINDS = (*LEARNING_KINDS, "rule")
 #: Label of the buffer phase's random stream (distinct from the cohort's own streams).
 _BUFFER_STREAM = 17
 
@@ -146,6 +149,8 @@ def execute_cohort(runs: Sequence[Run], config: ExperimentConfig, policies: Mapp
     if len(kinds) != 1 or not kinds <= set(COHORT_KINDS):
         raise ValueError(f"a cohort computes runs of one kind of {COHORT_KINDS}, got {sorted(kinds)}")
     kind = kinds.pop()
+    if kind == "rule":
+        return execute_rules(runs, config)
     started = time.perf_counter()
     extant = _state_dict(policies[EXTANT])
     starts: dict[str, dict[str, torch.Tensor]] = {}
@@ -182,17 +187,61 @@ def execute_cohort(runs: Sequence[Run], config: ExperimentConfig, policies: Mapp
     return results
 
 
+def execute_rules(runs: Sequence[Run], config: ExperimentConfig) -> list[dict[str, np.ndarray]]:
+    """Rule runs of one rule, all plants stepped together (each as ``execute_run`` flies it: the plant
+    with the run's target fault seeded by the run's seed, the rule from the reset for the span)."""
+    from service.reuse.rules import ModelPredictive, make_rule
+    from simulator.vector import PlantBatch
+
+    rules = {run.start for run in runs}
+    if len(rules) != 1:
+        raise ValueError(f"a rule cohort flies one rule, got {sorted(rules)}")
+    rule = rules.pop()
+    started = time.perf_counter()
+    plants = PlantBatch(len(runs), [CohortRun(run.target, run.seed).fault_obj for run in runs])
+    for row, run in enumerate(runs):
+        plants.seed(row, run.seed)
+    plants.reset_rows(range(len(runs)))
+    if rule == "mpc":
+        planner = ModelPredictive(horizon=config.mpc_horizon, plants=[run.target for run in runs])
+
+        def act(levels: np.ndarray) -> np.ndarray:
+            return planner.act(levels)
+    else:
+        controllers = [make_rule(rule, run.target, seed=run.seed) for run in runs]
+
+        def act(levels: np.ndarray) -> np.ndarray:
+            return np.vstack([c.act(levels[i:i + 1]) for i, c in enumerate(controllers)])
+    recorder = _Recorder()
+    levels = plants.levels.copy()
+    for _ in range(config.span):
+        out = plants.step(np.asarray(act(levels), dtype=np.float32).reshape(len(runs), N_VALVES))
+        recorder(out)
+        levels = out["obs"]
+    seconds = (time.perf_counter() - started) / len(runs)
+    results = []
+    for r in range(len(runs)):
+        result = recorder.arrays(r, 1, config.span)
+        result["seconds"] = np.array(seconds)
+        result["cohort_size"] = np.array(len(runs))
+        results.append(result)
+    return results
+
+
 def plan_cohorts(runs: Sequence[Run], size: int) -> list[list[Run]]:
-    """The cohort-engine runs grouped by kind into cohorts of at most ``size`` runs."""
+    """The cohort-engine runs grouped by kind (rules also by rule) into cohorts of at most ``size``."""
     if size < 1:
         raise ValueError(f"the cohort size must be >= 1, got {size}")
-    by_kind: dict[str, list[Run]] = {}
+    groups: dict[tuple[str, str], list[Run]] = {}
     for run in runs:
         if run.kind in COHORT_KINDS:
-            by_kind.setdefault(run.kind, []).append(run)
+            key = (run.kind, run.start if run.kind == "rule" else "")
+            groups.setdefault(key, []).append(run)
     cohorts = []
     for kind in COHORT_KINDS:
-        group = by_kind.get(kind, [])
-        for start in range(0, len(group), size):
-            cohorts.append(group[start:start + size])
+        for (group_kind, _), group in sorted(groups.items()):
+            if group_kind != kind:
+                continue
+            for start in range(0, len(group), size):
+                cohorts.append(group[start:start + size])
     return cohorts

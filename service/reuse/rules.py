@@ -15,6 +15,7 @@ Every rule maps a batch of levels ``(N, 6)`` to valve commands ``(N, 6)`` (0/1 i
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any, Protocol
 
 import numpy as np
@@ -64,17 +65,23 @@ _PATTERNS = VALVE_PATTERNS[_ORDER]
 
 
 class ModelPredictive:
-    """Receding-horizon search over the 64 valve patterns with the fault's true parameters."""
+    """Receding-horizon search over the 64 valve patterns with the fault's true parameters.
+
+    ``plants`` gives one fault per row of the levels instead (N plants with different faults planned in
+    one batched call, as the experiments' rule runs do); ``act`` then takes exactly N rows.
+    """
 
     name = "mpc"
 
-    def __init__(self, fault: Any = None, horizon: int = 10, hold: int = 1, gamma: float = GAMMA) -> None:
+    def __init__(self, fault: Any = None, horizon: int = 10, hold: int = 1, gamma: float = GAMMA, *,
+                 plants: Sequence[Any] | None = None) -> None:
         from simulator.faults import parse_fault
         from simulator.plant import NOMINAL_PARAMS
 
         if horizon < 1 or not 1 <= hold <= horizon:
             raise ValueError(f"need horizon >= 1 and 1 <= hold <= horizon, got {horizon}, {hold}")
         self.params = parse_fault(fault).apply() if fault is not None else NOMINAL_PARAMS
+        self.plant_params = None if plants is None else [parse_fault(f).apply() for f in plants]
         self.horizon = horizon
         self.hold = hold
         self.gamma = gamma
@@ -84,7 +91,13 @@ class ModelPredictive:
         from simulator.plant import BatchParams
 
         if n not in self._batches:
-            self._batches[n] = BatchParams.repeat(self.params, n * len(_PATTERNS))
+            if self.plant_params is None:
+                self._batches[n] = BatchParams.repeat(self.params, n * len(_PATTERNS))
+            elif n != len(self.plant_params):
+                raise ValueError(f"this MPC plans for {len(self.plant_params)} plants, got {n} rows")
+            else:
+                rows = [params for params in self.plant_params for _ in range(len(_PATTERNS))]
+                self._batches[n] = BatchParams.stack(rows)
         return self._batches[n]
 
     def predicted_returns(self, levels: np.ndarray) -> np.ndarray:

@@ -82,8 +82,9 @@ def test_a_cohort_run_is_reproducible_and_seeds_pair_methods(policies):
 def test_cohorts_are_planned_by_kind_and_size():
     runs = [Run("finetune", f"s{i}", "leaks-1", 0) for i in range(5)] + [
         Run("vanilla", "nominal", "leaks-1", 0), Run("rule", "closed", "leaks-1", 0)]
+    runs.append(Run("rule", "mpc", "leaks-1", 0))
     cohorts = plan_cohorts(runs, 2)
-    assert [len(c) for c in cohorts] == [2, 2, 1, 1]
+    assert [len(c) for c in cohorts] == [2, 2, 1, 1, 1, 1]  # rules grouped by rule
     assert all(len({r.kind for r in c}) == 1 and c[0].kind in COHORT_KINDS for c in cohorts)
     with pytest.raises(ValueError, match="cohort size"):
         plan_cohorts(runs, 0)
@@ -110,3 +111,17 @@ def test_both_engines_fill_the_cache_and_keep_separate_entries(policies, tmp_pat
     np.testing.assert_array_equal(sb3_results[runs[0]]["reward"], one_by_one["reward"])
     # the rule does not learn: both engines give it the same result
     np.testing.assert_array_equal(cohort_results[runs[2]]["reward"], sb3_results[runs[2]]["reward"])
+
+
+def test_rule_runs_flown_together_are_the_runs_flown_one_by_one(policies):
+    short = ExperimentConfig(budget=200, buffer_steps=100, zero_shot_episodes=1)
+    for rule in ("closed", "random", "mpc"):
+        plants = (("leaks-1", 0), ("pumps-2", 1), ("leaks-1", 2))
+        runs = [Run("rule", rule, target, seed) for target, seed in plants]
+        together = execute_cohort(runs, short, policies.zips)
+        for run, result in zip(runs, together, strict=True):
+            alone = execute_run(run, short, policies.zips)
+            for key in CURVES:
+                np.testing.assert_array_equal(result[key], alone[key], err_msg=f"{rule} {run} {key}")
+    with pytest.raises(ValueError, match="one rule"):
+        execute_cohort([Run("rule", "closed", "leaks-1", 0), Run("rule", "mpc", "leaks-1", 0)], short, {})

@@ -1,8 +1,9 @@
 """The experiments measure the service: an F-matrix run is a lockstep controller's adaptation, step for step.
 
 A real ``ftc serve`` (lockstep, seeded) is flown by a real ``ftc simulate`` with the fault from the first
-step and its diagnosis as soon as the controller knows the plant (after its first step); the F-matrix run of the same target, seed and pick (``sb3`` engine) must
-give the same per-step reward curve over the buffer and the budget.
+step and its diagnosis as soon as the controller knows the plant (after its first step); the F-matrix
+run of the same target, seed and pick (``sb3`` engine) must give the same per-step reward curve over
+the buffer and the budget.
 """
 
 from __future__ import annotations
@@ -51,8 +52,9 @@ def test_an_fmatrix_run_is_the_curve_of_a_lockstep_controller_flown_by_the_simul
     _library(database_url)
     server = LiveServer(
         database_url=database_url, data_dir=tmp_path / "data", api_key=KEY,
-        env_overrides={"FTC_LOCKSTEP": "1", "FTC_SEED": str(SEED), "FTC_BUFFER_STEPS": str(CONFIG.buffer_steps),
-                       "FTC_FINETUNE_STEPS": str(CONFIG.budget), "FTC_LOG_LEVEL": "WARNING"},
+        env_overrides={"FTC_LOCKSTEP": "1", "FTC_SEED": str(SEED), "FTC_LOG_LEVEL": "WARNING",
+                       "FTC_BUFFER_STEPS": str(CONFIG.buffer_steps),
+                       "FTC_FINETUNE_STEPS": str(CONFIG.budget)},
     )
     scenario = tmp_path / "onset.yaml"
     scenario.write_text(
@@ -64,9 +66,11 @@ def test_an_fmatrix_run_is_the_curve_of_a_lockstep_controller_flown_by_the_simul
     try:
         env = {k: v for k, v in os.environ.items() if not k.startswith("FTC_")}
         env.update(FTC_API_KEY=KEY, OMP_NUM_THREADS="1")
+        # (a lockstep controller identifies, ranks and updates inside the step that completes a stage,
+        # which takes seconds on a loaded machine: a long deadline keeps the runner from falling back)
         flight = subprocess.run(
             [sys.executable, "-m", "service.cli", "simulate", "--controller", server.base_url, "--plant-id",
-             "p-1", "--scenario", str(scenario), "--telemetry", str(telemetry)],
+             "p-1", "--scenario", str(scenario), "--telemetry", str(telemetry), "--deadline", "120"],
             env=env, capture_output=True, text=True, timeout=600, check=False,
         )
         assert flight.returncode == 0, flight.stdout + flight.stderr
