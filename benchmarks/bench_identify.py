@@ -45,6 +45,7 @@ from service.reuse.identification import (  # noqa: E402
     identify,
     measured,
     structure,
+    theta_to_params,
 )
 from simulator.episode import MAX_EPISODE_STEPS, random_levels, wings_empty  # noqa: E402
 from simulator.faults import CATALOGUE, Fault, random_fault  # noqa: E402
@@ -183,32 +184,53 @@ def run_twin(args: argparse.Namespace) -> None:
     rng = np.random.default_rng(args.seed + 1)
     faults = list(CATALOGUE[1:]) + [random_fault(rng) for _ in range(args.twin_faults)]
     starts = start_levels(range(args.episodes))
-    gaps_point, gaps_post = [], []
+    labels = ("point estimate", f"posterior ({args.posterior} samples)",
+              f"posterior, unidentified nominal ({args.posterior})")
+    gaps: dict[str, list[float]] = {label: [] for label in labels}
     worst = []
     for i, fault in enumerate(faults):
         clean = random_valve_buffer(fault.apply(), args.steps, seed=20_000 + i)
         buffer = measured(clean, sigma, seed=30_000 + i)
         ident = identify(buffer, settings=settings, seed=i)
-        true = Twin.from_fault(fault).returns(models, starts).mean(axis=(1, 2))
-        point = Twin.from_identification(ident, samples=0).returns(models, starts).mean(axis=(1, 2))
-        posterior = Twin.from_identification(ident, samples=args.posterior, seed=i)
-        post = posterior.returns(models, starts).mean(axis=(1, 2))
-        gp = np.abs(point - true) / np.abs(true)
-        gq = np.abs(post - true) / np.abs(true)
-        gaps_point.extend(gp.tolist())
-        gaps_post.extend(gq.tolist())
-        worst.append((float(gp.max()), fault.key))
+        posterior = ident.posterior_params(args.posterior, seed=i)
+        # the same draws with the unidentified parameters at nominal: what the excited spread alone does
+        unidentified = [PARAMETER_NAMES.index(n) for n in ident.unidentified]
+        excited_only = []
+        for plant in posterior:
+            theta = fault_to_theta_of(plant)
+            theta[unidentified] = NOMINAL_THETA[unidentified]
+            excited_only.append(theta_to_params(theta))
+        plants = [fault.apply(), ident.params, *posterior, *excited_only]
+        returns = Twin(plants).returns(models, starts)  # (C, 2 + 2P, K): all plants in one roll-out
+        true = returns[:, 0].mean(axis=1)
+        means = (
+            returns[:, 1].mean(axis=1),
+            returns[:, 2 : 2 + args.posterior].mean(axis=(1, 2)),
+            returns[:, 2 + args.posterior :].mean(axis=(1, 2)),
+        )
+        for label, mean in zip(labels, means, strict=True):
+            gaps[label].extend((np.abs(mean - true) / np.abs(true)).tolist())
+        gp = np.abs(means[0] - true) / np.abs(true)
+        gq = np.abs(means[1] - true) / np.abs(true)
+        worst.append((float(gq.max()), float(gp.max()), fault.key, len(ident.unidentified)))
         if args.verbose:
-            print(f"    {fault.key}: gap max point {gp.max():.4f}, posterior {gq.max():.4f}", flush=True)
+            print(f"    {fault.key}: gap max point {gp.max():.4f}, posterior {gq.max():.4f}, unidentified "
+                  f"{list(ident.unidentified)}", flush=True)
     worst.sort(reverse=True)
-    for label, gaps in (("point estimate", gaps_point), (f"posterior ({args.posterior} samples)", gaps_post)):
-        gaps_a = np.array(gaps)
+    for label in labels:
+        gaps_a = np.array(gaps[label])
         print(
-            f"  {label:28s} |mean return twin - true| / true, {len(faults)} faults x {len(models)} policies: "
+            f"  {label:40s} |mean return twin - true| / true, {len(faults)} faults x {len(models)} policies: "
             f"median {np.median(gaps_a):.4f}, p90 {np.percentile(gaps_a, 90):.4f}, max {gaps_a.max():.4f}, "
             f"share within 2 %: {np.mean(gaps_a <= 0.02):.3f}"
         )
-    print("  worst point-estimate gaps:", "; ".join(f"{k} {g:.3f}" for g, k in worst[:3]))
+    print("  worst posterior gaps (posterior, point, fault, unidentified count):",
+          "; ".join(f"{k} {g:.3f} {p:.3f} {u}" for g, p, k, u in worst[:4]))
+
+
+def fault_to_theta_of(plant: PlantParams) -> np.ndarray:
+    """The 18 identification parameters of a plant of the fault family."""
+    return np.concatenate([plant.vmin, plant.leak, plant.pump / NOMINAL_PARAMS.pump])
 
 
 def main() -> None:

@@ -30,14 +30,26 @@ is above zero -- so a plain descent from the nominal point gets stuck):
    magnitude is poorly determined (its posterior is then wide).
 4. **Posterior.** For each identified parameter, a 1-D conditional likelihood ``exp(-chi2 / 2)`` on a
    grid around the estimate (and the coarse grid) with the others fixed, under a spike-and-slab prior
-   (1/2 on the nominal value, where the prediction jumps; 1/2 uniform over the range); samples are
-   drawn from these independently (correlations between parameters are ignored: an approximation).
+   (the nominal value, where the prediction jumps, against a uniform slab over the range, with prior
+   odds slab : spike = exp(-significance / 2), the search's own charge for a component: with even odds
+   the posterior put small spurious leaks and weak pumps into most samples, which the point estimate had
+   rightly left out, and the sampled twin's returns drifted by several per cent); samples are drawn from
+   these independently (correlations between parameters are ignored: an approximation).
 5. **Explained verdict.** The noise floor is the RMS residual the *fitted* model itself gives on
    synthetic buffers: the fitted plant replayed from each episode's first measured state with the
    recorded valves, plus seeded sensor noise of the set level (``floor_replays`` replays, mean square).
    The data is explained when its RMS level residual (raw, not whitened: whitening would absorb a
-   sensor's offset) is within ``explain_margin`` of that floor (plus ``explain_atol``). The margin is
-   set from bench_identify: the in-family ratio reached 1.05 over 30 random faults at 2 mm.
+   sensor's offset) is within ``explain_margin`` of that floor (plus ``explain_atol``), and, with sensor
+   noise, no out-of-family alternative flags it.
+6. **Out-of-family alternatives** (with sensor noise): one extra parameter outside the family, the fault
+   held at the estimate: a valve's maximum opening (an open valve passing less than nominal: the family
+   never does that) and a level sensor's constant offset (seen where the level is bounded: an empty tank
+   that reads full of fuel, and through the conduit's potentials), each per tank over a grid. Its
+   chi-square drop on the data is compared with the drop the same search gives on the noise-floor
+   replays of the fitted plant, which carry the same noise (noisy window starts bias the conduit's max(),
+   so even in-family data gains tens to hundreds of chi-square from either): the data is flagged when
+   the drop exceeds ``alternative_factor`` times the replays' largest plus ``significance`` (a
+   likelihood-ratio test calibrated by simulation). At zero noise the RMS test alone decides.
 
 The chi-square accounts for the noise on each window's measured start (errors in variables): the
 residuals of one window and tank share the start's error, so they are whitened by removing a share of
@@ -136,7 +148,7 @@ class IdentificationSettings:
     significance: float = 36.0
     max_parameters: int = 8
     unidentified_share: float = 0.5
-    explain_margin: float = 0.06
+    explain_margin: float = 0.10
     explain_atol: float = 1e-6
     residual_floor: float = 1e-6
     floor_replays: int = 4
@@ -686,18 +698,21 @@ def _sample_conditional(
 
 
 def _posterior(
-    values: np.ndarray, costs: np.ndarray, cost: float, p: int, n: int, rng: np.random.Generator
+    values: np.ndarray, costs: np.ndarray, cost: float, p: int, n: int, rng: np.random.Generator,
+    penalty: float = 0.0,
 ) -> tuple[np.ndarray, float]:
     """Samples (n,) and 1-sigma of one parameter's conditional posterior under a spike-and-slab prior:
-    probability 1/2 on the nominal value (the prediction jumps there: a valve at 0 leaves the conduit),
-    1/2 uniform over the range. The spike weighs exp(-chi2_nominal / 2); the slab the likelihood's
+    the nominal value (the prediction jumps there: a valve at 0 leaves the conduit) against a uniform
+    slab over the range, with prior odds slab : spike = exp(-penalty / 2) (``penalty``: the chi-square
+    the search charges for a component, so that the posterior agrees with the point estimate on which
+    components are present). The spike weighs exp(-chi2_nominal / 2); the slab the likelihood's
     integral over the non-nominal scan values divided by the range."""
     nominal = NOMINAL_THETA[p]
     off = values != nominal
     floor = min(cost, costs.min())
     spike = float(np.exp(-0.5 * max(costs[~off][0] - floor, 0.0))) if (~off).any() else 0.0
     v, cells = _conditional(values[off], costs[off], floor) if off.sum() >= 2 else (values[off], np.zeros(0))
-    slab = float(cells.sum()) / (UPPER[p] - LOWER[p])
+    slab = float(cells.sum()) / (UPPER[p] - LOWER[p]) * float(np.exp(-0.5 * penalty))
     if spike + slab <= 0:
         return np.full(n, nominal), 0.0
     share = spike / (spike + slab)
@@ -883,7 +898,7 @@ def identify(
         run(start)
     theta, cost = best_theta, best_cost
 
-    values, costs, _, scan_cost = _scan(screen, theta)
+    values, costs, _, scan_cost = _scan(pred, theta)
     tau = settings.significance
     unidentified_mask = np.zeros(N_PARAMETERS, dtype=bool)
     for p in range(N_PARAMETERS):
@@ -910,7 +925,9 @@ def identify(
             samples[:, p] = rng.uniform(LOWER[p], UPPER[p], n_samples)
             uncertainty[p] = (UPPER[p] - LOWER[p]) / np.sqrt(12.0)
             continue
-        samples[:, p], uncertainty[p] = _posterior(values[p], costs[p], scan_cost, p, n_samples, rng)
+        samples[:, p], uncertainty[p] = _posterior(
+            values[p], costs[p], scan_cost, p, n_samples, rng, settings.significance
+        )
 
     rms_identified = pred.level_rms(theta)
     rms_nominal = pred.level_rms(NOMINAL_THETA)

@@ -159,6 +159,23 @@ def test_out_of_family_data_is_flagged_unexplained(sigma: float) -> None:
     assert in_family.explained
 
 
+def test_a_sensor_offset_is_named_by_its_alternative_at_two_millimetre_noise() -> None:
+    """The sensor-offset alternative finds the biased sensor and its offset, and flags it against the
+    replays of the fitted plant; on in-family data of the same plant no alternative flags."""
+    settings = IdentificationSettings(sensor_noise=NOISE)
+    clean = random_valve_buffer(NOMINAL_PARAMS, seed=5)
+    biased = identify(measured(clean, NOISE, seed=5, bias=(1, 0.01)), settings=settings)
+    offset = biased.out_of_family["sensor_offset"]
+    assert offset["flagged"] and not biased.explained
+    assert offset["tank"] == 1 and offset["value"] == pytest.approx(0.01, abs=0.003)
+    assert offset["gain"] > 2 * offset["replay_gain"]
+    assert biased.to_dict()["out_of_family"]["sensor_offset"]["tank"] == 1
+    plain = identify(measured(clean, NOISE, seed=5), settings=settings)
+    assert plain.explained and not any(a["flagged"] for a in plain.out_of_family.values())
+    assert set(plain.out_of_family) == {"valve_max", "sensor_offset"}
+    assert identify(clean).out_of_family == {}  # zero noise: the RMS test alone decides
+
+
 def test_parameters_the_buffer_did_not_excite_are_unidentified_not_guessed() -> None:
     fault = parse_fault({"kind": "valve_stuck", "tanks": [1, 4], "magnitude": 0.3})
     settings = IdentificationSettings(posterior_samples=400)
@@ -190,6 +207,22 @@ def test_posterior_samples_concentrate_on_an_identified_leak() -> None:
     assert len(plants) == 8 and all(isinstance(p, PlantParams) for p in plants)
     assert all(np.any(np.isclose(leak, p.leak[1], rtol=0, atol=1e-15)) for p in plants)
     assert len({float(p.leak[1]) for p in plants}) == 8  # drawn without replacement
+
+
+def test_the_posterior_leaves_out_components_the_point_estimate_left_out() -> None:
+    """Nominal parameters of an identified fault stay nominal in (nearly) every posterior sample: the
+    prior charges a component what the search charges, so samples carry no small spurious leaks or weak
+    pumps (which shifted the sampled twin's returns by several per cent)."""
+    fault = CATALOGUE[1]
+    buffer = measured(random_valve_buffer(fault.apply(), seed=20_000), NOISE, seed=30_000)
+    ident = identify(buffer, settings=IdentificationSettings(sensor_noise=NOISE), seed=0)
+    assert structure(estimate(ident)) == structure(fault_to_theta(fault)), ident.fault.key
+    nominal = (estimate(ident) == NOMINAL_THETA) & excited(ident)
+    off_nominal = (ident.samples[:, nominal] != NOMINAL_THETA[nominal]).mean(axis=0)
+    assert off_nominal.mean() < 0.1, dict(zip(np.array(PARAMETER_NAMES)[nominal], off_nominal, strict=True))
+    for name in ("vmin_1", "vmin_4"):
+        column = ident.samples[:, PARAMETER_NAMES.index(name)]
+        assert np.percentile(column, 2.5) <= 0.25 <= np.percentile(column, 97.5)
 
 
 def test_an_empty_buffer_is_refused() -> None:
