@@ -15,8 +15,11 @@
    control (:class:`~service.reuse.rules.ModelPredictive` on the identified fault, the point estimate)
    fly the same posterior plants from the same starts; the actors are then fitted to MPC's valves by
    ``imitation_epochs`` epochs of behaviour cloning (binary cross-entropy, Adam, minibatches of the
-   configuration's ``batch_size``). The critics are left as they are. Off by default: see
-   docs/performance.md, "Rehearsal on the twin".
+   configuration's ``batch_size``). The critics are left as they are. On by default: on 5 faults
+   (docs/performance.md, "Rehearsal on the twin") imitation then 20,000 PPO steps beat 20,000 and
+   50,000 PPO steps alone on average (+23.7 against +17.5 and +20.2 true return over the extant
+   policy), by 13-17 on the two faults where MPC's valves are open often enough for independent valves
+   to copy them, and equal elsewhere; it costs 10-18 s of MPC on the loaded 2-core machine.
 3. **PPO.** Whole rollouts (``rollout_steps`` per learner) and updates until the next rollout would take
    the twin steps of all learners together past ``steps``, or, checked on the clock between rollouts,
    the time spent plus the last rollout's duration would pass ``wall_s`` (the first rollout always
@@ -97,7 +100,7 @@ class RehearsalSettings:
     plants: int = 10
     samples: int = 8
     seed: int = 0
-    imitation: bool = False
+    imitation: bool = True
     imitation_steps: int = 300
     imitation_epochs: int = 5
     imitation_lr: float = 1e-3

@@ -17,7 +17,7 @@ from library_store.serialization import (
     model_to_bytes,
     signature_of,
 )
-from service.control.rehearsal import RehearsalSettings, StateDictActor, rehearse
+from service.control.rehearsal import RehearsalSettings, StateDictActor, imitate, rehearse, teacher_states
 from service.reuse.buffer import collect_buffer
 from service.reuse.identification import PARAMETER_NAMES, Identification, fault_to_theta
 from service.reuse.twin import Twin
@@ -63,7 +63,7 @@ def test_posterior_draws_reach_the_plants_of_one_run() -> None:
 def test_the_step_bound_counts_every_learner_in_whole_rollouts() -> None:
     identification = perfect_identification("pumps-2")
     settings = RehearsalSettings(steps=2_600, plants=5, samples=2, eval_horizon=20, select_every=0,
-                                 wall_s=1e6)
+                                 wall_s=1e6, imitation=False)
     result = rehearse([None, fresh_weights(3, [96, 96], 0.3)], identification, settings)
     assert result.learners == 2 and result.steps_per_learner == 1_000 and result.steps == 2_000
     assert result.updates == 2 and result.stopped_by == "steps"
@@ -76,7 +76,7 @@ def test_the_step_bound_counts_every_learner_in_whole_rollouts() -> None:
 def test_the_wall_bound_is_checked_between_rollouts() -> None:
     identification = perfect_identification("valves50-1")
     settings = RehearsalSettings(steps=100_000, plants=5, samples=1, eval_horizon=10, select_every=0,
-                                 wall_s=0.0)
+                                 wall_s=0.0, imitation=False)
     ticks = itertools.count()
     stopped = rehearse(None, identification, settings, clock=lambda: float(next(ticks)))
     assert stopped.updates == 0 and stopped.steps == 0 and stopped.stopped_by == "wall"
@@ -92,7 +92,8 @@ def test_the_wall_bound_is_checked_between_rollouts() -> None:
 def test_rehearsing_a_bad_start_on_a_perfect_twin_improves_its_twin_return() -> None:
     identification = perfect_identification("leaks-1")
     bad = fresh_weights(0, [96, 96], OPEN_PRIOR)
-    settings = RehearsalSettings(steps=2_000, plants=10, samples=2, select_every=1_000, wall_s=1e6)
+    settings = RehearsalSettings(steps=2_000, plants=10, samples=2, select_every=1_000, wall_s=1e6,
+                                 imitation=False)  # PPO's own contribution
     result = rehearse(bad, identification, settings)
     assert result.improved and result.after.mean > result.before.mean + 5.0
     assert result.checkpoint > 0 and result.history[0]["stage"] == "start"
@@ -103,6 +104,24 @@ def test_rehearsing_a_bad_start_on_a_perfect_twin_improves_its_twin_return() -> 
     kept = StateDictActor(result.policy_state).act(result.start_levels)
     predicted, _ = result.model.predict(result.start_levels, deterministic=True)
     np.testing.assert_array_equal(kept, predicted)
+
+
+def test_imitation_copies_the_mpc_teacher_on_the_twin_plants() -> None:
+    identification = perfect_identification("leaks-1")
+    settings = RehearsalSettings(plants=4, imitation_steps=60, imitation_epochs=30)
+    plants = Twin.from_identification(identification, samples=4, seed=0).params
+    starts = np.random.default_rng(0).uniform(0.1, 0.6, (4, 6))  # part-drained: MPC moves fuel from there
+    levels, valves = teacher_states(identification, plants, starts, settings)
+    assert levels.shape == valves.shape == (240, 6) and valves.mean() > 0.1
+    np.testing.assert_array_equal(levels[:4], starts)
+    cohort = PPOCohort([CohortRun(identification.fault, 0)], n_envs=4)
+
+    def agreement() -> float:
+        return float((StateDictActor(cohort.state_dict(0)).act(levels) == valves).mean())
+
+    before = agreement()
+    imitate(cohort, levels, valves, settings)
+    assert agreement() > before + 0.05  # before: all closed, right where MPC keeps a valve closed
 
 
 def test_the_result_is_an_sb3_policy_of_the_project_spaces_and_starts_from_the_buffer() -> None:
