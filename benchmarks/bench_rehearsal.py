@@ -4,12 +4,12 @@ For each fault (``--catalogue`` catalogue faults and ``--composite`` random comp
 ``random_fault`` from seed ``--seed``) a 500-step buffer of the extant policy (the library's nominal
 policy, sampling) is collected on the true faulty plant, the fault is identified from it
 (:func:`identify`, sensor noise ``--noise``), and :func:`rehearse` fine-tunes the extant policy on the
-twin for each budget of ``--steps`` (imitation off) and, with ``--imitation-steps``, once more with the
-MPC teacher's imitation first. Printed per fault and policy: the twin's evaluation (posterior mean and
-lower bound over the evaluation twin's 8 plants, 4 buffer start states, 300 steps) and the true return
-(the same deterministic policy on the true faulty plant from the same start states, 300 steps), the
-twin steps, the wall time and the checkpoint kept. MPC on the identified fault and all valves closed
-are printed beside for scale (true returns). One torch thread.
+twin for each budget of ``--steps`` (PPO alone, imitation off) and, with ``--imitation-steps``, once
+more with the MPC teacher's imitation first. Printed per fault and policy: the twin's evaluation
+(posterior mean and lower bound over the evaluation twin's 8 plants, 4 buffer start states, 300
+steps) and the true return (the same deterministic policy on the true faulty plant from the same
+start states, 300 steps), the twin steps, the wall time and the checkpoint kept. MPC on the
+identified fault and all valves closed are printed beside for scale (true returns). One torch thread.
 
 The library comes from ``--library`` (a SQLAlchemy URL; a 40,000-step library trained by ``ftc train``).
 
@@ -79,7 +79,8 @@ def main() -> None:
         ident = identify(buffer, None, IdentificationSettings(sensor_noise=args.noise), seed=args.seed)
         truth = Twin.from_fault(fault)
         label = fault.key if len(fault.key) <= 44 else fault.key[:41] + "..."
-        runs = [(f"rehearsed {b // 1000}k", RehearsalSettings(steps=b, wall_s=args.wall, seed=args.seed), b)
+        runs = [(f"rehearsed {b // 1000}k",
+                 RehearsalSettings(steps=b, wall_s=args.wall, seed=args.seed, imitation=False), b)
                 for b in budgets]
         if args.imitation_steps:
             runs.append((f"imit.+PPO {args.imitation_steps // 1000}k",

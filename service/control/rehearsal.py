@@ -19,7 +19,7 @@
    (docs/performance.md, "Rehearsal on the twin") imitation then 20,000 PPO steps beat 20,000 and
    50,000 PPO steps alone on average (+23.7 against +17.5 and +20.2 true return over the extant
    policy), by 13-17 on the two faults where MPC's valves are open often enough for independent valves
-   to copy them, and equal elsewhere; it costs 10-18 s of MPC on the loaded 2-core machine.
+   to copy them, and equal elsewhere; it costs 8-18 s (MPC and cloning) on the loaded 2-core machine.
 3. **PPO.** Whole rollouts (``rollout_steps`` per learner) and updates until the next rollout would take
    the twin steps of all learners together past ``steps``, or, checked on the clock between rollouts,
    the time spent plus the last rollout's duration would pass ``wall_s`` (the first rollout always
