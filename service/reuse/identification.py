@@ -34,7 +34,9 @@ is above zero -- so a plain descent from the nominal point gets stuck):
    odds slab : spike = exp(-significance / 2), the search's own charge for a component: with even odds
    the posterior put small spurious leaks and weak pumps into most samples, which the point estimate had
    rightly left out, and the sampled twin's returns drifted by several per cent); samples are drawn from
-   these independently (correlations between parameters are ignored: an approximation).
+   these independently (correlations between parameters are ignored: an approximation), and the draws
+   of a non-nominal parameter are spread ``posterior_inflation`` times further from the estimate (the
+   conditional scans are too narrow: their 90 % intervals held 61 % of the true magnitudes at 2 mm).
 5. **Explained verdict.** The noise floor is the RMS residual the *fitted* model itself gives on
    synthetic buffers: the fitted plant replayed from each episode's first measured state with the
    recorded valves, plus seeded sensor noise of the set level (``floor_replays`` replays, mean square).
@@ -139,6 +141,8 @@ class IdentificationSettings:
     :param alternative_factor: with sensor noise, an out-of-family alternative flags the data when its
         chi-square drop exceeds this multiple of the largest drop it gives on the noise-floor replays of
         the fitted plant, plus ``significance``
+    :param posterior_inflation: the posterior draws of a non-nominal parameter are spread this much
+        further from the estimate (calibration of the conditional scans, see bench_identify)
     """
 
     sensor_noise: float = 0.0
@@ -155,7 +159,8 @@ class IdentificationSettings:
     refine_iterations: int = 25
     screen_stride: int = 20
     tries: int = 3
-    alternative_factor: float = 2.0
+    alternative_factor: float = 2.5
+    posterior_inflation: float = 2.0
 
     def __post_init__(self) -> None:
         if self.sensor_noise < 0 or not np.isfinite(self.sensor_noise):
@@ -928,6 +933,13 @@ def identify(
         samples[:, p], uncertainty[p] = _posterior(
             values[p], costs[p], scan_cost, p, n_samples, rng, settings.significance
         )
+        if theta[p] != NOMINAL_THETA[p] and settings.posterior_inflation != 1.0:
+            # the conditional scan holds the others fixed and ignores the start-noise bias, so it is too
+            # narrow: bench_identify's 90 % intervals held 61 % of the true faulty magnitudes at 2 mm
+            off = samples[:, p] != NOMINAL_THETA[p]
+            spread = settings.posterior_inflation * (samples[off, p] - theta[p])
+            samples[off, p] = np.clip(theta[p] + spread, LOWER[p], UPPER[p])
+            uncertainty[p] *= settings.posterior_inflation
 
     rms_identified = pred.level_rms(theta)
     rms_nominal = pred.level_rms(NOMINAL_THETA)

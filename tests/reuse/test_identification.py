@@ -220,9 +220,9 @@ def test_the_posterior_leaves_out_components_the_point_estimate_left_out() -> No
     nominal = (estimate(ident) == NOMINAL_THETA) & excited(ident)
     off_nominal = (ident.samples[:, nominal] != NOMINAL_THETA[nominal]).mean(axis=0)
     assert off_nominal.mean() < 0.1, dict(zip(np.array(PARAMETER_NAMES)[nominal], off_nominal, strict=True))
-    for name in ("vmin_1", "vmin_4"):
+    for name in ("vmin_1", "vmin_4"):  # the identified components are in every sample, near the truth
         column = ident.samples[:, PARAMETER_NAMES.index(name)]
-        assert np.percentile(column, 2.5) <= 0.25 <= np.percentile(column, 97.5)
+        assert np.all(column > 0) and abs(np.median(column) - 0.25) < 0.05
 
 
 def test_an_empty_buffer_is_refused() -> None:
