@@ -8,7 +8,8 @@ twin for each budget of ``--steps`` (PPO alone, imitation off) and, with ``--imi
 more with the MPC teacher's imitation first. Printed per fault and policy: the twin's evaluation
 (posterior mean and lower bound over the evaluation twin's 8 plants, 4 buffer start states, 300
 steps) and the true return (the same deterministic policy on the true faulty plant from the same
-start states, 300 steps), the twin steps, the wall time and the checkpoint kept. MPC on the
+start states, 300 steps), the twin steps, the wall time and the checkpoint kept (PPO steps; ``i``:
+after the imitation). MPC on the
 identified fault and all valves closed are printed beside for scale (true returns). One torch thread.
 
 The library comes from ``--library`` (a SQLAlchemy URL; a 40,000-step library trained by ``ftc train``).
@@ -97,7 +98,8 @@ def main() -> None:
                 print(f"{label:44} {'extant':16} {result.before.mean:9.1f} {result.before.low:9.1f} "
                       f"{start_true:7.1f} {0:7d} {0.0:7.1f} {'':>7}")
             print(f"{'':44} {name:16} {result.after.mean:9.1f} {result.after.low:9.1f} {true[1]:7.1f} "
-                  f"{result.steps + result.imitation_steps:7d} {result.wall_s:7.1f} {result.checkpoint:7d}"
+                  f"{result.steps + result.imitation_steps:7d} {result.wall_s:7.1f} "
+                  f"{str(result.checkpoint) + ('i' if result.imitated else ''):>7}"
                   f"{'  (wall)' if result.stopped_by == 'wall' else ''}")
             gains.append((name, result.after.mean - result.before.mean, float(true[1] - true[0])))
         began = time.perf_counter()
