@@ -36,6 +36,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
+from service.rl import kernel
 from service.rl.ppo import PPO_CONFIG, make_ppo
 from simulator.episode import MAX_EPISODE_STEPS
 from simulator.faults import Fault, parse_fault
@@ -187,13 +188,8 @@ class PPOCohort:
 
     # ------------------------------------------------------------------ networks
     def _mlp(self, layers: Sequence[str], x: torch.Tensor) -> torch.Tensor:
-        """``x`` (R, B, 6) through one of the two networks; tanh between layers."""
-        for k, layer in enumerate(layers):
-            weight, bias = self.params[f"{layer}.weight"], self.params[f"{layer}.bias"]
-            x = torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
-            if k < len(layers) - 1:
-                x = torch.tanh(x)
-        return x
+        """``x`` (R, B, 6) through one of the two networks (the batched kernel; tanh between layers)."""
+        return kernel.forward(kernel.layers_of(self.params, layers), x)
 
     def logits(self, levels: torch.Tensor) -> torch.Tensor:
         """Valve logits ``(R, B, 6)`` of each run's actor."""
