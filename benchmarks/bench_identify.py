@@ -119,8 +119,9 @@ def run_noise(faults: list[Fault], sigma: float, args: argparse.Namespace, behav
         cover_faulty += _coverage(ident, truth, faulty & excited)
         cover_excited += _coverage(ident, truth, excited)
         if args.verbose:
-            print(f"    {fault.key} -> {ident.fault.key} explained {ident.explained} {walls[-1]:.2f} s",
-                  flush=True)
+            worst = max((errors[-k] for k in range(1, int((faulty & excited).sum()) + 1)), default=0.0)
+            print(f"    {fault.key} -> {ident.fault.key} explained {ident.explained} max rel. error "
+                  f"{worst:.4f} {walls[-1]:.2f} s", flush=True)
     n = len(faults)
     return {
         "n": n, "exact": exact / n, "explained": explained / n,
@@ -251,6 +252,8 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--posterior", type=int, default=8)
     parser.add_argument("--only-twin", action="store_true")
+    parser.add_argument("--only-out-of-family", action="store_true",
+                        help="only the out-of-family buffers (run beside a --out-of-family 0 run)")
     parser.add_argument("--verbose", action="store_true", help="a line per fault of the twin check")
     args = parser.parse_args()
 
@@ -276,6 +279,12 @@ def main() -> None:
             f"{args.steps}-step buffers, behaviour {args.behaviour}"
         )
         for sigma in (float(s) for s in args.noise.split(",")):
+            if args.only_out_of_family:
+                oof = run_out_of_family(sigma, args.out_of_family, args)
+                print(f"noise {sigma:g} m: out-of-family flagged: bias {oof['bias']:.2f}, vmax 0.5 "
+                      f"{oof['vmax']:.2f} ({args.out_of_family} each); by the RMS test alone: bias "
+                      f"{oof['bias_rms']:.2f}, vmax 0.5 {oof['vmax_rms']:.2f}", flush=True)
+                continue
             r = run_noise(faults, sigma, args, behaviour)
             oof = run_out_of_family(sigma, args.out_of_family, args) if args.out_of_family else {}
             print(

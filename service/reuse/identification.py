@@ -27,16 +27,19 @@ is above zero -- so a plain descent from the nominal point gets stuck):
    the estimate (a pump that never had to supply, a valve never closed while another was open, a leak
    in an empty tank) is reported *unidentified*: nominal in the point estimate, uniform over its
    range in the posterior. A parameter whose nominal value does not fit is identified even when its
-   magnitude is poorly determined (its posterior is then wide).
+   magnitude is poorly determined (its posterior is then wide). These scans run on the screening windows
+   (every ``screen_stride`` steps), which also decides which components survive: on all windows tiny
+   spurious stuck valves (a valve at 0.017) kept their place at 2 mm (exact structure 0.957 -> 0.867).
 4. **Posterior.** For each identified parameter, a 1-D conditional likelihood ``exp(-chi2 / 2)`` on a
-   grid around the estimate (and the coarse grid) with the others fixed, under a spike-and-slab prior
-   (the nominal value, where the prediction jumps, against a uniform slab over the range, with prior
-   odds slab : spike = exp(-significance / 2), the search's own charge for a component: with even odds
-   the posterior put small spurious leaks and weak pumps into most samples, which the point estimate had
-   rightly left out, and the sampled twin's returns drifted by several per cent); samples are drawn from
-   these independently (correlations between parameters are ignored: an approximation), and the draws
-   of a non-nominal parameter are spread ``posterior_inflation`` times further from the estimate (the
-   conditional scans are too narrow: their 90 % intervals held 61 % of the true magnitudes at 2 mm).
+   grid around the estimate (and the coarse grid) with the others fixed, on all windows, under a
+   spike-and-slab prior (the nominal value, where the prediction jumps, against a uniform slab over the
+   range, with prior odds slab : spike = exp(-significance / 2), the search's own charge for a
+   component: with even odds the posterior put small spurious leaks and weak pumps into most samples,
+   which the point estimate had rightly left out, and the sampled twin's returns drifted by several per
+   cent); samples are drawn from these independently (correlations between parameters are ignored: an
+   approximation), and the draws of a non-nominal parameter are spread ``posterior_inflation`` times
+   further from the estimate (the conditional scans are too narrow: their 90 % intervals held 61 % of
+   the true magnitudes at 2 mm).
 5. **Explained verdict.** The noise floor is the RMS residual the *fitted* model itself gives on
    synthetic buffers: the fitted plant replayed from each episode's first measured state with the
    recorded valves, plus seeded sensor noise of the set level (``floor_replays`` replays, mean square).
@@ -681,25 +684,59 @@ def _scan(
     return values, [np.asarray(s) for s in split], sigma, float(costs[-1])
 
 
-def _conditional(values: np.ndarray, costs: np.ndarray, cost: float) -> tuple[np.ndarray, np.ndarray]:
+def _conditional(
+    values: np.ndarray, costs: np.ndarray, cost: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The density exp(-(chi2 - min) / 2) on sorted ``values``, with chi2 interpolated linearly on 16
-    sub-cells of each cell (so that a wide cell next to a narrow peak gets no spurious mass):
-    (points, cell masses)."""
+    sub-cells of each cell: (points, cell masses, rates). Within a sub-cell the density is
+    exp(-rate (x - left end)), integrated exactly: the trapezoid rule gave a sub-cell next to a sharp
+    peak (noise 0: chi2 from 9 to 1e10 over 0.006) half its width times the peak's edge, more than the
+    peak itself, and the posterior of a noise-free pump spread over +-12 %."""
     cells_of = zip(values[:-1], values[1:], strict=True)
     fine = np.unique(np.concatenate([np.linspace(a, b, 17) for a, b in cells_of]))
     chi2 = np.interp(fine, values, costs)
-    dens = np.exp(-0.5 * np.maximum(chi2 - min(cost, chi2.min()), 0.0))
-    cells = 0.5 * (dens[:-1] + dens[1:]) * np.diff(fine)
-    return fine, cells
+    shifted = np.maximum(chi2 - min(cost, chi2.min()), 0.0)
+    dens = np.exp(-0.5 * shifted)
+    widths = np.diff(fine)
+    drop = 0.5 * np.diff(shifted)  # exponent's change over each sub-cell
+    flat = np.abs(drop) < 1e-9
+    safe = np.where(flat, 1.0, drop)
+    # the integral of exp(-c0/2 - drop t / w) over t in [0, w]: w (d0 - d1) / drop
+    cells = np.where(flat, 0.5 * (dens[:-1] + dens[1:]) * widths, widths * (dens[:-1] - dens[1:]) / safe)
+    rates = np.where(widths > 0, drop / np.where(widths > 0, widths, 1.0), 0.0)
+    return fine, np.maximum(cells, 0.0), rates
 
 
 def _sample_conditional(
-    values: np.ndarray, cells: np.ndarray, n: int, rng: np.random.Generator
+    values: np.ndarray, cells: np.ndarray, n: int, rng: np.random.Generator, rates: np.ndarray | None = None
 ) -> np.ndarray:
+    """``n`` draws: a cell by its mass, then a point in it by the density exp(-rate (x - left end))
+    (uniform where ``rates`` is None or a rate is ~0)."""
     if len(values) < 2 or cells.sum() <= 0:
         return np.full(n, values[int(np.argmin(np.abs(values - values.mean())))] if len(values) else 0.0)
     cell = rng.choice(len(cells), size=n, p=cells / cells.sum())
-    return values[cell] + rng.random(n) * (values[cell + 1] - values[cell])
+    width = values[cell + 1] - values[cell]
+    u = rng.random(n)
+    if rates is None:
+        return values[cell] + u * width
+    exponent = np.abs(rates[cell]) * width
+    tiny = exponent < 1e-9
+    # inverse CDF of exp(-|r| t) on [0, w], measured from the cell's denser end
+    rate = np.where(tiny, 1.0, np.abs(rates[cell]))
+    t = np.where(tiny, u * width, -np.log1p(u * np.expm1(-exponent)) / rate)
+    t = np.clip(t, 0.0, width)
+    return np.where(rates[cell] >= 0, values[cell] + t, values[cell + 1] - t)
+
+
+def _cell_moments(values: np.ndarray, cells: np.ndarray) -> tuple[float, float]:
+    total = cells.sum()
+    if total <= 0:
+        return float(values.mean()), 0.0
+    mids = 0.5 * (values[:-1] + values[1:])
+    widths = np.diff(values)
+    mean = float((cells * mids).sum() / total)
+    second = float((cells * (mids**2 + widths**2 / 12.0)).sum() / total)
+    return mean, float(np.sqrt(max(second - mean**2, 0.0)))
 
 
 def _posterior(
@@ -716,28 +753,20 @@ def _posterior(
     off = values != nominal
     floor = min(cost, costs.min())
     spike = float(np.exp(-0.5 * max(costs[~off][0] - floor, 0.0))) if (~off).any() else 0.0
-    v, cells = _conditional(values[off], costs[off], floor) if off.sum() >= 2 else (values[off], np.zeros(0))
+    if off.sum() >= 2:
+        v, cells, rates = _conditional(values[off], costs[off], floor)
+    else:
+        v, cells, rates = values[off], np.zeros(0), np.zeros(0)
     slab = float(cells.sum()) / (UPPER[p] - LOWER[p]) * float(np.exp(-0.5 * penalty))
     if spike + slab <= 0:
         return np.full(n, nominal), 0.0
     share = spike / (spike + slab)
-    draws = _sample_conditional(v, cells, n, rng) if slab > 0 else np.full(n, nominal)
+    draws = _sample_conditional(v, cells, n, rng, rates) if slab > 0 else np.full(n, nominal)
     draws = np.where(rng.random(n) < share, nominal, draws)
     mean_slab, std_slab = _cell_moments(v, cells) if slab > 0 else (nominal, 0.0)
     mean = share * nominal + (1 - share) * mean_slab
     second = share * nominal**2 + (1 - share) * (std_slab**2 + mean_slab**2)
     return draws, float(np.sqrt(max(second - mean**2, 0.0)))
-
-
-def _cell_moments(values: np.ndarray, cells: np.ndarray) -> tuple[float, float]:
-    total = cells.sum()
-    if total <= 0:
-        return float(values.mean()), 0.0
-    mids = 0.5 * (values[:-1] + values[1:])
-    widths = np.diff(values)
-    mean = float((cells * mids).sum() / total)
-    second = float((cells * (mids**2 + widths**2 / 12.0)).sum() / total)
-    return mean, float(np.sqrt(max(second - mean**2, 0.0)))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -837,6 +866,23 @@ def _synthetic_buffer(
 # --------------------------------------------------------------------------------------------------
 
 
+def _unidentified(screen: _Predictor, theta: np.ndarray, settings: IdentificationSettings) -> np.ndarray:
+    """Mask (18,) of the parameters unidentified at ``theta``: on ``screen``'s scans (the others at the
+    estimate), the nominal value fits within ``significance`` and so does at least
+    ``unidentified_share`` of the parameter's uniform scan grid."""
+    values, costs, _, scan_cost = _scan(screen, theta)
+    tau = settings.significance
+    mask = np.zeros(N_PARAMETERS, dtype=bool)
+    for p in range(N_PARAMETERS):
+        on_grid = np.isin(values[p], _scan_grid(p))
+        consistent = (costs[p][on_grid] - scan_cost) < tau
+        nominal_fits = costs[p][values[p] == NOMINAL_THETA[p]][0] - scan_cost < tau
+        # the data may fix a component's presence (nominal does not fit) but hardly its magnitude (a
+        # stuck valve of the fullest tank drains at the sinks' rate): identified, with a wide posterior
+        mask[p] = bool(nominal_fits) and consistent.mean() >= settings.unidentified_share
+    return mask
+
+
 def _diagnosis_agrees(
     diagnosis: Fault, theta: np.ndarray, sigma: np.ndarray, excited: np.ndarray
 ) -> bool:
@@ -903,23 +949,17 @@ def identify(
         run(start)
     theta, cost = best_theta, best_cost
 
-    values, costs, _, scan_cost = _scan(pred, theta)
-    tau = settings.significance
-    unidentified_mask = np.zeros(N_PARAMETERS, dtype=bool)
-    for p in range(N_PARAMETERS):
-        grid = _scan_grid(p)
-        on_grid = np.isin(values[p], grid)
-        consistent = (costs[p][on_grid] - scan_cost) < tau
-        nominal_fits = costs[p][values[p] == NOMINAL_THETA[p]][0] - scan_cost < tau
-        # the data may fix a component's presence (nominal does not fit) but hardly its magnitude (a
-        # stuck valve of the fullest tank drains at the sinks' rate): identified, with a wide posterior
-        unidentified_mask[p] = bool(nominal_fits) and consistent.mean() >= settings.unidentified_share
+    # which parameters are unidentified (and so which components survive) is decided on the screening
+    # windows; the posterior's scans use all windows. Issue 12: deciding on all windows let tiny spurious
+    # stuck valves (valve_stuck[3] at 0.017) survive at 2 mm, exact structure 0.957 -> 0.867
+    unidentified_mask = _unidentified(screen, theta, settings)
     if np.any(unidentified_mask & (theta != NOMINAL_THETA)):
         theta = theta.copy()
         theta[unidentified_mask] = NOMINAL_THETA[unidentified_mask]
         active = [p for p in range(N_PARAMETERS) if theta[p] != NOMINAL_THETA[p]]
         theta, cost = _refine(pred, theta, active, settings.refine_iterations)
     excited = ~unidentified_mask
+    values, costs, _, scan_cost = _scan(pred, theta)
 
     rng = np.random.default_rng(seed)
     n_samples = settings.posterior_samples

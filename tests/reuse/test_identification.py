@@ -209,6 +209,18 @@ def test_posterior_samples_concentrate_on_an_identified_leak() -> None:
     assert len({float(p.leak[1]) for p in plants}) == 8  # drawn without replacement
 
 
+def test_without_noise_the_posterior_of_an_identified_pump_is_a_point() -> None:
+    """Noise-free data fix a weak pump exactly, and so do the posterior samples: the conditional density
+    is integrated exactly within each sub-cell (the trapezoid rule gave the sub-cell beside the sharp
+    peak more mass than the peak, and the samples spread over +-12 %)."""
+    fault = CATALOGUE[13]  # pumps-1, pump 1 at 10 %
+    ident = identify(random_valve_buffer(fault.apply(), seed=8))
+    assert ident.fault == fault
+    pump = ident.samples[:, PARAMETER_NAMES.index("pump_1")]
+    assert np.all(np.abs(pump - 0.1) < 1e-4), (pump.min(), pump.max())
+    assert ident.uncertainty["pump_1"] < 1e-4
+
+
 def test_the_posterior_leaves_out_components_the_point_estimate_left_out() -> None:
     """Nominal parameters of an identified fault stay nominal in (nearly) every posterior sample: the
     prior charges a component what the search charges, so samples carry no small spurious leaks or weak
