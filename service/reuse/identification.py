@@ -28,8 +28,8 @@ is above zero -- so a plain descent from the nominal point gets stuck):
    in an empty tank) is reported *unidentified*: nominal in the point estimate, uniform over its
    range in the posterior. A parameter whose nominal value does not fit is identified even when its
    magnitude is poorly determined (its posterior is then wide). These scans run on the screening windows
-   (every ``screen_stride`` steps), which also decides which components survive: on all windows tiny
-   spurious stuck valves (a valve at 0.017) kept their place at 2 mm (exact structure 0.957 -> 0.867).
+   (every ``screen_stride`` steps, as before round 2); on all windows the bench gave the same structure
+   on the same faults (issue 12: the 0.957 -> 0.867 drop blamed on them was two different samples).
 4. **Posterior.** For each identified parameter, a 1-D conditional likelihood ``exp(-chi2 / 2)`` on a
    grid around the estimate (and the coarse grid) with the others fixed, on all windows, under a
    spike-and-slab prior (the nominal value, where the prediction jumps, against a uniform slab over the
@@ -949,9 +949,9 @@ def identify(
         run(start)
     theta, cost = best_theta, best_cost
 
-    # which parameters are unidentified (and so which components survive) is decided on the screening
-    # windows; the posterior's scans use all windows. Issue 12: deciding on all windows let tiny spurious
-    # stuck valves (valve_stuck[3] at 0.017) survive at 2 mm, exact structure 0.957 -> 0.867
+    # which parameters are unidentified is decided on the screening windows, the posterior's scans use all
+    # windows at the final estimate (issue 12; the structure is the same either way on bench_identify's
+    # 30 and 46 faults at 2 mm: its spurious stuck valves cost 160-260 chi2 to remove on both)
     unidentified_mask = _unidentified(screen, theta, settings)
     if np.any(unidentified_mask & (theta != NOMINAL_THETA)):
         theta = theta.copy()
