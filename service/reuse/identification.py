@@ -951,7 +951,8 @@ def identify(
 
     # which parameters are unidentified is decided on the screening windows, the posterior's scans use all
     # windows at the final estimate (issue 12; the structure is the same either way on bench_identify's
-    # 30 and 46 faults at 2 mm: its spurious stuck valves cost 160-260 chi2 to remove on both)
+    # 30 and 46 faults at 2 mm: on leaks-3, removing a spurious valve_stuck[3] at 0.016 costs 162 chi2 on
+    # all windows and 261 on the screening ones)
     unidentified_mask = _unidentified(screen, theta, settings)
     if np.any(unidentified_mask & (theta != NOMINAL_THETA)):
         theta = theta.copy()
