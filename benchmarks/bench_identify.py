@@ -83,6 +83,13 @@ def _coverage(ident, truth: np.ndarray, mask: np.ndarray) -> list[bool]:
     return [bool(low[p] - tol <= truth[p] <= high[p] + tol) for p in np.flatnonzero(mask)]
 
 
+def _fault_seed(position: int, fault: Fault) -> int:
+    """The seed of a fault's buffer: its position among the random faults, or 10,000 + its catalogue
+    index, so that a catalogue fault gets the same buffer whatever ``--faults`` is (issue 12: with
+    positional seeds, runs with different ``--faults`` compared different catalogue buffers)."""
+    return position if fault.index is None else 10_000 + fault.index
+
+
 def run_noise(faults: list[Fault], sigma: float, args: argparse.Namespace, behaviour) -> dict:
     settings = IdentificationSettings(sensor_noise=sigma)
     exact, explained, walls, errors = 0, 0, [], []
@@ -90,7 +97,8 @@ def run_noise(faults: list[Fault], sigma: float, args: argparse.Namespace, behav
     failures, unexplained, ratios = [], [], []
     cover_faulty: list[bool] = []
     cover_excited: list[bool] = []
-    for i, fault in enumerate(faults):
+    for k, fault in enumerate(faults):
+        i = _fault_seed(k, fault)
         buffer = measured(behaviour(fault.apply(), fault, i), sigma, seed=1000 + i)
         began = time.perf_counter()
         ident = identify(buffer, settings=settings, seed=i)
