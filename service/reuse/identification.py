@@ -63,6 +63,10 @@ floor^2`` per residual; it divides by the mean number of windows a transition ap
 level read within 3 sigma of empty or full is left out (the sensor clips there). The start's error is
 taken to carry through a window unchanged, exact for a tank outside the conduit and an approximation
 inside it (which is why longer windows do not help: 40 steps made stuck-valve sizes worse).
+
+Size: the stages above (windows and predictor, structure search, scans and posterior, the verdicts)
+work on one private predictor object and its whitened residuals; they stay in one module until that
+object has a public contract of its own (a split along these stages is the next step).
 """
 
 from __future__ import annotations
