@@ -22,6 +22,9 @@ restarts). docs/training.md describes the settings; docs/tuning.md records why e
 - :func:`evaluate` is deterministic (a valve is open when its Bernoulli probability exceeds 1/2, as
   SB3's ``deterministic=True``) over seeded episodes shared by every controller compared, learned
   policies and the rules of :mod:`service.reuse.rules` alike.
+
+Size: evaluation, the two training paths and the job planner for workers or Ray stay together, as a
+training job's summary carries the evaluation's figures; evaluation would be the first part to leave.
 """
 
 from __future__ import annotations
