@@ -398,20 +398,9 @@ class FineTuneStage:
         )
 
 
-@dataclass(frozen=True)
-class Consolidation:
-    """What the consolidate stage stores: the fine-tuned policy's archive, its name and fault, its parent
-    (the pick), and the fine-tuning figures recorded with it."""
-
-    content: bytes
-    name: str
-    fault: Any
-    parent_id: int | None
-    training: dict[str, Any]
-
-
 class ConsolidateStage:
-    """The fine-tuned policy of an adaptation, under the fault the data support.
+    """Where the fine-tuned policy of an adaptation is stored: under the fault the data support (the
+    controller writes it, with its parent and figures, in one transaction through its outbox).
 
     The fault is the diagnosis when the data do not contradict it (its key is what the next exact match
     looks up); else the identified fault when the family explains the data; else the event's own unknown
@@ -427,9 +416,3 @@ class ConsolidateStage:
         if fault is not None and fault.components:
             return fault
         return unknown
-
-    @staticmethod
-    def run(tuner: Any, *, name: str, fault: Any, parent_id: int | None, training: dict[str, Any]
-            ) -> Consolidation:
-        tuner.wait_idle()
-        return Consolidation(tuner.model_bytes(), name, fault, parent_id, dict(training))
