@@ -172,9 +172,9 @@ def test_a_fault_the_library_knows_reuses_its_policy_without_ranking(
     assert store.get_policy(record.resulting_policy_id).parent_id == library["leak-0"]
 
 
-def test_an_undiagnosed_fault_is_consolidated_under_the_identified_fault(
-    store: LibraryStore, library: dict[str, int], hub_factory
-) -> None:
+def _undiagnosed_pump_fault(store: LibraryStore, hub_factory) -> tuple[Any, Any]:
+    """Fly a pump fault the controller is never told the name of, through one whole adaptation;
+    returns the adaptation's record and its consolidated policy's."""
     hub = hub_factory(finetune_steps=ROLLOUT)
     controller = hub.get(new_plant_id())
     loop = PlantLoop(controller, seed=3)
@@ -183,8 +183,15 @@ def test_an_undiagnosed_fault_is_consolidated_under_the_identified_fault(
     loop.run(101 + ROLLOUT + 10)
     assert hub.flush(timeout=60)
     record = store.get_adaptation(adaptation_id)
-    assert record.status == "completed" and record.identification["explained"]
-    result = store.get_policy(record.resulting_policy_id)
+    assert record.status == "completed"
+    return record, store.get_policy(record.resulting_policy_id)
+
+
+def test_an_undiagnosed_fault_is_consolidated_under_the_identified_fault(
+    store: LibraryStore, library: dict[str, int], hub_factory
+) -> None:
+    record, result = _undiagnosed_pump_fault(store, hub_factory)
+    assert record.identification["explained"]
     assert result.fault_key == parse_fault(record.identification["fault"]).key == parse_fault(PUMP_1).key
     assert result.parent_id == record.chosen_policy_id
 
@@ -196,16 +203,8 @@ def test_an_unidentified_undiagnosed_fault_is_consolidated_under_an_unknown_faul
         raise RuntimeError("no fit")
 
     monkeypatch.setattr(identification_module, "identify", fails)
-    hub = hub_factory(finetune_steps=ROLLOUT)
-    controller = hub.get(new_plant_id())
-    loop = PlantLoop(controller, seed=3)
-    loop.inject(PUMP_1)
-    adaptation_id = controller.fault_event("undiagnosed", None)
-    loop.run(101 + ROLLOUT + 10)
-    assert hub.flush(timeout=60)
-    record = store.get_adaptation(adaptation_id)
-    assert record.status == "completed" and "error" in record.identification
-    result = store.get_policy(record.resulting_policy_id)
+    record, result = _undiagnosed_pump_fault(store, hub_factory)
+    assert "error" in record.identification
     assert result.fault_name == "unknown-undiagnosed" and result.category == "unknown"
     assert result.fault_key not in {fault.key for fault in CATALOGUE}
     assert result.parent_id == record.chosen_policy_id
