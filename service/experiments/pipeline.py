@@ -132,6 +132,7 @@ def run_experiment(
     :raises ValueError: when the plan has no trials or names an unknown scorer.
     :raises LookupError: when ``policies`` lacks a policy the trials start from.
     """
+    from service.control.pipeline import RankStage, StageInput
     from service.reuse.scorers import Candidate, get_scorer
 
     started = time.perf_counter()
@@ -158,14 +159,16 @@ def run_experiment(
             buffer = buffers[(trial.target, seed)]
             picks = {}
             for name, scorer in scorers.items():
-                options: dict[str, Any] = {}
+                identification = None
                 if hasattr(scorer, "identification_for"):  # identifies the fault from the buffer alone
                     key = (trial.target, seed)
                     if key not in identified:
                         identified[key] = scorer.identification_for(buffer)
-                    options["identification"] = identified[key]
-                scored = scorer.score(candidates, buffer, **options)
-                picks[name] = (scored.best_index(), list(scored.scores))
+                    identification = identified[key]
+                # the controller's rank stage, so a pick here is the service's pick on this buffer
+                ranking = RankStage(name).run(StageInput(buffer, identification=identification), candidates)
+                index = next(i for i, c in enumerate(candidates) if c is ranking.chosen)
+                picks[name] = (index, [record["score"] for record in ranking.records])
             units.append(evaluate_unit(trial, seed, results, picks, plan.config.budget))
 
     run_seconds: dict[str, list[float]] = {}

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 
+import service.reuse.identification as identification_module
 from library_store import LibraryStore
 from service.control.hub import ControllerHub
 from service.settings import Settings
@@ -64,3 +65,17 @@ def hub_factory(store: LibraryStore, tmp_path: Path) -> Iterator[Callable[..., C
     yield make
     for hub in hubs:
         hub.close()
+
+
+#: The message of the identification a ``failing_identification`` test makes fail.
+IDENTIFICATION_FAILURE = "the fit diverged"
+
+
+@pytest.fixture
+def failing_identification(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every identification the controller starts raises (FloatingPointError, ``IDENTIFICATION_FAILURE``)."""
+
+    def broken(*args: Any, **kwargs: Any) -> Any:
+        raise FloatingPointError(IDENTIFICATION_FAILURE)
+
+    monkeypatch.setattr(identification_module, "identify", broken)

@@ -22,7 +22,6 @@ import torch
 from psycopg import sql
 from sqlalchemy.engine import make_url
 
-import service.reuse.identification as identification_module
 from library_store import LibraryStore
 from library_store.migrate import upgrade
 from service import metrics
@@ -197,12 +196,8 @@ def test_an_undiagnosed_fault_is_consolidated_under_the_identified_fault(
 
 
 def test_an_unidentified_undiagnosed_fault_is_consolidated_under_an_unknown_fault_record(
-    store: LibraryStore, library: dict[str, int], hub_factory, monkeypatch: pytest.MonkeyPatch
+    store: LibraryStore, library: dict[str, int], hub_factory, failing_identification: None
 ) -> None:
-    def fails(*args: object, **kwargs: object) -> None:
-        raise RuntimeError("no fit")
-
-    monkeypatch.setattr(identification_module, "identify", fails)
     record, result = _undiagnosed_pump_fault(store, hub_factory)
     assert "error" in record.identification
     assert result.fault_name == "unknown-undiagnosed" and result.category == "unknown"

@@ -186,12 +186,8 @@ def test_an_exact_match_the_data_contradict_is_ranked_on_its_buffer_and_fine_tun
 
 
 def test_a_failed_identification_is_recorded_and_the_adaptation_ranks_as_before(
-    store: LibraryStore, library: dict[str, int], hub_factory, monkeypatch: pytest.MonkeyPatch
+    store: LibraryStore, library: dict[str, int], hub_factory, failing_identification: None
 ) -> None:
-    def broken(*args: Any, **kwargs: Any) -> Any:
-        raise FloatingPointError("the fit diverged")
-
-    monkeypatch.setattr(identification_module, "identify", broken)
     hub = hub_factory(finetune_steps=ROLLOUT)
     controller = hub.get(new_plant_id())
     loop = PlantLoop(controller, seed=6)
