@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -260,6 +261,22 @@ def _component(spec: object) -> FaultComponent:
     return FaultComponent(spec["kind"], spec["tanks"], spec["magnitude"])
 
 
+#: The form of :attr:`Fault.key` (``kind[t,...]@magnitude`` joined by ``+``), so that a key parses back.
+_KEY_PART = r"(valve_stuck|leak|pump)\[(\d(?:,\d)*)\]@(\d[0-9.]*(?:e[+-]?\d+)?)"
+_KEY_FORM = re.compile(rf"{_KEY_PART}(?:\+{_KEY_PART})*")
+
+
+def _from_key(text: str) -> Fault:
+    """The fault whose :attr:`Fault.key` is ``text`` (a composite target can be named by its key)."""
+    components = []
+    for part in re.split(r"\+(?=[a-z])", text):
+        match = re.fullmatch(_KEY_PART, part)
+        assert match is not None  # the whole text matched _KEY_FORM
+        kind, tanks, magnitude = match.groups()
+        components.append(FaultComponent(kind, tuple(int(t) for t in tanks.split(",")), float(magnitude)))
+    return _from_components(components)
+
+
 def _from_components(components: Iterable[FaultComponent], name: str | None = None) -> Fault:
     canonical = _canonical(components)
     key = fault_key(canonical)
@@ -271,9 +288,10 @@ def _from_components(components: Iterable[FaultComponent], name: str | None = No
 def parse_fault(spec: object) -> Fault:
     """A :class:`Fault` from any accepted description.
 
-    Accepts an int catalogue index, a catalogue name, a dict ``{kind, tanks, magnitude}``, a list of such
-    dicts, ``{"components": [...]}`` (optionally with ``name``; :meth:`Fault.to_dict` output works), a
-    JSON string of any of these, a :class:`Fault` or ``None`` (nominal).
+    Accepts an int catalogue index, a catalogue name, a fault's :attr:`~Fault.key` (e.g.
+    ``leak[2]@0.004+valve_stuck[4]@0.5``), a dict ``{kind, tanks, magnitude}``, a list of such dicts,
+    ``{"components": [...]}`` (optionally with ``name``; :meth:`Fault.to_dict` output works), a JSON
+    string of any of these, a :class:`Fault` or ``None`` (nominal).
 
     :raises FaultSpecError: naming the field at fault and the values it accepts
     """
@@ -293,6 +311,8 @@ def parse_fault(spec: object) -> Fault:
         text = spec.strip()
         if text in _BY_NAME:
             return _BY_NAME[text]
+        if _KEY_FORM.fullmatch(text):
+            return _from_key(text)
         try:
             decoded = json.loads(text)
         except json.JSONDecodeError:

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from simulator.faults import CATALOGUE, CATEGORIES, Fault, FaultSpecError, parse_fault
+from simulator.faults import CATALOGUE, CATEGORIES, Fault, FaultSpecError, parse_fault, random_fault
 from simulator.plant import NOMINAL_PARAMS
 
 
@@ -125,3 +125,17 @@ def test_random_fault_is_seeded_composite_and_within_its_ranges() -> None:
     assert all(len(f.components) == 1 for f in single)
     with pytest.raises(ValueError, match="components"):
         random_fault(np.random.default_rng(0), components=(0, 2))
+
+
+def test_a_fault_key_parses_back_to_the_fault() -> None:
+    """Experiments name composite targets by their key (a file-safe string): it must round-trip."""
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        fault = random_fault(rng)
+        assert parse_fault(fault.key).components == fault.components
+    assert parse_fault(CATALOGUE[5].key) is CATALOGUE[5]
+    assert parse_fault("leak[0]@2e-05").components[0].magnitude == 2e-05
+    with pytest.raises(FaultSpecError, match="tanks"):
+        parse_fault("leak[9]@0.005")
+    with pytest.raises(FaultSpecError):
+        parse_fault("leak[0]@")
