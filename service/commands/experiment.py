@@ -1,8 +1,9 @@
 """``ftc experiment``: the paper's evaluation (tables 2 and 3, figures 4 and 5) with intervals.
 
-``ftc experiment single-mode|novel|all`` computes what is missing of the F-matrix (cached under
-``OUT/cache``, so an interrupted or extended run picks up where it stopped), scores the buffers, and
-writes ``OUT/report.md``, ``OUT/results.json`` and ``OUT/figures/``.
+``ftc experiment single-mode|novel|all|composite|mismatch|custom`` computes what is missing of the
+F-matrix (cached under ``OUT/cache``, so an interrupted or extended run picks up where it stopped), scores
+the buffers, flies issue 13's twin pipelines (``--methods``), and writes ``OUT/report.md``,
+``OUT/results.json`` and ``OUT/figures/``.
 """
 
 from __future__ import annotations
@@ -62,6 +63,30 @@ EngineOpt = Annotated[
 ]
 CohortOpt = Annotated[int, typer.Option("--cohort-size", min=1, help="Runs per cohort (cohort engine).")]
 ProgressOpt = Annotated[bool, typer.Option("--progress/--no-progress", help="Show progress bars.")]
+MethodsOpt = Annotated[
+    str,
+    typer.Option("--methods", help="Comma-separated twin pipelines flown as rows (mpc-twin, "
+                 "twin-norehearsal, twin, twin-noexplore); '' for none."),
+]
+RehearsalOpt = Annotated[
+    int, typer.Option("--rehearsal-steps", min=0, help="Most PPO twin steps of the Twin rehearsal.")
+]
+RateOpt = Annotated[
+    float,
+    typer.Option("--twin-rate", min=1.0, help="Twin steps per live second: converts rehearsal compute into "
+                 "interim live steps (fixed, so results do not depend on the machine)."),
+]
+MarginOpt = Annotated[
+    float, typer.Option("--gate-margin", min=0.0, max=0.99, help="The gate prefers a PPO policy within this "
+                        "share of the best rule's twin return.")
+]
+CompositeOpt = Annotated[
+    int, typer.Option("--composite-targets", min=1, help="Random composite targets of the composite split.")
+]
+TargetsFileOpt = Annotated[
+    Path, typer.Option("--targets-file", help="A JSON list of fault descriptions (the custom targets).")
+]
+DEFAULT_METHODS = "mpc-twin,twin-norehearsal,twin,twin-noexplore"
 
 
 def _split_list(text: str) -> tuple[str, ...]:
@@ -136,6 +161,12 @@ def _run(
     progress: bool,
     engine: Engine = Engine.COHORT,
     cohort_size: int = DEFAULT_COHORT_SIZE,
+    methods: str = "",
+    rehearsal_steps: int = 5_000,
+    twin_rate: float = 500.0,
+    gate_margin: float = 0.005,
+    composite: tuple[str, ...] | None = None,
+    custom: tuple[str, ...] | None = None,
 ) -> None:
     from service.experiments import ExperimentConfig, ExperimentPlan, run_experiment, write_report
     from service.experiments.pipeline import needed_policies
@@ -148,7 +179,8 @@ def _run(
         _fail(f"unknown scorer(s) {given}; known: {', '.join(sorted(SCORERS))}")
     try:
         config = ExperimentConfig(budget=steps, buffer_steps=buffer_steps, mpc_horizon=mpc_horizon,
-                                  plants=plants, engine=engine.value)
+                                  plants=plants, engine=engine.value, rehearsal_steps=rehearsal_steps,
+                                  twin_rate=twin_rate, gate_margin=gate_margin)
         plan = ExperimentPlan(
             splits=splits,
             seeds=tuple(range(seeds)),
@@ -156,6 +188,9 @@ def _run(
             categories=_split_list(categories),
             targets=_split_list(targets) if targets else None,
             config=config,
+            methods=_split_list(methods),
+            composite=composite,
+            custom=custom,
         )
         trials = plan.trials()
     except ValueError as exc:
@@ -177,7 +212,7 @@ def _command(splits: tuple[str, ...]):
     def command(
         seeds: SeedsOpt = 5,
         steps: StepsOpt = FINETUNE_BUDGET,
-        scorers: ScorersOpt = "seed-critic,seed-return",
+        scorers: ScorersOpt = "seed-critic,seed-return,twin",
         workers: WorkersOpt = 2,
         ray_address: RayOpt = None,
         out: OutOpt = Path("results"),
@@ -191,11 +226,68 @@ def _command(splits: tuple[str, ...]):
         progress: ProgressOpt = True,
         engine: EngineOpt = Engine.COHORT,
         cohort_size: CohortOpt = DEFAULT_COHORT_SIZE,
+        methods: MethodsOpt = DEFAULT_METHODS,
+        rehearsal_steps: RehearsalOpt = 5_000,
+        twin_rate: RateOpt = 500.0,
+        gate_margin: MarginOpt = 0.005,
     ) -> None:
         _run(splits, seeds, steps, scorers, workers, ray_address, out, categories, targets, buffer_steps,
-             database_url, train_missing, mpc_horizon, plants, progress, engine, cohort_size)
+             database_url, train_missing, mpc_horizon, plants, progress, engine, cohort_size, methods,
+             rehearsal_steps, twin_rate, gate_margin)
 
     return command
+
+
+def composite(
+    seeds: SeedsOpt = 5,
+    steps: StepsOpt = FINETUNE_BUDGET,
+    scorers: ScorersOpt = "seed-critic,seed-return,twin",
+    workers: WorkersOpt = 2,
+    out: OutOpt = Path("results"),
+    composite_targets: CompositeOpt = 20,
+    database_url: DatabaseOpt = None,
+    train_missing: TrainMissingOpt = 0,
+    progress: ProgressOpt = True,
+    cohort_size: CohortOpt = DEFAULT_COHORT_SIZE,
+    methods: MethodsOpt = DEFAULT_METHODS,
+    rehearsal_steps: RehearsalOpt = 5_000,
+    twin_rate: RateOpt = 500.0,
+    gate_margin: MarginOpt = 0.005,
+) -> None:
+    """Random composite targets from the seeded generator; the library is the whole catalogue."""
+    from service.experiments.protocol import composite_targets as draw
+
+    _run(("composite",), seeds, steps, scorers, workers, None, out, "valves25,valves50,leaks,pumps", None,
+         BUFFER_STEPS, database_url, train_missing, 10, 0, progress, Engine.COHORT, cohort_size, methods,
+         rehearsal_steps, twin_rate, gate_margin, composite=tuple(draw(composite_targets)))
+
+
+def custom(
+    targets_file: TargetsFileOpt,
+    seeds: SeedsOpt = 5,
+    steps: StepsOpt = FINETUNE_BUDGET,
+    scorers: ScorersOpt = "seed-critic,seed-return,twin",
+    workers: WorkersOpt = 2,
+    out: OutOpt = Path("results"),
+    database_url: DatabaseOpt = None,
+    train_missing: TrainMissingOpt = 0,
+    progress: ProgressOpt = True,
+    cohort_size: CohortOpt = DEFAULT_COHORT_SIZE,
+    methods: MethodsOpt = DEFAULT_METHODS,
+    rehearsal_steps: RehearsalOpt = 5_000,
+    twin_rate: RateOpt = 500.0,
+    gate_margin: MarginOpt = 0.005,
+) -> None:
+    """Targets from a JSON list of fault descriptions; the library is the whole catalogue."""
+    from service.experiments.protocol import custom_targets
+
+    try:
+        names = tuple(custom_targets(targets_file))
+    except ValueError as exc:
+        _fail(str(exc))
+    _run(("custom",), seeds, steps, scorers, workers, None, out, "valves25,valves50,leaks,pumps", None,
+         BUFFER_STEPS, database_url, train_missing, 10, 0, progress, Engine.COHORT, cohort_size, methods,
+         rehearsal_steps, twin_rate, gate_margin, custom=names)
 
 
 app.command("single-mode", help="Leave one fault out within each category (table 2).")(
@@ -203,3 +295,13 @@ app.command("single-mode", help="Leave one fault out within each category (table
 )
 app.command("novel", help="Target category absent from the library (table 3).")(_command(("novel",)))
 app.command("all", help="Both splits, sharing one F-matrix.")(_command(("single-mode", "novel")))
+app.command("mismatch", help="The novel split with the twin's identification restricted to a family "
+            "lacking the target's fault kinds (what happens when the twin is wrong).")(
+    _command(("mismatch",))
+)
+app.command("composite", help="Random composite targets (seeded); the library is the whole catalogue.")(
+    composite
+)
+app.command("custom", help="Targets from --targets-file (a JSON list of faults); library = the catalogue.")(
+    custom
+)

@@ -20,6 +20,7 @@ computed on its mean curve.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -50,6 +51,8 @@ class UnitOutcome:
     zero_shot: dict[str, float]
     candidate_auc: dict[str, float]
     curves: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
+    #: per adapt method row: what flew, whether it learned, the interim, the decision's record
+    adapted: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready (binned curves left out; the report stores those separately)."""
@@ -63,6 +66,7 @@ class UnitOutcome:
             "selection": self.selection,
             "zero_shot": self.zero_shot,
             "candidate_auc": self.candidate_auc,
+            "adapted": self.adapted,
         }
 
 
@@ -111,13 +115,18 @@ def evaluate_unit(
     trial: Trial,
     seed: int,
     results: Mapping[Run, Mapping[str, np.ndarray]],
-    picks: Mapping[str, tuple[int, list[float]]],
+    picks: Mapping[str, tuple[Any, ...]],
     budget: int,
+    methods: Sequence[str] = (),
 ) -> UnitOutcome:
     """Method outcomes of one unit from the cached runs and the scorers' (pick, scores).
 
-    :param picks: scorer name -> (index into ``trial.candidates``, the scores in that order).
+    :param picks: scorer name -> (index into ``trial.candidates``, the scores in that order[, the
+        candidates' true returns from the states and over the horizon a twin ranking predicted]).
+    :param methods: the ``adapt`` methods flown on the unit (rows named by ``METHOD_NAMES``)
     """
+    from service.experiments.twin_runs import METHOD_NAMES
+
     jump_window, asymptote_window = metrics.windows_for_budget(budget)
     target = trial.target
     candidate_runs = {name: results[Run("finetune", name, target, seed)] for name in trial.candidates}
@@ -128,7 +137,7 @@ def evaluate_unit(
 
     vanilla_run = candidate_runs[EXTANT]  # the pipeline with the extant policy picked: no reuse
     chosen: dict[str, Mapping[str, np.ndarray]] = {"Vanilla": vanilla_run}
-    for scorer, (index, _) in picks.items():
+    for scorer, (index, *_) in picks.items():
         chosen[ours(scorer)] = candidate_runs[names[index]]
     if trial.library:
         chosen["Average"] = _mean_result([candidate_runs[n] for n in trial.library])
@@ -136,14 +145,23 @@ def evaluate_unit(
     chosen["Scratch"] = results[Run("scratch", "random-init", target, seed)]
     for rule, label in RULE_METHODS.items():
         chosen[label] = results[Run("rule", rule, target, seed)]
+    adapted: dict[str, dict[str, Any]] = {}
+    for method in methods:
+        run = results[adapt_run(trial, seed, method)]
+        chosen[METHOD_NAMES[method]] = run
+        adapted[METHOD_NAMES[method]] = {
+            "flies": str(run["flies"]), "learns": bool(run["learns"]),
+            "interim_steps": int(run["interim_steps"]), "decide_seconds": float(run["decide_seconds"]),
+            "decision": json.loads(str(run["decision"])),
+        }
 
-    methods = {name: curve_metrics(run, jump_window, asymptote_window) for name, run in chosen.items()}
-    vanilla = methods["Vanilla"]
-    closed, mpc = methods["Closed"]["auc"], methods["MPC"]["auc"]
+    rows = {name: curve_metrics(run, jump_window, asymptote_window) for name, run in chosen.items()}
+    vanilla = rows["Vanilla"]
+    closed, mpc = rows["Closed"]["auc"], rows["MPC"]["auc"]
     speed_window = learning_speed_window(budget, int(vanilla_run.get("n_envs", 1)))
     vanilla_final = float(metrics.moving_average(vanilla_run["reward"], speed_window)[-1])
     for name, run in chosen.items():
-        row = methods[name]
+        row = rows[name]
         row["learning_speed"] = metrics.learning_speed(
             np.asarray(run["reward"], dtype=np.float64), vanilla_final, window=speed_window
         )
@@ -157,29 +175,46 @@ def evaluate_unit(
         row["diff_asymptote"] = row["asymptote"] - vanilla["asymptote"]
 
     selection: dict[str, dict[str, Any]] = {}
-    for scorer, (index, scores) in picks.items():
+    spread = max(aucs) - min(aucs)
+    for scorer, (index, scores, *rest) in picks.items():
+        truth = rest[0] if rest else None
         selection[scorer] = {
             "pick": names[index],
             "oracle": names[oracle_index],
             "scores": dict(zip(names, map(float, scores), strict=True)),
             "regret": metrics.selection_regret(aucs, index),
             "regret_pct": metrics.selection_regret(aucs, index) / abs(max(aucs)) * 100.0,
+            # issue 13's selection target: (oracle - pick) / (oracle - worst candidate)
+            "regret_normalised": metrics.selection_regret(aucs, index) / spread if spread > 0 else 0.0,
             "top1": metrics.top1_hit(aucs, index),
             "spearman": metrics.rank_correlation(scores, aucs),
         }
+        if truth is not None:  # the scores against the true returns they predict (same states, horizon)
+            selection[scorer]["spearman_true"] = metrics.rank_correlation(scores[:len(truth)], truth)
     zero_shot = {
         name: float(np.mean(results[Run("zero-shot", name, target, 0)]["returns"])) for name in names
     }
     curves = {name: np.asarray(run["reward"], dtype=np.float64) for name, run in chosen.items()}
-    return UnitOutcome(trial, seed, methods, selection, zero_shot, candidate_auc, curves)
+    return UnitOutcome(trial, seed, rows, selection, zero_shot, candidate_auc, curves, adapted)
 
 
-def runs_for(trials: Sequence[Trial], seeds: Sequence[int]) -> list[Run]:
-    """Every run the trials need (deduplicated: trials that share a target share its runs)."""
+def adapt_run(trial: Trial, seed: int, method: str) -> Run:
+    """The ``adapt`` run of ``method`` on a unit: the trial's library, and its identification kinds in
+    the mismatch split."""
+    library = () if method == "mpc-twin" else tuple(trial.library)  # MPC on the twin ranks nothing
+    return Run("adapt", method, trial.target, seed, library,
+               tuple(trial.identify_kinds) if trial.mismatched else ())
+
+
+def runs_for(trials: Sequence[Trial], seeds: Sequence[int], methods: Sequence[str] = ()) -> list[Run]:
+    """Every run the trials need (deduplicated: trials that share a target share its runs), with the
+    ``adapt`` runs of ``methods``."""
     wanted: dict[Run, None] = {}
     for trial in trials:
         for seed in seeds:
             t = trial.target
+            for method in methods:
+                wanted[adapt_run(trial, seed, method)] = None
             wanted[Run("buffer", "nominal", t, seed)] = None
             wanted[Run("scratch", "random-init", t, seed)] = None
             for rule in RULE_METHODS:

@@ -36,7 +36,7 @@ import os
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +44,8 @@ import numpy as np
 
 from service.experiments.protocol import EXTANT
 from service.experiments.runs import (  # noqa: F401 - re-exported for their users
+    ADAPT_FIELDS,
+    ADAPT_METHODS,
     CACHE_SCHEMA,
     COMPONENTS,
     DEFAULT_COHORT_SIZE,
@@ -82,7 +84,13 @@ def run_hash(run: Run, config: ExperimentConfig, policies: PolicySet) -> str:
         used[EXTANT] = policies.sha256(EXTANT)
     if run.kind in ("finetune", "zero-shot"):
         used[run.start] = policies.sha256(run.start)
-    payload = {"config": config.fingerprint(), "run": asdict(run), "policies": used}
+    if run.kind == "adapt":  # the extant policy, then every candidate it may rank
+        for name in (EXTANT, *run.library):
+            used[name] = policies.sha256(name)
+    fingerprint = config.fingerprint()
+    if run.kind != "adapt":
+        fingerprint = {k: v for k, v in fingerprint.items() if k not in ADAPT_FIELDS}
+    payload = {"config": fingerprint, "run": run.identity(), "policies": used}
     if run.kind in ("buffer", "rule", "zero-shot"):  # no PPO involved
         payload["config"] = {k: v for k, v in payload["config"].items() if k != "ppo"}
     blob = json.dumps(payload, sort_keys=True).encode()
@@ -276,19 +284,42 @@ def _progress(total: int, initial: int, enabled: bool) -> Any:
 def _tasks(pending: Sequence[Run], config: ExperimentConfig, cohort_size: int) -> list[list[Run]]:
     """What the workers compute: cohorts of learning runs (cohort engine) and single runs, longest first
     so that the workers finish together."""
+    adapt = [r for r in pending if r.kind == "adapt"]
+    pending = [r for r in pending if r.kind != "adapt"]
     if config.engine == "cohort":
         from service.experiments.cohort_runs import COHORT_KINDS, plan_cohorts
 
         tasks = plan_cohorts(pending, cohort_size) + [[r] for r in pending if r.kind not in COHORT_KINDS]
     else:
         tasks = [[r] for r in pending]
+    tasks += adapt_tasks(adapt)
     return sorted(tasks, key=lambda task: -sum(r.steps(config) for r in task))
+
+
+#: Buffers (target, seed) per adapt task: each is identified, ranked and rehearsed for every library
+#: in turn, then all their runs fly together (MPC planned for all their plants at once).
+ADAPT_TASK_BUFFERS = 10
+
+
+def adapt_tasks(runs: Sequence[Run], buffers: int = ADAPT_TASK_BUFFERS) -> list[list[Run]]:
+    """``adapt`` runs in tasks of at most ``buffers`` buffers, every run of a buffer in one task (they
+    share its identification, and equal flights are flown once)."""
+    groups: dict[tuple[str, int], list[Run]] = {}
+    for run in runs:
+        groups.setdefault((run.target, run.seed), []).append(run)
+    keys = list(groups)
+    return [[run for key in keys[i:i + buffers] for run in groups[key]] for i in range(0, len(keys), buffers)]
 
 
 def execute_task(task: Sequence[Run], config: ExperimentConfig, policies: Mapping[str, bytes]
                  ) -> list[tuple[Run, dict[str, np.ndarray]]]:
-    """One worker's job: a cohort of runs (cohort engine) or a single run."""
+    """One worker's job: a cohort of runs (cohort engine), a task of adapt runs, or a single run."""
     from service.experiments.cohort_runs import COHORT_KINDS, execute_cohort
+
+    if task[0].kind == "adapt":
+        from service.experiments.twin_runs import execute_adapt
+
+        return list(zip(task, execute_adapt(task, config, policies), strict=True))
 
     if config.engine == "cohort" and task[0].kind in COHORT_KINDS:
         return list(zip(task, execute_cohort(task, config, policies), strict=True))

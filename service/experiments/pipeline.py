@@ -44,12 +44,26 @@ class ExperimentPlan:
     categories: tuple[str, ...] = DEFAULT_CATEGORIES
     targets: tuple[str, ...] | None = None
     config: ExperimentConfig = field(default_factory=ExperimentConfig)
+    #: issue 13's adaptation pipelines flown as rows (:data:`~service.experiments.runs.ADAPT_METHODS`)
+    methods: tuple[str, ...] = ()
+    #: the composite split's targets (default: :func:`~service.experiments.protocol.composite_targets`)
+    composite: tuple[str, ...] | None = None
+    #: the custom split's targets (``ftc experiment custom --targets-file``)
+    custom: tuple[str, ...] | None = None
+
+    def __post_init__(self) -> None:
+        from service.experiments.runs import ADAPT_METHODS
+
+        unknown = [m for m in self.methods if m not in ADAPT_METHODS]
+        if unknown:
+            raise ValueError(f"unknown methods {unknown}; known: {', '.join(ADAPT_METHODS)}")
 
     def trials(self, faults_by_category: Mapping[str, Sequence[str]] | None = None) -> list[Trial]:
         """Every trial of every split in the plan."""
         out: list[Trial] = []
         for split in self.splits:
-            out += make_trials(split, self.categories, faults_by_category, self.targets)
+            extra = self.composite if split == "composite" else self.custom if split == "custom" else None
+            out += make_trials(split, self.categories, faults_by_category, self.targets, extra)
         return out
 
 
@@ -102,18 +116,15 @@ def needed_policies(trials: Sequence[Trial]) -> list[str]:
     return list(names)
 
 
-def _buffer_from(result: Mapping[str, np.ndarray]) -> Any:
-    from service.reuse.buffer import TransitionBuffer
+def true_returns(target: str, candidates: Sequence[Any], diagnostics: Mapping[str, Any]) -> list[float]:
+    """Each candidate's return on the true faulty plant from the start states and over the horizon a
+    twin ranking used: what its scores predict (for the rank correlation of the twin's scores)."""
+    from service.reuse.twin import Twin
 
-    return TransitionBuffer(
-        levels=result["buffer_levels"],
-        valves=result["buffer_valves"],
-        rewards=result["buffer_rewards"],
-        next_levels=result["buffer_next_levels"],
-        dones=result["buffer_dones"],
-        log_probs=result["buffer_log_probs"],
-        supplied=result["buffer_supplied"] if "buffer_supplied" in result else None,
-    )
+    starts = np.asarray(diagnostics["start_levels"], dtype=np.float64)
+    horizon = int(diagnostics["settings"]["horizon"])
+    returns = Twin.from_fault(target).returns([c.policy for c in candidates], starts, horizon)
+    return [float(v) for v in returns.mean(axis=(1, 2))]
 
 
 def run_experiment(
@@ -133,6 +144,7 @@ def run_experiment(
     :raises LookupError: when ``policies`` lacks a policy the trials start from.
     """
     from service.control.pipeline import RankStage, StageInput
+    from service.experiments.twin_runs import buffer_of, identify_buffer
     from service.reuse.scorers import Candidate, get_scorer
 
     started = time.perf_counter()
@@ -144,15 +156,16 @@ def run_experiment(
     if missing:
         raise LookupError(f"no policy for {', '.join(missing)}; train them first (ftc train)")
 
-    runs = runs_for(trials, plan.seeds)
+    runs = runs_for(trials, plan.seeds, plan.methods)
     cache = RunCache(Path(out) / "cache")
     timing = compute_runs(runs, plan.config, policies, cache, workers, ray_address, progress, cohort_size)
     results = load_results(runs, plan.config, policies, cache)
 
     loaded = {name: load_model(policies.zips[name]).policy for name in needed_policies(trials)}
-    buffers = {(r.target, r.seed): _buffer_from(res) for r, res in results.items() if r.kind == "buffer"}
+    buffers = {(r.target, r.seed): buffer_of(res) for r, res in results.items() if r.kind == "buffer"}
     units: list[UnitOutcome] = []
-    identified: dict[tuple[str, int], Any] = {}  # one identification per buffer, for the twin scorer
+    # one identification per buffer (and kinds), for the twin scorer
+    identified: dict[tuple[str, int, tuple[str, ...]], Any] = {}
     for trial in trials:
         candidates = [Candidate(policies.ids.get(n), loaded[n], n) for n in trial.candidates]
         for seed in plan.seeds:
@@ -161,15 +174,19 @@ def run_experiment(
             for name, scorer in scorers.items():
                 identification = None
                 if hasattr(scorer, "identification_for"):  # identifies the fault from the buffer alone
-                    key = (trial.target, seed)
-                    if key not in identified:
-                        identified[key] = scorer.identification_for(buffer)
+                    kinds = trial.identify_kinds if trial.mismatched else ()
+                    key = (trial.target, seed, kinds)
+                    if key not in identified:  # the adapt runs' identification of the same buffer
+                        identified[key] = identify_buffer(buffer, kinds)
                     identification = identified[key]
                 # the controller's rank stage, so a pick here is the service's pick on this buffer
                 ranking = RankStage(name).run(StageInput(buffer, identification=identification), candidates)
                 index = next(i for i, c in enumerate(candidates) if c is ranking.chosen)
-                picks[name] = (index, [record["score"] for record in ranking.records])
-            units.append(evaluate_unit(trial, seed, results, picks, plan.config.budget))
+                truth = None
+                if ranking.result is not None and "start_levels" in ranking.result.diagnostics:
+                    truth = true_returns(trial.target, candidates, ranking.result.diagnostics)
+                picks[name] = (index, [record["score"] for record in ranking.records], truth)
+            units.append(evaluate_unit(trial, seed, results, picks, plan.config.budget, plan.methods))
 
     run_seconds: dict[str, list[float]] = {}
     for run, res in results.items():

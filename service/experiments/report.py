@@ -29,6 +29,7 @@ from service.experiments.evaluation import RULE_METHODS, UnitOutcome, learning_s
 from service.experiments.fmatrix import COMPONENTS
 from service.experiments.pipeline import ExperimentResult, estimate_seconds, full_protocol_runs
 from service.experiments.protocol import EXTANT
+from service.experiments.twin_runs import METHOD_NAMES
 from simulator.plotting import pyplot
 
 logger = logging.getLogger(__name__)
@@ -44,9 +45,49 @@ PAPER_DIFF_PCT: dict[tuple[str, str], float] = {
 }
 
 
-def method_order(scorers: Sequence[str]) -> list[str]:
-    """Methods in the order the tables show them."""
-    return ["Vanilla", *[ours(s) for s in scorers], "Average", "Oracle", "Scratch", *RULE_METHODS.values()]
+def method_order(scorers: Sequence[str], methods: Sequence[str] = ()) -> list[str]:
+    """Methods in the order the tables show them (issue 13's pipelines last)."""
+    return ["Vanilla", *[ours(s) for s in scorers], "Average", "Oracle", "Scratch", *RULE_METHODS.values(),
+            *[METHOD_NAMES[m] for m in methods]]
+
+
+#: What issue 13's targets compare each twin pipeline with, paired per unit (in % of Vanilla's AuC).
+TWIN_REFERENCES = ("Closed", "Average", "Oracle", "MPC")
+
+
+def _paired(units: Sequence[UnitOutcome], method: str, reference: str) -> dict[str, float]:
+    """Mean and bootstrap CI of (method - reference) AuC in % of Vanilla's AuC, over the units with both."""
+    values = [(u.methods[method]["auc"] - u.methods[reference]["auc"]) / abs(u.methods["Vanilla"]["auc"])
+              * 100.0 for u in units if method in u.methods and reference in u.methods]
+    return _ci(np.array(values, dtype=np.float64))
+
+
+def _twin_rows(units: Sequence[UnitOutcome], methods: Sequence[str]) -> dict[str, Any]:
+    """Per twin pipeline: paired differences to the references, what flew, the decision's costs."""
+    out: dict[str, Any] = {}
+    mpc_margin = [(u.methods["MPC"]["auc"] - u.methods["Closed"]["auc"]) / abs(u.methods["Closed"]["auc"])
+                  * 100.0 for u in units]
+    for method in methods:
+        name = METHOD_NAMES[method]
+        adapted = [u.adapted[name] for u in units if name in u.adapted]
+        if not adapted:
+            continue
+        flies: dict[str, int] = {}
+        for a in adapted:
+            kind = a["flies"] if a["flies"] in ("mpc", "closed") else "policy"
+            flies[kind] = flies.get(kind, 0) + 1
+        fallback = sum(1 for a in adapted if a["decision"].get("fallback"))
+        out[name] = {
+            "vs": {ref: _paired(units, name, ref) for ref in TWIN_REFERENCES},
+            "flies": flies,
+            "learns": float(np.mean([a["learns"] for a in adapted])),
+            "rehearsed_flies": float(np.mean([a["flies"].startswith("rehearsed") for a in adapted])),
+            "fallback": fallback,
+            "interim_steps": float(np.median([a["interim_steps"] for a in adapted])),
+            "decide_seconds": float(np.median([a["decide_seconds"] for a in adapted])),
+        }
+    out["mpc_margin_pct"] = float(np.mean(mpc_margin)) if mpc_margin else float("nan")
+    return out
 
 
 def _groups(units: Sequence[UnitOutcome]) -> dict[tuple[str, str], list[UnitOutcome]]:
@@ -91,7 +132,7 @@ def aggregate(result: ExperimentResult) -> dict[str, Any]:
     for (split, category), units in _groups(result.units).items():
         group: dict[str, Any] = {"units": len(units), "targets": sorted({u.trial.target for u in units}),
                                  "methods": {}, "selection": {}}
-        for method in method_order(result.plan.scorers):
+        for method in method_order(result.plan.scorers, result.plan.methods):
             if not any(method in u.methods for u in units):
                 continue
             row: dict[str, Any] = {}
@@ -111,6 +152,8 @@ def aggregate(result: ExperimentResult) -> dict[str, Any]:
                 counts[p["pick"]] = counts.get(p["pick"], 0) + 1
             group["selection"][scorer] = {
                 "regret_pct": _ci(np.array([p["regret_pct"] for p in picks])),
+                "regret_normalised": _ci(np.array([p.get("regret_normalised", np.nan) for p in picks])),
+                "spearman_true": _ci(np.array([p.get("spearman_true", np.nan) for p in picks])),
                 "top1": float(np.mean([p["top1"] for p in picks])),
                 "spearman": _ci(np.array([p["spearman"] for p in picks])),
                 "picked_extant": float(np.mean([p["pick"] == EXTANT for p in picks])),
@@ -122,6 +165,8 @@ def aggregate(result: ExperimentResult) -> dict[str, Any]:
             name = next(iter(u.selection.values()))["oracle"] if u.selection else ""
             oracle_picks[name] = oracle_picks.get(name, 0) + 1
         group["oracle_picks"] = oracle_picks
+        if result.plan.methods:
+            group["twin"] = _twin_rows(units, result.plan.methods)
         out[f"{split}/{category}"] = group
     return out
 
@@ -252,7 +297,7 @@ def _markdown(result: ExperimentResult, summary: dict[str, Any], estimate: dict[
     plan, cfg = result.plan, result.plan.config
     jump, asym = metrics.windows_for_budget(cfg.budget)
     speed = learning_speed_window(cfg.budget, cfg.plants)
-    methods = method_order(plan.scorers)
+    methods = method_order(plan.scorers, plan.methods)
     lines = [
         "# Policy reuse on the six-tank plant: the paper's tables 2 and 3, with intervals",
         "",
@@ -353,6 +398,8 @@ def _markdown(result: ExperimentResult, summary: dict[str, Any], estimate: dict[
                          f"{_fmt(sel['spearman'])} | {sel['picked_extant']:.0%} | {picks} |")
         oracle = ", ".join(f"{k}: {v}" for k, v in sorted(group["oracle_picks"].items()))
         lines.append(f"| {key} | (oracle) | 0 | 100% | - | - | {oracle} |")
+    if plan.methods:
+        lines += _twin_markdown(summary, cfg)
     lines += ["", "## What it shows (generated from the intervals)", ""]
     for key, group in summary.items():
         for s in plan.scorers:
@@ -378,6 +425,55 @@ def _markdown(result: ExperimentResult, summary: dict[str, Any], estimate: dict[
     return "\n".join(lines)
 
 
+def _twin_markdown(summary: dict[str, Any], cfg: Any) -> list[str]:
+    """Issue 13's section: each twin pipeline against its targets, and what flew."""
+    lines = ["", "## The twin pipelines (issue 13)", "",
+             "Each pipeline identifies the fault from the buffer alone (noise-free sensors), then: "
+             "MPC (twin) plans with the identified fault; Twin (no rehearsal) ranks the extant policy, the "
+             "library and the rules on the twin and gates; Twin also rehearses the best-ranked policy on "
+             f"the twin (imitation of MPC, then at most {cfg.rehearsal_steps:,} PPO steps), the live plant "
+             f"flown meanwhile by the ranking's best for the interim (twin steps / {cfg.twin_rate:g} per "
+             f"live second), then gates over the rehearsed policy, the extant one and the rules "
+             f"(twin return over {cfg.gate_horizon} steps, a policy preferred within "
+             f"{cfg.gate_margin:.1%}); a gated policy is fine-tuned live (Twin (no exploration): flown "
+             "deterministically), a gated rule flies to the end of the budget.",
+             "",
+             "Paired differences per unit in % of Vanilla's AuC, with 95 % bootstrap intervals. Targets: "
+             "vs Vanilla lower bound >= -0.25 %, above Closed and Average; >= Oracle and normalised >= 0.8 "
+             "(catalogue and composite rows, where the MPC margin over Closed is >= 1 %).", "",
+             "| split/category | method | vs Vanilla % | vs Closed | vs Average | vs Oracle | vs MPC (true) "
+             "| normalised | flies (policy / closed / MPC) | fallbacks | decision s (median) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for key, group in summary.items():
+        twin = group.get("twin", {})
+        for name, row in twin.items():
+            if name == "mpc_margin_pct":
+                continue
+            m = group["methods"][name]
+            flies = row["flies"]
+            lines.append(
+                f"| {key} | {name} | {_fmt(m['diff_auc_pct'])} | {_fmt(row['vs']['Closed'])} | "
+                f"{_fmt(row['vs']['Average'])} | {_fmt(row['vs']['Oracle'])} | {_fmt(row['vs']['MPC'])} | "
+                f"{_fmt(m['normalised'], 3, False)} | {flies.get('policy', 0)} / {flies.get('closed', 0)} / "
+                f"{flies.get('mpc', 0)} | {row['fallback']} | {row['decide_seconds']:.1f} |")
+    lines += ["", "MPC margin over Closed (% of Closed's AuC, mean over units): " + ", ".join(
+        f"{key} {group['twin']['mpc_margin_pct']:+.2f}" for key, group in summary.items() if "twin" in group),
+        ""]
+    if any("twin" in g["selection"] for g in summary.values()):
+        lines += ["Twin-rank's selection: normalised regret (oracle - pick) / (oracle - worst) on "
+                  "fine-tuned AuC (target <= 0.2 in-category, <= 0.35 novel and composite) and Spearman "
+                  "between the twin scores and the candidates' true returns from the same buffer states "
+                  "over the same horizon (target >= 0.7).", "",
+                  "| split/category | normalised regret | Spearman (true returns) |", "|---|---|---|"]
+        for key, group in summary.items():
+            sel = group["selection"].get("twin")
+            if sel:
+                lines.append(f"| {key} | {_fmt(sel['regret_normalised'], 3, False)} | "
+                             f"{_fmt(sel['spearman_true'], 3)} |")
+        lines.append("")
+    return lines
+
+
 def write_report(result: ExperimentResult, out: Path) -> dict[str, Path]:
     """Write report.md, results.json and the figures into ``out``; returns their paths."""
     out = Path(out)
@@ -399,6 +495,7 @@ def write_report(result: ExperimentResult, out: Path) -> dict[str, Path]:
             "splits": list(result.plan.splits), "seeds": list(result.plan.seeds),
             "scorers": list(result.plan.scorers), "categories": list(result.plan.categories),
             "targets": list(result.plan.targets) if result.plan.targets else None,
+            "methods": list(result.plan.methods),
             "config": {k: v for k, v in result.plan.config.fingerprint().items()},
         },
         "timing": result.timing,

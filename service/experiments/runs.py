@@ -7,6 +7,8 @@ reach these definitions.
 
 from __future__ import annotations
 
+import hashlib
+import json
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -20,7 +22,14 @@ from simulator.reward import COMPONENTS  # noqa: F401 - the reward components th
 CACHE_SCHEMA = 2  # 2: one plant per run, the buffer before the budget (the service's pipeline)
 ENGINES = tuple(Engine)
 RULES = ("closed", "random", "mpc")
-RUN_KINDS = ("buffer", "finetune", "vanilla", "scratch", "rule", "zero-shot")
+RUN_KINDS = ("buffer", "finetune", "vanilla", "scratch", "rule", "zero-shot", "adapt")
+#: The adaptation pipelines of issue 13 that an ``adapt`` run flies after the buffer
+#: (:mod:`service.experiments.twin_runs`): MPC on the identified twin; rank on the twin (policies and
+#: rules) and gate, without rehearsal; the whole pipeline (rank, rehearse, gate, then live PPO); the same
+#: without exploration on the live plant (the gated policy flies deterministically).
+ADAPT_METHODS = ("mpc-twin", "twin-norehearsal", "twin", "twin-noexplore")
+#: ExperimentConfig fields only ``adapt`` runs depend on (left out of every other run's cache key).
+ADAPT_FIELDS = frozenset({"rehearsal_steps", "twin_rate", "gate_margin", "gate_horizon"})
 #: PPO_CONFIG keys that do not affect any run of the F-matrix (library training only; it never calls
 #: train_policy).
 NOT_IN_FINGERPRINT = frozenset({"total_steps", "select_every", "select_episodes"})
@@ -40,7 +49,13 @@ class ExperimentConfig:
     ``engine`` says how learning runs are computed: ``cohort`` (many runs at once,
     :mod:`service.experiments.cohort_runs`) or ``sb3`` (the lockstep controller itself,
     :mod:`service.experiments.live`); the two draw their random numbers differently, so each has its
-    own cache.
+    own cache. ``rehearsal_steps`` bounds the PPO twin steps of an ``adapt`` run's rehearsal (its
+    imitation's MPC steps come on top); ``twin_rate`` is the fixed rate (twin steps per live second, a
+    live step being 1 s) that converts the twin steps a rehearsal spends into the interim live steps
+    flown meanwhile, so results do not depend on the machine's load. The gate compares its candidates'
+    pessimistic twin returns over ``gate_horizon`` steps and prefers a PPO policy within ``gate_margin``
+    (relative): over the ranking's 50 steps a rule's lead is compressed (MPC 76.9 against 75.7 for a
+    policy that ends 2.7 % below it over the budget), so the gate looks a whole episode ahead.
     """
 
     budget: int = FINETUNE_BUDGET
@@ -49,6 +64,10 @@ class ExperimentConfig:
     mpc_horizon: int = 10
     plants: int = 1
     engine: str = "cohort"
+    rehearsal_steps: int = 5_000
+    twin_rate: float = 500.0
+    gate_margin: float = 0.005
+    gate_horizon: int = MAX_EPISODE_STEPS
 
     def __post_init__(self) -> None:
         if self.engine not in ENGINES:
@@ -61,6 +80,13 @@ class ExperimentConfig:
             raise ValueError("buffer_steps must be >= 1")
         if self.budget < 1:
             raise ValueError(f"the fine-tuning budget must be >= 1 step, got {self.budget}")
+        if self.rehearsal_steps < 0:
+            raise ValueError(f"rehearsal_steps must be >= 0, got {self.rehearsal_steps}")
+        if not self.twin_rate > 0 or not self.twin_rate < float("inf"):
+            raise ValueError(f"twin_rate must be a finite number > 0, got {self.twin_rate}")
+        if not 0 <= self.gate_margin < 1 or self.gate_horizon < 1:
+            raise ValueError(f"gate_margin must be in [0, 1) and gate_horizon >= 1, got {self.gate_margin}, "
+                             f"{self.gate_horizon}")
 
     @property
     def span(self) -> int:
@@ -85,10 +111,28 @@ class Run:
     start: str
     target: str
     seed: int
+    #: ``adapt`` runs: the library the pipeline ranks (the extant policy comes on top)
+    library: tuple[str, ...] = ()
+    #: ``adapt`` runs: the kinds identification may use (empty: the whole family)
+    kinds: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if self.kind not in RUN_KINDS:
             raise ValueError(f"unknown run kind {self.kind!r}")
+        if self.kind == "adapt" and self.start not in ADAPT_METHODS:
+            raise ValueError(f"unknown adaptation {self.start!r}; known: {', '.join(ADAPT_METHODS)}")
+        if (self.library or self.kinds) and self.kind != "adapt":
+            raise ValueError("only adapt runs take a library and identification kinds")
+
+    def identity(self) -> dict[str, Any]:
+        """What identifies the run in its cache key (the adapt-only fields only when set, so that the
+        keys of the other runs are what they were before those fields existed)."""
+        out = {"kind": self.kind, "start": self.start, "target": self.target, "seed": self.seed}
+        if self.library:
+            out["library"] = list(self.library)
+        if self.kinds:
+            out["kinds"] = list(self.kinds)
+        return out
 
     def steps(self, config: ExperimentConfig) -> int:
         """Environment steps the run takes (for progress and time estimates)."""
@@ -99,8 +143,12 @@ class Run:
         return config.span
 
     def label(self) -> str:
-        """File-name-safe description."""
-        return f"{self.kind}__{self.start}__{self.target}__s{self.seed}"
+        """File-name-safe description (an adapt run's library and kinds by a short hash)."""
+        label = f"{self.kind}__{self.start}__{self.target}__s{self.seed}"
+        if self.library or self.kinds:
+            blob = json.dumps([list(self.library), list(self.kinds)]).encode()
+            label += "__" + hashlib.sha256(blob).hexdigest()[:8]
+        return label
 
 
 def _jsonable(value: Any) -> Any:

@@ -5,7 +5,6 @@ Real parts throughout: the plant, PPO with the one configuration, the scorers, t
 
 from __future__ import annotations
 
-import io
 import json
 
 import numpy as np
@@ -24,21 +23,6 @@ from service.experiments.fmatrix import Run, RunCache, execute_run, execute_task
 TABLE = {"leaks": ["leaks-1", "leaks-2"], "pumps": ["pumps-1", "pumps-2"]}
 TARGETS = ("leaks-1", "pumps-1")
 CONFIG = ExperimentConfig(budget=1_000, buffer_steps=100, zero_shot_episodes=1)
-
-
-@pytest.fixture(scope="module")
-def tiny_library() -> PolicySet:
-    """Five distinct policies with the one PPO configuration (initialised from different seeds)."""
-    from service.rl.training import make_ppo
-    from service.rl.vecenv import FuelTanksVecEnv
-
-    zips = {}
-    for seed, name in enumerate(("nominal", "leaks-1", "leaks-2", "pumps-1", "pumps-2")):
-        model = make_ppo(FuelTanksVecEnv(10, faults=name, seed=seed), seed=seed)
-        blob = io.BytesIO()
-        model.save(blob)
-        zips[name] = blob.getvalue()
-    return PolicySet(zips=zips)
 
 
 def _plan(seeds=(0,)) -> ExperimentPlan:

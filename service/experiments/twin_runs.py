@@ -1,0 +1,383 @@
+"""``adapt`` runs: issue 13's adaptation pipelines after the buffer, computed many runs at a time.
+
+An ``adapt`` run (target f, seed s, library L, identification kinds K) is, like every learning run of the
+F-matrix, one plant with f seeded s: the plant's first step and the buffer's N steps under the extant
+policy (sampled; the same bits as the ``buffer`` run of (f, s): :func:`cohort_runs._buffer_phase`), then
+what the run's method flies for the budget. Every method first identifies the fault from the buffer
+alone (:func:`~service.reuse.identification.identify`, no diagnosis, noise-free sensors, the family
+restricted to K in the mismatch split, seed 0: the identification the ``twin`` scorer makes of the same
+buffer). Then:
+
+- ``mpc-twin``: model-predictive control planning with the identified fault, for the budget.
+- ``twin-norehearsal``: the controller's rank stage with the ``twin`` scorer over the extant policy, L and
+  the rules (all valves closed, MPC on the twin), then its gate (:class:`GateStage`, PPO preferred within
+  ``gate_margin``); a policy is fine-tuned online as in a ``finetune`` run, a rule flies to the end.
+- ``twin``: the same ranking; the best-ranked PPO policy is rehearsed on the twin
+  (:func:`~service.control.rehearsal.rehearse`, imitation of MPC then at most ``rehearsal_steps`` PPO
+  steps; no wall bound here, so the result does not depend on the machine); meanwhile the live plant
+  flies the ranking's best controller (deterministic policy or rule) for the interim: the twin steps the
+  rehearsal spent divided by ``twin_rate`` (twin steps per live second, a live step being 1 s). Then the
+  gate over {the rehearsed policy, the extant policy, closed valves, MPC on the twin}, scored by the same
+  twin scorer; a policy learns online for the rest of the budget, a rule flies it.
+- ``twin-noexplore``: the same decision as ``twin``; a policy flies deterministically, nothing learns on
+  the live plant.
+
+When the family does not explain the buffer, the twin is not trusted (issue 13, point 5): the twin
+methods fall back to the ``seed-return`` scorer over the extant policy and L (model-free), and the pick
+is fine-tuned (or, ``twin-noexplore``, flown) as above; ``mpc-twin`` still plans with the identified fault.
+
+What a real controller would also do and these runs do not: learning on the twin while a rule flies
+(the rule flies to the end here), the live monitor and its rollback, re-identification from live data.
+
+Each result has the curves of every other learning run (over the span, buffer included) plus the
+decision: ``decision`` (a JSON string: identification, ranking, rehearsal, gate, interim), and the wall
+seconds of identification, ranking and rehearsal.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from service.experiments.cohort_runs import _actor_logits, _buffer_phase, _Recorder, _state_dict
+from service.experiments.protocol import EXTANT
+from service.experiments.runs import ExperimentConfig, Run
+from service.rl.cohort import N_VALVES, CohortRun, PPOCohort
+
+#: The report's name of each method.
+METHOD_NAMES = {
+    "mpc-twin": "MPC (twin)",
+    "twin-norehearsal": "Twin (no rehearsal)",
+    "twin": "Twin",
+    "twin-noexplore": "Twin (no exploration)",
+}
+#: The rules the twin ranks beside the policies.
+TWIN_RULES = ("closed", "mpc")
+#: Seed of the identification (the ``twin`` scorer's default, so Twin-rank and these runs share it).
+IDENTIFY_SEED = 0
+
+
+@dataclass
+class Controller:
+    """What flies a live plant in a phase: a rule (``closed`` or ``mpc`` with its fault) or a policy's
+    deterministic action (``weights``)."""
+
+    kind: str  # "closed", "mpc", "policy"
+    name: str
+    fault: Any = None
+    weights: dict[str, torch.Tensor] | None = field(default=None, repr=False)
+
+
+@dataclass
+class Flight:
+    """A run's live plan after the buffer: ``interim`` flies ``interim_steps`` steps, then ``final`` flies
+    (and, when ``learns``, is fine-tuned online from its weights) for the rest of the budget."""
+
+    final: Controller
+    learns: bool
+    interim: Controller | None = None
+    interim_steps: int = 0
+    record: dict[str, Any] = field(default_factory=dict)
+
+
+def buffer_of(arrays: Mapping[str, np.ndarray]) -> Any:
+    """A :class:`TransitionBuffer` from a run's ``buffer_*`` arrays."""
+    from service.reuse.buffer import TransitionBuffer
+
+    return TransitionBuffer(
+        levels=arrays["buffer_levels"], valves=arrays["buffer_valves"], rewards=arrays["buffer_rewards"],
+        next_levels=arrays["buffer_next_levels"], dones=arrays["buffer_dones"],
+        log_probs=arrays["buffer_log_probs"],
+        supplied=arrays["buffer_supplied"] if "buffer_supplied" in arrays else None,
+    )
+
+
+def identification_settings(kinds: Sequence[str] = ()) -> Any:
+    """The identification settings of the experiments (noise-free sensors; the family restricted to
+    ``kinds`` when given)."""
+    from service.reuse.identification import IdentificationSettings
+
+    return IdentificationSettings(kinds=tuple(kinds)) if kinds else IdentificationSettings()
+
+
+def identify_buffer(buffer: Any, kinds: Sequence[str] = ()) -> Any:
+    """The identification every twin method and the Twin-rank row use for a buffer."""
+    from service.reuse.identification import identify
+
+    return identify(buffer, None, identification_settings(kinds), seed=IDENTIFY_SEED)
+
+
+def _controller(candidate: Any, identification: Any) -> Controller:
+    """The live controller of a ranked candidate."""
+    from service.control.rehearsal import policy_state
+
+    if candidate.kind == "rule":
+        return Controller(candidate.name, candidate.name, fault=identification.fault)
+    return Controller("policy", candidate.name, weights=policy_state(candidate.policy))
+
+
+def _policy_of(name: str, zips: Mapping[str, bytes]) -> Any:
+    from service.experiments.fmatrix import load_model
+
+    return load_model(zips[name]).policy
+
+
+class _Gate:
+    """The gate over PPO candidates plus the rules, every candidate scored by the twin scorer over
+    ``config.gate_horizon`` steps. The rules' scores depend on the buffer and the identification only,
+    so they are computed once per buffer and reused by every gate of it (they are most of the cost)."""
+
+    def __init__(self, buffer: Any, identification: Any, config: ExperimentConfig) -> None:
+        from service.reuse.scorers import get_scorer
+        from service.reuse.twin_scorer import rule_candidates
+
+        self.buffer, self.identification, self.config = buffer, identification, config
+        self.scorer = get_scorer("twin", horizon=config.gate_horizon)
+        self.rules = rule_candidates(identification, TWIN_RULES, mpc_horizon=config.mpc_horizon)
+        self._rule_scores: Any = None
+
+    def _score(self, candidates: Sequence[Any]) -> Any:
+        return self.scorer.score(list(candidates), self.buffer, identification=self.identification)
+
+    def __call__(self, candidates: Sequence[Any]) -> tuple[Any, dict[str, Any]]:
+        """The chosen candidate (a policy of ``candidates`` or a rule) and the gate's record."""
+        from service.control.pipeline import GateStage, Ranking
+        from service.reuse.scorers import ScoreResult
+
+        if self._rule_scores is None:
+            self._rule_scores = self._score(self.rules)
+        policies = self._score(candidates)
+        pool = [*candidates, *self.rules]
+        result = ScoreResult(scores=[*policies.scores, *self._rule_scores.scores],
+                             intervals=[*(policies.intervals or []), *(self._rule_scores.intervals or [])])
+        best = max(range(len(candidates)), key=lambda i: result.scores[i])
+        gate = GateStage(self.config.gate_margin).run(Ranking(pool, result, pool[best], "twin"))
+        record = dict(gate.record)
+        record["scores"] = {c.name: float(score) for c, score in zip(pool, result.scores, strict=True)}
+        record["horizon"] = self.config.gate_horizon
+        return gate.choice, record
+
+
+def _decide(methods: Sequence[str], buffer: Any, identification: Any, run: Run, config: ExperimentConfig,
+            policies: Mapping[str, bytes]) -> dict[str, Flight]:
+    """Ranking, rehearsal and gate for one buffer and library: the flight of each method."""
+    from service.control.pipeline import RankStage, StageInput
+    from service.control.rehearsal import RehearsalSettings, rehearse
+    from service.reuse.scorers import Candidate
+
+    ident = {"fault": identification.fault.key, "explained": bool(identification.explained),
+             "unidentified": list(identification.unidentified), "kinds": list(run.kinds) or None}
+    flights: dict[str, Flight] = {}
+    mpc = Controller("mpc", "mpc", fault=identification.fault)
+    if "mpc-twin" in methods:
+        flights["mpc-twin"] = Flight(mpc, learns=False, record={"identification": ident})
+    wanted = [m for m in methods if m != "mpc-twin"]
+    if not wanted:
+        return flights
+    names = [EXTANT, *run.library]
+    candidates = [Candidate(None, _policy_of(name, policies), name) for name in names]
+    inputs = StageInput(buffer, identification=identification)
+    if not identification.explained:  # the twin is not trusted: a model-free pick, fine-tuned live
+        ranking = RankStage("seed-return").run(inputs, candidates)
+        pick = _controller(ranking.chosen, identification)
+        record = {"identification": ident, "fallback": "seed-return", "ranking": ranking.records,
+                  "choice": ranking.chosen.name}
+        for method in wanted:
+            flights[method] = Flight(pick, learns=method != "twin-noexplore", record=record)
+        return flights
+    ranked_at = time.perf_counter()
+    ranking = RankStage("twin", rules=TWIN_RULES, mpc_horizon=config.mpc_horizon).run(inputs, candidates)
+    rank_s = time.perf_counter() - ranked_at
+    base = {"identification": ident, "ranking": ranking.records, "rank_s": rank_s}
+    gates = _Gate(buffer, identification, config)
+    if "twin-norehearsal" in wanted:
+        choice, gate = gates(candidates)
+        final = _controller(choice, identification)
+        flights["twin-norehearsal"] = Flight(final, learns=final.kind == "policy",
+                                             record={**base, "gate": gate})
+    rehearsed_methods = [m for m in wanted if m in ("twin", "twin-noexplore")]
+    if not rehearsed_methods:
+        return flights
+    scores = ranking.result.scores if ranking.result is not None else []
+    interim = _controller(ranking.candidates[int(np.argmax(scores))], identification)
+    start = ranking.chosen  # the best-ranked PPO policy
+    settings = RehearsalSettings(steps=config.rehearsal_steps, wall_s=1e9, seed=run.seed,
+                                 mpc_horizon=config.mpc_horizon)
+    rehearsal = rehearse(start.policy, identification, settings, buffer=buffer)
+    twin_steps = rehearsal.steps + rehearsal.imitation_steps
+    interim_steps = min(config.budget, math.ceil(twin_steps / config.twin_rate))
+    pool = [Candidate(None, rehearsal.model.policy, f"rehearsed {start.name}")]
+    if start.name != EXTANT:
+        pool.append(next(c for c in candidates if c.name == EXTANT))
+    choice, gate = gates(pool)
+    final = _controller(choice, identification)
+    record = {**base, "rehearsal": _rehearsal_record(rehearsal), "rehearsed_from": start.name,
+              "interim": interim.name, "interim_steps": interim_steps, "twin_steps": twin_steps, "gate": gate}
+    for method in rehearsed_methods:
+        flights[method] = Flight(final, learns=method == "twin" and final.kind == "policy",
+                                 interim=interim, interim_steps=interim_steps, record=record)
+    return flights
+
+
+def _rehearsal_record(rehearsal: Any) -> dict[str, Any]:
+    out = rehearsal.to_dict()
+    out.pop("history", None)
+    out.pop("settings", None)
+    return out
+
+
+class _Actors:
+    """The deterministic valves of many runs' controllers in one call per step (MPC planned for all its
+    rows at once)."""
+
+    def __init__(self, controllers: Sequence[Controller | None], horizon: int) -> None:
+        from service.reuse.rules import ModelPredictive
+
+        self.controllers = list(controllers)
+        self.mpc_rows = [i for i, c in enumerate(self.controllers) if c is not None and c.kind == "mpc"]
+        self.policy_rows = [i for i, c in enumerate(self.controllers) if c is not None and c.kind == "policy"]
+        self.planner = None
+        if self.mpc_rows:
+            self.planner = ModelPredictive(horizon=horizon,
+                                           plants=[self.controllers[i].fault for i in self.mpc_rows])
+
+    @torch.no_grad()
+    def act(self, levels: np.ndarray) -> np.ndarray:
+        """Valves (R, 6) for levels (R, 6); rows without a controller (or a closed-valves rule) get 0."""
+        valves = np.zeros((len(self.controllers), N_VALVES), dtype=np.float32)
+        if self.planner is not None:
+            valves[self.mpc_rows] = self.planner.act(levels[self.mpc_rows])
+        for i in self.policy_rows:
+            weights = self.controllers[i].weights
+            assert weights is not None
+            logits = _actor_logits(weights, torch.as_tensor(levels[i:i + 1], dtype=torch.float32))
+            valves[i] = (logits > 0).numpy().astype(np.float32)
+        return valves
+
+
+def _fly(runs: Sequence[Run], flights: Sequence[Flight], config: ExperimentConfig,
+         extant: Mapping[str, torch.Tensor], learn: bool) -> list[dict[str, np.ndarray]]:
+    """Fly a group of runs with one interim length, all learning online or none: the buffer, the
+    interim, then the final controllers for the rest of the budget."""
+    interims = {flight.interim_steps for flight in flights}
+    if len(interims) != 1:
+        raise ValueError(f"a flight group shares one interim length, got {sorted(interims)}")
+    interim = interims.pop()
+    members = [CohortRun(run.target, run.seed, flight.final.weights if learn else None)
+               for run, flight in zip(runs, flights, strict=True)]
+    cohort = PPOCohort(members, n_envs=1)
+    recorder = _Recorder()
+    _buffer_phase(cohort, extant, config.buffer_steps, recorder)
+
+    def fly(actors: _Actors, steps: int) -> None:
+        for _ in range(steps):
+            levels, _ = cohort.state()
+            recorder(cohort.step_plants(actors.act(levels).reshape(-1, 1, N_VALVES)))
+
+    if interim:
+        fly(_Actors([f.interim for f in flights], config.mpc_horizon), interim)
+    remaining = config.budget - interim
+    if remaining > 0 and learn:
+        cohort.reset(cohort.state())
+        cohort.learn(remaining, on_step=recorder)
+    elif remaining > 0:
+        fly(_Actors([f.final for f in flights], config.mpc_horizon), remaining)
+    return [recorder.arrays(r, 1, config.span) for r in range(len(runs))]
+
+
+def _signature(run: Run, flight: Flight) -> tuple[Any, ...]:
+    """What determines a flight's curves: equal signatures fly the same plant the same way."""
+
+    def of(controller: Controller | None) -> tuple[Any, ...]:
+        if controller is None:
+            return ()
+        if controller.kind == "policy":
+            assert controller.weights is not None
+            digest = hashlib.sha256()
+            for name in sorted(controller.weights):
+                digest.update(controller.weights[name].numpy().tobytes())
+            return ("policy", digest.hexdigest())
+        return (controller.kind, getattr(controller.fault, "key", None))
+
+    interim = of(flight.interim) if flight.interim_steps else ()
+    if interim == of(flight.final) and not flight.learns:  # one controller throughout
+        interim = ()
+    return (run.target, run.seed, flight.learns, of(flight.final), interim, flight.interim_steps if interim
+            else 0)
+
+
+def execute_adapt(runs: Sequence[Run], config: ExperimentConfig, policies: Mapping[str, bytes]
+                  ) -> list[dict[str, np.ndarray]]:
+    """Results of ``adapt`` runs, in the order given (see the module docstring).
+
+    Each buffer (target, seed) is flown once for the decisions and identified once per family; each
+    distinct flight (the same plant flown the same way, e.g. MPC on the twin chosen by several methods
+    or libraries) is flown once and its curves shared.
+    """
+    torch.set_num_threads(1)
+    if any(run.kind != "adapt" for run in runs):
+        raise ValueError("execute_adapt computes adapt runs only")
+    started = time.perf_counter()
+    extant = _state_dict(policies[EXTANT])
+    plants = list(dict.fromkeys((run.target, run.seed) for run in runs))
+    cohort = PPOCohort([CohortRun(target, seed, None) for target, seed in plants], n_envs=1)
+    buffers = {plant: buffer_of(arrays) for plant, arrays in
+               zip(plants, _buffer_phase(cohort, extant, config.buffer_steps, _Recorder()), strict=True)}
+    keys: dict[tuple[str, int, tuple[str, ...], tuple[str, ...]], list[str]] = {}
+    for run in runs:
+        keys.setdefault((run.target, run.seed, run.library, run.kinds), []).append(run.start)
+    identifications: dict[tuple[str, int, tuple[str, ...]], tuple[Any, float]] = {}
+    decisions: dict[tuple[str, int, tuple[str, ...], tuple[str, ...]], dict[str, Flight]] = {}
+    decide_s: dict[tuple[str, int, tuple[str, ...], tuple[str, ...]], float] = {}
+    for key, methods in keys.items():
+        target, seed, library, kinds = key
+        began = time.perf_counter()
+        if (target, seed, kinds) not in identifications:
+            identification = identify_buffer(buffers[(target, seed)], kinds)
+            identifications[(target, seed, kinds)] = (identification, time.perf_counter() - began)
+        identification, identify_s = identifications[(target, seed, kinds)]
+        probe = Run("adapt", methods[0], target, seed, library, kinds)
+        decisions[key] = _decide(methods, buffers[(target, seed)], identification, probe, config, policies)
+        for flight in decisions[key].values():
+            flight.record.setdefault("identification", {})["wall_s"] = identify_s
+        decide_s[key] = time.perf_counter() - began
+    flights = [decisions[(r.target, r.seed, r.library, r.kinds)][r.start] for r in runs]
+    distinct: dict[tuple[Any, ...], int] = {}
+    for i, (run, flight) in enumerate(zip(runs, flights, strict=True)):
+        distinct.setdefault(_signature(run, flight), i)
+    curves: dict[int, dict[str, np.ndarray]] = {}
+    groups: dict[tuple[bool, int], list[int]] = {}
+    for i in distinct.values():
+        groups.setdefault((flights[i].learns, flights[i].interim_steps), []).append(i)
+    for (learn, _), group in groups.items():
+        flown = _fly([runs[i] for i in group], [flights[i] for i in group], config, extant, learn)
+        curves.update(zip(group, flown, strict=True))
+    seconds = (time.perf_counter() - started) / len(runs)
+    results = []
+    for run, flight in zip(runs, flights, strict=True):
+        result = dict(curves[distinct[_signature(run, flight)]])
+        result["decision"] = np.array(json.dumps(flight.record, default=_jsonable))
+        result["flies"] = np.array(flight.final.name)
+        result["learns"] = np.array(flight.learns)
+        result["interim_steps"] = np.array(flight.interim_steps)
+        result["decide_seconds"] = np.array(decide_s[(run.target, run.seed, run.library, run.kinds)])
+        result["seconds"] = np.array(seconds)
+        result["cohort_size"] = np.array(len(runs))
+        results.append(result)
+    return results
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return str(value)
