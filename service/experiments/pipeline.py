@@ -206,10 +206,13 @@ def run_experiment(
     )
 
 
-def full_protocol_runs(seeds: int = 5, budget: int = FINETUNE_BUDGET) -> tuple[list[Run], ExperimentConfig]:
-    """The runs of the full protocol (both splits, all four categories) for a time estimate."""
-    plan = ExperimentPlan(seeds=tuple(range(seeds)), config=ExperimentConfig(budget=budget))
-    return runs_for(plan.trials(), plan.seeds), plan.config
+def full_protocol_runs(seeds: int = 5, budget: int = FINETUNE_BUDGET, methods: Sequence[str] = ()
+                       ) -> tuple[list[Run], ExperimentConfig]:
+    """The runs of the full protocol (both splits, all four categories, the ``adapt`` runs of
+    ``methods``) for a time estimate."""
+    plan = ExperimentPlan(seeds=tuple(range(seeds)), config=ExperimentConfig(budget=budget),
+                          methods=tuple(methods))
+    return runs_for(plan.trials(), plan.seeds, plan.methods), plan.config
 
 
 def estimate_seconds(

@@ -285,7 +285,7 @@ def plot_distances(result: ExperimentResult, directory: Path) -> list[str]:
 
 def _estimate(result: ExperimentResult) -> dict[str, Any]:
     per_step = {kind: float(np.median(v)) for kind, v in result.run_seconds.items() if v}
-    runs, config = full_protocol_runs()
+    runs, config = full_protocol_runs(methods=result.plan.methods)
     total_steps = sum(r.steps(config) for r in runs)
     seconds = estimate_seconds(runs, config, per_step, result.workers)
     return {"full_protocol_runs": len(runs), "full_protocol_steps": total_steps,
@@ -418,7 +418,9 @@ def _markdown(result: ExperimentResult, summary: dict[str, Any], estimate: dict[
     rates = ", ".join(f"{k}: {v * 1e3:.2f} ms" for k, v in per_kind)
     workers = estimate["workers"]
     lines += ["## Cost of the full protocol on this machine", "",
-              f"Both splits, all four categories, 5 seeds, 40,000 steps: {estimate['full_protocol_runs']:,} "
+              f"Both splits, all four categories, 5 seeds, 40,000 steps"
+              f"{', the twin pipelines of this run' if result.plan.methods else ''}: "
+              f"{estimate['full_protocol_runs']:,} "
               f"runs, {estimate['full_protocol_steps']:,} environment steps. At the seconds per step "
               f"measured here ({rates}, per worker with {workers} worker(s) running), that is about "
               f"{hours:,.1f} hours of wall time with {workers} worker(s).", ""]
