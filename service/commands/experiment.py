@@ -86,6 +86,11 @@ CompositeOpt = Annotated[
 TargetsFileOpt = Annotated[
     Path, typer.Option("--targets-file", help="A JSON list of fault descriptions (the custom targets).")
 ]
+MethodSeedsOpt = Annotated[
+    int | None,
+    typer.Option("--method-seeds", min=1, help="Fly the twin pipelines on the first N seeds only (a reduced "
+                 "run); default: every seed."),
+]
 DEFAULT_METHODS = "mpc-twin,twin-norehearsal,twin,twin-noexplore"
 
 
@@ -167,6 +172,7 @@ def _run(
     gate_margin: float = 0.005,
     composite: tuple[str, ...] | None = None,
     custom: tuple[str, ...] | None = None,
+    method_seeds: int | None = None,
 ) -> None:
     from service.experiments import ExperimentConfig, ExperimentPlan, run_experiment, write_report
     from service.experiments.pipeline import needed_policies
@@ -191,6 +197,7 @@ def _run(
             methods=_split_list(methods),
             composite=composite,
             custom=custom,
+            method_seeds=None if method_seeds is None else tuple(range(min(method_seeds, seeds))),
         )
         trials = plan.trials()
     except ValueError as exc:
@@ -230,10 +237,11 @@ def _command(splits: tuple[str, ...]):
         rehearsal_steps: RehearsalOpt = 5_000,
         twin_rate: RateOpt = 500.0,
         gate_margin: MarginOpt = 0.005,
+        method_seeds: MethodSeedsOpt = None,
     ) -> None:
         _run(splits, seeds, steps, scorers, workers, ray_address, out, categories, targets, buffer_steps,
              database_url, train_missing, mpc_horizon, plants, progress, engine, cohort_size, methods,
-             rehearsal_steps, twin_rate, gate_margin)
+             rehearsal_steps, twin_rate, gate_margin, method_seeds=method_seeds)
 
     return command
 

@@ -206,15 +206,17 @@ def adapt_run(trial: Trial, seed: int, method: str) -> Run:
                tuple(trial.identify_kinds) if trial.mismatched else ())
 
 
-def runs_for(trials: Sequence[Trial], seeds: Sequence[int], methods: Sequence[str] = ()) -> list[Run]:
+def runs_for(trials: Sequence[Trial], seeds: Sequence[int], methods: Sequence[str] = (),
+             method_seeds: Sequence[int] | None = None) -> list[Run]:
     """Every run the trials need (deduplicated: trials that share a target share its runs), with the
-    ``adapt`` runs of ``methods``."""
+    ``adapt`` runs of ``methods`` (on ``method_seeds`` only, when given)."""
     wanted: dict[Run, None] = {}
     for trial in trials:
         for seed in seeds:
             t = trial.target
-            for method in methods:
-                wanted[adapt_run(trial, seed, method)] = None
+            if method_seeds is None or seed in method_seeds:
+                for method in methods:
+                    wanted[adapt_run(trial, seed, method)] = None
             wanted[Run("buffer", "nominal", t, seed)] = None
             wanted[Run("scratch", "random-init", t, seed)] = None
             for rule in RULE_METHODS:

@@ -50,6 +50,15 @@ class ExperimentPlan:
     composite: tuple[str, ...] | None = None
     #: the custom split's targets (``ftc experiment custom --targets-file``)
     custom: tuple[str, ...] | None = None
+    #: the seeds the twin pipelines are flown on (None: every seed; a reduced run flies fewer)
+    method_seeds: tuple[int, ...] | None = None
+
+    @property
+    def seeds_with_methods(self) -> tuple[int, ...]:
+        """The seeds whose units have the twin pipelines' rows."""
+        if self.method_seeds is None:
+            return self.seeds
+        return tuple(s for s in self.seeds if s in self.method_seeds)
 
     def __post_init__(self) -> None:
         from service.experiments.runs import ADAPT_METHODS
@@ -57,6 +66,8 @@ class ExperimentPlan:
         unknown = [m for m in self.methods if m not in ADAPT_METHODS]
         if unknown:
             raise ValueError(f"unknown methods {unknown}; known: {', '.join(ADAPT_METHODS)}")
+        if self.method_seeds is not None and not set(self.method_seeds) <= set(self.seeds):
+            raise ValueError(f"method seeds {self.method_seeds} must be among the seeds {self.seeds}")
 
     def trials(self, faults_by_category: Mapping[str, Sequence[str]] | None = None) -> list[Trial]:
         """Every trial of every split in the plan."""
@@ -156,7 +167,7 @@ def run_experiment(
     if missing:
         raise LookupError(f"no policy for {', '.join(missing)}; train them first (ftc train)")
 
-    runs = runs_for(trials, plan.seeds, plan.methods)
+    runs = runs_for(trials, plan.seeds, plan.methods, plan.method_seeds)
     cache = RunCache(Path(out) / "cache")
     timing = compute_runs(runs, plan.config, policies, cache, workers, ray_address, progress, cohort_size)
     results = load_results(runs, plan.config, policies, cache)
@@ -186,7 +197,8 @@ def run_experiment(
                 if ranking.result is not None and "start_levels" in ranking.result.diagnostics:
                     truth = true_returns(trial.target, candidates, ranking.result.diagnostics)
                 picks[name] = (index, [record["score"] for record in ranking.records], truth)
-            units.append(evaluate_unit(trial, seed, results, picks, plan.config.budget, plan.methods))
+            methods = plan.methods if seed in plan.seeds_with_methods else ()
+            units.append(evaluate_unit(trial, seed, results, picks, plan.config.budget, methods))
 
     run_seconds: dict[str, list[float]] = {}
     for run, res in results.items():

@@ -78,6 +78,7 @@ def _twin_rows(units: Sequence[UnitOutcome], methods: Sequence[str]) -> dict[str
             flies[kind] = flies.get(kind, 0) + 1
         fallback = sum(1 for a in adapted if a["decision"].get("fallback"))
         out[name] = {
+            "units": len(adapted),
             "vs": {ref: _paired(units, name, ref) for ref in TWIN_REFERENCES},
             "flies": flies,
             "learns": float(np.mean([a["learns"] for a in adapted])),
@@ -443,9 +444,10 @@ def _twin_markdown(summary: dict[str, Any], cfg: Any) -> list[str]:
              "Paired differences per unit in % of Vanilla's AuC, with 95 % bootstrap intervals. Targets: "
              "vs Vanilla lower bound >= -0.25 %, above Closed and Average; >= Oracle and normalised >= 0.8 "
              "(catalogue and composite rows, where the MPC margin over Closed is >= 1 %).", "",
-             "| split/category | method | vs Vanilla % | vs Closed | vs Average | vs Oracle | vs MPC (true) "
-             "| normalised | flies (policy / closed / MPC) | fallbacks | decision s (median) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| split/category | method | units | vs Vanilla % | vs Closed | vs Average | vs Oracle "
+             "| vs MPC (true) | normalised | flies (policy / closed / MPC) | fallbacks "
+             "| decision s (median) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for key, group in summary.items():
         twin = group.get("twin", {})
         for name, row in twin.items():
@@ -454,7 +456,8 @@ def _twin_markdown(summary: dict[str, Any], cfg: Any) -> list[str]:
             m = group["methods"][name]
             flies = row["flies"]
             lines.append(
-                f"| {key} | {name} | {_fmt(m['diff_auc_pct'])} | {_fmt(row['vs']['Closed'])} | "
+                f"| {key} | {name} | {row['units']} | {_fmt(m['diff_auc_pct'])} | "
+                f"{_fmt(row['vs']['Closed'])} | "
                 f"{_fmt(row['vs']['Average'])} | {_fmt(row['vs']['Oracle'])} | {_fmt(row['vs']['MPC'])} | "
                 f"{_fmt(m['normalised'], 3, False)} | {flies.get('policy', 0)} / {flies.get('closed', 0)} / "
                 f"{flies.get('mpc', 0)} | {row['fallback']} | {row['decide_seconds']:.1f} |")
