@@ -77,6 +77,13 @@ def _twin_rows(units: Sequence[UnitOutcome], methods: Sequence[str]) -> dict[str
             kind = a["flies"] if a["flies"] in ("mpc", "closed") else "policy"
             flies[kind] = flies.get(kind, 0) + 1
         fallback = sum(1 for a in adapted if a["decision"].get("fallback"))
+        # how far the gate's best PPO policy is behind MPC on the twin (% of MPC's pessimistic return)
+        gaps = []
+        for a in adapted:
+            gate = a["decision"].get("gate") or {}
+            scores, best = gate.get("scores", {}), gate.get("best_policy")
+            if best and "mpc" in scores and scores["mpc"]:
+                gaps.append((scores["mpc"] - best["score"]) / abs(scores["mpc"]) * 100.0)
         out[name] = {
             "units": len(adapted),
             "vs": {ref: _paired(units, name, ref) for ref in TWIN_REFERENCES},
@@ -84,6 +91,7 @@ def _twin_rows(units: Sequence[UnitOutcome], methods: Sequence[str]) -> dict[str
             "learns": float(np.mean([a["learns"] for a in adapted])),
             "rehearsed_flies": float(np.mean([a["flies"].startswith("rehearsed") for a in adapted])),
             "fallback": fallback,
+            "policy_gap_pct": float(np.median(gaps)) if gaps else float("nan"),
             "interim_steps": float(np.median([a["interim_steps"] for a in adapted])),
             "decide_seconds": float(np.median([a["decide_seconds"] for a in adapted])),
         }
@@ -428,6 +436,10 @@ def _markdown(result: ExperimentResult, summary: dict[str, Any], estimate: dict[
     return "\n".join(lines)
 
 
+def _gap(value: float) -> str:
+    return "-" if math.isnan(value) else f"{value:.2f}"
+
+
 def _twin_markdown(summary: dict[str, Any], cfg: Any) -> list[str]:
     """Issue 13's section: each twin pipeline against its targets, and what flew."""
     lines = ["", "## The twin pipelines (issue 13)", "",
@@ -445,9 +457,9 @@ def _twin_markdown(summary: dict[str, Any], cfg: Any) -> list[str]:
              "vs Vanilla lower bound >= -0.25 %, above Closed and Average; >= Oracle and normalised >= 0.8 "
              "(catalogue and composite rows, where the MPC margin over Closed is >= 1 %).", "",
              "| split/category | method | units | vs Vanilla % | vs Closed | vs Average | vs Oracle "
-             "| vs MPC (true) | normalised | flies (policy / closed / MPC) | fallbacks "
-             "| decision s (median) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| vs MPC (true) | normalised | flies (policy / closed / MPC) | best policy behind MPC on "
+             "the twin % (median) | fallbacks | decision s (median) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for key, group in summary.items():
         twin = group.get("twin", {})
         for name, row in twin.items():
@@ -460,7 +472,8 @@ def _twin_markdown(summary: dict[str, Any], cfg: Any) -> list[str]:
                 f"{_fmt(row['vs']['Closed'])} | "
                 f"{_fmt(row['vs']['Average'])} | {_fmt(row['vs']['Oracle'])} | {_fmt(row['vs']['MPC'])} | "
                 f"{_fmt(m['normalised'], 3, False)} | {flies.get('policy', 0)} / {flies.get('closed', 0)} / "
-                f"{flies.get('mpc', 0)} | {row['fallback']} | {row['decide_seconds']:.1f} |")
+                f"{flies.get('mpc', 0)} | {_gap(row['policy_gap_pct'])} | {row['fallback']} | "
+                f"{row['decide_seconds']:.1f} |")
     lines += ["", "MPC margin over Closed (% of Closed's AuC, mean over units): " + ", ".join(
         f"{key} {group['twin']['mpc_margin_pct']:+.2f}" for key, group in summary.items() if "twin" in group),
         ""]
