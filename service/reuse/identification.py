@@ -109,6 +109,9 @@ class Identification:
     transitions: int = 0
     wall_s: float = 0.0
     out_of_family: dict[str, dict[str, Any]] = field(default_factory=dict)
+    #: the fault kinds the family was restricted to (``IdentificationSettings.kinds``); not in
+    #: :meth:`to_dict` (the stored record is unchanged)
+    kinds: tuple[str, ...] = KIND_OF_BLOCK
 
     @property
     def params(self) -> PlantParams:
@@ -197,6 +200,7 @@ def identify(
 
     starts = [NOMINAL_THETA.copy()]
     if diagnosis is not None and not diagnosis.is_nominal:
+        # its components of kinds outside settings.kinds are dropped by the search
         starts.append(fault_to_theta(diagnosis))
     theta, cost = search(pred, screen, starts, settings)
 
@@ -243,4 +247,5 @@ def identify(
         transitions=len(buffer),
         wall_s=wall,
         out_of_family=judged.out_of_family,
+        kinds=settings.kinds,
     )

@@ -39,10 +39,11 @@ def _scan_grid(p: int) -> np.ndarray:
 
 
 def scan(
-    pred: Predictor, theta: np.ndarray
+    pred: Predictor, theta: np.ndarray, free: np.ndarray | None = None
 ) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray, float]:
     """Per parameter: scan values and chi2 (others at the estimate); the curvature sigma (18,) and the
-    estimate's own chi2."""
+    estimate's own chi2. A parameter outside ``free`` (a restricted family) is scanned at its estimate
+    only."""
     # curvature from one-sided finite differences
     h = 1e-6 * SCALE
     step_dir = np.where(theta + h > UPPER, -h, h)
@@ -55,6 +56,9 @@ def scan(
     sigma = np.minimum(sigma, UPPER - LOWER)
     values: list[np.ndarray] = []
     for p in range(N_PARAMETERS):
+        if free is not None and not free[p]:
+            values.append(np.array([theta[p]]))
+            continue
         local = theta[p] + sigma[p] * np.array([-3, -2, -1, -0.5, 0.5, 1, 2, 3])
         grid = np.concatenate([_scan_grid(p), local, [theta[p], NOMINAL_THETA[p]]])
         values.append(np.unique(np.clip(grid, LOWER[p], UPPER[p])))
@@ -158,11 +162,15 @@ def parameter_posterior(
 def unidentified_mask(screen: Predictor, theta: np.ndarray, settings: IdentificationSettings) -> np.ndarray:
     """Mask (18,) of the parameters unidentified at ``theta``: on ``screen``'s scans (the others at the
     estimate), the nominal value fits within ``significance`` and so does at least
-    ``unidentified_share`` of the parameter's uniform scan grid."""
-    values, costs, _, scan_cost = scan(screen, theta)
+    ``unidentified_share`` of the parameter's uniform scan grid. Parameters outside the family's
+    kinds are held nominal, not estimated, so never unidentified."""
+    free = settings.free
+    values, costs, _, scan_cost = scan(screen, theta, free)
     tau = settings.significance
     mask = np.zeros(N_PARAMETERS, dtype=bool)
     for p in range(N_PARAMETERS):
+        if not free[p]:
+            continue
         on_grid = np.isin(values[p], _scan_grid(p))
         consistent = (costs[p][on_grid] - scan_cost) < tau
         nominal_fits = costs[p][values[p] == NOMINAL_THETA[p]][0] - scan_cost < tau
@@ -181,12 +189,18 @@ def posterior_samples(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Posterior samples (S, 18) and 1-sigma uncertainties (18,) at the estimate ``theta``: unidentified
     parameters uniform over their range, the others from their conditional scans on ``pred`` (all
-    windows), the non-nominal ones inflated by ``posterior_inflation``."""
-    values, costs, _, scan_cost = scan(pred, theta)
+    windows), the non-nominal ones inflated by ``posterior_inflation``; parameters outside the family's
+    kinds nominal in every sample, with uncertainty 0."""
+    free = settings.free
+    values, costs, _, scan_cost = scan(pred, theta, free)
     n_samples = settings.posterior_samples
     samples = np.empty((n_samples, N_PARAMETERS))
     uncertainty = np.empty(N_PARAMETERS)
     for p in range(N_PARAMETERS):
+        if not free[p]:
+            samples[:, p] = NOMINAL_THETA[p]
+            uncertainty[p] = 0.0
+            continue
         if unidentified[p]:
             samples[:, p] = rng.uniform(LOWER[p], UPPER[p], n_samples)
             uncertainty[p] = (UPPER[p] - LOWER[p]) / np.sqrt(12.0)

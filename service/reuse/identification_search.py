@@ -127,19 +127,21 @@ def refine(
     return theta, cost
 
 
-def _candidates(theta: np.ndarray, active: list[int]) -> tuple[np.ndarray, list[tuple[int, ...]]]:
-    """Every absent parameter at every search-grid value, and every pair of absent stuck valves at a
-    common opening (two stuck valves are needed for any flow while all others are closed)."""
+def _candidates(
+    theta: np.ndarray, active: list[int], free: np.ndarray
+) -> tuple[np.ndarray, list[tuple[int, ...]]]:
+    """Every absent free parameter at every search-grid value, and every pair of absent free stuck valves
+    at a common opening (two stuck valves are needed for any flow while all others are closed)."""
     rows, labels = [], []
     for p in range(N_PARAMETERS):
-        if p in active:
+        if p in active or not free[p]:
             continue
         for v in _search_grid(p):
             trial = theta.copy()
             trial[p] = v
             rows.append(trial)
             labels.append((p,))
-    free_valves = [p for p in range(N_TANKS) if p not in active]
+    free_valves = [p for p in range(N_TANKS) if p not in active and free[p]]
     for i, p in enumerate(free_valves):
         for q in free_valves[i + 1 :]:
             for v in _PAIR_GRID:
@@ -159,12 +161,13 @@ def greedy(
     the first whose refined chi2 drops by ``significance`` is kept.
     """
     tau = settings.significance
-    theta = start.copy()
+    free = settings.free
+    theta = np.where(free, start, NOMINAL_THETA)  # a start's components outside the family are dropped
     active = [p for p in range(N_PARAMETERS) if theta[p] != NOMINAL_THETA[p]]
     quick = max(1, settings.refine_iterations // 3)
     theta, cost = refine(pred, theta, active, quick)
     while len(active) < settings.max_parameters:
-        candidates, labels = _candidates(theta, active)
+        candidates, labels = _candidates(theta, active, free)
         if not len(candidates):
             break
         order = np.argsort(screen.chi2(candidates))

@@ -10,6 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from service.reuse.identification_family import KIND_OF_BLOCK, parameters_of_kinds
+
 
 @dataclass(frozen=True)
 class IdentificationSettings:
@@ -36,6 +38,11 @@ class IdentificationSettings:
         the fitted plant, plus ``significance``
     :param posterior_inflation: the posterior draws of a non-nominal parameter are spread this much
         further from the estimate (calibration of the conditional scans, see bench_identify)
+    :param kinds: the fault kinds the family is restricted to (any non-empty subset of ``valve_stuck``,
+        ``leak``, ``pump``; all three by default). Parameters of the other kinds stay nominal: the search
+        never adds them (a diagnosis's components of those kinds are dropped from its start), they are
+        neither unidentified nor sampled, and their uncertainty is 0. For experiments that identify with
+        a family lacking the true fault's kind (a model mismatch the verdict should see)
     """
 
     sensor_noise: float = 0.0
@@ -54,9 +61,25 @@ class IdentificationSettings:
     tries: int = 3
     alternative_factor: float = 2.5
     posterior_inflation: float = 2.0
+    kinds: tuple[str, ...] = KIND_OF_BLOCK
 
     def __post_init__(self) -> None:
+        if isinstance(self.kinds, str):
+            raise ValueError(f"kinds must be a sequence of fault kinds (of {', '.join(KIND_OF_BLOCK)}), "
+                             f"not the string {self.kinds!r}")
+        kinds = tuple(self.kinds)
+        unknown = [k for k in kinds if k not in KIND_OF_BLOCK]
+        if unknown or not kinds:
+            raise ValueError(
+                f"kinds must be a non-empty subset of {', '.join(KIND_OF_BLOCK)}; got {list(kinds)}"
+            )
+        object.__setattr__(self, "kinds", tuple(k for k in KIND_OF_BLOCK if k in kinds))
         if self.sensor_noise < 0 or not np.isfinite(self.sensor_noise):
             raise ValueError(f"sensor_noise must be a finite number >= 0, got {self.sensor_noise}")
         if min(self.window, self.stride, self.posterior_samples, self.floor_replays) < 1:
             raise ValueError("window, stride, posterior_samples and floor_replays must be >= 1")
+
+    @property
+    def free(self) -> np.ndarray:
+        """Mask (18,) of the parameters identification may move: those of :attr:`kinds`."""
+        return parameters_of_kinds(self.kinds)

@@ -126,6 +126,43 @@ def test_settings_refuse_values_that_cannot_work() -> None:
         IdentificationSettings(floor_replays=0)
 
 
+def test_settings_refuse_unknown_or_no_fault_kinds_and_name_the_allowed_ones() -> None:
+    for kinds in (("leak", "sensor_bias"), (), "leak"):
+        with pytest.raises(ValueError, match="valve_stuck, leak, pump"):
+            IdentificationSettings(kinds=kinds)
+    # any order and repeats are accepted and stored in the family's order
+    assert IdentificationSettings(kinds=("pump", "leak", "pump")).kinds == ("leak", "pump")
+    assert IdentificationSettings().kinds == ("valve_stuck", "leak", "pump")
+
+
+def test_a_family_without_the_faults_kind_leaves_it_nominal_and_does_not_explain_the_data() -> None:
+    """Restricted to stuck valves and pumps, a leak is neither estimated nor sampled (leak parameters
+    nominal everywhere, uncertainty 0, not 'unidentified') and the family no longer explains the data;
+    a diagnosed leak is dropped from the search's start and the diagnosis is contradicted."""
+    fault = CATALOGUE[10]  # leak in tank 1
+    buffer = random_valve_buffer(fault.apply(), seed=fault.index)
+    settings = IdentificationSettings(kinds=("valve_stuck", "pump"), posterior_samples=32)
+    ident = identify(buffer, diagnosis=fault, settings=settings)
+    leaks = [PARAMETER_NAMES.index(f"leak_{i}") for i in range(6)]
+    assert all(c.kind != "leak" for c in ident.fault.components), ident.fault.key
+    assert np.all(estimate(ident)[leaks] == 0.0) and np.all(ident.samples[:, leaks] == 0.0)
+    assert all(ident.uncertainty[PARAMETER_NAMES[p]] == 0.0 for p in leaks)
+    assert not set(ident.unidentified) & {PARAMETER_NAMES[p] for p in leaks}
+    assert ident.kinds == ("valve_stuck", "pump")
+    assert not ident.explained and ident.diagnosis_agrees is False
+    # the whole family explains the same buffer
+    assert identify(buffer).explained
+
+
+def test_a_fault_inside_a_restricted_family_is_still_identified() -> None:
+    fault = CATALOGUE[5]  # valves 1 and 3 stuck at 50 %
+    ident = identify(random_valve_buffer(fault.apply(), seed=fault.index),
+                     settings=IdentificationSettings(kinds=("valve_stuck",)))
+    assert ident.fault == fault and ident.explained
+    others = [p for p, name in enumerate(PARAMETER_NAMES) if not name.startswith("vmin")]
+    assert np.all(ident.samples[:, others] == NOMINAL_THETA[others])
+
+
 def test_a_wrong_diagnosis_is_contradicted_and_a_right_one_confirmed() -> None:
     truth = parse_fault({"kind": "leak", "tanks": [2], "magnitude": 0.005})
     buffer = random_valve_buffer(truth.apply(), seed=11)
