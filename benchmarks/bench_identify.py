@@ -26,6 +26,7 @@ noise 0.002; the relative gap of the mean returns is printed.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
 import sys
@@ -92,7 +93,7 @@ def _fault_seed(position: int, fault: Fault) -> int:
 
 def run_noise(faults: list[Fault], sigma: float, args: argparse.Namespace, behaviour) -> dict:
     settings = IdentificationSettings(sensor_noise=sigma)
-    exact, explained, walls, errors = 0, 0, [], []
+    exact, explained, walls, cpus, errors = 0, 0, [], [], []
     faulty_params, flagged = 0, 0
     failures, unexplained, ratios = [], [], []
     cover_faulty: list[bool] = []
@@ -100,9 +101,10 @@ def run_noise(faults: list[Fault], sigma: float, args: argparse.Namespace, behav
     for k, fault in enumerate(faults):
         i = _fault_seed(k, fault)
         buffer = measured(behaviour(fault.apply(), fault, i), sigma, seed=1000 + i)
-        began = time.perf_counter()
+        began, began_cpu = time.perf_counter(), time.process_time()
         ident = identify(buffer, settings=settings, seed=i)
         walls.append(time.perf_counter() - began)
+        cpus.append(time.process_time() - began_cpu)
         truth = fault_to_theta(fault)
         est = np.array([ident.estimate[n] for n in PARAMETER_NAMES])
         excited = np.array([n not in ident.unidentified for n in PARAMETER_NAMES])
@@ -129,13 +131,15 @@ def run_noise(faults: list[Fault], sigma: float, args: argparse.Namespace, behav
         if args.verbose:
             worst = max((errors[-k] for k in range(1, int((faulty & excited).sum()) + 1)), default=0.0)
             print(f"    {fault.key} -> {ident.fault.key} explained {ident.explained} max rel. error "
-                  f"{worst:.4f} {walls[-1]:.2f} s", flush=True)
+                  f"{worst:.4f} {walls[-1]:.2f} s (CPU {cpus[-1]:.2f} s)", flush=True)
     n = len(faults)
     return {
         "n": n, "exact": exact / n, "explained": explained / n,
         "err_median": _pct(errors, 50), "err_p90": _pct(errors, 90),
         "unidentified": flagged / max(faulty_params, 1),
         "wall_median": statistics.median(walls), "wall_p90": _pct(walls, 90),
+        "cpu_median": statistics.median(cpus), "cpu_p90": _pct(cpus, 90), "cpu_max": max(cpus),
+        "cpu_within_1s": float(np.mean(np.array(cpus) <= 1.0)),
         "failures": failures, "unexplained": unexplained,
         "ratio_max": float(np.nanmax(ratios)) if sigma > 0 else float("nan"),
         "cover_faulty": float(np.mean(cover_faulty)) if cover_faulty else float("nan"),
@@ -191,13 +195,20 @@ def run_twin(args: argparse.Namespace) -> None:
     sigma = args.twin_noise
     settings = IdentificationSettings(sensor_noise=sigma)
     rng = np.random.default_rng(args.seed + 1)
-    faults = list(CATALOGUE[1:]) + [random_fault(rng) for _ in range(args.twin_faults)]
+    faults = (list(CATALOGUE[1:]) if args.twin_catalogue else []) + [
+        random_fault(rng) for _ in range(args.twin_faults)
+    ]
+    # the buffer seeds stay those of the fault's place in the full list (catalogue first), so that a
+    # shard or a run without the catalogue measures the same buffers as the full run
+    places = list(range(len(faults))) if args.twin_catalogue else [16 + k for k in range(len(faults))]
+    shard, shards = (int(v) for v in args.twin_shard.split("/"))
+    faults, places = faults[shard::shards], places[shard::shards]
     starts = start_levels(range(args.episodes))
     labels = ("point estimate", f"posterior ({args.posterior} samples)",
               f"posterior, unidentified nominal ({args.posterior})")
     gaps: dict[str, list[float]] = {label: [] for label in labels}
     worst = []
-    for i, fault in enumerate(faults):
+    for i, fault in zip(places, faults, strict=True):
         clean = random_valve_buffer(fault.apply(), args.steps, seed=20_000 + i)
         buffer = measured(clean, sigma, seed=30_000 + i)
         ident = identify(buffer, settings=settings, seed=i)
@@ -226,6 +237,9 @@ def run_twin(args: argparse.Namespace) -> None:
             print(f"    {fault.key}: gap max point {gp.max():.4f}, posterior {gq.max():.4f}, unidentified "
                   f"{list(ident.unidentified)}", flush=True)
     worst.sort(reverse=True)
+    if args.twin_gaps:
+        Path(args.twin_gaps).write_text(json.dumps({"gaps": gaps, "worst": worst, "faults": len(faults),
+                                                    "policies": len(models)}))
     for label in labels:
         gaps_a = np.array(gaps[label])
         print(
@@ -257,6 +271,11 @@ def main() -> None:
                         help="database URL of the library (--twin; overrides --data-dir)")
     parser.add_argument("--twin-faults", type=int, default=50)
     parser.add_argument("--twin-noise", type=float, default=0.002)
+    parser.add_argument("--no-twin-catalogue", dest="twin_catalogue", action="store_false",
+                        help="the twin check on the random faults only")
+    parser.add_argument("--twin-shard", default="0/1",
+                        help="i/n: the twin check on every n-th fault from the i-th (shards side by side)")
+    parser.add_argument("--twin-gaps", default="", help="write the twin check's gaps to this JSON file")
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--posterior", type=int, default=8)
     parser.add_argument("--only-twin", action="store_true")
@@ -302,7 +321,9 @@ def main() -> None:
                 f"explained {r['explained']:.3f} | "
                 f"out-of-family flagged: bias {oof.get('bias', float('nan')):.2f}, "
                 f"vmax 0.5 {oof.get('vmax', float('nan')):.2f} ({args.out_of_family} each) | "
-                f"wall median {r['wall_median']:.3f} s, p90 {r['wall_p90']:.3f} s"
+                f"wall median {r['wall_median']:.3f} s, p90 {r['wall_p90']:.3f} s | "
+                f"CPU median {r['cpu_median']:.3f} s, p90 {r['cpu_p90']:.3f} s, max {r['cpu_max']:.3f} s, "
+                f"share <= 1 s {r['cpu_within_1s']:.3f}"
             )
             print(
                 f"    out-of-family by the RMS test alone: bias {oof.get('bias_rms', float('nan')):.2f}, "
