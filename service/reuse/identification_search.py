@@ -7,7 +7,8 @@ refined jointly (a bounded Levenberg-Marquardt whose finite-difference Jacobian 
 a batched line search that crosses the multi-step prediction's small discontinuities) and the first
 whose chi-square drops by ``significance`` (in units of the noise's chi-square) is added. Repeated until
 no addition is significant; present parameters whose removal is not significant are pruned. The start
-with the lower penalised cost (chi-square plus ``significance`` per component) wins.
+with the lower penalised cost (chi-square plus ``significance`` per component) wins; a winner that does
+not fit to the noise level gets one more round of restarts, from itself less each of its components.
 """
 
 from __future__ import annotations
@@ -205,16 +206,43 @@ def greedy(
     return refine(pred, theta, active, settings.refine_iterations)
 
 
+def _score(theta: np.ndarray, cost: float, settings: IdentificationSettings) -> float:
+    """Chi-square plus ``significance`` per present component (what the starts compete on)."""
+    present = sum(magnitude(p, theta[p]) != NOMINAL_THETA[p] for p in range(N_PARAMETERS))
+    return cost + settings.significance * present
+
+
 def search(
     pred: Predictor, screen: Predictor, starts: list[np.ndarray], settings: IdentificationSettings
 ) -> tuple[np.ndarray, float]:
     """:func:`greedy` from each start; the result with the lowest chi-square plus ``significance`` per
-    present component (the first on a tie): (theta, chi2)."""
+    present component (the first on a tie): (theta, chi2).
+
+    When the winner does not fit to the noise level (chi-square above ``(1 + explain_margin)^2`` times
+    the observations: the data would be unexplained), the greedy search is run again from the winner
+    less each one of its components in turn, and the best penalised result is kept. This is a way out of
+    the search's local minimum where an early, wrong component (a tiny spurious stuck valve) blocks the
+    right fit: the forward search never removes what it added while it still helps, and pruning only
+    removes what no longer helps (issue 12: pump[1,4]@0.2937+pump[2]@0.2402+valve_stuck[5]@0.1168 kept a
+    valve_stuck[0] at 0.0003 at noise 0; from the winner less it the search finds the exact fault).
+    Barring the removed component from coming back was tried and lost that case. Fits at the noise level
+    (nearly every fault of the family) pay nothing for it; an unexplained fit pays one greedy search per
+    component.
+    """
     best_theta, best_score, best_cost = NOMINAL_THETA.copy(), np.inf, np.inf
     for start in starts:
         theta, cost = greedy(pred, screen, start, settings)
-        present = sum(magnitude(p, theta[p]) != NOMINAL_THETA[p] for p in range(N_PARAMETERS))
-        score = cost + settings.significance * present
+        score = _score(theta, cost, settings)
+        if score < best_score:
+            best_theta, best_score, best_cost = theta, score, cost
+    if best_cost <= (1.0 + settings.explain_margin) ** 2 * pred.observations:
+        return best_theta, best_cost
+    winner = best_theta.copy()
+    for p in np.flatnonzero(winner != NOMINAL_THETA):
+        start = winner.copy()
+        start[p] = NOMINAL_THETA[p]
+        theta, cost = greedy(pred, screen, start, settings)
+        score = _score(theta, cost, settings)
         if score < best_score:
             best_theta, best_score, best_cost = theta, score, cost
     return best_theta, best_cost

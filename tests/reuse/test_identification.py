@@ -90,6 +90,18 @@ def test_random_composite_faults_are_identified_without_noise(seed: int) -> None
     assert ident.explained
 
 
+def test_a_search_stuck_in_a_local_minimum_restarts_from_its_winner_less_one_component() -> None:
+    """Without noise the greedy search kept a spurious valve_stuck[0] at 0.0003 beside this fault and
+    the data were unexplained (docs/performance.md, identification); the restarts from the winner less
+    each component find the fault itself."""
+    rng = np.random.default_rng(0)
+    fault = [random_fault(rng) for _ in range(2)][1]
+    assert fault.key == "pump[1,4]@0.2937+pump[2]@0.2402+valve_stuck[5]@0.1168"
+    ident = identify(random_valve_buffer(fault.apply(), seed=1), seed=1)
+    assert_identified(ident, fault, rel=0.02)
+    assert ident.explained, ident.residuals
+
+
 @pytest.mark.parametrize("name", [
     pytest.param("leaks-2", marks=pytest.mark.xfail(
         strict=True, reason="a spurious pump_1 at 0.94 is fitted: windows that start on a tank read a few "
