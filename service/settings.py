@@ -55,6 +55,34 @@ class Settings(BaseSettings):
     max_mpc_plants: int = Field(
         default=50, ge=0, description="twin: most plants that fly MPC at once (each MPC step costs 1-4 ms)."
     )
+    rehearsal_steps: int = Field(
+        default=20_000, ge=0,
+        description="twin: most PPO steps a rehearsal of the best-ranked policy takes on the twin (0: none).",
+    )
+    rehearsal_wall_s: float = Field(
+        default=60.0, gt=0.0, le=3_600.0, allow_inf_nan=False,
+        description="twin: most wall seconds of a rehearsal (its process is stopped past this plus a grace).",
+    )
+    rehearsal_imitation: bool = Field(
+        default=True, description="twin: a rehearsal first imitates MPC on the twin (behaviour cloning)."
+    )
+    max_rehearsals: int = Field(
+        default=1, ge=0, description="twin: most rehearsals at once; a fault past it skips its rehearsal."
+    )
+    live_exploration: bool = Field(
+        default=True,
+        description="twin: fine-tune the gated PPO policy with PPO on the live plant; false: it flies its "
+        "deterministic action and nothing learns on live data.",
+    )
+    monitor_tolerance: float = Field(
+        default=0.25, ge=0.0, le=10.0, allow_inf_nan=False,
+        description="twin: a live episode is clearly worse when its return is below the twin's pessimistic "
+        "prediction by more than this share of the prediction's magnitude.",
+    )
+    monitor_episodes: int = Field(
+        default=3, ge=0,
+        description="M: clearly worse live episodes in a row that roll back to the gate's fallback (0: off).",
+    )
     checkpoint_every: int = Field(default=5, ge=1, description="K: PPO updates between checkpoints.")
     lockstep: bool = Field(default=False, description="Run PPO updates in the control thread (reproducible).")
     seed: int | None = Field(

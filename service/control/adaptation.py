@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -71,6 +72,19 @@ class Adaptation:
     rule: Any = None
     #: the gate's decision and its numbers (``FTC_ADAPTATION=twin``)
     gate: dict[str, Any] | None = None
+    #: a PPO policy flying its deterministic action with nothing learning live (``FTC_ADAPTATION=twin``:
+    #: the ranking's best policy while a rehearsal runs, or the gated one without live exploration)
+    fixed_policy: Any = None  # service.rl.behaviour.BehaviourPolicy | None
+    #: the rehearsal's record (status, twin returns before and after, steps, wall seconds), once decided
+    rehearsal: dict[str, Any] | None = None
+    #: the best PPO policy the twin adaptation found that is not in the library (the rehearsed one):
+    #: ``{"archive": SB3 zip bytes, "model": the PPO, "parent_id": the policy it was rehearsed from,
+    #: "twin": its twin evaluation}``; consolidated at the budget's end when no tuner runs
+    best_ppo: dict[str, Any] | None = None
+    #: the gate's fallback (the best other controller of the gate) and its twin score, for the monitor
+    fallback: Any = None  # (Candidate, score, fixed BehaviourPolicy | None) | None
+    #: the live monitor's state and record (``FTC_ADAPTATION=twin``, a controller flying unchanged)
+    monitor: dict[str, Any] | None = None
     steps: int = 0
     steps_offset: int = 0  # fine-tuning steps done before a restart (resumed from a checkpoint)
     updates_offset: int = 0
@@ -116,6 +130,15 @@ class Adaptation:
         }
         if self.gate is not None:
             progress["gate"] = dict(self.gate)
+        if self.rehearsal is not None:
+            progress["rehearsal"] = dict(self.rehearsal)
+        if self.best_ppo is not None:
+            progress["best_ppo_twin"] = dict(self.best_ppo["twin"])
+        if self.monitor is not None:
+            shown = {k: v for k, v in self.monitor.items() if not k.startswith("_")}
+            progress["monitor"] = copy.deepcopy(shown)
+            if shown.get("rollback") is not None:  # the event itself, beside the monitor (the dashboard's)
+                progress["rollback"] = progress["monitor"]["rollback"]
         if self.checkpoint_steps is not None:
             progress["checkpoint_steps"] = self.checkpoint_steps
             progress["checkpoint_updates"] = self.checkpoint_updates

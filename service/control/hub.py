@@ -16,6 +16,7 @@ from library_store.store import LibraryStore
 from service.control.adaptation import FINAL_STATUSES, stub_adaptation
 from service.control.outbox import TRANSIENT_DB_ERRORS, IdRef, Outbox
 from service.control.plant import WRITE_WAIT_S, PlantController, PlantLimitError, UnknownPlantError
+from service.control.rehearsal_worker import RehearsalRunner
 from service.rl.learner_process import LearnerProcess
 from service.rl.online import BehaviourPolicy
 from service.rl.training import PPO_CONFIG
@@ -60,6 +61,8 @@ class ControllerHub:
         self._active_records: list[PolicyRecord] = []
         self._unknown_fault: Any = None
         self._learner: LearnerProcess | None = None
+        #: the plants' rehearsals on the twin (``FTC_MAX_REHEARSALS`` at once; inline in lockstep)
+        self.rehearsals = RehearsalRunner(settings.max_rehearsals, in_process=settings.lockstep)
         self._learner_lock = threading.Lock()
         self.nominal_policy_id: int | None = self._find_nominal()
         self.active_policies()  # remembered, so ranking and exact matches work while the database is away
@@ -272,6 +275,7 @@ class ControllerHub:
             plants = list(self._plants.values())
         for controller in plants:
             controller.close()
+        self.rehearsals.close()
         with self._learner_lock:
             learner, self._learner = self._learner, None
         if learner is not None:

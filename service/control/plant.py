@@ -38,8 +38,16 @@ between consecutive ``seq`` values of one episode; the same ``seq`` again return
 one raises :class:`SeqOutOfOrderError`. After the step that ends an episode, one more step carries the final
 levels with ``terminated`` or ``truncated`` set; its answer is not applied.
 
+``FTC_ADAPTATION=twin`` adds, after ranking (the plant's mode stays ``ranking``; the adaptation's status
+says ``rehearsing``, then ``gating``): the best-ranked PPO policy is rehearsed on the twin in a rehearsal
+process (:mod:`service.control.rehearsal_worker`) while the ranking's best controller flies unchanged;
+the gate then chooses among the rehearsed policy, the rules and the extant policy; what it chose is
+fine-tuned live, or (``settings.live_exploration`` off) flies unchanged, as a rule does, watched by the
+live monitor, which rolls back to the gate's fallback (docs/protocol.md has every case).
+
 Restart: every plant resumes its active policy; an adaptation that was adapting resumes from its last
-checkpoint (same id, remaining budget), any other unfinished one restarts from buffering under its id.
+checkpoint (same id, remaining budget), any other unfinished one (rehearsing, gating, or flying a
+controller unchanged among them) restarts from buffering under its id.
 
 The hub is :mod:`service.control.hub`, the write-behind queue :mod:`service.control.outbox`, an
 adaptation's in-memory state :mod:`service.control.adaptation`, the stages themselves
@@ -78,16 +86,26 @@ from service.control.outbox import TRANSIENT_DB_ERRORS, IdRef
 from service.control.pipeline import (
     ConsolidateStage,
     FineTuneStage,
+    Gate,
     GateStage,
     Identified,
     IdentifyStage,
+    Ranking,
     RankStage,
     StageInput,
     seed_everything,
 )
+from service.control.rehearsal import RehearsalSettings
+from service.control.rehearsal_worker import (
+    RehearsalCancelled,
+    RehearsalError,
+    RehearsalJob,
+    RehearsalOutcome,
+    RehearsalTimeout,
+)
 from service.control.telemetry_ring import TelemetryRing
 from service.reuse.buffer import TransitionBuffer
-from service.reuse.scorers import Candidate
+from service.reuse.scorers import Candidate, ScoreResult, get_scorer
 from service.rl.online import BehaviourPolicy, Decision, OnlineFineTuner, UpdateReport
 from service.rl.training import scale_reward
 from service.vocabulary import AdaptationMethod
@@ -108,6 +126,29 @@ CLOSED_VALVES = [0, 0, 0, 0, 0, 0]
 #: ``FTC_ADAPTATION=twin``: the scorer, and the rules it ranks beside the library's policies
 TWIN_SCORER = "twin"
 TWIN_RULES = ("closed", "mpc")
+#: the live monitor's prediction: whole episodes on this many posterior plants of the twin, from this
+#: many reset start states (FuelTanks-v0 resets seeded 0, 1, ...), pessimistic by one standard deviation
+MONITOR_SAMPLES = 4
+MONITOR_STARTS = 2
+#: the live monitor's judged episodes kept in the adaptation's record (the latest)
+MONITOR_KEPT = 20
+
+
+def predicted_episode_returns(controllers: list[Any], identification: Any) -> list[dict[str, float]]:
+    """The twin's prediction of each controller's live episode return: whole episodes (up to the time
+    limit, or the plant's own end) on ``MONITOR_SAMPLES`` posterior plants from ``MONITOR_STARTS`` reset
+    states, deterministic actions; per plant the mean over the starts, then the posterior ``mean`` and
+    ``low`` = mean - one standard deviation (pessimism, as the ranking's)."""
+    from service.reuse.twin import Twin, start_levels
+    from simulator.episode import MAX_EPISODE_STEPS
+
+    twin = Twin.from_identification(identification, samples=MONITOR_SAMPLES, seed=0)
+    returns = twin.returns(controllers, start_levels(range(MONITOR_STARTS)), MAX_EPISODE_STEPS).mean(axis=2)
+    out = []
+    for per_plant in returns:
+        spread = float(per_plant.std(ddof=1)) if len(per_plant) > 1 else 0.0
+        out.append({"mean": float(per_plant.mean()), "low": float(per_plant.mean()) - spread})
+    return out
 
 
 @dataclass(frozen=True)
@@ -342,10 +383,18 @@ class PlantController:
             )
             if adaptation.buffer_fill >= self.hub.settings.buffer_steps:
                 self._start_ranking(adaptation)
-        elif self._mode is Mode.ADAPTING and adaptation.rule is not None:
-            adaptation.steps += 1  # a rule flies: nothing learns live; the budget still runs
-            if adaptation.steps >= adaptation.budget and not adaptation.finishing:
-                self._finish_rule(adaptation)
+        elif adaptation.rule is not None or adaptation.fixed_policy is not None:
+            # a controller flies unchanged (a rule; a PPO policy while rehearsing or without live
+            # exploration): nothing learns live; the budget still runs, and the monitor watches
+            if adaptation.finishing or pending.from_tuner:
+                return
+            if adaptation.state in (AdaptationStatus.REHEARSING, AdaptationStatus.GATING):
+                adaptation.steps += 1  # interim steps: the gate decides what flies next
+            elif self._mode is Mode.ADAPTING:
+                adaptation.steps += 1
+                self._monitor_step(adaptation, reward, done)
+                if adaptation.steps_offset + adaptation.steps >= adaptation.budget:
+                    self._finish_fixed(adaptation)
         elif self._mode is Mode.ADAPTING and pending.from_tuner and adaptation.tuner is not None:
             if adaptation.finishing:
                 return
@@ -378,12 +427,22 @@ class PlantController:
     def _command(self, req: StepRequest, levels: np.ndarray) -> StepReply:
         adaptation = self._adaptation
         rule = adaptation.rule if adaptation is not None else self._rule
-        if rule is not None and (adaptation is None or self._mode is Mode.ADAPTING):
+        # a controller the gate (or, while rehearsing, the ranking) chose flies unchanged
+        unchanged = adaptation is not None and (
+            self._mode is Mode.ADAPTING or adaptation.state in (AdaptationStatus.REHEARSING,
+                                                                AdaptationStatus.GATING))
+        if rule is not None and (adaptation is None or unchanged):
             valves = np.asarray(rule.policy.act(levels.reshape(1, -1)), dtype=np.int8).reshape(-1)
             decision = Decision(valves, valves.astype(np.float32), 0.0, 0.0, 0)
             if not (req.terminated or req.truncated):
                 self._pending = PendingCommand(req.seq, req.episode, levels, decision, False, False)
             return StepReply(req.seq, valves.tolist(), None, self._mode, rule.name)
+        fixed = adaptation.fixed_policy if adaptation is not None and unchanged else None
+        if fixed is not None:
+            decision = fixed.act(levels, deterministic=True, score=False)
+            if not (req.terminated or req.truncated):
+                self._pending = PendingCommand(req.seq, req.episode, levels, decision, False, False)
+            return StepReply(req.seq, decision.valves.tolist(), fixed.policy_id, self._mode)
         tuner = adaptation.tuner if adaptation is not None and self._mode is Mode.ADAPTING else None
         if tuner is not None and not adaptation.finishing:  # type: ignore[union-attr]
             decision, from_tuner, sampled = tuner.act(levels), True, True  # PPO learns from it
@@ -466,6 +525,9 @@ class PlantController:
             # interpreter importing torch, seconds on a loaded machine) then overlaps buffering,
             # identification and ranking instead of delaying the first PPO update.
             self.hub.learner_process()
+            settings = self.hub.settings
+            if settings.adaptation is AdaptationMethod.TWIN and settings.rehearsal_steps > 0:
+                self.hub.rehearsals.warm()  # the same for the rehearsal processes
         ticket.wait(self.hub.write_wait_s)
         return ref.id
 
@@ -730,8 +792,7 @@ class PlantController:
         best = ranking.chosen
         gate = None
         if twin:
-            gate = GateStage(settings.gate_margin, allow_mpc=self.hub.mpc_plants() < settings.max_mpc_plants
-                             ).run(ranking)
+            gate = GateStage(settings.gate_margin, allow_mpc=self._mpc_allowed()).run(ranking)
             best = gate.choice
         with self._lock:
             if not self._current(adaptation):
@@ -743,12 +804,313 @@ class PlantController:
             "plant %s: ranked %d candidates with %s, chose %s (%s)", self.plant_id, len(ranking.candidates),
             ranking.scorer, best.name, f"policy {best.policy_id}" if best.kind == "policy" else "a rule",
         )
-        if best.kind == "rule":
-            self._fly_rule(adaptation, best)
+        if gate is not None:
+            extant_candidate = candidates[0] if extant is not None else None
+            skip = self._rehearsal_skipped(ranking, identification)
+            if skip is None:
+                self._rehearse(adaptation, buffer, ranking, gate, identification, extant_candidate)
+            else:
+                with self._lock:
+                    if not self._current(adaptation):
+                        return
+                    adaptation.rehearsal = {"status": "skipped", "reason": skip}
+                self._gated(adaptation, ranking, gate, identification)
             return
         if best.policy_id is None:
             raise RuntimeError("the chosen (extant) policy is not in the library, so it cannot be fine-tuned")
         self._prepare_tuner(adaptation, best.policy_id)
+
+    def _mpc_allowed(self) -> bool:
+        """Whether one more plant may fly MPC (``FTC_MAX_MPC_PLANTS``; this plant's own MPC counts)."""
+        return self.hub.mpc_plants() - (self.flying == "mpc") < self.hub.settings.max_mpc_plants
+
+    # -------------------------------------------------------------------------- rehearsal and gate
+    def _rehearsal_skipped(self, ranking: Ranking, identification: Any) -> str | None:
+        """Why no rehearsal follows this ranking (None: one does)."""
+        if self.hub.settings.rehearsal_steps <= 0:
+            return "FTC_REHEARSAL_STEPS is 0"
+        if identification is None:
+            return "no identification: there is no twin to rehearse on"
+        if not identification.explained:
+            return "the fault family does not explain the buffer: the twin is not trusted"
+        if ranking.chosen.kind != "policy":
+            return "the ranking holds no PPO policy"
+        if ranking.chosen.policy_id is None:
+            return "the best-ranked policy (the extant one) is not in the library yet"
+        return None
+
+    def _fly_interim(self, adaptation: Adaptation, choice: Candidate, actor: BehaviourPolicy | None) -> None:
+        """While the rehearsal runs, the ranking's best controller flies (under the plant's lock): a rule,
+        or (``actor``) a library policy's deterministic action. The steps count in the budget."""
+        adaptation.rule = choice if choice.kind == "rule" else None
+        adaptation.fixed_policy = None if choice.kind == "rule" else actor
+        self._pending = None
+        self.telemetry.mark("interim", choice.name, {"kind": choice.kind, "policy_id": choice.policy_id})
+        self._update_adaptation(adaptation, status=AdaptationStatus.REHEARSING, scores=adaptation.ranking,
+                                progress=adaptation.progress())
+
+    def _fixed_actor(self, policy_id: int | None, model: Any) -> BehaviourPolicy:
+        """The behaviour copy that flies a policy unchanged: ``model``'s (not in the library), else the
+        library policy's shared one, else (the extant policy, not stored) the plant's own."""
+        if model is not None:
+            return BehaviourPolicy(model, policy_id=policy_id, exact=self.hub.settings.lockstep)
+        if policy_id is not None:
+            return self.hub.actor_for(policy_id)
+        if self._actor is None:
+            raise RuntimeError("no policy to fly")
+        return self._actor
+
+    def _rehearse(
+        self, adaptation: Adaptation, buffer: TransitionBuffer, ranking: Ranking, gate: Gate,
+        identification: Any, extant: Candidate | None,
+    ) -> None:
+        """REHEARSING: fine-tune the best-ranked PPO policy on the twin, off the serving thread and the
+        plant's lock (a process of its own; inline in lockstep), while the ranking's best controller flies;
+        then GATING among the rehearsed policy, the rules and the extant policy."""
+        settings = self.hub.settings
+        start = ranking.chosen
+        interim = None if gate.choice.kind == "rule" else self._fixed_actor(gate.choice.policy_id, None)
+        with self._lock:
+            if not self._current(adaptation):
+                return
+            self._fly_interim(adaptation, gate.choice, interim)
+        metrics.ADAPTATIONS.labels(state="rehearsing").inc()
+        runner = self.hub.rehearsals
+        if not runner.acquire():
+            with self._lock:
+                if not self._current(adaptation):
+                    return
+                adaptation.rehearsal = {
+                    "status": "skipped", "start": start.name,
+                    "reason": f"{runner.running} rehearsals already run (FTC_MAX_REHEARSALS={runner.slots})",
+                }
+            logger.info("plant %s: adaptation %d skips its rehearsal (%s)", self.plant_id, adaptation.ref.id,
+                        adaptation.rehearsal["reason"])
+            self._gated(adaptation, ranking, gate, identification)
+            return
+        job = RehearsalJob(
+            start=self._start_archive(start), start_name=start.name, identification=identification,
+            buffer=buffer,
+            settings=RehearsalSettings(
+                steps=settings.rehearsal_steps, wall_s=settings.rehearsal_wall_s,
+                imitation=settings.rehearsal_imitation,
+                seed=settings.seed if settings.seed is not None else 0,
+            ),
+            score_settings=get_scorer(TWIN_SCORER).settings,
+        )
+        outcome: RehearsalOutcome | None = None
+        try:
+            outcome, wall = runner.run(job, cancelled=lambda: not self._current(adaptation))
+            record: dict[str, Any] = {"status": "done", **outcome.record, "process_wall_s": wall,
+                                      "score": outcome.score, "interval": list(outcome.interval)}
+        except RehearsalCancelled:
+            return
+        except RehearsalError as exc:
+            logger.error("plant %s: the rehearsal of adaptation %d failed: %s", self.plant_id,
+                         adaptation.ref.id, exc)
+            record = {"status": "timed out" if isinstance(exc, RehearsalTimeout) else "failed",
+                      "start": start.name, "error": str(exc)[-2000:]}
+        finally:
+            runner.release()
+        with self._lock:
+            if not self._current(adaptation):
+                return
+            record["interim_steps"] = adaptation.steps
+            adaptation.rehearsal = record
+            adaptation.state = AdaptationStatus.GATING
+        self._update_adaptation(adaptation, status=AdaptationStatus.GATING, progress=adaptation.progress())
+        if outcome is None:
+            self._gated(adaptation, ranking, gate, identification)
+            return
+        from library_store import serialization
+
+        model = serialization.load_ppo(outcome.archive)
+        rehearsed = Candidate(start.policy_id, model, f"rehearsed {start.name}")
+        others = [(c, ranking.result.scores[i]) for i, c in enumerate(ranking.candidates)  # type: ignore[union-attr]
+                  if c.kind == "rule" or c is extant]
+        candidates = [rehearsed] + [c for c, _ in others]
+        scores = [outcome.score] + [float(score) for _, score in others]
+        final = Ranking(candidates, ScoreResult(scores), rehearsed, TWIN_SCORER)
+        decision = GateStage(settings.gate_margin, allow_mpc=self._mpc_allowed()).run(final)
+        decision.record.update(
+            stage="after rehearsal", interim=gate.record,
+            candidates=[{"name": c.name, "kind": c.kind, "policy_id": c.policy_id, "score": score}
+                        for c, score in zip(candidates, scores, strict=True)],
+        )
+        policy_scores = [score for c, score in zip(candidates, scores, strict=True) if c.kind == "policy"]
+        with self._lock:
+            if not self._current(adaptation):
+                return
+            adaptation.gate = decision.record
+            if outcome.score >= max(policy_scores):  # the rehearsed policy is the best PPO policy found
+                adaptation.best_ppo = {
+                    "archive": outcome.archive, "model": model, "parent_id": start.policy_id,
+                    "twin": {"score": outcome.score, "interval": list(outcome.interval),
+                             "return_before": record.get("twin_return_before"),
+                             "return_after": record.get("twin_return_after")},
+                }
+        logger.info(
+            "plant %s: adaptation %d rehearsed %s on the twin (%s, %.1f s): score %.2f; the gate chose %s",
+            self.plant_id, adaptation.ref.id, start.name, record.get("stopped_by"), record["process_wall_s"],
+            outcome.score, decision.choice.name,
+        )
+        self._gated(adaptation, final, decision, identification, rehearsed=rehearsed)
+
+    def _start_archive(self, start: Candidate) -> bytes:
+        """The SB3 zip of a ranking's library candidate (its artifact, sha256 checked when first read)."""
+        if start.policy_id is None:
+            raise ValueError(f"candidate {start.name!r} is not in the library: it has no artifact")
+        return self.hub._artifact(start.policy_id)
+
+    def _gated(
+        self, adaptation: Adaptation, ranking: Ranking, gate: Gate, identification: Any, *,
+        rehearsed: Candidate | None = None,
+    ) -> None:
+        """What the gate chose flies: a rule; a PPO policy fine-tuned live; or, without live exploration,
+        a PPO policy's deterministic action. The gate's best other controller is the monitor's fallback."""
+        choice = gate.choice
+        scores = ranking.result.scores  # type: ignore[union-attr]
+        others = [(c, float(scores[i])) for i, c in enumerate(ranking.candidates) if c is not choice]
+        fallback = None
+        if others:
+            rest = Ranking([c for c, _ in others], ScoreResult([s for _, s in others]), others[0][0],
+                           ranking.scorer)
+            try:
+                picked = GateStage(self.hub.settings.gate_margin,
+                                   allow_mpc=gate.record.get("mpc_allowed", True)).run(rest).choice
+            except RuntimeError:  # nothing the gate may choose among the others
+                picked = None
+            for candidate, score in others:
+                if candidate is picked:
+                    fallback_model = candidate.policy if candidate is rehearsed else None
+                    fallback = (candidate, score, fallback_model)
+        model = rehearsed.policy if rehearsed is not None and choice is rehearsed else None
+        watched = choice.kind == "rule" or not self.hub.settings.live_exploration
+        monitor = self._new_monitor(choice, fallback, identification) if watched else None
+        with self._lock:
+            if not self._current(adaptation):
+                return
+            adaptation.fallback = fallback
+            if fallback is not None:
+                adaptation.gate = {**(adaptation.gate or {}), "fallback": {
+                    "name": fallback[0].name, "kind": fallback[0].kind, "policy_id": fallback[0].policy_id,
+                    "score": fallback[1]}}
+            adaptation.steps_offset += adaptation.steps  # the interim steps are spent budget
+            adaptation.steps = 0
+            adaptation.monitor = monitor
+        if choice.kind == "rule":
+            self._fly_rule(adaptation, choice)
+        elif not self.hub.settings.live_exploration:
+            self._fly_policy(adaptation, choice.policy_id, model)
+        else:  # no monitor: PPO explores live, and its sampled returns are not what the twin predicts
+            if model is None and choice.policy_id is None:
+                raise RuntimeError(
+                    "the chosen (extant) policy is not in the library, so it cannot be fine-tuned"
+                )
+            self._prepare_tuner(adaptation, choice.policy_id, model=model)
+
+    def _fly_policy(self, adaptation: Adaptation, policy_id: int | None, model: Any) -> None:
+        """No live exploration: the gated PPO policy flies its deterministic action for the budget (nothing
+        learns on live data); at its end the best PPO policy found is consolidated, or the flown library
+        policy becomes the plant's active one."""
+        actor = self._fixed_actor(policy_id, model)
+        with self._lock:
+            if not self._current(adaptation):
+                return
+            adaptation.rule, adaptation.fixed_policy = None, actor
+            adaptation.chosen_policy_id = policy_id
+            self._pending = None
+            self._set_mode(Mode.ADAPTING)
+            self.telemetry.mark("gate", "policy", dict(adaptation.gate or {}))
+            metrics.ADAPTATIONS.labels(state="adapting").inc()
+            self._update_adaptation(
+                adaptation, status=AdaptationStatus.ADAPTING, chosen_policy_id=policy_id,
+                scores=adaptation.ranking, progress=adaptation.progress(),
+            )
+            if adaptation.steps_offset + adaptation.steps >= adaptation.budget:
+                self._finish_fixed(adaptation)
+
+    # ------------------------------------------------------------------------------ live monitor
+    def _new_monitor(self, choice: Candidate, fallback: Any, identification: Any) -> dict[str, Any] | None:
+        """The live monitor of a controller flying unchanged (None when ``FTC_MONITOR_EPISODES`` is 0 or
+        there is no twin): the twin's prediction of its live episode return and of the fallback's
+        (:func:`predicted_episode_returns`), computed here, off the plant's lock."""
+        settings = self.hub.settings
+        if settings.monitor_episodes <= 0 or identification is None:
+            return None
+        controllers = [choice.policy] + ([fallback[0].policy] if fallback is not None else [])
+        started = time.perf_counter()
+        predictions = predicted_episode_returns(controllers, identification)
+        return {
+            "flying": choice.name, "predicted_return": predictions[0]["low"],
+            "predicted_mean": predictions[0]["mean"],
+            "fallback_predicted_return": predictions[1]["low"] if fallback is not None else None,
+            "prediction_s": time.perf_counter() - started,
+            "tolerance": settings.monitor_tolerance, "episodes_needed": settings.monitor_episodes,
+            "episodes": [], "consecutive_worse": 0, "rollback": None,
+            "_return": 0.0, "_steps": 0, "_whole": False,
+        }
+
+    def _monitor_step(self, adaptation: Adaptation, reward: float, done: bool) -> None:
+        """Count one live transition of the controller flying unchanged; at the end of an episode it flew
+        whole, compare its return with the twin's prediction; roll back to the gate's fallback after M
+        clearly worse episodes in a row (under the plant's lock)."""
+        monitor = adaptation.monitor
+        if monitor is None:
+            return
+        monitor["_return"] += float(reward)
+        monitor["_steps"] += 1
+        if not done:
+            return
+        steps, total, whole = monitor["_steps"], monitor["_return"], monitor["_whole"]
+        monitor.update(_return=0.0, _steps=0, _whole=True)  # the next episode starts under it
+        if not whole:
+            return  # it started under another controller
+        predicted = monitor["predicted_return"]
+        worse = total < predicted - monitor["tolerance"] * abs(predicted)
+        monitor["episodes"].append({"steps": steps, "live_return": total, "predicted_return": predicted,
+                                    "clearly_worse": worse, "flying": monitor["flying"]})
+        del monitor["episodes"][:-MONITOR_KEPT]
+        monitor["consecutive_worse"] = monitor["consecutive_worse"] + 1 if worse else 0
+        if monitor["consecutive_worse"] >= monitor["episodes_needed"] and monitor["rollback"] is None:
+            self._roll_back(adaptation, monitor)
+        self._write_progress(adaptation)
+
+    def _roll_back(self, adaptation: Adaptation, monitor: dict[str, Any]) -> None:
+        """The live plant did clearly worse than the twin predicted: the gate's fallback flies unchanged
+        from now on (once per adaptation; recorded in the monitor and the telemetry)."""
+        fallback = adaptation.fallback
+        event: dict[str, Any] = {
+            "after_steps": adaptation.steps_offset + adaptation.steps, "from": monitor["flying"],
+            "episodes": monitor["consecutive_worse"],
+            "live_returns": [e["live_return"] for e in monitor["episodes"][-monitor["consecutive_worse"]:]],
+            "predicted_return": monitor["predicted_return"],
+        }
+        if fallback is None:
+            event["to"] = None
+            event["note"] = "the gate had no other controller: nothing to roll back to"
+            monitor["rollback"] = event
+            return
+        candidate, score, model = fallback
+        if candidate.kind == "rule":
+            adaptation.rule, adaptation.fixed_policy = candidate, None
+        else:
+            if model is None and candidate.policy_id is None:
+                model = candidate.policy  # the extant policy, not stored
+            adaptation.rule = None
+            adaptation.fixed_policy = self._fixed_actor(candidate.policy_id, model)
+            adaptation.chosen_policy_id = candidate.policy_id
+        self._pending = None
+        event.update(to=candidate.name, kind=candidate.kind, policy_id=candidate.policy_id, score=score)
+        # from now on the fallback is watched against its own prediction (the rollback comes at an episode
+        # end, so the next episode is the fallback's whole)
+        monitor.update(rollback=event, flying=candidate.name, consecutive_worse=0,
+                       predicted_return=monitor["fallback_predicted_return"])
+        self.telemetry.mark("rollback", candidate.name, dict(event))
+        metrics.ADAPTATIONS.labels(state="rolled_back").inc()
+        logger.warning("plant %s: adaptation %d rolled back from %s to %s: the live plant did clearly worse "
+                       "than the twin predicted for %d episodes", self.plant_id, adaptation.ref.id,
+                       event["from"], candidate.name, event["episodes"])
 
     def _scorer_name(self) -> str:
         """The scorer a ranking uses: the twin's under ``FTC_ADAPTATION=twin``, else ``FTC_SCORER``."""
@@ -770,33 +1132,68 @@ class PlantController:
                 adaptation, status=AdaptationStatus.ADAPTING, chosen_policy_id=None,
                 scores=adaptation.ranking, progress=adaptation.progress(),
             )
-            if adaptation.budget <= 0:
-                self._finish_rule(adaptation)
+            if adaptation.steps_offset + adaptation.steps >= adaptation.budget:
+                self._finish_fixed(adaptation)
 
-    def _finish_rule(self, adaptation: Adaptation) -> None:
-        """Budget spent under a rule: the adaptation completes with no new policy (a rule is never stored)
-        and the rule goes on flying the plant until the next fault event."""
+    def _finish_fixed(self, adaptation: Adaptation) -> None:
+        """Budget spent under a controller flying unchanged (a rule, or a PPO policy without live
+        exploration), under the plant's lock.
+
+        A rule is never stored: it goes on flying the plant until the next fault event. The best PPO policy
+        the adaptation found (the rehearsed one, when its twin score beat the extant's) is consolidated
+        with its twin evaluation, in a worker (inline in lockstep), and becomes the plant's active policy;
+        without one, a library policy that flew becomes the plant's active policy (no new policy).
+        """
         adaptation.finishing = True
-        self._adaptation = None
-        self._rule = adaptation.rule
-        adaptation.token = -1
         self._pending = None
+        if adaptation.best_ppo is not None:
+            if adaptation.rule is not None:
+                self._rule = adaptation.rule  # it goes on flying; the consolidated policy is the extant one
+            self._launch(adaptation, lambda: self._consolidate_best(adaptation))
+            return
+        self._adaptation = None
+        adaptation.token = -1
         self._set_mode(Mode.NOMINAL)
+        flown = adaptation.fixed_policy
+        if adaptation.rule is not None:
+            self._rule = adaptation.rule
+            what = f"the rule {adaptation.rule.name}"
+        elif flown is not None and flown.policy_id is not None:
+            self._actor = flown
+            self._active_policy = IdRef(flown.policy_id)
+            plant_id, policy_id = self.plant_id, flown.policy_id
+            self.hub.outbox.submit(f"active policy of {plant_id}",
+                                   lambda store: store.set_active_policy(plant_id, policy_id))
+            what = f"policy {policy_id}, unchanged"
+        else:
+            what = "the extant policy, unchanged"
         self._update_adaptation(
             adaptation, status=AdaptationStatus.COMPLETED, progress=adaptation.progress()
         )
         metrics.ADAPTATIONS.labels(state="completed").inc()
-        logger.info("plant %s: adaptation %d completed under the rule %s (no new policy)", self.plant_id,
-                    adaptation.ref.id, adaptation.rule.name)
+        logger.info("plant %s: adaptation %d completed under %s (no new policy)", self.plant_id,
+                    adaptation.ref.id, what)
+
+    def _consolidate_best(self, adaptation: Adaptation) -> None:
+        """Store the best PPO policy found (not fine-tuned live) with its twin evaluation, in one
+        transaction; it becomes the plant's active policy (a rule that flies goes on flying)."""
+        best = adaptation.best_ppo
+        assert best is not None
+        final_actor = BehaviourPolicy(best["model"], policy_id=None, exact=self.hub.settings.lockstep)
+        self._consolidate(adaptation, best["archive"], final_actor, best["parent_id"])
 
     def _prepare_tuner(
-        self, adaptation: Adaptation, chosen_id: int | None, *, checkpoint_policy_id: int | None = None
+        self, adaptation: Adaptation, chosen_id: int | None, *, checkpoint_policy_id: int | None = None,
+        model: Any = None,
     ) -> None:
-        """Load a fresh copy of the chosen policy (or of a checkpoint), wrap it in a tuner, start ADAPTING."""
+        """Load a fresh copy of the chosen policy (or of a checkpoint), wrap it in a tuner, start ADAPTING.
+
+        ``model``: fine-tune this PPO instead (the rehearsed policy; ``chosen_id`` is then its parent)."""
         source_id = checkpoint_policy_id if checkpoint_policy_id is not None else chosen_id
-        if source_id is None:
-            raise RuntimeError("no policy to fine-tune")
-        model = self.hub.fresh_model(source_id)
+        if model is None:
+            if source_id is None:
+                raise RuntimeError("no policy to fine-tune")
+            model = self.hub.fresh_model(source_id)
         token = adaptation.token
         settings = self.hub.settings
         stage = FineTuneStage(adaptation.budget, self.hub.rollout_steps, settings.lockstep)
@@ -818,6 +1215,7 @@ class PlantController:
                 return
             adaptation.chosen_policy_id = chosen_id
             adaptation.tuner = tuner
+            adaptation.rule = adaptation.fixed_policy = None  # an interim controller stops
             self._pending = None
             self._set_mode(Mode.ADAPTING)
             metrics.ADAPTATIONS.labels(state="adapting").inc()
@@ -932,11 +1330,20 @@ class PlantController:
         final_actor = BehaviourPolicy(
             tuner.model.policy, version=tuner.version, exact=self.hub.settings.lockstep
         )
-        content = tuner.model_bytes()
+        self._consolidate(adaptation, tuner.model_bytes(), final_actor, adaptation.chosen_policy_id)
+
+    def _consolidate(
+        self, adaptation: Adaptation, content: bytes, final_actor: BehaviourPolicy, parent: int | None
+    ) -> None:
+        """Store ``content`` as the adaptation's policy in one transaction (with its ``parent``; with the
+        twin evaluation of the rehearsed policy it descends from, if any) and make it active."""
         policy_ref = IdRef()
-        ref, parent, fault = adaptation.ref, adaptation.chosen_policy_id, self._library_fault(adaptation)
+        ref, fault = adaptation.ref, self._library_fault(adaptation)
         name, plant_id = self._policy_name(adaptation), self.plant_id
         progress = adaptation.progress()
+        training = {"plant_id": plant_id, "adaptation_id": ref.value, **finetune_summary(progress)}
+        if adaptation.best_ppo is not None:
+            training["twin"] = dict(adaptation.best_ppo["twin"])
         hub = self.hub
 
         def work(store: LibraryStore) -> int | None:
@@ -945,7 +1352,7 @@ class PlantController:
             store.update_adaptation(ref.value, progress=progress)
             record = store.consolidate(
                 ref.value, content, name=name, fault=fault, parent_id=parent, plant_id=plant_id,
-                training={"plant_id": plant_id, "adaptation_id": ref.value, **finetune_summary(progress)},
+                training={**training, "adaptation_id": ref.value},
             )
             policy_ref.value = record.id
             final_actor.policy_id = record.id
@@ -1034,6 +1441,11 @@ class PlantController:
             adaptation.checkpoint_steps = adaptation.steps_offset
             adaptation.checkpoint_updates = adaptation.updates_offset
             adaptation.curve = [p for p in adaptation.curve if p.get("steps", 0) <= adaptation.steps_offset]
+            # the twin adaptation's records still hold (the checkpoint descends from what the gate chose)
+            adaptation.gate = progress.get("gate")
+            adaptation.rehearsal = progress.get("rehearsal")
+            if progress.get("best_ppo_twin") is not None:
+                adaptation.best_ppo = {"twin": dict(progress["best_ppo_twin"])}
             logger.info(
                 "plant %s: resuming adaptation %d from checkpoint %d (%d of %d steps done)", self.plant_id,
                 record.id, record.checkpoint_policy_id, adaptation.steps_offset, adaptation.budget,

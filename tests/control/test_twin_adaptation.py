@@ -13,7 +13,7 @@ from tests.control import BUFFER, LEAK_1, ROLLOUT, PlantLoop, modes, new_plant_i
 
 
 def _twin_hub(hub_factory, **overrides):
-    return hub_factory(adaptation="twin", finetune_steps=ROLLOUT, **overrides)
+    return hub_factory(adaptation="twin", finetune_steps=ROLLOUT, rehearsal_steps=0, **overrides)
 
 
 def test_the_twin_ranks_policies_and_rules_and_a_rule_the_gate_chooses_flies(
