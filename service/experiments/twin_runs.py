@@ -37,6 +37,7 @@ seconds of identification, ranking and rehearsal.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import math
 import time
@@ -125,9 +126,10 @@ def _controller(candidate: Any, identification: Any) -> Controller:
 
 
 def _policy_of(name: str, zips: Mapping[str, bytes]) -> Any:
-    from service.experiments.fmatrix import load_model
+    """The SB3 policy of a library zip (SB3's loader here: importing the F-matrix would be a cycle)."""
+    from stable_baselines3 import PPO
 
-    return load_model(zips[name]).policy
+    return PPO.load(io.BytesIO(zips[name]), device="cpu").policy
 
 
 class _Gate:
