@@ -29,7 +29,7 @@ from service.experiments.evaluation import RULE_METHODS, UnitOutcome, learning_s
 from service.experiments.fmatrix import COMPONENTS
 from service.experiments.pipeline import ExperimentResult, estimate_seconds, full_protocol_runs
 from service.experiments.protocol import EXTANT
-from service.experiments.twin_runs import METHOD_NAMES
+from service.experiments.twin_runs import METHOD_NAMES, json_default
 from simulator.plotting import pyplot
 
 logger = logging.getLogger(__name__)
@@ -526,13 +526,6 @@ def write_report(result: ExperimentResult, out: Path) -> dict[str, Path]:
         "curves": curves,
     }
     raw_path = out / "results.json"
-    raw_path.write_text(json.dumps(raw, indent=1, default=_json_default, allow_nan=True))
+    raw_path.write_text(json.dumps(raw, indent=1, default=json_default, allow_nan=True))
     return {"report": report, "results": raw_path, "figures": figures_dir}
 
-
-def _json_default(value: Any) -> Any:
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    return str(value)

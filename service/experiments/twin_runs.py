@@ -366,7 +366,7 @@ def execute_adapt(runs: Sequence[Run], config: ExperimentConfig, policies: Mappi
     results = []
     for run, flight in zip(runs, flights, strict=True):
         result = dict(curves[distinct[_signature(run, flight)]])
-        result["decision"] = np.array(json.dumps(flight.record, default=_jsonable))
+        result["decision"] = np.array(json.dumps(flight.record, default=json_default))
         result["flies"] = np.array(flight.final.name)
         result["learns"] = np.array(flight.learns)
         result["interim_steps"] = np.array(flight.interim_steps)
@@ -377,7 +377,8 @@ def execute_adapt(runs: Sequence[Run], config: ExperimentConfig, policies: Mappi
     return results
 
 
-def _jsonable(value: Any) -> Any:
+def json_default(value: Any) -> Any:
+    """``json.dumps``'s ``default`` for numpy values (and anything else as its string)."""
     if isinstance(value, np.generic):
         return value.item()
     if isinstance(value, np.ndarray):
