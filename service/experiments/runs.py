@@ -54,8 +54,9 @@ class ExperimentConfig:
     live step being 1 s) that converts the twin steps a rehearsal spends into the interim live steps
     flown meanwhile, so results do not depend on the machine's load. The gate compares its candidates'
     pessimistic twin returns over ``gate_horizon`` steps and prefers a PPO policy within ``gate_margin``
-    (relative): over the ranking's 50 steps a rule's lead is compressed (MPC 76.9 against 75.7 for a
-    policy that ends 2.7 % below it over the budget), so the gate looks a whole episode ahead.
+    (relative): over the ranking's 50 steps a rule's lead is compressed (on valves25-1, MPC 76.9 against
+    75.7 for the extant policy, which fine-tuned ends 3.0-3.7 % below MPC on the twin over 40,000
+    steps, docs/results), so the gate looks a whole episode ahead.
     """
 
     budget: int = FINETUNE_BUDGET
