@@ -8,11 +8,13 @@ the buffers, flies issue 13's twin pipelines (``--methods``), and writes ``OUT/r
 
 from __future__ import annotations
 
+import inspect
 import logging
 import shlex
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any, NoReturn
 
 import typer
 
@@ -98,7 +100,7 @@ def _split_list(text: str) -> tuple[str, ...]:
     return tuple(part.strip() for part in text.split(",") if part.strip())
 
 
-def _fail(message: str) -> None:
+def _fail(message: str) -> NoReturn:
     typer.echo(f"error: {message}", err=True)
     raise typer.Exit(code=2)
 
@@ -215,87 +217,75 @@ def _run(
                f"{int(result.timing['computed'])} of {int(result.timing['runs'])} runs computed now")
 
 
-def _command(splits: tuple[str, ...]):
-    def command(
-        seeds: SeedsOpt = 5,
-        steps: StepsOpt = FINETUNE_BUDGET,
-        scorers: ScorersOpt = "seed-critic,seed-return,twin",
-        workers: WorkersOpt = 2,
-        ray_address: RayOpt = None,
-        out: OutOpt = Path("results"),
-        categories: CategoriesOpt = "valves25,valves50,leaks,pumps",
-        targets: TargetsOpt = None,
-        buffer_steps: BufferOpt = BUFFER_STEPS,
-        database_url: DatabaseOpt = None,
-        train_missing: TrainMissingOpt = 0,
-        mpc_horizon: HorizonOpt = 10,
-        plants: PlantsOpt = 0,
-        progress: ProgressOpt = True,
-        engine: EngineOpt = Engine.COHORT,
-        cohort_size: CohortOpt = DEFAULT_COHORT_SIZE,
-        methods: MethodsOpt = DEFAULT_METHODS,
-        rehearsal_steps: RehearsalOpt = 5_000,
-        twin_rate: RateOpt = 500.0,
-        gate_margin: MarginOpt = 0.005,
-        method_seeds: MethodSeedsOpt = None,
-    ) -> None:
-        _run(splits, seeds, steps, scorers, workers, ray_address, out, categories, targets, buffer_steps,
-             database_url, train_missing, mpc_horizon, plants, progress, engine, cohort_size, methods,
-             rehearsal_steps, twin_rate, gate_margin, method_seeds=method_seeds)
+#: Every experiment command's options: (name, annotated type, default). The splits over the paper's
+#: catalogue add ``--categories`` and ``--targets``; composite and custom add their own target option.
+_OPTIONS: tuple[tuple[str, object, object], ...] = (
+    ("seeds", SeedsOpt, 5),
+    ("steps", StepsOpt, FINETUNE_BUDGET),
+    ("scorers", ScorersOpt, "seed-critic,seed-return,twin"),
+    ("workers", WorkersOpt, 2),
+    ("ray_address", RayOpt, None),
+    ("out", OutOpt, Path("results")),
+    ("buffer_steps", BufferOpt, BUFFER_STEPS),
+    ("database_url", DatabaseOpt, None),
+    ("train_missing", TrainMissingOpt, 0),
+    ("mpc_horizon", HorizonOpt, 10),
+    ("plants", PlantsOpt, 0),
+    ("progress", ProgressOpt, True),
+    ("engine", EngineOpt, Engine.COHORT),
+    ("cohort_size", CohortOpt, DEFAULT_COHORT_SIZE),
+    ("methods", MethodsOpt, DEFAULT_METHODS),
+    ("rehearsal_steps", RehearsalOpt, 5_000),
+    ("twin_rate", RateOpt, 500.0),
+    ("gate_margin", MarginOpt, 0.005),
+    ("method_seeds", MethodSeedsOpt, None),
+)
+ALL_CATEGORIES = "valves25,valves50,leaks,pumps"
+_CATALOGUE_OPTIONS: tuple[tuple[str, object, object], ...] = (
+    ("categories", CategoriesOpt, ALL_CATEGORIES),
+    ("targets", TargetsOpt, None),
+)
 
+
+def _parameters(options: tuple[tuple[str, object, object], ...]) -> list[inspect.Parameter]:
+    return [inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, annotation=annotation, default=default)
+            for name, annotation, default in options]
+
+
+def _command(splits: tuple[str, ...], target_option: tuple[str, object, object] | None = None,
+             targets_of: Callable[[object], dict[str, tuple[str, ...]]] | None = None) -> Callable[..., None]:
+    """One ``ftc experiment`` command over ``splits``, taking every option of :data:`_OPTIONS`.
+
+    Without ``target_option`` the command also takes ``--categories`` and ``--targets`` (the paper's
+    splits); with it (composite, custom) it takes that option instead, and ``targets_of`` turns its value
+    into ``_run``'s ``composite=`` or ``custom=`` targets over the whole catalogue. The signature is built
+    once here, so that every command has the same options with the same help and defaults.
+    """
+
+    def command(**options: Any) -> None:
+        if target_option is not None and targets_of is not None:
+            options.update(targets_of(options.pop(target_option[0])), categories=ALL_CATEGORIES,
+                           targets=None)
+        _run(splits, **options)
+
+    extra = [target_option] if target_option is not None else list(_CATALOGUE_OPTIONS)
+    command.__signature__ = inspect.Signature(_parameters((*extra, *_OPTIONS)))  # type: ignore[attr-defined]
     return command
 
 
-def composite(
-    seeds: SeedsOpt = 5,
-    steps: StepsOpt = FINETUNE_BUDGET,
-    scorers: ScorersOpt = "seed-critic,seed-return,twin",
-    workers: WorkersOpt = 2,
-    out: OutOpt = Path("results"),
-    composite_targets: CompositeOpt = 20,
-    database_url: DatabaseOpt = None,
-    train_missing: TrainMissingOpt = 0,
-    progress: ProgressOpt = True,
-    cohort_size: CohortOpt = DEFAULT_COHORT_SIZE,
-    methods: MethodsOpt = DEFAULT_METHODS,
-    rehearsal_steps: RehearsalOpt = 5_000,
-    twin_rate: RateOpt = 500.0,
-    gate_margin: MarginOpt = 0.005,
-) -> None:
-    """Random composite targets from the seeded generator; the library is the whole catalogue."""
-    from service.experiments.protocol import composite_targets as draw
+def _composite_targets(count: object) -> dict[str, tuple[str, ...]]:
+    from service.experiments.protocol import composite_targets
 
-    _run(("composite",), seeds, steps, scorers, workers, None, out, "valves25,valves50,leaks,pumps", None,
-         BUFFER_STEPS, database_url, train_missing, 10, 0, progress, Engine.COHORT, cohort_size, methods,
-         rehearsal_steps, twin_rate, gate_margin, composite=tuple(draw(composite_targets)))
+    return {"composite": tuple(composite_targets(int(str(count))))}
 
 
-def custom(
-    targets_file: TargetsFileOpt,
-    seeds: SeedsOpt = 5,
-    steps: StepsOpt = FINETUNE_BUDGET,
-    scorers: ScorersOpt = "seed-critic,seed-return,twin",
-    workers: WorkersOpt = 2,
-    out: OutOpt = Path("results"),
-    database_url: DatabaseOpt = None,
-    train_missing: TrainMissingOpt = 0,
-    progress: ProgressOpt = True,
-    cohort_size: CohortOpt = DEFAULT_COHORT_SIZE,
-    methods: MethodsOpt = DEFAULT_METHODS,
-    rehearsal_steps: RehearsalOpt = 5_000,
-    twin_rate: RateOpt = 500.0,
-    gate_margin: MarginOpt = 0.005,
-) -> None:
-    """Targets from a JSON list of fault descriptions; the library is the whole catalogue."""
+def _custom_targets(path: object) -> dict[str, tuple[str, ...]]:
     from service.experiments.protocol import custom_targets
 
     try:
-        names = tuple(custom_targets(targets_file))
+        return {"custom": tuple(custom_targets(Path(str(path))))}
     except ValueError as exc:
         _fail(str(exc))
-    _run(("custom",), seeds, steps, scorers, workers, None, out, "valves25,valves50,leaks,pumps", None,
-         BUFFER_STEPS, database_url, train_missing, 10, 0, progress, Engine.COHORT, cohort_size, methods,
-         rehearsal_steps, twin_rate, gate_margin, custom=names)
 
 
 app.command("single-mode", help="Leave one fault out within each category (table 2).")(
@@ -308,8 +298,8 @@ app.command("mismatch", help="The novel split with the twin's identification res
     _command(("mismatch",))
 )
 app.command("composite", help="Random composite targets (seeded); the library is the whole catalogue.")(
-    composite
+    _command(("composite",), ("composite_targets", CompositeOpt, 20), _composite_targets)
 )
 app.command("custom", help="Targets from --targets-file (a JSON list of faults); library = the catalogue.")(
-    custom
+    _command(("custom",), ("targets_file", TargetsFileOpt, inspect.Parameter.empty), _custom_targets)
 )

@@ -36,3 +36,40 @@ def test_the_three_commands_are_listed():
     assert result.exit_code == 0
     for name in ("single-mode", "novel", "all"):
         assert name in result.output
+
+
+def test_composite_and_custom_take_every_shared_option(tmp_path, monkeypatch):
+    import json
+
+    from service.commands import experiment
+
+    seen: list[tuple[tuple[str, ...], dict]] = []
+    monkeypatch.setattr(experiment, "_run", lambda splits, **options: seen.append((splits, options)))
+    targets = tmp_path / "targets.json"
+    targets.write_text(json.dumps(["leaks-1", [{"kind": "leak", "tanks": [2], "magnitude": 0.03}]]))
+    shared = ["--seeds", "3", "--method-seeds", "1", "--rehearsal-steps", "100", "--buffer-steps", "50",
+              "--out", str(tmp_path)]
+    assert runner.invoke(app, ["composite", "--composite-targets", "2", *shared]).exit_code == 0
+    assert runner.invoke(app, ["custom", "--targets-file", str(targets), *shared]).exit_code == 0
+    (composite_splits, composite), (custom_splits, custom) = seen
+    assert composite_splits == ("composite",) and custom_splits == ("custom",)
+    for options in (composite, custom):
+        assert (options["seeds"], options["method_seeds"], options["rehearsal_steps"],
+                options["buffer_steps"]) == (3, 1, 100, 50)
+        assert options["targets"] is None and options["categories"] == experiment.ALL_CATEGORIES
+    assert len(composite["composite"]) == 2 and "composite" not in custom
+    assert len(custom["custom"]) == 2 and custom["custom"][0] == "leaks-1"
+
+
+def test_composite_and_custom_refuse_the_catalogue_options(tmp_path):
+    for command in (["composite"], ["custom", "--targets-file", str(tmp_path / "t.json")]):
+        result = runner.invoke(app, [*command, "--categories", "leaks", "--out", str(tmp_path)])
+        assert result.exit_code == 2 and "--categories" in result.output
+
+
+def test_custom_with_an_unreadable_targets_file_says_why(tmp_path):
+    bad = tmp_path / "targets.json"
+    bad.write_text('[{"kind": "leak", "tanks": [9]}]')
+    result = runner.invoke(app, ["custom", "--targets-file", str(bad), "--out", str(tmp_path / "out")])
+    assert result.exit_code == 2 and "error:" in result.output
+    assert not (tmp_path / "out").exists()
