@@ -1,16 +1,22 @@
 """``ftc demo``: the whole story on one machine, from a fresh clone (what ``make demo`` runs).
 
-1. Set up the data directory (``.ftc`` by default) and bring the embedded SQLite library to the schema
-   head (what ``ftc db upgrade`` does).
+1. Set up the data directory (``.ftc`` by default, ``FTC_DATA_DIR``) and bring the embedded SQLite
+   library to the schema head (what ``ftc db upgrade`` does).
 2. Train a small library when the library lacks it -- the nominal policy and a few catalogue faults, the
    leaks among them -- with ``ftc train`` (progress bars; policies already in the library are kept, so a
-   second run starts at once).
+   second run starts at once). Policies an earlier demo run consolidated for the scenario's diagnosed
+   fault are retired, so that every run ranks again instead of reusing an exact match.
 3. Start the controller (``ftc serve``, one uvicorn worker) on a free loopback port with a freshly
-   generated API key passed through the environment, and a fine-tuning budget small enough for a demo.
+   generated API key passed through the environment, with the twin pipeline (``FTC_ADAPTATION=twin``,
+   whatever the environment says), a demo-sized rehearsal and a demo-sized budget.
 4. Fly the plant on ``scenarios/demo-leak.yaml``: a nominal flight, an abrupt leak, its diagnosis; the
-   controller buffers, ranks its library, adapts (online fine-tuning) and consolidates the result.
-5. Print the story -- the candidates and their scores, the chosen policy, the reward before the fault,
-   right after it and after the adaptation -- write the telemetry and the figure, stop the controller.
+   controller buffers, identifies the fault (the twin), ranks its policies and the rules on the twin,
+   rehearses the best policy on the twin while the ranking's best controller flies, gates what flies,
+   flies it for the budget (watched by the live monitor) and consolidates the best PPO policy found.
+5. Print the story -- the identified fault beside the diagnosis, the twin's ranking, the rehearsal, the
+   gate's decision, the fault-to-swap time and the returns before the fault, right after it, after the
+   swap and after adaptation -- write the telemetry and the figure (one representative episode per
+   phase, :mod:`service.commands.demo_figure`), stop the controller.
 
 With ``--keep`` the controller is left running after the story, with its dashboard (``/ui``): the command
 prints the dashboard's URL and where the API key is (the key of ``<data dir>/api_key``, mode 0600, or
@@ -39,8 +45,14 @@ from service.commands.simulate import format_identification_line
 #: leak in tank 0, is left out so that the controller must rank), a pump and a valve fault.
 DEMO_LIBRARY_FAULTS = (0, 10, 11, 13, 5)
 DEMO_TRAIN_STEPS = 20_000
-DEMO_FINETUNE_STEPS = 15_000
+#: Steps of the adaptation after the buffer: the interim controller's while the rehearsal runs, then what
+#: the gate chose (a rule flies them unchanged; a PPO policy is fine-tuned live).
+DEMO_FINETUNE_STEPS = 5_000
 DEMO_BUFFER_STEPS = 500
+#: The rehearsal on the twin, demo-sized: at most this many PPO steps and wall seconds (after the MPC
+#: imitation; the wall bound counts it and is what stops it on a loaded 2-core machine).
+DEMO_REHEARSAL_STEPS = 5_000
+DEMO_REHEARSAL_WALL_S = 30.0
 DEFAULT_SCENARIO = Path("scenarios/demo-leak.yaml")
 DEMO_PLANT_ID = "demo-plant"
 
@@ -143,6 +155,24 @@ def _start_on_nominal(database_url: str, plant_id: str) -> None:
             store.set_active_policy(plant_id, nominal.id)
 
 
+def _retire_earlier_results(database_url: str, scenario: Any) -> list[int]:
+    """Retire the active policies an earlier run consolidated for the scenario's diagnosed faults (those
+    with a parent: adapted, not trained), so that the controller ranks on the twin again rather than
+    reusing an exact match; returns their ids. Trained library policies are never retired."""
+    from library_store.store import LibraryStore
+
+    diagnosed = (event.diagnosed_fault() for event in scenario.events)
+    keys = {fault.key for fault in diagnosed if fault is not None}
+    retired: list[int] = []
+    with LibraryStore.open(database_url) as store:
+        for key in sorted(keys):
+            for record in store.list_policies(fault_key=key, status="active"):
+                if record.parent_id is not None:
+                    store.retire_policy(record.id)
+                    retired.append(record.id)
+    return retired
+
+
 def _describe_events(scenario: Any) -> str:
     parts = []
     for event in scenario.events:
@@ -169,9 +199,21 @@ def register(app: typer.Typer) -> None:
     def demo(
         scenario_file: Path = typer.Option(DEFAULT_SCENARIO, "--scenario", help="Scenario to fly."),
         train_steps: int = typer.Option(DEMO_TRAIN_STEPS, min=1000, help="PPO steps per library policy."),
-        finetune_steps: int = typer.Option(DEMO_FINETUNE_STEPS, min=0, help="Online fine-tuning budget."),
+        finetune_steps: int = typer.Option(
+            DEMO_FINETUNE_STEPS, min=0,
+            help="Adaptation budget after the buffer (FTC_FINETUNE_STEPS): the interim controller's steps "
+            "while the rehearsal runs, then the gated controller's (fine-tuned live when it is a policy).",
+        ),
         buffer_steps: int = typer.Option(
             DEMO_BUFFER_STEPS, min=1, help="Transitions buffered after the fault."
+        ),
+        rehearsal_steps: int = typer.Option(
+            DEMO_REHEARSAL_STEPS, min=0,
+            help="Most PPO steps of the rehearsal on the twin (FTC_REHEARSAL_STEPS; 0: no rehearsal).",
+        ),
+        rehearsal_wall_s: float = typer.Option(
+            DEMO_REHEARSAL_WALL_S, min=1.0, max=3600.0,
+            help="Most wall seconds of the rehearsal on the twin (FTC_REHEARSAL_WALL_S).",
         ),
         workers: int = typer.Option(2, min=1, help="Training processes."),
         out_dir: Path = typer.Option(
@@ -183,11 +225,12 @@ def register(app: typer.Typer) -> None:
         ),
         port: int = typer.Option(0, min=0, max=65535, help="The controller's port (0: a free one)."),
     ) -> None:
-        """Train a small library (once), start the controller, fly a leak scenario and tell the story."""
+        """Train a small library (once), start the controller with the twin pipeline, fly a leak scenario
+        and tell the story (the data directory is FTC_DATA_DIR, .ftc by default)."""
         from service.settings import Settings
-        from simulator.runner import RunnerConfig, phase_summary, run_plants
+        from simulator.runner import RunnerConfig, run_plants
         from simulator.scenario import ScenarioError, load_scenario
-        from simulator.telemetry import TelemetryWriter, plot_run
+        from simulator.telemetry import TelemetryWriter
 
         started = time.monotonic()
         settings = Settings()
@@ -231,11 +274,17 @@ def register(app: typer.Typer) -> None:
                 raise typer.Exit(code=1)
         else:
             typer.echo("[2/5] demo library already trained (delete the data directory to train again)")
+        retired = _retire_earlier_results(database_url, scenario)
+        if retired:
+            typer.echo(
+                f"      retired polic{'y' if len(retired) == 1 else 'ies'} {', '.join(map(str, retired))}, "
+                "consolidated for the demo's fault by an earlier run, so that the controller ranks again"
+            )
 
         _start_on_nominal(database_url, DEMO_PLANT_ID)
 
-        # 3. the controller, with a generated key and a demo-sized fine-tuning budget; a controller that
-        # stays up (--keep) uses the data directory's key, so that the operator can find it
+        # 3. the controller, with a generated key, the twin pipeline and demo-sized rehearsal and budget;
+        # a controller that stays up (--keep) uses the data directory's key, so that the operator can find it
         key_place = ""
         if keep:
             from service.api.auth import ApiKeyFileError, key_file_path, resolve_api_key
@@ -253,12 +302,19 @@ def register(app: typer.Typer) -> None:
             "FTC_API_KEY": api_key,
             "FTC_DATA_DIR": str(data_dir),
             "FTC_DATABASE_URL": database_url,
+            "FTC_ADAPTATION": "twin",
             "FTC_FINETUNE_STEPS": str(finetune_steps),
             "FTC_BUFFER_STEPS": str(buffer_steps),
+            "FTC_REHEARSAL_STEPS": str(rehearsal_steps),
+            "FTC_REHEARSAL_WALL_S": str(rehearsal_wall_s),
             "FTC_LOG_LEVEL": "WARNING",
         }
         port = port or _free_port()
-        typer.echo(f"[3/5] starting the controller on 127.0.0.1:{port} (log: {out_dir / 'controller.log'})")
+        typer.echo(
+            f"[3/5] starting the controller on 127.0.0.1:{port}: FTC_ADAPTATION=twin, rehearsal "
+            f"{rehearsal_steps} PPO steps / {rehearsal_wall_s:g} s, budget {finetune_steps} steps "
+            f"(log: {out_dir / 'controller.log'})"
+        )
         with ExitStack() as running:
             controller = running.enter_context(controller_process(port, env, out_dir / "controller.log"))
             url = controller.url
@@ -273,14 +329,18 @@ def register(app: typer.Typer) -> None:
                 )
             progress.close()
             adaptation = _adaptation(url, api_key, result.adaptation_ids)
+            marks = _marks(url, api_key, DEMO_PLANT_ID)
             kept = running.pop_all() if keep else ExitStack()  # --keep: the controller outlives the block
 
         # 5. the story
-        figure = plot_run(result.records, out_dir / f"{scenario.name}.png", title=scenario.name)
+        swap = find_swap(result, adaptation, marks, progress.wall)
+        phases = story_phases(result, swap)
+        figure = _figure(result, adaptation, phases, swap, out_dir / f"{scenario.name}.png", scenario.name)
         typer.echo("[5/5] the story")
-        _tell(result, adaptation, phase_summary(result))
+        for line in story_lines(result, adaptation, swap, phases):
+            typer.echo(line)
         typer.echo(f"telemetry: {telemetry_path}")
-        typer.echo(f"figure:    {figure}")
+        typer.echo(f"figure:    {figure} (one representative episode per phase)")
         typer.echo(f"demo finished in {time.monotonic() - started:.0f} s")
         with kept:
             if keep:
@@ -300,19 +360,23 @@ def _keep_serving(controller: RunningController, key_place: str) -> None:
 
 
 class _Progress:
-    """A tqdm bar over plant steps that shows the controller's mode."""
+    """A tqdm bar over plant steps that shows the controller's mode; it also keeps each step's wall time
+    (``time.time()`` when the step was done, by run step), for the fault-to-swap time in seconds."""
 
     def __init__(self) -> None:
         from tqdm import tqdm
 
         self.bar = tqdm(unit="step", desc="flight", dynamic_ncols=True)
         self.mode = ""
+        self.wall: dict[int, float] = {}
 
     def update(self, record: Any) -> None:
+        self.wall[record.step] = time.time()
         self.bar.update(1)
         if record.mode != self.mode:
             self.mode = record.mode
-            self.bar.set_postfix_str(f"mode={record.mode} policy={record.policy_id}")
+            flying = f"policy={record.policy_id}" if record.policy_id is not None else "a rule flies"
+            self.bar.set_postfix_str(f"mode={record.mode} {flying}")
 
     def close(self) -> None:
         self.bar.close()
@@ -330,6 +394,156 @@ def _adaptation(url: str, api_key: str, adaptation_ids: list[int]) -> dict[str, 
         client.close()
 
 
+def _marks(url: str, api_key: str, plant_id: str) -> list[dict[str, Any]]:
+    """The plant's telemetry marks (``GET /v1/plants/{id}/history``: diagnosis, mode changes, the interim
+    controller, the gate, a rollback), each with the controller's wall time; [] when it cannot say."""
+    from simulator.runner import ControllerClient, RunnerError
+
+    client = ControllerClient(url, api_key, timeout_s=10.0)
+    try:
+        history = client.request("GET", f"/v1/plants/{plant_id}/history", "history", params={"limit": 1})
+        return list(history.get("marks") or [])
+    except RunnerError:
+        return []
+    finally:
+        client.close()
+
+
+# ------------------------------------------------------------------------------------------ the story
+@dataclass(frozen=True)
+class Swap:
+    """When what the gate chose started flying, and what led up to it (run steps; None: did not happen).
+
+    ``interim_step``: the first step flown by the ranking's best controller while the rehearsal ran;
+    ``gate_step``: the first step after the gate's decision (the plant's mode becomes ``adapting``);
+    ``swap_step``: the first step flown by what the gate chose (the interim's, when the gate kept it);
+    ``seconds``: wall seconds from the fault's step to ``swap_step`` (the demo's own clock);
+    ``stages``: the way there, as (what, first run step, its wall time or None), from the fault on.
+    """
+
+    fault_step: int | None
+    diagnosis_step: int | None
+    interim_step: int | None
+    interim: str | None
+    gate_step: int | None
+    swap_step: int | None
+    chosen: str | None
+    seconds: float | None
+    stages: tuple[tuple[str, int, float | None], ...] = ()
+
+    @property
+    def steps(self) -> int | None:
+        """Steps from the fault to the swap (one step is one simulated second)."""
+        if self.fault_step is None or self.swap_step is None:
+            return None
+        return self.swap_step - self.fault_step
+
+
+def _progress(adaptation: dict[str, Any] | None) -> dict[str, Any]:
+    return (adaptation or {}).get("progress") or {}
+
+
+def find_swap(
+    result: Any, adaptation: dict[str, Any] | None, marks: list[dict[str, Any]], wall: dict[int, float]
+) -> Swap:
+    """Locate the swap in the run's records.
+
+    The gate's decision is the first step in mode ``adapting`` after the fault. The interim controller
+    (flown while rehearsing) starts at the controller's ``interim`` mark: a rule shows in the records
+    (``policy_id`` empty in mode ``ranking``); a policy is found by the mark's wall time against the
+    demo's step clock. When the gate kept the interim controller, that is where its choice began flying.
+    """
+    records = result.records
+    fault = result.fault_steps[0] if result.fault_steps else None
+    diagnosis = result.diagnosis_steps[0] if result.diagnosis_steps else None
+    gate = _progress(adaptation).get("gate") or {}
+    interim_gate = gate.get("interim") or (gate if gate.get("stage") != "after rehearsal" else {})
+    interim_name = interim_gate.get("choice")
+    chosen = gate.get("choice")
+    after = [r for r in records if fault is not None and r.step >= fault]
+    gate_step = next((r.step for r in after if r.mode == "adapting"), None)
+    interim_step = None
+    interim_marks = [m for m in marks if m.get("kind") == "interim"]
+    if interim_marks:
+        interim_name = interim_marks[-1].get("label") or interim_name
+        if (interim_marks[-1].get("detail") or {}).get("kind") == "rule":
+            interim_step = next((r.step for r in after if r.mode == "ranking" and r.policy_id is None), None)
+        else:
+            at = float(interim_marks[-1].get("time") or 0.0)
+            interim_step = next((r.step for r in after if wall.get(r.step, 0.0) > at), None)
+        if gate_step is not None and interim_step is not None and interim_step > gate_step:
+            interim_step = None
+    else:
+        interim_name = None  # no rehearsal: no interim controller
+    swap_step = gate_step
+    if interim_step is not None and chosen is not None and chosen == interim_name:
+        swap_step = interim_step
+    seconds = None
+    if fault is not None and swap_step is not None and fault in wall and swap_step in wall:
+        seconds = wall[swap_step] - wall[fault]
+    stages: list[tuple[str, int]] = []
+    if fault is not None:
+        stages.append(("fault", fault))
+        if diagnosis is not None:
+            stages.append(("diagnosis", diagnosis))
+        for mode in ("buffering", "identifying", "ranking"):
+            first = next((r.step for r in after if r.mode == mode), None)
+            if first is not None and (gate_step is None or first < gate_step):
+                stages.append((mode, first))
+        if interim_step is not None:
+            stages.append((f"{interim_name} flies while rehearsing", interim_step))
+        if gate_step is not None:
+            stages.append(("the gate's choice flies" if swap_step == gate_step else "the gate decides",
+                           gate_step))
+    timed = tuple((what, step, wall.get(step)) for what, step in sorted(stages, key=lambda item: item[1]))
+    return Swap(fault, diagnosis, interim_step, interim_name, gate_step, swap_step, chosen, seconds, timed)
+
+
+@dataclass(frozen=True)
+class Phase:
+    """Whole episodes of one phase of the story."""
+
+    label: str
+    episodes: list[Any]
+    steps: int
+    mean_return: float | None
+    mean_reward: float | None
+
+
+STORY_PHASES = ("before the fault", "right after it (until the swap)", "after the swap",
+                "after adaptation")
+
+
+def story_phases(result: Any, swap: Swap) -> dict[str, Phase]:
+    """The run's whole episodes in four phases: before the fault; after it until the swap (the extant
+    policy buffering, then the interim controller when the gate did not keep it); from the swap until
+    the adaptation ended; after it. An episode that straddles a boundary belongs to neither side."""
+    fault, swap_step = swap.fault_step, swap.swap_step
+    done = result.adaptation_done_step
+    groups: dict[str, list[Any]] = {label: [] for label in STORY_PHASES}
+    for episode in result.episodes:
+        first, last = episode.first_step, episode.last_step
+        if fault is None or last < fault:
+            groups[STORY_PHASES[0]].append(episode)
+        elif swap_step is None or last < swap_step:
+            groups[STORY_PHASES[1]].append(episode)
+        elif first >= swap_step and (done is None or last < done):
+            groups[STORY_PHASES[2]].append(episode)
+        elif done is not None and first >= done:
+            groups[STORY_PHASES[3]].append(episode)
+    rewards = [record.reward for record in result.records]
+    phases = {}
+    for label, episodes in groups.items():
+        steps = sum(e.steps for e in episodes)
+        total = sum(sum(rewards[e.first_step : e.last_step + 1]) for e in episodes)
+        phases[label] = Phase(
+            label, episodes, steps,
+            sum(e.episode_return for e in episodes) / len(episodes) if episodes else None,
+            total / steps if steps else None,
+        )
+    return phases
+
+
 def _describe_fault(spec: Any) -> str:
     """A fault description in words (``leak 0.005 m^3/s in tank 0``), or the spec as given."""
     from simulator.faults import FaultSpecError, parse_fault
@@ -340,74 +554,256 @@ def _describe_fault(spec: Any) -> str:
         return str(spec)
 
 
-def _sortable(score: float | None) -> float:
-    return float("-inf") if score is None else float(score)
+def _num(value: Any, digits: int = 2) -> str:
+    return "n/a" if value is None else f"{float(value):.{digits}f}"
 
 
-def _score_text(score: float | None) -> str:
-    return "n/a" if score is None else f"{score:.4g}"
+def _interval(interval: Any) -> str:
+    if not interval or len(interval) != 2 or None in interval:
+        return ""
+    return f"[{float(interval[0]):.2f}, {float(interval[1]):.2f}]"
 
 
-def _tell(result: Any, adaptation: dict[str, Any] | None, phases: dict[str, Any]) -> None:
-    """Print what happened: the fault, the ranking, the choice, and the reward in each phase."""
-    if result.fault_steps:
-        diagnosis = result.diagnosis_steps[0] if result.diagnosis_steps else "-"
-        typer.echo(f"  fault injected at step {result.fault_steps[0]}, diagnosis sent at step {diagnosis}")
-    if adaptation is None:
-        typer.echo("  no adaptation happened")
+def _what(name: Any, kind: Any, policy_id: Any) -> str:
+    """``mpc (rule)``, ``nominal (policy 3)``."""
+    if kind == "rule":
+        return f"{name} (rule)"
+    return f"{name} (policy {policy_id})" if policy_id is not None else f"{name} (policy, not stored)"
+
+
+def ranking_lines(adaptation: dict[str, Any]) -> list[str]:
+    """The twin's ranking, best first: every policy and rule with its score and interval, and the gate's
+    whole-episode score of each beside it when the gate recorded one."""
+    scores = adaptation.get("scores") or []
+    if not scores:
+        return []
+    gate = _progress(adaptation).get("gate") or {}
+    scored = (gate.get("interim") or gate).get("candidates") or []
+    gate_scores = {c.get("name"): c for c in scored}
+    horizon = (gate.get("interim") or gate).get("horizon")
+    lines = [
+        f"  the twin's ranking (scorer {adaptation.get('scorer')}: the lower bound of the twin return from "
+        "the buffer's states over posterior samples), best first:"
+    ]
+    ranked = sorted(scores, key=lambda e: -(float("-inf") if e.get("score") is None else e["score"]))
+    for entry in ranked:
+        kind = entry.get("kind", "policy")
+        what = _what(entry.get("name"), kind, entry.get("policy_id"))
+        text = f"    {what:<26} score {_num(entry.get('score')):>8}"
+        text += f"  {_interval(entry.get('interval')):<18}"
+        by_gate = gate_scores.get(entry.get("name"))
+        if by_gate is not None and by_gate.get("gate_score") is not None:
+            text += f"  gate ({horizon} steps) {_num(by_gate['gate_score']):>7}"
+            text += f" {_interval(by_gate.get('gate_interval'))}"
+        lines.append(text.rstrip())
+    return lines
+
+
+def rehearsal_lines(adaptation: dict[str, Any]) -> list[str]:
+    """The rehearsal on the twin: its start, steps, wall time, twin return before/after, what stopped it."""
+    rehearsal = _progress(adaptation).get("rehearsal")
+    if not rehearsal:
+        return ["  rehearsal: none"]
+    status = rehearsal.get("status")
+    if status != "done":
+        reason = rehearsal.get("reason") or rehearsal.get("error") or ""
+        return [f"  rehearsal: {status}" + (f" ({reason})" if reason else "")]
+    imitation = rehearsal.get("imitation_steps") or 0
+    lines = [
+        f"  rehearsal on the twin: from {rehearsal.get('start')}, "
+        + (f"{imitation} steps imitating MPC, then " if imitation else "")
+        + f"{rehearsal.get('steps', 0)} PPO steps ({rehearsal.get('updates', 0)} updates) in "
+        f"{_num(rehearsal.get('wall_s'), 1)} s ({_num(rehearsal.get('process_wall_s'), 1)} s with the "
+        f"process's start), stopped by {rehearsal.get('stopped_by')}",
+        f"    twin return {_num(rehearsal.get('twin_return_before'))} before -> "
+        f"{_num(rehearsal.get('twin_return_after'))} after "
+        f"({'improved' if rehearsal.get('improved') else 'not improved: the start is kept'}); "
+        f"{rehearsal.get('interim_steps', '?')} live steps flew meanwhile",
+    ]
+    return lines
+
+
+def gate_lines(adaptation: dict[str, Any]) -> list[str]:
+    """The gate's decision: what flies and its score, the best policy and the best rule, the fallback;
+    when a rule flies, how far the best PPO policy is behind it on the twin."""
+    gate = _progress(adaptation).get("gate")
+    if not gate:
+        return []
+    stage = gate.get("stage") or "on the ranking"
+    horizon = gate.get("horizon")
+    chosen_score = (gate.get("scores") or {}).get(gate.get("choice"))
+    best_policy, best_rule, fallback = gate.get("best_policy"), gate.get("best_rule"), gate.get("fallback")
+    if chosen_score is None:
+        for entry in (best_policy, best_rule):
+            if entry and entry.get("name") == gate.get("choice"):
+                chosen_score = entry.get("score")
+    what = _what(gate.get("choice"), gate.get("kind"), gate.get("policy_id"))
+    lines = [
+        f"  gate ({stage}; pessimistic twin returns"
+        + (f" over {horizon} steps" if horizon else "")
+        + f", a policy preferred within {100 * float(gate.get('margin') or 0):.1f} %): {what} flies,"
+        f" score {_num(chosen_score)}",
+        "    best policy "
+        + (f"{best_policy.get('name')} {_num(best_policy.get('score'))}" if best_policy else "none")
+        + "; best rule "
+        + (f"{best_rule.get('name')} {_num(best_rule.get('score'))}" if best_rule else "none")
+        + "; fallback "
+        + (f"{fallback.get('name')} {_num(fallback.get('score'))}" if fallback else "none"),
+    ]
+    if gate.get("kind") == "rule":
+        rule_name = f"the rule {gate.get('choice')}"
+        if gate.get("choice") == "mpc":
+            rule_name = "MPC on the identified twin"
+        line = f"  the gate chose a rule: {rule_name} flies the plant, not a learned policy"
+        if best_policy and best_rule and best_policy.get("score") is not None and best_rule.get("score"):
+            behind = float(best_rule["score"]) - float(best_policy["score"])
+            share = 100 * behind / abs(float(best_rule["score"]))
+            line += (f"; the best PPO policy, {best_policy.get('name')}, is {behind:.2f} ({share:.1f} %)"
+                     " behind it on the twin")
+        lines.append(line)
+    return lines
+
+
+def swap_lines(swap: Swap) -> list[str]:
+    """The fault-to-swap time, in steps (simulated seconds) and wall seconds, and what led up to it."""
+    if swap.fault_step is None:
+        return []
+    lines = []
+    if swap.swap_step is None:
+        lines.append("  fault to swap: what the gate chose never flew in this run")
     else:
-        typer.echo(
+        wall = f", {swap.seconds:.1f} s wall" if swap.seconds is not None else ""
+        kept = " (the gate kept the interim controller)" if swap.swap_step != swap.gate_step else ""
+        lines.append(
+            f"  fault to swap: {swap.steps} steps ({swap.steps} s simulated{wall}) until {swap.chosen} "
+            f"flew, from step {swap.swap_step}{kept}"
+        )
+    parts = []
+    for index, (what, step, at) in enumerate(swap.stages):
+        if index == 0:
+            parts.append(f"{what} {step}")
+            continue
+        _, before, before_at = swap.stages[index - 1]
+        took = f"+{step - before}"
+        if at is not None and before_at is not None:
+            took += f", {at - before_at:.1f} s"
+        parts.append(f"({took}) {what} {step}")
+    if len(parts) > 1:
+        lines.append("    steps: " + " -> ".join(parts))
+        lines.append("    (the flight runs as fast as the controller answers: only the diagnosis delay and "
+                     "the buffer are fixed in steps; at 1 step/s the later stages would take about their "
+                     "wall seconds in steps)")
+    return lines
+
+
+def monitor_lines(adaptation: dict[str, Any]) -> list[str]:
+    """The live monitor's verdict (a controller flying unchanged is watched against the twin)."""
+    monitor = _progress(adaptation).get("monitor")
+    if not monitor:
+        return []
+    episodes = monitor.get("episodes") or []
+    worse = sum(1 for e in episodes if e.get("clearly_worse"))
+    rollback = monitor.get("rollback")
+    text = (
+        f"  live monitor: predicted return {_num(monitor.get('predicted_return'))}"
+        f" for {monitor.get('flying')}; {len(episodes)} episode(s) judged, {worse} clearly worse; "
+    )
+    if rollback:
+        text += f"rolled back from {rollback.get('from')} to {rollback.get('to')}"
+    else:
+        text += "no rollback"
+    return [text]
+
+
+def story_lines(
+    result: Any, adaptation: dict[str, Any] | None, swap: Swap, phases: dict[str, Phase]
+) -> list[str]:
+    """What happened, as the demo prints it."""
+    lines = []
+    if adaptation is None:
+        lines.append("  no adaptation happened")
+    else:
+        lines.append(
             f"  adaptation {adaptation['id']}: {adaptation['status']}, scorer {adaptation.get('scorer')}"
         )
-        diagnosis = (adaptation.get("progress") or {}).get("diagnosis")
-        if diagnosis is not None:
-            typer.echo(f"  diagnosis: {_describe_fault(diagnosis)}")
+        diagnosis = _progress(adaptation).get("diagnosis")
         identified = format_identification_line(adaptation.get("identification"))
-        if identified is not None:
-            typer.echo(f"  from the buffer: {identified}")
-        scores = adaptation.get("scores") or []
+        lines.append(f"  diagnosis: {_describe_fault(diagnosis) if diagnosis is not None else 'none'}")
+        lines.append(f"  identified from the buffer: {identified or 'nothing (no identification)'}")
         if adaptation.get("scorer") == "exact-match":
-            typer.echo(
-                "  the library already holds a policy for exactly this fault (consolidated by an earlier"
-                " run): it flew at once and was fine-tuned, its first transitions identified, no ranking"
-            )
-        if scores:
-            typer.echo("  candidates, best first:")
-            ranked = sorted(scores, key=lambda entry: -_sortable(entry.get("score")))
-            for entry in ranked:
-                chosen = "  <- chosen" if entry.get("policy_id") == adaptation.get("chosen_policy_id") else ""
-                typer.echo(
-                    f"    policy {entry.get('policy_id')!s:>4}  {entry.get('name', '')!s:<24}"
-                    f" score {_score_text(entry.get('score'))}{chosen}"
-                )
-        progress = adaptation.get("progress") or {}
-        typer.echo(
-            f"  chosen policy {adaptation.get('chosen_policy_id')}, fine-tuned for "
-            f"{progress.get('steps', '?')} steps ({progress.get('updates', '?')} PPO updates), "
-            f"consolidated as policy {adaptation.get('resulting_policy_id')}"
+            lines.append("  the library already holds a policy for exactly this fault: it flew at once and "
+                         "was fine-tuned, its first transitions identified, no ranking")
+        lines += ranking_lines(adaptation)
+        lines += rehearsal_lines(adaptation)
+        lines += gate_lines(adaptation)
+        lines += swap_lines(swap)
+        lines += monitor_lines(adaptation)
+        progress = _progress(adaptation)
+        resulting = adaptation.get("resulting_policy_id")
+        flown = swap.chosen or f"policy {adaptation.get('chosen_policy_id')}"
+        text = (f"  adaptation: {progress.get('steps', '?')} steps under {flown} and before it "
+                f"({progress.get('updates', 0)} PPO updates on the live plant); ")
+        if resulting is not None:
+            text += f"consolidated as policy {resulting}, the plant's active policy"
+            gate = progress.get("gate") or {}
+            if gate.get("kind") == "rule":
+                text += f" ({gate.get('choice')} goes on flying until the next fault)"
+        else:
+            text += "no new policy"
+        lines.append(text)
+    lines.append("  returns over whole episodes:            episodes  mean return  mean reward/step")
+    for label, phase in phases.items():
+        lines.append(
+            f"    {label:<36} {len(phase.episodes):>8}  {_format_reward(phase.mean_return):>11}"
+            f"  {_format_reward(phase.mean_reward):>16}"
         )
-    typer.echo("  reward, over whole episodes:            episodes  mean return  mean reward/step")
-    labels = {
-        "before fault": "before the fault",
-        "right after fault": "right after it (until adapted)",
-        "after adaptation": "after the adaptation",
-    }
-    for phase, label in labels.items():
-        part = phases[phase]
-        typer.echo(
-            f"    {label:<36} {part.episodes:>8}  {_format_reward(part.mean_return):>11}"
-            f"  {_format_reward(part.mean_reward):>16}"
-        )
-    typer.echo(
+    lines.append(
         f"  {result.steps} steps, {len(result.episodes)} episodes, {result.fallback_steps} on the fallback;"
         f" policies in control: {_policies_in_control(result)}"
     )
+    return lines
 
 
 def _policies_in_control(result: Any) -> str:
-    """The sequence of policy ids that answered, in order (e.g. ``1 -> 7``)."""
+    """What answered, in order (e.g. ``3 -> rule -> 7``; ``rule`` where the reply named no policy)."""
     sequence: list[str] = []
     for record in result.records:
-        if record.policy_id is not None and (not sequence or sequence[-1] != str(record.policy_id)):
-            sequence.append(str(record.policy_id))
+        if record.fallback:
+            continue
+        name = str(record.policy_id) if record.policy_id is not None else "rule"
+        if not sequence or sequence[-1] != name:
+            sequence.append(name)
     return " -> ".join(sequence) or "-"
+
+
+def _figure(
+    result: Any, adaptation: dict[str, Any] | None, phases: dict[str, Phase], swap: Swap, path: Path,
+    title: str,
+) -> Path:
+    """One representative episode per phase (:mod:`service.commands.demo_figure`)."""
+    from service.commands.demo_figure import PhasePanel, plot_phases, representative
+
+    rule = swap.chosen if (_progress(adaptation).get("gate") or {}).get("kind") == "rule" else None
+    panels = []
+    for label, phase in phases.items():
+        episode = representative(phase.episodes)
+        flown = _flown_by(result.records, episode, rule) if episode is not None else ""
+        panels.append(PhasePanel(label, episode, len(phase.episodes), flown))
+    marks = {"fault injected": swap.fault_step, "diagnosis sent": swap.diagnosis_step, "swap": swap.swap_step}
+    return plot_phases(result.records, panels, path, title=title, marks=marks)
+
+
+def _flown_by(records: Any, episode: Any, rule: str | None) -> str:
+    """What flew an episode, in order: ``policy 3 (ranking)``, ``mpc (adapting)`` (a step without a
+    policy id was flown by ``rule``, the gate's rule)."""
+    seen: list[str] = []
+    for record in records[episode.first_step : episode.last_step + 1]:
+        if record.fallback:
+            what = "fallback"
+        elif record.policy_id is not None:
+            what = f"policy {record.policy_id} ({record.mode})"
+        else:
+            what = f"{rule or 'a rule'} ({record.mode})"
+        if not seen or seen[-1] != what:
+            seen.append(what)
+    return ", then ".join(seen[:3]) + (", ..." if len(seen) > 3 else "")
