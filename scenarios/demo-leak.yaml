@@ -1,8 +1,10 @@
 # The demonstration `make demo` plays: a nominal flight (episode 0), then an abrupt leak in the outermost
-# left tank from the first step of episode 1, diagnosed 5 s later; the controller buffers, ranks its
-# library, adapts (online fine-tuning) and consolidates the result; the run ends three whole episodes after
-# the controller is back to nominal with the fine-tuned policy. Whole episodes before the fault, under it
-# and after the adaptation are what the printed story compares.
+# left tank from the first step of episode 1, diagnosed 5 s later. The demo's controller runs the twin
+# pipeline: it buffers, identifies the fault, ranks its library and the rules (all valves closed, MPC) on
+# the identified twin, rehearses the best policy on the twin while the ranking's best controller flies,
+# gates what flies for the rest of the budget and consolidates the best PPO policy found; the run ends
+# three whole episodes after the adaptation. Whole episodes before the fault, after it until the swap,
+# after the swap and after the adaptation are what the printed story compares.
 name: demo-leak
 seed: 7
 after_adaptation:
