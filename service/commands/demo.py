@@ -52,7 +52,7 @@ DEMO_BUFFER_STEPS = 500
 #: The rehearsal on the twin, demo-sized: at most this many PPO steps and wall seconds (after the MPC
 #: imitation; the wall bound counts it and is what stops it on a loaded 2-core machine).
 DEMO_REHEARSAL_STEPS = 5_000
-DEMO_REHEARSAL_WALL_S = 30.0
+DEMO_REHEARSAL_WALL_S = 20.0
 DEFAULT_SCENARIO = Path("scenarios/demo-leak.yaml")
 DEMO_PLANT_ID = "demo-plant"
 
@@ -367,14 +367,15 @@ class _Progress:
         from tqdm import tqdm
 
         self.bar = tqdm(unit="step", desc="flight", dynamic_ncols=True)
-        self.mode = ""
+        self.mode: tuple[str, int | None] | None = None
         self.wall: dict[int, float] = {}
 
     def update(self, record: Any) -> None:
         self.wall[record.step] = time.time()
         self.bar.update(1)
-        if record.mode != self.mode:
-            self.mode = record.mode
+        shown = (record.mode, record.policy_id)
+        if shown != self.mode:
+            self.mode = shown
             flying = f"policy={record.policy_id}" if record.policy_id is not None else "a rule flies"
             self.bar.set_postfix_str(f"mode={record.mode} {flying}")
 

@@ -49,7 +49,7 @@ def test_demo_keep_leaves_the_dashboard_running_until_ctrl_c(tmp_path: Path) -> 
     env.update(FTC_DATA_DIR=str(data_dir), OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
     command = [
         sys.executable, "-m", "service.cli", "demo", "--keep", "--finetune-steps", "500",
-        "--buffer-steps", "50", "--out-dir", str(tmp_path / "out"),
+        "--buffer-steps", "50", "--rehearsal-steps", "0", "--out-dir", str(tmp_path / "out"),
     ]
     demo = subprocess.Popen(
         command, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
@@ -66,7 +66,9 @@ def test_demo_keep_leaves_the_dashboard_running_until_ctrl_c(tmp_path: Path) -> 
             if "Ctrl-C stops the controller" in line:
                 break
         output = "".join(lines)
-        assert "candidates, best first" in output, output
+        assert "the twin's ranking" in output and "mpc (rule)" in output, output
+        assert "rehearsal: skipped (FTC_REHEARSAL_STEPS is 0)" in output, output
+        assert re.search(r"gate \(on the ranking;.*\): .+ flies, score", output), output
         url = re.search(r"dashboard (http://127\.0\.0\.1:\d+)/ui", output).group(1)
         key_file = data_dir / "api_key"
         assert f"API key: the file {key_file.resolve()}" in output

@@ -1,5 +1,6 @@
-"""``ftc demo`` end to end, with the library already in place (so no training): the story is told, the
-telemetry and figure are written, the controller is stopped, and the command exits 0."""
+"""``ftc demo`` end to end, with the library already in place (so no training): the twin pipeline's story
+is told (identified fault, ranking of policies and rules, rehearsal, gate, fault-to-swap time, four
+phases), the telemetry and figure are written, the controller is stopped, and the command exits 0."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from service.commands.demo import DEMO_LIBRARY_FAULTS
+from service.commands.demo import DEMO_LIBRARY_FAULTS, STORY_PHASES
 from simulator.faults import CATALOGUE
 from simulator.telemetry import read_telemetry
 
@@ -37,12 +38,13 @@ def seed_demo_library(database_url: str) -> None:
 
 
 @pytest.mark.slow
-def test_demo_tells_the_story_and_stops_the_controller(tmp_path: Path) -> None:
+def test_demo_tells_the_twin_story_and_stops_the_controller(tmp_path: Path) -> None:
     data_dir = tmp_path / "ftc"
     data_dir.mkdir()
     seed_demo_library(f"sqlite:///{(data_dir / 'library.db').resolve()}")
     env = {k: v for k, v in os.environ.items() if not k.startswith("FTC_")}
-    env.update(FTC_DATA_DIR=str(data_dir), OMP_NUM_THREADS="1")
+    # the environment asks for the paper's method: the demo flies the twin pipeline whatever it says
+    env.update(FTC_DATA_DIR=str(data_dir), OMP_NUM_THREADS="1", FTC_ADAPTATION="paper")
     out_dir = tmp_path / "out"
     result = subprocess.run(
         [
@@ -51,9 +53,13 @@ def test_demo_tells_the_story_and_stops_the_controller(tmp_path: Path) -> None:
             "service.cli",
             "demo",
             "--finetune-steps",
-            "500",
+            "2000",
             "--buffer-steps",
-            "50",
+            "100",
+            "--rehearsal-steps",
+            "500",
+            "--rehearsal-wall-s",
+            "5",
             "--out-dir",
             str(out_dir),
         ],
@@ -66,13 +72,35 @@ def test_demo_tells_the_story_and_stops_the_controller(tmp_path: Path) -> None:
     output = result.stdout + result.stderr
     assert result.returncode == 0, output
     assert "demo library already trained" in output
-    assert "candidates, best first" in output and "<- chosen" in output
-    assert re.search(r"consolidated as policy \d+", output)
-    for phase in ("before the fault", "right after it", "after the adaptation"):
-        assert phase in output
+    assert "FTC_ADAPTATION=twin, rehearsal 500 PPO steps / 5 s, budget 2000 steps" in output
+    assert re.search(r"adaptation \d+: completed, scorer twin", output), output
+    # the identified fault beside the diagnosis
+    assert "diagnosis: leak 0.005 m^3/s in tank 0" in output
+    assert re.search(r"identified from the buffer: identified .+ \(", output), output
+    # the twin's ranking holds the policies and the rules, each with its score and interval
+    assert "the twin's ranking" in output
+    for name in ("mpc (rule)", "closed (rule)", "nominal (policy "):
+        assert re.search(re.escape(name) + r".*score +-?\d+\.\d+ +\[-?\d", output), (name, output)
+    # the rehearsal, done or with the reason it was not
+    assert re.search(r"rehearsal on the twin: from \S+, .* stopped by (steps|wall)"
+                     r"|rehearsal: (skipped|timed out|failed)", output), output
+    # the gate's decision, and a rule said plainly
+    gate = re.search(r"gate \((after rehearsal|on the ranking);.*\): (.+) flies, score -?\d", output)
+    assert gate is not None, output
+    assert re.search(r"best policy .+ -?\d+\.\d+; best rule .+; fallback ", output), output
+    if gate.group(2).endswith("(rule)"):
+        assert "the gate chose a rule:" in output and "behind it on the twin" in output
+    else:
+        assert "the gate chose a rule" not in output
+    swap = re.search(r"fault to swap: (\d+) steps \((\d+) s simulated, [\d.]+ s wall\)", output)
+    assert swap is not None and int(swap.group(1)) >= 100 + 5, output  # after the diagnosis and the buffer
+    assert STORY_PHASES == ("before the fault", "right after it (until the swap)", "after the swap",
+                            "after adaptation")
+    for phase in STORY_PHASES:
+        assert re.search(re.escape(phase) + r" +\d+ ", output), (phase, output)
 
     rows = read_telemetry(out_dir / "demo-leak.csv")
-    assert {"buffering", "adapting", "nominal"} <= {row["mode"] for row in rows}
+    assert {"buffering", "ranking"} <= {row["mode"] for row in rows}
     assert any(row["fault"] == "leaks-1" for row in rows)
     assert (out_dir / "demo-leak.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
