@@ -33,7 +33,13 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
+# one BLAS/OpenMP thread unless told otherwise (set before numpy loads): the time target is per
+# identification on one core
+_THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+for _variable in _THREAD_VARIABLES:
+    os.environ.setdefault(_variable, "1")
+
+import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -140,6 +146,7 @@ def run_noise(faults: list[Fault], sigma: float, args: argparse.Namespace, behav
         "wall_median": statistics.median(walls), "wall_p90": _pct(walls, 90),
         "cpu_median": statistics.median(cpus), "cpu_p90": _pct(cpus, 90), "cpu_max": max(cpus),
         "cpu_within_1s": float(np.mean(np.array(cpus) <= 1.0)),
+        "wall_within_1s": float(np.mean(np.array(walls) <= 1.0)),
         "failures": failures, "unexplained": unexplained,
         "ratio_max": float(np.nanmax(ratios)) if sigma > 0 else float("nan"),
         "cover_faulty": float(np.mean(cover_faulty)) if cover_faulty else float("nan"),
@@ -286,6 +293,8 @@ def main() -> None:
 
     load = os.getloadavg()
     print(f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}, {os.cpu_count()} cores (shared machine)")
+    threads = ", ".join(f"{v}={os.environ[v]}" for v in _THREAD_VARIABLES)
+    print(f"niceness {os.nice(0)}, {threads}")
     if not args.only_twin:
         rng = np.random.default_rng(args.seed)
         faults = [random_fault(rng) for _ in range(args.faults)] + list(CATALOGUE[1:])
@@ -321,7 +330,8 @@ def main() -> None:
                 f"explained {r['explained']:.3f} | "
                 f"out-of-family flagged: bias {oof.get('bias', float('nan')):.2f}, "
                 f"vmax 0.5 {oof.get('vmax', float('nan')):.2f} ({args.out_of_family} each) | "
-                f"wall median {r['wall_median']:.3f} s, p90 {r['wall_p90']:.3f} s | "
+                f"wall median {r['wall_median']:.3f} s, p90 {r['wall_p90']:.3f} s, "
+                f"share <= 1 s {r['wall_within_1s']:.3f} | "
                 f"CPU median {r['cpu_median']:.3f} s, p90 {r['cpu_p90']:.3f} s, max {r['cpu_max']:.3f} s, "
                 f"share <= 1 s {r['cpu_within_1s']:.3f}"
             )

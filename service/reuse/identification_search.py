@@ -8,7 +8,8 @@ a batched line search that crosses the multi-step prediction's small discontinui
 whose chi-square drops by ``significance`` (in units of the noise's chi-square) is added. Repeated until
 no addition is significant; present parameters whose removal is not significant are pruned. The start
 with the lower penalised cost (chi-square plus ``significance`` per component) wins; a winner that does
-not fit to the noise level gets one more round of restarts, from itself less each of its components.
+not fit to the noise level gets one more round of restarts, from itself less each of its components and
+from the nominal plant with each of its components barred.
 """
 
 from __future__ import annotations
@@ -154,15 +155,21 @@ def _candidates(
 
 
 def greedy(
-    pred: Predictor, screen: Predictor, start: np.ndarray, settings: IdentificationSettings
+    pred: Predictor,
+    screen: Predictor,
+    start: np.ndarray,
+    settings: IdentificationSettings,
+    barred: tuple[int, ...] = (),
 ) -> tuple[np.ndarray, float]:
     """Forward selection with joint refinement, then pruning; returns (theta, chi2).
 
     Candidates are screened on ``screen`` (fewer windows); the best few are refined on ``pred`` and
-    the first whose refined chi2 drops by ``significance`` is kept.
+    the first whose refined chi2 drops by ``significance`` is kept. Parameters in ``barred`` are
+    treated as outside the family (never added, dropped from the start).
     """
     tau = settings.significance
-    free = settings.free
+    free = settings.free.copy()
+    free[list(barred)] = False
     theta = np.where(free, start, NOMINAL_THETA)  # a start's components outside the family are dropped
     active = [p for p in range(N_PARAMETERS) if theta[p] != NOMINAL_THETA[p]]
     quick = max(1, settings.refine_iterations // 3)
@@ -219,15 +226,26 @@ def search(
     present component (the first on a tie): (theta, chi2).
 
     When the winner does not fit to the noise level (chi-square above ``(1 + explain_margin)^2`` times
-    the observations: the data would be unexplained), the greedy search is run again from the winner
-    less each one of its components in turn, and the best penalised result is kept. This is a way out of
-    the search's local minimum where an early, wrong component (a tiny spurious stuck valve) blocks the
-    right fit: the forward search never removes what it added while it still helps, and pruning only
-    removes what no longer helps (issue 12: pump[1,4]@0.2937+pump[2]@0.2402+valve_stuck[5]@0.1168 kept a
-    valve_stuck[0] at 0.0003 at noise 0; from the winner less it the search finds the exact fault).
-    Barring the removed component from coming back was tried and lost that case. Fits at the noise level
-    (nearly every fault of the family) pay nothing for it; an unexplained fit pays one greedy search per
-    component.
+    the observations: the data would be unexplained), the greedy search restarts, for each of the
+    winner's components in turn: from the winner less that component (round 4) and, when no such
+    restart fits to the noise level either, from the nominal plant with that component barred (the
+    search may not add it; round 5). The best penalised result is kept. Both are ways out of the
+    search's local minima where an early, wrong component blocks the right fit (the forward search never
+    removes what it added while it still helps, and pruning only removes what no longer helps):
+
+    - less the component (issue 12, round 4): pump[1,4]@0.2937+pump[2]@0.2402+valve_stuck[5]@0.1168
+      kept a valve_stuck[0] at 0.0003 at noise 0; from the winner less it the search finds the exact
+      fault (barring it there lost that case).
+    - barred from nominal (round 5): the first pick can be a wrong tank that a near-equivalent structure
+      then compensates, which no start that keeps the rest of the winner undoes.
+      leak[3,5]@0.00672+pump[3,5]@0.1609+valve_stuck[3]@0.2971 fitted leak[4] first (pumps 3 and 4
+      swapped their shares of the demand to match: tank 3's and 4's drains are then the same until a
+      tank empties); barred from leak[4] the search finds the fault. Likewise
+      pump[1,2]@0.4267+pump[3,5]@0.4912+valve_stuck[0,5]@0.2782 with a valve_stuck[1] at 0.66 for the
+      outer tank 0's valve.
+
+    Fits at the noise level (nearly every fault of the family) pay nothing for it; an unexplained fit
+    pays one greedy search per component, and one more per component when those do not fit either.
     """
     best_theta, best_score, best_cost = NOMINAL_THETA.copy(), np.inf, np.inf
     for start in starts:
@@ -235,14 +253,23 @@ def search(
         score = _score(theta, cost, settings)
         if score < best_score:
             best_theta, best_score, best_cost = theta, score, cost
-    if best_cost <= (1.0 + settings.explain_margin) ** 2 * pred.observations:
-        return best_theta, best_cost
+    fits = (1.0 + settings.explain_margin) ** 2 * pred.observations
     winner = best_theta.copy()
-    for p in np.flatnonzero(winner != NOMINAL_THETA):
-        start = winner.copy()
-        start[p] = NOMINAL_THETA[p]
-        theta, cost = greedy(pred, screen, start, settings)
-        score = _score(theta, cost, settings)
-        if score < best_score:
-            best_theta, best_score, best_cost = theta, score, cost
+    components = np.flatnonzero(winner != NOMINAL_THETA)
+    # first from the winner less each component, then (if still not at the noise level) from the nominal
+    # plant with each component barred; within each round the best penalised result over all restarts
+    # (stopping at the first restart that fits kept a near-fit of the round-4 case, RMS 1.3e-6 m)
+    for barred_round in (False, True):
+        if best_cost <= fits:
+            break
+        for p in components:
+            if barred_round:
+                start, barred = NOMINAL_THETA.copy(), (int(p),)
+            else:
+                start, barred = winner.copy(), ()
+                start[p] = NOMINAL_THETA[p]
+            theta, cost = greedy(pred, screen, start, settings, barred=barred)
+            score = _score(theta, cost, settings)
+            if score < best_score:
+                best_theta, best_score, best_cost = theta, score, cost
     return best_theta, best_cost
