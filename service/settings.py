@@ -20,6 +20,11 @@ from service.vocabulary import AdaptationMethod
 BUFFER_STEPS = 500
 #: Online fine-tuning budget after a fault (the paper's 40,000 steps).
 FINETUNE_BUDGET = 40_000
+#: twin: the gate's horizon (a whole episode) and margin, as the experiments measured the gate
+#: (service.experiments.runs.ExperimentConfig's defaults; the same numbers, kept here so the settings stay
+#: light: no torch)
+GATE_HORIZON = 300
+GATE_MARGIN = 0.005
 
 
 class Settings(BaseSettings):
@@ -44,13 +49,18 @@ class Settings(BaseSettings):
     )
     scorer: str = "seed-return"
     adaptation: AdaptationMethod = Field(
-        default=AdaptationMethod.PAPER,
-        description="paper: rank with FTC_SCORER and fine-tune the pick; twin: rank policies and rules on "
-        "the identified twin, then gate what flies.",
+        default=AdaptationMethod.TWIN,
+        description="twin (the default): rank policies and rules on the identified twin, rehearse, gate what "
+        "flies, watch it live; paper: rank with FTC_SCORER and fine-tune the pick.",
     )
     gate_margin: float = Field(
-        default=0.02, ge=0.0, le=1.0, allow_inf_nan=False,
-        description="twin: a PPO policy flies unless a rule's twin score beats it by more than this share.",
+        default=GATE_MARGIN, ge=0.0, le=1.0, allow_inf_nan=False,
+        description="twin: a PPO policy flies unless a rule's gate score beats it by more than this share.",
+    )
+    gate_horizon: int = Field(
+        default=GATE_HORIZON, ge=1,
+        description="twin: steps of the twin roll-outs the gate scores every candidate over (the ranking's "
+        "are shorter).",
     )
     max_mpc_plants: int = Field(
         default=50, ge=0, description="twin: most plants that fly MPC at once (each MPC step costs 1-4 ms)."

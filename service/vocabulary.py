@@ -22,8 +22,10 @@ class AdaptationMethod(StrEnum):
 
     #: the paper's method: rank the library with ``FTC_SCORER``, fine-tune the pick online
     PAPER = "paper"
-    #: rank the library and the rules (all valves closed, MPC on the identified twin) on the twin, then
-    #: a gate chooses what flies (issue 13's first stages; rehearsal and the live monitor are to come)
+    #: the default (issue 13): rank the library and the rules (all valves closed, MPC on the identified
+    #: twin) on the twin, rehearse the best policy there, gate what flies on the twin's longer returns,
+    #: then fine-tune it live (or fly it) under the live monitor; when the twin does not explain the
+    #: buffer, rank with ``FTC_SCORER`` and gate live against the extant policy
     TWIN = "twin"
 
 

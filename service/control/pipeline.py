@@ -53,6 +53,7 @@ import numpy as np
 from service.reuse import identification as fault_identification
 from service.reuse.buffer import TransitionBuffer
 from service.reuse.scorers import Candidate, ScoreResult, get_scorer
+from service.settings import GATE_HORIZON, GATE_MARGIN
 from simulator.plant import PlantParams
 from simulator.protocol import AdaptationStatus
 
@@ -316,7 +317,7 @@ class GateStage:
     is left out when ``allow_mpc`` is False (the controller caps the plants that fly MPC at once).
     """
 
-    def __init__(self, margin: float = 0.02, allow_mpc: bool = True) -> None:
+    def __init__(self, margin: float = GATE_MARGIN, allow_mpc: bool = True) -> None:
         if margin < 0:
             raise ValueError(f"the gate's margin must be >= 0, got {margin}")
         self.margin = float(margin)
@@ -353,6 +354,70 @@ class GateStage:
             "mpc_allowed": self.allow_mpc,
         }
         return Gate(choice, record)
+
+
+#: The rules the twin ranks and gates beside the policies
+TWIN_RULES = ("closed", "mpc")
+
+
+class TwinGate:
+    """The gate as the experiments measured it: every candidate re-scored by the ``twin`` scorer over
+    ``horizon`` steps (the ranking's short horizon only orders the library), then :class:`GateStage`.
+
+    One instance serves every gate of one buffer and identification (the gate right after ranking and the
+    one after rehearsal): the rules' scores depend on those only, so they are computed once, at the first
+    gate, and reused (they are most of the cost: MPC plans every step). Heavy: call it off the control
+    thread (the controller's adaptation worker; inline in lockstep).
+
+    :param rules: the rule candidates (None: ``closed`` and ``mpc`` planning with the identified fault,
+        look-ahead ``mpc_horizon``)
+    """
+
+    def __init__(
+        self, buffer: TransitionBuffer, identification: Any, *, horizon: int = GATE_HORIZON,
+        margin: float = GATE_MARGIN, rules: Sequence[Candidate] | None = None, mpc_horizon: int = 10,
+    ) -> None:
+        if horizon < 1:
+            raise ValueError(f"the gate's horizon must be >= 1, got {horizon}")
+        if rules is None:
+            from service.reuse.twin_scorer import rule_candidates
+
+            rules = rule_candidates(identification, TWIN_RULES, mpc_horizon=mpc_horizon)
+        self.buffer, self.identification = buffer, identification
+        self.horizon, self.margin = int(horizon), float(margin)
+        self.scorer = get_scorer("twin", horizon=self.horizon)
+        self.rules = list(rules)
+        self._rule_scores: ScoreResult | None = None
+
+    def _score(self, candidates: Sequence[Candidate]) -> ScoreResult:
+        return self.scorer.score(list(candidates), self.buffer, identification=self.identification)
+
+    def score(self, candidates: Sequence[Candidate]) -> Ranking:
+        """``candidates`` (PPO policies) and the rules, with their gate scores, as a ranking whose pick is
+        the best-scored policy (the rules scored once per instance)."""
+        policies = [c for c in candidates if c.kind == "policy"]
+        if len(policies) != len(candidates):
+            raise ValueError("the gate's candidates are PPO policies; it adds the rules itself")
+        if self._rule_scores is None:
+            self._rule_scores = self._score(self.rules) if self.rules else ScoreResult(scores=[])
+        scored = self._score(policies) if policies else ScoreResult(scores=[])
+        pool = [*policies, *self.rules]
+        result = ScoreResult(scores=[*scored.scores, *self._rule_scores.scores],
+                             intervals=[*(scored.intervals or []), *(self._rule_scores.intervals or [])])
+        best = max(range(len(policies)), key=lambda i: result.scores[i]) if policies else 0
+        return Ranking(pool, result, pool[best], "twin")
+
+    def run(self, candidates: Sequence[Candidate], allow_mpc: bool = True) -> tuple[Gate, Ranking]:
+        """The gate's decision among ``candidates`` and the rules, and the scored pool it chose from.
+
+        The decision's record adds ``scores`` (each candidate's gate score by name) and ``horizon``."""
+        ranking = self.score(candidates)
+        gate = GateStage(self.margin, allow_mpc=allow_mpc).run(ranking)
+        assert ranking.result is not None
+        gate.record["scores"] = {c.name: float(score)
+                                 for c, score in zip(ranking.candidates, ranking.result.scores, strict=True)}
+        gate.record["horizon"] = self.horizon
+        return gate, ranking
 
 
 def fresh_optimizer(model: Any) -> None:

@@ -38,9 +38,11 @@ between consecutive ``seq`` values of one episode; the same ``seq`` again return
 one raises :class:`SeqOutOfOrderError`. After the step that ends an episode, one more step carries the final
 levels with ``terminated`` or ``truncated`` set; its answer is not applied.
 
-``FTC_ADAPTATION=twin`` adds, after ranking (the plant's mode stays ``ranking``; the adaptation's status
-says ``rehearsing``, then ``gating``): the best-ranked PPO policy is rehearsed on the twin in a rehearsal
-process (:mod:`service.control.rehearsal_worker`) while the ranking's best controller flies unchanged;
+``FTC_ADAPTATION=twin`` (the default; ``paper`` is the paper's path above) ranks on the twin and adds,
+after ranking (the plant's mode stays ``ranking``; the adaptation's status says ``rehearsing``, then
+``gating``): a gate (:class:`~service.control.pipeline.TwinGate`: every candidate re-scored on the twin
+over ``settings.gate_horizon`` steps, in the adaptation's worker) chooses what flies while the best-ranked
+PPO policy is rehearsed on the twin in a rehearsal process (:mod:`service.control.rehearsal_worker`);
 the gate then chooses among the rehearsed policy, the rules and the extant policy; what it chose is
 fine-tuned live, or (``settings.live_exploration`` off) flies unchanged, as a rule does, watched by the
 live monitor, which rolls back to the gate's fallback (docs/protocol.md has every case).
@@ -93,6 +95,7 @@ from service.control.pipeline import (
     Ranking,
     RankStage,
     StageInput,
+    TwinGate,
     seed_everything,
 )
 from service.control.rehearsal import RehearsalSettings
@@ -785,14 +788,19 @@ class PlantController:
             raise RuntimeError("no policy to adapt: the library is empty and the plant has no active policy")
         settings = self.hub.settings
         twin = settings.adaptation is AdaptationMethod.TWIN and self.hub.pick is None
-        stage = RankStage(adaptation.scorer or self._scorer_name(), pick=self.hub.pick,
-                          rules=TWIN_RULES if twin else ())
+        scorer = adaptation.scorer or self._scorer_name()
         identification = adaptation.identified.result if adaptation.identified is not None else None
+        if twin and identification is None:  # what the twin scorer would make of the buffer itself
+            identification = get_scorer(scorer).identification_for(buffer, diagnosis=adaptation.fault)
+        stage = RankStage(scorer, pick=self.hub.pick, rules=TWIN_RULES if twin else ())
         ranking = stage.run(StageInput(buffer, adaptation.fault, identification), candidates)
         best = ranking.chosen
-        gate = None
+        gate = twin_gate = None
         if twin:
-            gate = GateStage(settings.gate_margin, allow_mpc=self._mpc_allowed()).run(ranking)
+            twin_gate = TwinGate(buffer, identification, horizon=settings.gate_horizon,
+                                 margin=settings.gate_margin,
+                                 rules=[c for c in ranking.candidates if c.kind == "rule"])
+            gate, scored = self._gate(twin_gate, ranking.candidates, self._ranked_scores(ranking))
             best = gate.choice
         with self._lock:
             if not self._current(adaptation):
@@ -805,16 +813,18 @@ class PlantController:
             ranking.scorer, best.name, f"policy {best.policy_id}" if best.kind == "policy" else "a rule",
         )
         if gate is not None:
+            assert twin_gate is not None
             extant_candidate = candidates[0] if extant is not None else None
             skip = self._rehearsal_skipped(ranking, identification)
             if skip is None:
-                self._rehearse(adaptation, buffer, ranking, gate, identification, extant_candidate)
+                self._rehearse(adaptation, buffer, ranking, gate, identification, extant_candidate,
+                               twin_gate=twin_gate, scored=scored)
             else:
                 with self._lock:
                     if not self._current(adaptation):
                         return
                     adaptation.rehearsal = {"status": "skipped", "reason": skip}
-                self._gated(adaptation, ranking, gate, identification)
+                self._gated(adaptation, scored, gate, identification)
             return
         if best.policy_id is None:
             raise RuntimeError("the chosen (extant) policy is not in the library, so it cannot be fine-tuned")
@@ -825,6 +835,35 @@ class PlantController:
         return self.hub.mpc_plants() - (self.flying == "mpc") < self.hub.settings.max_mpc_plants
 
     # -------------------------------------------------------------------------- rehearsal and gate
+    @staticmethod
+    def _ranked_scores(ranking: Ranking) -> dict[int, float]:
+        """The ranking's score of each of its candidates, by the candidate's identity."""
+        assert ranking.result is not None
+        scores = ranking.result.scores
+        return {id(c): float(score) for c, score in zip(ranking.candidates, scores, strict=True)}
+
+    def _gate(
+        self, twin_gate: TwinGate, candidates: list[Candidate], ranked: dict[int, float],
+    ) -> tuple[Gate, Ranking]:
+        """The gate's decision among the PPO policies of ``candidates`` and the rules, every one scored by
+        the twin over ``FTC_GATE_HORIZON`` steps (in the adaptation's worker, never the control thread),
+        and the pool it chose from with those scores (the fallback is chosen on them too). The record lists
+        every candidate's gate score beside its ranking score (``ranked``, by candidate identity) and the
+        gate's wall time."""
+        started = time.perf_counter()
+        gate, scored = twin_gate.run([c for c in candidates if c.kind == "policy"],
+                                     allow_mpc=self._mpc_allowed())
+        gate.record["wall_s"] = round(time.perf_counter() - started, 6)
+        assert scored.result is not None
+        intervals = scored.result.intervals or [None] * len(scored.candidates)
+        gate.record["candidates"] = [
+            {"name": c.name, "kind": c.kind, "policy_id": c.policy_id, "score": ranked.get(id(c)),
+             "gate_score": float(score),
+             "gate_interval": None if interval is None else [float(v) for v in interval]}
+            for c, score, interval in zip(scored.candidates, scored.result.scores, intervals, strict=True)
+        ]
+        return gate, scored
+
     def _rehearsal_skipped(self, ranking: Ranking, identification: Any) -> str | None:
         """Why no rehearsal follows this ranking (None: one does)."""
         if self.hub.settings.rehearsal_steps <= 0:
@@ -862,11 +901,13 @@ class PlantController:
 
     def _rehearse(
         self, adaptation: Adaptation, buffer: TransitionBuffer, ranking: Ranking, gate: Gate,
-        identification: Any, extant: Candidate | None,
+        identification: Any, extant: Candidate | None, *, twin_gate: TwinGate, scored: Ranking,
     ) -> None:
         """REHEARSING: fine-tune the best-ranked PPO policy on the twin, off the serving thread and the
-        plant's lock (a process of its own; inline in lockstep), while the ranking's best controller flies;
-        then GATING among the rehearsed policy, the rules and the extant policy."""
+        plant's lock (a process of its own; inline in lockstep), while the first gate's choice flies;
+        then GATING among the rehearsed policy, the rules and the extant policy (``twin_gate``: scored
+        over the gate's horizon; ``scored``: the first gate's pool, what flies when no rehearsal
+        comes back)."""
         settings = self.hub.settings
         start = ranking.chosen
         interim = None if gate.choice.kind == "rule" else self._fixed_actor(gate.choice.policy_id, None)
@@ -886,7 +927,7 @@ class PlantController:
                 }
             logger.info("plant %s: adaptation %d skips its rehearsal (%s)", self.plant_id, adaptation.ref.id,
                         adaptation.rehearsal["reason"])
-            self._gated(adaptation, ranking, gate, identification)
+            self._gated(adaptation, scored, gate, identification)
             return
         job = RehearsalJob(
             start=self._start_archive(start), start_name=start.name, identification=identification,
@@ -920,32 +961,29 @@ class PlantController:
             adaptation.state = AdaptationStatus.GATING
         self._update_adaptation(adaptation, status=AdaptationStatus.GATING, progress=adaptation.progress())
         if outcome is None:
-            self._gated(adaptation, ranking, gate, identification)
+            self._gated(adaptation, scored, gate, identification)
             return
         from library_store import serialization
 
         model = serialization.load_ppo(outcome.archive)
         rehearsed = Candidate(start.policy_id, model, f"rehearsed {start.name}")
-        others = [(c, ranking.result.scores[i]) for i, c in enumerate(ranking.candidates)  # type: ignore[union-attr]
-                  if c.kind == "rule" or c is extant]
-        candidates = [rehearsed] + [c for c, _ in others]
-        scores = [outcome.score] + [float(score) for _, score in others]
-        final = Ranking(candidates, ScoreResult(scores), rehearsed, TWIN_SCORER)
-        decision = GateStage(settings.gate_margin, allow_mpc=self._mpc_allowed()).run(final)
-        decision.record.update(
-            stage="after rehearsal", interim=gate.record,
-            candidates=[{"name": c.name, "kind": c.kind, "policy_id": c.policy_id, "score": score}
-                        for c, score in zip(candidates, scores, strict=True)],
-        )
-        policy_scores = [score for c, score in zip(candidates, scores, strict=True) if c.kind == "policy"]
+        ranked = {**self._ranked_scores(ranking), id(rehearsed): float(outcome.score)}
+        pool = [rehearsed] + ([extant] if extant is not None else [])
+        decision, final = self._gate(twin_gate, pool, ranked)
+        decision.record.update(stage="after rehearsal", interim=gate.record)
+        assert final.result is not None
+        gate_scores = {id(c): float(s) for c, s in zip(final.candidates, final.result.scores, strict=True)}
+        rehearsed_score = gate_scores[id(rehearsed)]
+        best_policy = max(gate_scores[id(c)] for c in final.candidates if c.kind == "policy")
         with self._lock:
             if not self._current(adaptation):
                 return
             adaptation.gate = decision.record
-            if outcome.score >= max(policy_scores):  # the rehearsed policy is the best PPO policy found
+            if rehearsed_score >= best_policy:  # the rehearsed policy is the best PPO policy found
                 adaptation.best_ppo = {
                     "archive": outcome.archive, "model": model, "parent_id": start.policy_id,
                     "twin": {"score": outcome.score, "interval": list(outcome.interval),
+                             "gate_score": rehearsed_score, "gate_horizon": twin_gate.horizon,
                              "return_before": record.get("twin_return_before"),
                              "return_after": record.get("twin_return_after")},
                 }

@@ -133,39 +133,20 @@ def _policy_of(name: str, zips: Mapping[str, bytes]) -> Any:
 
 
 class _Gate:
-    """The gate over PPO candidates plus the rules, every candidate scored by the twin scorer over
-    ``config.gate_horizon`` steps. The rules' scores depend on the buffer and the identification only,
-    so they are computed once per buffer and reused by every gate of it (they are most of the cost)."""
+    """The controller's gate (:class:`~service.control.pipeline.TwinGate`: every candidate and the rules
+    re-scored by the twin scorer over ``config.gate_horizon`` steps, the rules once per buffer), as the
+    experiments call it."""
 
     def __init__(self, buffer: Any, identification: Any, config: ExperimentConfig) -> None:
-        from service.reuse.scorers import get_scorer
-        from service.reuse.twin_scorer import rule_candidates
+        from service.control.pipeline import TwinGate
 
-        self.buffer, self.identification, self.config = buffer, identification, config
-        self.scorer = get_scorer("twin", horizon=config.gate_horizon)
-        self.rules = rule_candidates(identification, TWIN_RULES, mpc_horizon=config.mpc_horizon)
-        self._rule_scores: Any = None
-
-    def _score(self, candidates: Sequence[Any]) -> Any:
-        return self.scorer.score(list(candidates), self.buffer, identification=self.identification)
+        self.gate = TwinGate(buffer, identification, horizon=config.gate_horizon, margin=config.gate_margin,
+                             mpc_horizon=config.mpc_horizon)
 
     def __call__(self, candidates: Sequence[Any]) -> tuple[Any, dict[str, Any]]:
         """The chosen candidate (a policy of ``candidates`` or a rule) and the gate's record."""
-        from service.control.pipeline import GateStage, Ranking
-        from service.reuse.scorers import ScoreResult
-
-        if self._rule_scores is None:
-            self._rule_scores = self._score(self.rules)
-        policies = self._score(candidates)
-        pool = [*candidates, *self.rules]
-        result = ScoreResult(scores=[*policies.scores, *self._rule_scores.scores],
-                             intervals=[*(policies.intervals or []), *(self._rule_scores.intervals or [])])
-        best = max(range(len(candidates)), key=lambda i: result.scores[i])
-        gate = GateStage(self.config.gate_margin).run(Ranking(pool, result, pool[best], "twin"))
-        record = dict(gate.record)
-        record["scores"] = {c.name: float(score) for c, score in zip(pool, result.scores, strict=True)}
-        record["horizon"] = self.config.gate_horizon
-        return gate.choice, record
+        gate, _ = self.gate.run(candidates)
+        return gate.choice, dict(gate.record)
 
 
 def _decide(methods: Sequence[str], buffer: Any, identification: Any, run: Run, config: ExperimentConfig,

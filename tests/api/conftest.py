@@ -14,8 +14,11 @@ import pytest
 
 from tests.api.server import LiveServer, nominal_artifact, seed_library
 
-#: Small limits so the tests can reach them; the fine-tuning budget keeps adaptations short.
+#: Small limits so the tests can reach them; the fine-tuning budget keeps adaptations short; the paper's
+#: adaptation (rank with FTC_SCORER, fine-tune the pick), which these protocol tests follow step by step
+#: (the default, ``twin``, is tested in tests/control).
 SERVER_ENV = {
+    "FTC_ADAPTATION": "paper",
     "FTC_MAX_BODY_BYTES": "4096",
     "FTC_BUFFER_STEPS": "16",
     "FTC_FINETUNE_STEPS": "256",

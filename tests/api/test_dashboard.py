@@ -41,7 +41,7 @@ def app_client(
     url, _nominal = seeded_database
     settings = Settings(
         data_dir=Path(tmp_path_factory.mktemp("dash")), database_url=url, api_key=KEY,
-        buffer_steps=16, finetune_steps=64, checkpoint_every=1, lockstep=True,
+        buffer_steps=16, finetune_steps=64, checkpoint_every=1, lockstep=True, adaptation="paper",
     )
     store = LibraryStore.open(url)
     hub = ControllerHub(store, settings)

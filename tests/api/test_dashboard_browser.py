@@ -79,7 +79,8 @@ def controller(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveServer]
         database_url=database_url,
         data_dir=root / "data",
         api_key=KEY,
-        env_overrides={"FTC_BUFFER_STEPS": "100", "FTC_FINETUNE_STEPS": "1500", "FTC_LOG_LEVEL": "WARNING"},
+        env_overrides={"FTC_BUFFER_STEPS": "100", "FTC_FINETUNE_STEPS": "1500", "FTC_LOG_LEVEL": "WARNING",
+                       "FTC_ADAPTATION": "paper"},
     )
     server.start()
     yield server

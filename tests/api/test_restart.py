@@ -23,6 +23,7 @@ from tests.api.test_protocol import assert_valid_reply, step_message
 
 DIAGNOSIS = {"kind": "leak", "tanks": [1], "magnitude": 0.02}
 RESTART_ENV = {
+    "FTC_ADAPTATION": "paper",  # resumes a live fine-tuning from its checkpoint
     "FTC_BUFFER_STEPS": "16",
     "FTC_FINETUNE_STEPS": "1000000",  # still adapting when killed
     "FTC_CHECKPOINT_EVERY": "1",

@@ -43,10 +43,11 @@ def library(store: LibraryStore) -> dict[str, int]:
 
 
 def controller_settings(data_dir: Path, **overrides: Any) -> Settings:
-    """The tests' settings: N = BUFFER, two rollouts of fine-tuning, a checkpoint every update, lockstep."""
+    """The tests' settings: N = BUFFER, two rollouts of fine-tuning, a checkpoint every update, lockstep,
+    the paper's adaptation (a test of the twin's, the default of ``ftc serve``, asks for it)."""
     values: dict[str, Any] = {
         "data_dir": data_dir, "buffer_steps": BUFFER, "finetune_steps": 2 * ROLLOUT,
-        "checkpoint_every": 1, "lockstep": True, "scorer": "seed-return",
+        "checkpoint_every": 1, "lockstep": True, "scorer": "seed-return", "adaptation": "paper",
     }
     values.update(overrides)
     return Settings(**values)

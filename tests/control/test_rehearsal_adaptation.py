@@ -26,11 +26,13 @@ SMALL = 1_000
 NO_PPO = 1
 #: a fault the twin knows nothing of, injected in the live plant after the gate: it does clearly worse
 SEVERE = "leak[0,1,2,3,4,5]@0.02"
+#: the gate's horizon in these tests (shorter than the default whole episode, so they stay fast)
+GATE_HORIZON = 100
 
 
 def _twin_hub(hub_factory, **overrides):
     values = {"adaptation": "twin", "finetune_steps": ROLLOUT, "rehearsal_steps": SMALL,
-              "rehearsal_imitation": False, "seed": 3}
+              "rehearsal_imitation": False, "seed": 3, "gate_horizon": GATE_HORIZON}
     values.update(overrides)
     return hub_factory(**values)
 
@@ -65,20 +67,28 @@ def test_lockstep_rehearses_in_the_triggering_step_then_the_gate_decides_and_the
     assert gate["stage"] == "after rehearsal" and gate["interim"]["choice"] == "mpc"
     scores = {c["name"]: c["score"] for c in gate["candidates"]}
     assert set(scores) == {"rehearsed nominal", "nominal", "closed", "mpc"}
-    assert scores["rehearsed nominal"] == rehearsal["score"]
+    assert scores["rehearsed nominal"] == rehearsal["score"]  # its ranking-horizon score, from the rehearsal
     ranked = {entry["name"]: entry["score"] for entry in record.scores}
     assert scores["mpc"] == ranked["mpc"] and scores["nominal"] == ranked["nominal"]  # one scale
-    assert gate["choice"] == "mpc" and gate["best_rule"]["score"] > gate["best_policy"]["score"]
+    # the gate decides on every candidate re-scored over its own horizon, the rules' scores reused from
+    # the gate right after the ranking
+    gate_scores = {c["name"]: c["gate_score"] for c in gate["candidates"]}
+    assert gate["horizon"] == GATE_HORIZON and gate_scores == gate["scores"]
+    assert gate_scores["mpc"] == gate["interim"]["scores"]["mpc"] != scores["mpc"]
+    assert gate["choice"] == "mpc" and gate["best_rule"]["score"] == gate_scores["mpc"]
+    assert gate["best_rule"]["score"] > gate["best_policy"]["score"]
     assert gate["fallback"]["name"] != "mpc"
+    assert gate["fallback"]["score"] == gate_scores[gate["fallback"]["name"]]
     assert modes(replies) == ["buffering", "adapting", "nominal"]
     assert all(r.flying == "mpc" for r in replies[BUFFER:])
 
     # the best PPO policy found is consolidated with its twin evaluation; the rule goes on flying
     assert record.status == "completed" and record.chosen_policy_id is None
-    if scores["rehearsed nominal"] >= scores["nominal"]:
+    if gate_scores["rehearsed nominal"] >= gate_scores["nominal"]:
         policy = store.get_policy(record.resulting_policy_id)
         assert policy.parent_id == library["nominal"]
         assert policy.training["twin"]["score"] == rehearsal["score"]
+        assert policy.training["twin"]["gate_score"] == gate_scores["rehearsed nominal"]
         assert store.get_active_policy(controller.plant_id) == policy.id
     else:
         assert record.resulting_policy_id is None

@@ -7,8 +7,18 @@ unless MPC is capped, and a rule never outlives the next fault event.
 
 from __future__ import annotations
 
+import threading
+import time
+from typing import Any
+
+import pytest
+from pydantic import ValidationError
+
 from library_store import LibraryStore
+from service.control.pipeline import TwinGate
 from service.control.plant import Mode
+from service.settings import Settings
+from service.vocabulary import AdaptationMethod
 from tests.control import BUFFER, LEAK_1, ROLLOUT, PlantLoop, modes, new_plant_id
 
 
@@ -40,6 +50,19 @@ def test_the_twin_ranks_policies_and_rules_and_a_rule_the_gate_chooses_flies(
     gate = record.progress["gate"]
     assert gate["choice"] == "mpc" and gate["kind"] == "rule"
     assert gate["best_rule"]["score"] > gate["best_policy"]["score"]
+    # the gate re-scores every candidate on the twin over its own horizon (the default: a whole episode)
+    # and records each gate score beside the ranking's
+    assert gate["horizon"] == 300 and gate["margin"] == 0.005
+    ranked = {entry["name"]: entry["score"] for entry in record.scores}
+    entries = {entry["name"]: entry for entry in gate["candidates"]}
+    assert set(entries) == set(ranked) == set(gate["scores"])
+    for name, entry in entries.items():
+        assert entry["score"] == ranked[name] and entry["gate_score"] == gate["scores"][name]
+        low, high = entry["gate_interval"]
+        assert low == entry["gate_score"] <= high
+    assert gate["best_rule"]["score"] == entries["mpc"]["gate_score"] > 2 * ranked["mpc"]  # 300 steps, not 50
+    assert gate["fallback"]["score"] == entries[gate["fallback"]["name"]]["gate_score"]
+    assert gate["wall_s"] > 0
     # a rule is never stored as a policy; the rule flew from the gate on, and goes on flying after
     assert record.resulting_policy_id is None and record.chosen_policy_id is None
     flown = [r for r in replies if r.flying != "policy"]
@@ -57,7 +80,7 @@ def test_the_twin_ranks_policies_and_rules_and_a_rule_the_gate_chooses_flies(
 def test_capped_mpc_is_left_out_of_the_gate(
     store: LibraryStore, library: dict[str, int], hub_factory
 ) -> None:
-    hub = _twin_hub(hub_factory, max_mpc_plants=0)
+    hub = _twin_hub(hub_factory, max_mpc_plants=0, gate_horizon=50)
     controller = hub.get(new_plant_id())
     loop = PlantLoop(controller, seed=4)
     loop.run(3)
@@ -68,3 +91,63 @@ def test_capped_mpc_is_left_out_of_the_gate(
     gate = store.get_adaptation(adaptation_id).progress["gate"]
     assert gate["mpc_allowed"] is False and gate["choice"] != "mpc"
     assert all(r.flying != "mpc" for r in replies)
+
+
+def test_the_default_adaptation_is_the_twins_with_the_measured_gate(tmp_path) -> None:
+    settings = Settings(data_dir=tmp_path)
+    assert settings.adaptation is AdaptationMethod.TWIN
+    assert settings.gate_horizon == 300 and settings.gate_margin == 0.005
+    assert Settings(data_dir=tmp_path, adaptation="paper").adaptation is AdaptationMethod.PAPER
+    with pytest.raises(ValidationError, match="gate_horizon"):
+        Settings(data_dir=tmp_path, gate_horizon=0)
+
+
+def test_over_the_rankings_horizon_the_gate_scores_as_the_ranking_does(
+    store: LibraryStore, library: dict[str, int], hub_factory
+) -> None:
+    """The gate's scores are the twin scorer's over FTC_GATE_HORIZON: at the ranking's 50 steps (same
+    posterior plants and start states) they are the ranking's scores."""
+    hub = _twin_hub(hub_factory, gate_horizon=50)
+    controller = hub.get(new_plant_id())
+    loop = PlantLoop(controller, seed=4)
+    loop.inject(LEAK_1)
+    adaptation_id = controller.fault_event("leak", LEAK_1.to_dict())
+    loop.run(BUFFER + 5)
+    assert hub.flush(timeout=60)
+    gate = store.get_adaptation(adaptation_id).progress["gate"]
+    assert gate["horizon"] == 50
+    for entry in gate["candidates"]:
+        assert entry["gate_score"] == pytest.approx(entry["score"], rel=1e-9, abs=1e-9), entry["name"]
+
+
+def test_the_gate_runs_in_the_adaptation_worker_while_the_extant_policy_flies(
+    store: LibraryStore, library: dict[str, int], hub_factory, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    held, threads = threading.Event(), []
+    original = TwinGate.run
+
+    def held_gate(self: TwinGate, *args: Any, **kwargs: Any) -> Any:
+        threads.append(threading.current_thread())
+        assert held.wait(timeout=120)
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(TwinGate, "run", held_gate)
+    hub = _twin_hub(hub_factory, lockstep=False, gate_horizon=20)
+    controller = hub.get(new_plant_id())
+    loop = PlantLoop(controller, seed=4)
+    loop.inject(LEAK_1)
+    adaptation_id = controller.fault_event("leak", LEAK_1.to_dict())
+    try:
+        loop.run(BUFFER + 1)
+        deadline = time.monotonic() + 60
+        while not threads and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert threads and threads[0] is not threading.main_thread()
+        during = loop.run(20)  # the gate is held: every step is still answered, by the extant policy
+        assert all(r.mode is Mode.RANKING and r.policy_id == library["nominal"] for r in during)
+    finally:
+        held.set()
+    assert controller.wait_idle(timeout=60)
+    assert hub.flush(timeout=60)
+    assert store.get_adaptation(adaptation_id).progress["gate"]["horizon"] == 20
+    assert loop.run(1)[0].flying == "mpc"
