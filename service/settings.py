@@ -87,11 +87,13 @@ class Settings(BaseSettings):
     monitor_tolerance: float = Field(
         default=0.25, ge=0.0, le=10.0, allow_inf_nan=False,
         description="twin: a live episode is clearly worse when its return is below the twin's pessimistic "
-        "prediction by more than this share of the prediction's magnitude.",
+        "prediction (an untrusted twin's live gate: its reward per step below the extant policy's in the "
+        "buffer) by more than this share of that reference's magnitude.",
     )
     monitor_episodes: int = Field(
         default=3, ge=0,
-        description="M: clearly worse live episodes in a row that roll back to the gate's fallback (0: off).",
+        description="M: clearly worse live episodes in a row that roll back to the gate's fallback (an "
+        "untrusted twin's live gate: to the extant policy) (0: off).",
     )
     checkpoint_every: int = Field(default=5, ge=1, description="K: PPO updates between checkpoints.")
     lockstep: bool = Field(default=False, description="Run PPO updates in the control thread (reproducible).")

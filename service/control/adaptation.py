@@ -85,6 +85,9 @@ class Adaptation:
     fallback: Any = None  # (Candidate, score, fixed BehaviourPolicy | None) | None
     #: the live monitor's state and record (``FTC_ADAPTATION=twin``, a controller flying unchanged)
     monitor: dict[str, Any] | None = None
+    #: the steps the buffer's episodes that ended early (a wing empty) did not have, up to a whole
+    #: episode: an untrusted twin's live gate counts them as steps of no reward (its per-step basis)
+    buffer_missing_steps: int = 0
     steps: int = 0
     steps_offset: int = 0  # fine-tuning steps done before a restart (resumed from a checkpoint)
     updates_offset: int = 0

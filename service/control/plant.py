@@ -45,7 +45,11 @@ over ``settings.gate_horizon`` steps, in the adaptation's worker) chooses what f
 PPO policy is rehearsed on the twin in a rehearsal process (:mod:`service.control.rehearsal_worker`);
 the gate then chooses among the rehearsed policy, the rules and the extant policy; what it chose is
 fine-tuned live, or (``settings.live_exploration`` off) flies unchanged, as a rule does, watched by the
-live monitor, which rolls back to the gate's fallback (docs/protocol.md has every case).
+live monitor, which rolls back to the gate's fallback (docs/protocol.md has every case). When
+identification failed or the fault family does not explain the buffer, the twin is not trusted: the
+library is ranked model-free (``settings.scorer``), the pick flies as in the paper's path, and a live gate
+(the monitor, judging its episodes against the extant policy's reward per step in the buffer) rolls back
+to the extant policy.
 
 Restart: every plant resumes its active policy; an adaptation that was adapting resumes from its last
 checkpoint (same id, remaining budget), any other unfinished one (rehearsing, gating, or flying a
@@ -112,6 +116,7 @@ from service.reuse.scorers import Candidate, ScoreResult, get_scorer
 from service.rl.online import BehaviourPolicy, Decision, OnlineFineTuner, UpdateReport
 from service.rl.training import scale_reward
 from service.vocabulary import AdaptationMethod
+from simulator.episode import MAX_EPISODE_STEPS
 from simulator.plant import NOMINAL_PARAMS, PlantParams
 from simulator.protocol import AdaptationStatus, Mode
 from simulator.reward import compute_reward_scalar
@@ -135,6 +140,8 @@ MONITOR_SAMPLES = 4
 MONITOR_STARTS = 2
 #: the live monitor's judged episodes kept in the adaptation's record (the latest)
 MONITOR_KEPT = 20
+#: ``FTC_ADAPTATION=twin`` with an untrusted twin: the model-free scorer when ``FTC_SCORER`` names the twin's
+UNTRUSTED_SCORER = "seed-return"
 
 
 def predicted_episode_returns(controllers: list[Any], identification: Any) -> list[dict[str, float]]:
@@ -244,6 +251,8 @@ class PlantController:
         self.telemetry = TelemetryRing()
         #: (reward, components) of the transition the step in progress completed, if it completed one
         self._step_reward: tuple[float, dict[str, float]] | None = None
+        #: transitions of the plant's episode so far (the live gate's accounting of early episode ends)
+        self._episode_steps = 0
         self._set_mode(Mode.NOMINAL)
 
     # ----------------------------------------------------------------------------------- reading
@@ -373,6 +382,13 @@ class PlantController:
         reward, components = compute_reward_scalar(
             req.levels, valves.tolist(), req.supplied, self._reward_params
         )
+        # the steps of the episode so far; an episode that ends early (a wing empty) misses the rest of
+        # a whole one (the untrusted twin's live gate counts them as steps of no reward)
+        self._episode_steps += 1
+        early = req.terminated and not req.truncated
+        missing = max(MAX_EPISODE_STEPS - self._episode_steps, 0) if early else 0
+        if req.terminated or req.truncated:
+            self._episode_steps = 0
         self._recent.append((float(reward), components))  # plain floats; averaged when a snapshot asks
         self._step_reward = self._recent[-1]
         adaptation = self._adaptation
@@ -384,6 +400,7 @@ class PlantController:
             adaptation.record(
                 pending.levels, valves, reward, levels, done, pending.decision.log_prob, req.supplied
             )
+            adaptation.buffer_missing_steps += missing
             if adaptation.buffer_fill >= self.hub.settings.buffer_steps:
                 self._start_ranking(adaptation)
         elif adaptation.rule is not None or adaptation.fixed_policy is not None:
@@ -395,7 +412,7 @@ class PlantController:
                 adaptation.steps += 1  # interim steps: the gate decides what flies next
             elif self._mode is Mode.ADAPTING:
                 adaptation.steps += 1
-                self._monitor_step(adaptation, reward, done)
+                self._monitor_step(adaptation, reward, done, missing)
                 if adaptation.steps_offset + adaptation.steps >= adaptation.budget:
                     self._finish_fixed(adaptation)
         elif self._mode is Mode.ADAPTING and pending.from_tuner and adaptation.tuner is not None:
@@ -416,6 +433,12 @@ class PlantController:
                 pending.levels, pending.decision, scale_reward(reward), levels,
                 bool(req.terminated), bool(req.truncated),
             )
+            if adaptation.monitor is not None:  # the live gate of an untrusted twin
+                self._monitor_step(adaptation, reward, done, missing)
+                if adaptation.tuner is not tuner:  # rolled back: the extant policy flies unchanged
+                    if adaptation.steps_offset + adaptation.steps >= adaptation.budget:
+                        self._finish_fixed(adaptation)
+                    return
             if adaptation.identify_pending:  # an exact match: its first N transitions are identified
                 adaptation.record(
                     pending.levels, valves, reward, levels, done, pending.decision.log_prob, req.supplied
@@ -790,8 +813,9 @@ class PlantController:
         twin = settings.adaptation is AdaptationMethod.TWIN and self.hub.pick is None
         scorer = adaptation.scorer or self._scorer_name()
         identification = adaptation.identified.result if adaptation.identified is not None else None
-        if twin and identification is None:  # what the twin scorer would make of the buffer itself
-            identification = get_scorer(scorer).identification_for(buffer, diagnosis=adaptation.fault)
+        if twin and (identification is None or not identification.explained):
+            self._rank_untrusted(adaptation, buffer, candidates, extant is not None)
+            return
         stage = RankStage(scorer, pick=self.hub.pick, rules=TWIN_RULES if twin else ())
         ranking = stage.run(StageInput(buffer, adaptation.fault, identification), candidates)
         best = ranking.chosen
@@ -829,6 +853,87 @@ class PlantController:
         if best.policy_id is None:
             raise RuntimeError("the chosen (extant) policy is not in the library, so it cannot be fine-tuned")
         self._prepare_tuner(adaptation, best.policy_id)
+
+    def _rank_untrusted(
+        self, adaptation: Adaptation, buffer: TransitionBuffer, candidates: list[Candidate], has_extant: bool,
+    ) -> None:
+        """``FTC_ADAPTATION=twin`` when identification failed or the fault family does not explain the
+        buffer (issue 13, point 5): the twin is not trusted, so neither its ranking, its rules, its
+        rehearsal nor its gate are. The library and the extant policy are ranked model-free with
+        ``FTC_SCORER`` (``seed-return`` when that names the twin's), the pick flies as the paper's path
+        does (fine-tuned live; or, without live exploration, its deterministic action), and a live gate
+        against the extant policy watches it (:meth:`_new_live_gate`)."""
+        settings = self.hub.settings
+        scorer = settings.scorer if settings.scorer != TWIN_SCORER else UNTRUSTED_SCORER
+        ranking = RankStage(scorer).run(StageInput(buffer, adaptation.fault), candidates)
+        pick = ranking.chosen
+        extant = candidates[0] if has_extant else None
+        record = adaptation.identification or {}
+        reason = (f"identification failed ({record['error']})" if "error" in record
+                  else "the fault family does not explain the buffer")
+        monitor = None
+        if extant is not None and pick is not extant:
+            monitor = self._new_live_gate(adaptation, pick, extant, buffer)
+        gate: dict[str, Any] = {
+            "choice": pick.name, "kind": pick.kind, "policy_id": pick.policy_id, "twin_trusted": False,
+            "reason": f"{reason}: the twin is not trusted; ranked with {scorer}, gated live against the "
+                      "extant policy",
+            "scorer": scorer,
+            "live_gate": None if monitor is None else {
+                k: monitor[k] for k in ("against", "basis", "extant_reward_per_step", "extant_missing_steps",
+                                        "tolerance", "episodes_needed")},
+        }
+        if monitor is None:
+            gate["live_gate_off"] = ("the pick is the extant policy" if extant is not None and pick is extant
+                                     else "FTC_MONITOR_EPISODES is 0" if extant is not None
+                                     else "no extant policy")
+        with self._lock:
+            if not self._current(adaptation):
+                return
+            adaptation.scorer = scorer
+            adaptation.ranking = ranking.records
+            adaptation.gate = gate
+            adaptation.rehearsal = {"status": "skipped", "reason": f"{reason}: there is no twin to trust"}
+            adaptation.fallback = (extant, None, None) if monitor is not None else None
+            adaptation.monitor = monitor
+        self._update_adaptation(adaptation, scorer=scorer, scores=ranking.records)
+        logger.info("plant %s: adaptation %d: %s; ranked %d candidates with %s, chose %s", self.plant_id,
+                    adaptation.ref.id, reason, len(ranking.candidates), scorer, pick.name)
+        if not settings.live_exploration:
+            self._fly_policy(adaptation, pick.policy_id, None)
+            return
+        if pick.policy_id is None:
+            raise RuntimeError("the chosen (extant) policy is not in the library, so it cannot be fine-tuned")
+        self._prepare_tuner(adaptation, pick.policy_id)
+
+    def _new_live_gate(
+        self, adaptation: Adaptation, pick: Candidate, extant: Candidate, buffer: TransitionBuffer,
+    ) -> dict[str, Any] | None:
+        """The live gate of an untrusted twin (None when ``FTC_MONITOR_EPISODES`` is 0): the live monitor,
+        judging each live episode the pick flew whole against the extant policy's own live record on the
+        same fault, the buffer.
+
+        The basis is the reward per step, counted the same way on both sides: an episode that ends early
+        (a wing empty) counts the steps it missed, up to a whole episode (``MAX_EPISODE_STEPS``), as
+        steps of no reward, so ending early is never a gain. The extant policy's is its buffer's (its N
+        sampled transitions right after the event: their rewards over N plus the missed steps of the
+        episodes that ended early in it); a live episode's is its return over its steps plus its missed
+        ones. Clearly worse: below the extant's by more than ``FTC_MONITOR_TOLERANCE`` of its magnitude;
+        M in a row roll back to the extant policy. Per step rather than per episode because the buffer
+        need not hold a whole episode; its states should span one (N >= 300, as the default 500 does)
+        for the two to cover the same levels."""
+        settings = self.hub.settings
+        if settings.monitor_episodes <= 0 or len(buffer) == 0:
+            return None
+        missing = adaptation.buffer_missing_steps
+        return {
+            "flying": pick.name, "basis": "extant", "against": extant.name,
+            "extant_reward_per_step": float(np.sum(buffer.rewards)) / (len(buffer) + missing),
+            "extant_missing_steps": missing,
+            "tolerance": settings.monitor_tolerance, "episodes_needed": settings.monitor_episodes,
+            "episodes": [], "consecutive_worse": 0, "rollback": None,
+            "_return": 0.0, "_steps": 0, "_whole": False,
+        }
 
     def _mpc_allowed(self) -> bool:
         """Whether one more plant may fly MPC (``FTC_MAX_MPC_PLANTS``; this plant's own MPC counts)."""
@@ -1089,7 +1194,7 @@ class PlantController:
             "_return": 0.0, "_steps": 0, "_whole": False,
         }
 
-    def _monitor_step(self, adaptation: Adaptation, reward: float, done: bool) -> None:
+    def _monitor_step(self, adaptation: Adaptation, reward: float, done: bool, missing: int = 0) -> None:
         """Count one live transition of the controller flying unchanged; at the end of an episode it flew
         whole, compare its return with the twin's prediction; roll back to the gate's fallback after M
         clearly worse episodes in a row (under the plant's lock)."""
@@ -1104,10 +1209,20 @@ class PlantController:
         monitor.update(_return=0.0, _steps=0, _whole=True)  # the next episode starts under it
         if not whole:
             return  # it started under another controller
-        predicted = monitor["predicted_return"]
-        worse = total < predicted - monitor["tolerance"] * abs(predicted)
-        monitor["episodes"].append({"steps": steps, "live_return": total, "predicted_return": predicted,
-                                    "clearly_worse": worse, "flying": monitor["flying"]})
+        if monitor.get("basis") == "extant":  # the live gate of an untrusted twin
+            if monitor["rollback"] is not None:
+                return  # the extant policy flies again: it is its own reference
+            reference = monitor["extant_reward_per_step"]
+            per_step = total / (steps + missing)
+            worse = per_step < reference - monitor["tolerance"] * abs(reference)
+            monitor["episodes"].append({"steps": steps, "missing_steps": missing, "live_return": total,
+                                        "reward_per_step": per_step, "extant_reward_per_step": reference,
+                                        "clearly_worse": worse, "flying": monitor["flying"]})
+        else:
+            predicted = monitor["predicted_return"]
+            worse = total < predicted - monitor["tolerance"] * abs(predicted)
+            monitor["episodes"].append({"steps": steps, "live_return": total, "predicted_return": predicted,
+                                        "clearly_worse": worse, "flying": monitor["flying"]})
         del monitor["episodes"][:-MONITOR_KEPT]
         monitor["consecutive_worse"] = monitor["consecutive_worse"] + 1 if worse else 0
         if monitor["consecutive_worse"] >= monitor["episodes_needed"] and monitor["rollback"] is None:
@@ -1118,12 +1233,17 @@ class PlantController:
         """The live plant did clearly worse than the twin predicted: the gate's fallback flies unchanged
         from now on (once per adaptation; recorded in the monitor and the telemetry)."""
         fallback = adaptation.fallback
+        judged = monitor["episodes"][-monitor["consecutive_worse"]:]
         event: dict[str, Any] = {
             "after_steps": adaptation.steps_offset + adaptation.steps, "from": monitor["flying"],
             "episodes": monitor["consecutive_worse"],
-            "live_returns": [e["live_return"] for e in monitor["episodes"][-monitor["consecutive_worse"]:]],
-            "predicted_return": monitor["predicted_return"],
+            "live_returns": [e["live_return"] for e in judged],
         }
+        if monitor.get("basis") == "extant":
+            event["reward_per_step"] = [e["reward_per_step"] for e in judged]
+            event["extant_reward_per_step"] = monitor["extant_reward_per_step"]
+        else:
+            event["predicted_return"] = monitor["predicted_return"]
         if fallback is None:
             event["to"] = None
             event["note"] = "the gate had no other controller: nothing to roll back to"
@@ -1138,17 +1258,46 @@ class PlantController:
             adaptation.rule = None
             adaptation.fixed_policy = self._fixed_actor(candidate.policy_id, model)
             adaptation.chosen_policy_id = candidate.policy_id
+        if adaptation.tuner is not None:  # it was fine-tuned live: that fine-tuning stops here
+            self._drop_tuner(adaptation)  # (its write names the policy that flies now)
+        elif candidate.kind != "rule":
+            self._update_adaptation(adaptation, chosen_policy_id=candidate.policy_id)
         self._pending = None
         event.update(to=candidate.name, kind=candidate.kind, policy_id=candidate.policy_id, score=score)
         # from now on the fallback is watched against its own prediction (the rollback comes at an episode
-        # end, so the next episode is the fallback's whole)
-        monitor.update(rollback=event, flying=candidate.name, consecutive_worse=0,
-                       predicted_return=monitor["fallback_predicted_return"])
+        # end, so the next episode is the fallback's whole); the extant policy of a live gate is not
+        monitor.update(rollback=event, flying=candidate.name, consecutive_worse=0)
+        if monitor.get("basis") != "extant":
+            monitor["predicted_return"] = monitor["fallback_predicted_return"]
         self.telemetry.mark("rollback", candidate.name, dict(event))
         metrics.ADAPTATIONS.labels(state="rolled_back").inc()
+        against = "the extant policy" if monitor.get("basis") == "extant" else "the twin predicted"
         logger.warning("plant %s: adaptation %d rolled back from %s to %s: the live plant did clearly worse "
-                       "than the twin predicted for %d episodes", self.plant_id, adaptation.ref.id,
-                       event["from"], candidate.name, event["episodes"])
+                       "than %s for %d episodes", self.plant_id, adaptation.ref.id,
+                       event["from"], candidate.name, against, event["episodes"])
+
+    def _drop_tuner(self, adaptation: Adaptation) -> None:
+        """Stop the adaptation's live fine-tuning (a rollback, under the plant's lock): its updates still
+        in flight are ignored, its checkpoints are unlinked and retired (a restart does not resume it)."""
+        dropped = adaptation.tuner
+        assert dropped is not None
+        adaptation.tuner = None
+        adaptation.token = next(self._tokens)  # the dropped tuner's updates are ignored from now on
+        adaptation.generation += 1  # and its queued checkpoints are not written
+        dropped.close(wait=False)
+        ref = adaptation.ref
+
+        def work(store: LibraryStore) -> AdaptationRecord | None:
+            if ref.value is None:
+                return None
+            adaptation.checkpoint_steps = adaptation.checkpoint_updates = None
+            return store.update_adaptation(
+                ref.value, checkpoint_policy_id=None, chosen_policy_id=adaptation.chosen_policy_id,
+                progress=adaptation.progress(),
+            )
+
+        self.hub.outbox.submit(f"adaptation {ref.id} of {self.plant_id} stops fine-tuning", work)
+        self._retire_checkpoints(adaptation)
 
     def _scorer_name(self) -> str:
         """The scorer a ranking uses: the twin's under ``FTC_ADAPTATION=twin``, else ``FTC_SCORER``."""
@@ -1484,6 +1633,7 @@ class PlantController:
             adaptation.rehearsal = progress.get("rehearsal")
             if progress.get("best_ppo_twin") is not None:
                 adaptation.best_ppo = {"twin": dict(progress["best_ppo_twin"])}
+            self._resume_live_gate(adaptation, progress)
             logger.info(
                 "plant %s: resuming adaptation %d from checkpoint %d (%d of %d steps done)", self.plant_id,
                 record.id, record.checkpoint_policy_id, adaptation.steps_offset, adaptation.budget,
@@ -1505,6 +1655,20 @@ class PlantController:
         self._update_adaptation(adaptation, status=status, scorer=scorer, progress=adaptation.progress())
         self._retire_checkpoints(adaptation)  # fine-tuning starts afresh: none of its checkpoints is needed
         self._begin(adaptation, exact)
+
+    def _resume_live_gate(self, adaptation: Adaptation, progress: dict[str, Any]) -> None:
+        """An untrusted twin's live gate goes on watching a fine-tuning resumed from its checkpoint (its
+        record kept; the episode in progress at the restart is not judged): the extant policy, the plant's
+        active one still, is what it rolls back to."""
+        monitor = progress.get("monitor")
+        if not monitor or monitor.get("basis") != "extant" or monitor.get("rollback") is not None:
+            return
+        if self._actor is None:
+            return
+        extant = Candidate(self._active_policy.value, self._actor.policy, str(monitor.get("against")))
+        adaptation.monitor = {**monitor, "episodes": list(monitor.get("episodes", [])),
+                              "_return": 0.0, "_steps": 0, "_whole": False}
+        adaptation.fallback = (extant, None, None)
 
     def close(self) -> OnlineFineTuner | None:
         """Stop this plant's background work (an adaptation in progress stays unfinished in the library).
