@@ -154,10 +154,37 @@ def run_noise(faults: list[Fault], sigma: float, args: argparse.Namespace, behav
     }
 
 
+def noncentrality(clean: TransitionBuffer, base: Fault, sigma: float) -> float:
+    """The chi-square, in units of sensor noise ``sigma``, of the best in-family fit to a noise-free
+    out-of-family buffer: the mean excess any noisy copy of it shows over the true plant (the
+    noncentrality of the likelihood-ratio test against the true alternative; ideal-test power at
+    false-alarm rate a is about Phi(sqrt(lambda) - z_a)). The fit: the greedy search from nominal and from
+    the true base fault on the noise-free windows, each refined on the ``sigma`` windows, and the base
+    fault refined there."""
+    from service.reuse.identification_predictor import Predictor, make_windows
+    from service.reuse.identification_search import greedy, refine
+
+    settings = IdentificationSettings()
+    exact = Predictor(make_windows(clean, settings.window, settings.stride), 0.0, settings.residual_floor)
+    screen = Predictor(make_windows(clean, settings.window, settings.screen_stride), 0.0,
+                       settings.residual_floor)
+    noisy = Predictor(make_windows(clean, settings.window, settings.stride, sigma), sigma,
+                      settings.residual_floor)
+    truth = fault_to_theta(base)
+    costs = []
+    for start in (NOMINAL_THETA.copy(), truth):
+        theta, _ = greedy(exact, screen, start, settings)
+        costs.append(refine(noisy, theta, list(np.flatnonzero(theta != NOMINAL_THETA)), 25)[1])
+    costs.append(refine(noisy, truth, list(np.flatnonzero(truth != NOMINAL_THETA)), 25)[1])
+    return float(min(costs))
+
+
 def run_out_of_family(sigma: float, count: int, args: argparse.Namespace) -> dict:
-    """Shares flagged per out-of-family kind: by the verdict, and by the RMS test alone."""
+    """Shares flagged per out-of-family kind: by the verdict, and by the RMS test alone; with
+    ``--noncentrality`` the half-open valves' noncentralities (see :func:`noncentrality`)."""
     settings = IdentificationSettings(sensor_noise=sigma)
     flagged = {"bias": 0, "vmax": 0, "bias_rms": 0, "vmax_rms": 0}
+    lambdas: list[tuple[float, bool]] = []
 
     def rms_flag(ident) -> bool:
         r = ident.residuals
@@ -179,9 +206,23 @@ def run_out_of_family(sigma: float, count: int, args: argparse.Namespace) -> dic
         half_open = identify(throttled, settings=settings)
         flagged["vmax"] += not half_open.explained
         flagged["vmax_rms"] += rms_flag(half_open)
+        if args.noncentrality and sigma > 0:
+            clean_throttled = random_valve_buffer(plant, args.steps, 80_000 + i)
+            lambdas.append((noncentrality(clean_throttled, base, sigma), not half_open.explained))
         if args.verbose:
+            extra = f" noncentrality {lambdas[-1][0]:.1f}" if lambdas else ""
             print(f"    oof {i} tank {tank} base {base.key}: bias {not biased.explained} "
-                  f"vmax {not half_open.explained} {half_open.out_of_family}", flush=True)
+                  f"vmax {not half_open.explained}{extra} {half_open.out_of_family}", flush=True)
+    if lambdas:
+        normal = statistics.NormalDist()
+        for alpha in (0.01, 0.01 / 6):
+            z = normal.inv_cdf(1.0 - alpha)
+            power = np.mean([normal.cdf(np.sqrt(max(lam, 0.0)) - z) for lam, _ in lambdas])
+            print(f"    half-open valve: ideal-test power at false-alarm rate {alpha:.4f}: {power:.3f} "
+                  f"(mean over {len(lambdas)} buffers)")
+        print("    noncentralities of the missed: "
+              + ", ".join(f"{lam:.1f}" for lam, hit in sorted(lambdas) if not hit)
+              + " | of the flagged: " + ", ".join(f"{lam:.0f}" for lam, hit in sorted(lambdas) if hit))
     return {k: v / count for k, v in flagged.items()}
 
 
@@ -288,6 +329,8 @@ def main() -> None:
     parser.add_argument("--only-twin", action="store_true")
     parser.add_argument("--only-out-of-family", action="store_true",
                         help="only the out-of-family buffers (run beside a --out-of-family 0 run)")
+    parser.add_argument("--noncentrality", action="store_true",
+                        help="with noise: each half-open valve's noncentrality and the ideal test's power")
     parser.add_argument("--verbose", action="store_true", help="a line per fault of the twin check")
     args = parser.parse_args()
 

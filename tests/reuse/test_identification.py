@@ -102,6 +102,41 @@ def test_a_search_stuck_in_a_local_minimum_restarts_from_its_winner_less_one_com
     assert ident.explained, ident.residuals
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize(("position", "key", "first_pick"), [
+    # the leak of tank 3 fitted in tank 4 first, pumps 3 and 4 swapping their shares of the demand
+    (55, "leak[3,5]@0.00672+pump[3,5]@0.1609+valve_stuck[3]@0.2971", "leak_4"),
+    # a stuck valve of tank 1 at 0.66 for the rarely-sinking outer tank 0's
+    (66, "pump[1,2]@0.4267+pump[3,5]@0.4912+valve_stuck[0,5]@0.2782", "vmin_1"),
+])
+def test_a_wrong_first_pick_is_left_by_a_restart_from_nominal_with_it_barred(
+    position: int, key: str, first_pick: str
+) -> None:
+    """Round 4's two unexplained noise-0 faults of bench_identify (random faults of seed 0 at these
+    positions, buffer seeded by the position): the plain greedy search keeps a wrong component far above
+    the noise level; with the restarts (from nominal with that component barred, round 5) the fault is
+    found exactly and the data are explained (docs/performance.md, identification round 5)."""
+    from service.reuse.identification_predictor import Predictor, make_windows
+    from service.reuse.identification_search import greedy
+
+    rng = np.random.default_rng(0)
+    fault = [random_fault(rng) for _ in range(position + 1)][position]
+    assert fault.key == key
+    buffer = random_valve_buffer(fault.apply(), seed=position)
+    settings = IdentificationSettings()
+    pred = Predictor(make_windows(buffer, settings.window, settings.stride), 0.0, settings.residual_floor)
+    screen = Predictor(make_windows(buffer, settings.window, settings.screen_stride), 0.0,
+                       settings.residual_floor)
+    # the plain greedy search from nominal: the wrong component, far from the noise level
+    theta, cost = greedy(pred, screen, NOMINAL_THETA.copy(), settings)
+    assert theta[PARAMETER_NAMES.index(first_pick)] != NOMINAL_THETA[PARAMETER_NAMES.index(first_pick)]
+    assert cost > 1e3 * pred.observations
+    ident = identify(buffer, seed=position)
+    assert ident.fault == fault, ident.fault.key
+    assert ident.explained, ident.residuals
+    assert ident.residuals["identified"] < 1e-9
+
+
 @pytest.mark.parametrize("name", [
     pytest.param("leaks-2", marks=pytest.mark.xfail(
         strict=True, reason="a spurious pump_1 at 0.94 is fitted: windows that start on a tank read a few "
