@@ -153,6 +153,7 @@ def evaluate_unit(
             "flies": str(run["flies"]), "learns": bool(run["learns"]),
             "interim_steps": int(run["interim_steps"]), "decide_seconds": float(run["decide_seconds"]),
             "decision": json.loads(str(run["decision"])),
+            "live_gate": json.loads(str(run["live_gate"])) if "live_gate" in run else None,
         }
 
     rows = {name: curve_metrics(run, jump_window, asymptote_window) for name, run in chosen.items()}

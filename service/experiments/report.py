@@ -77,6 +77,7 @@ def _twin_rows(units: Sequence[UnitOutcome], methods: Sequence[str]) -> dict[str
             kind = a["flies"] if a["flies"] in ("mpc", "closed") else "policy"
             flies[kind] = flies.get(kind, 0) + 1
         fallback = sum(1 for a in adapted if a["decision"].get("fallback"))
+        rollbacks = sum(1 for a in adapted if (a.get("live_gate") or {}).get("rollback"))
         # how far the gate's best PPO policy is behind MPC on the twin (% of MPC's pessimistic return)
         gaps = []
         for a in adapted:
@@ -91,6 +92,7 @@ def _twin_rows(units: Sequence[UnitOutcome], methods: Sequence[str]) -> dict[str
             "learns": float(np.mean([a["learns"] for a in adapted])),
             "rehearsed_flies": float(np.mean([a["flies"].startswith("rehearsed") for a in adapted])),
             "fallback": fallback,
+            "rollbacks": rollbacks,
             "policy_gap_pct": float(np.median(gaps)) if gaps else float("nan"),
             "interim_steps": float(np.median([a["interim_steps"] for a in adapted])),
             "decide_seconds": float(np.median([a["decide_seconds"] for a in adapted])),
@@ -451,14 +453,18 @@ def _twin_markdown(summary: dict[str, Any], cfg: Any) -> list[str]:
              f"live second), then gates over the rehearsed policy, the extant one and the rules "
              f"(twin return over {cfg.gate_horizon} steps, a policy preferred within "
              f"{cfg.gate_margin:.1%}); a gated policy is fine-tuned live (Twin (no exploration): flown "
-             "deterministically), a gated rule flies to the end of the budget.",
+             "deterministically), a gated rule flies to the end of the budget. When the family does not "
+             "explain the buffer, the twin is not trusted: the pick is the seed-return scorer's; flown "
+             "unlearned, it is judged live against the extant policy's reward per step over the buffer "
+             "and rolled back to the extant policy after 3 clearly worse episodes in a row (the "
+             "controller's live gate; fine-tuned live, it has no live gate here).",
              "",
              "Paired differences per unit in % of Vanilla's AuC, with 95 % bootstrap intervals. Targets: "
              "vs Vanilla lower bound >= -0.25 %, above Closed and Average; >= Oracle and normalised >= 0.8 "
              "(catalogue and composite rows, where the MPC margin over Closed is >= 1 %).", "",
              "| split/category | method | units | vs Vanilla % | vs Closed | vs Average | vs Oracle "
              "| vs MPC (true) | normalised | flies (policy / closed / MPC) | best policy behind MPC on "
-             "the twin % (median) | fallbacks | decision s (median) |",
+             "the twin % (median) | fallbacks (rolled back) | decision s (median) |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for key, group in summary.items():
         twin = group.get("twin", {})
@@ -472,7 +478,8 @@ def _twin_markdown(summary: dict[str, Any], cfg: Any) -> list[str]:
                 f"{_fmt(row['vs']['Closed'])} | "
                 f"{_fmt(row['vs']['Average'])} | {_fmt(row['vs']['Oracle'])} | {_fmt(row['vs']['MPC'])} | "
                 f"{_fmt(m['normalised'], 3, False)} | {flies.get('policy', 0)} / {flies.get('closed', 0)} / "
-                f"{flies.get('mpc', 0)} | {_gap(row['policy_gap_pct'])} | {row['fallback']} | "
+                f"{flies.get('mpc', 0)} | {_gap(row['policy_gap_pct'])} | "
+                f"{row['fallback']} ({row.get('rollbacks', 0)}) | "
                 f"{row['decide_seconds']:.1f} |")
     lines += ["", "MPC margin over Closed (% of Closed's AuC, mean over units): " + ", ".join(
         f"{key} {group['twin']['mpc_margin_pct']:+.2f}" for key, group in summary.items() if "twin" in group),

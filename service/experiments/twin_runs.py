@@ -25,9 +25,14 @@ buffer). Then:
 When the family does not explain the buffer, the twin is not trusted (issue 13, point 5): the twin
 methods fall back to the ``seed-return`` scorer over the extant policy and L (model-free), and the pick
 is fine-tuned (or, ``twin-noexplore``, flown) as above; ``mpc-twin`` still plans with the identified fault.
+A pick flown unlearned is watched by the controller's live gate (:class:`_LiveGate`): whole episodes
+judged on their reward per step against the extant policy's over the buffer; after M clearly worse ones
+in a row the extant policy's deterministic action flies the rest of the budget (``live_gate`` in the
+result records the episodes and the rollback).
 
 What a real controller would also do and these runs do not: learning on the twin while a rule flies
-(the rule flies to the end here), the live monitor and its rollback, re-identification from live data.
+(the rule flies to the end here), the live monitor of a trusted twin and its rollback, the live gate of a
+pick fine-tuned live (the PPO cohort learns to the end here), re-identification from live data.
 
 Each result has the curves of every other learning run (over the span, buffer included) plus the
 decision: ``decision`` (a JSON string: identification, ranking, rehearsal, gate, interim), and the wall
@@ -52,6 +57,7 @@ from service.experiments.cohort_runs import _actor_logits, _buffer_phase, _Recor
 from service.experiments.protocol import EXTANT
 from service.experiments.runs import ExperimentConfig, Run
 from service.rl.cohort import N_VALVES, CohortRun, PPOCohort
+from simulator.episode import MAX_EPISODE_STEPS
 
 #: The report's name of each method.
 METHOD_NAMES = {
@@ -87,6 +93,8 @@ class Flight:
     interim: Controller | None = None
     interim_steps: int = 0
     record: dict[str, Any] = field(default_factory=dict)
+    #: judged live against the extant policy (an untrusted twin's live gate, :class:`_LiveGate`)
+    live_gate: bool = False
 
 
 def buffer_of(arrays: Mapping[str, np.ndarray]) -> Any:
@@ -174,7 +182,8 @@ def _decide(methods: Sequence[str], buffer: Any, identification: Any, run: Run, 
         record = {"identification": ident, "fallback": "seed-return", "ranking": ranking.records,
                   "choice": ranking.chosen.name}
         for method in wanted:
-            flights[method] = Flight(pick, learns=method != "twin-noexplore", record=record)
+            learns = method != "twin-noexplore"
+            flights[method] = Flight(pick, learns=learns, record=record, live_gate=not learns)
         return flights
     ranked_at = time.perf_counter()
     ranking = RankStage("twin", rules=TWIN_RULES, mpc_horizon=config.mpc_horizon).run(inputs, candidates)
@@ -246,6 +255,109 @@ class _Actors:
         return valves
 
 
+def live_gate_settings() -> tuple[int, float]:
+    """M and the tolerance of the untrusted twin's live gate: the controller's defaults
+    (``FTC_MONITOR_EPISODES``, ``FTC_MONITOR_TOLERANCE``)."""
+    from service.settings import Settings
+
+    fields = Settings.model_fields
+    return int(fields["monitor_episodes"].default), float(fields["monitor_tolerance"].default)
+
+
+class _LiveGate:
+    """The live gate of an untrusted twin, as the controller runs it (``FTC_MONITOR_EPISODES`` and
+    ``FTC_MONITOR_TOLERANCE`` at their defaults): each episode the final controller flies whole is judged
+    on its reward per step against the extant policy's over the buffer, an episode that ends early
+    counting the steps it missed (up to ``MAX_EPISODE_STEPS``) as steps of no reward on both sides; M
+    clearly worse episodes in a row (below by more than the tolerance of the reference's magnitude) and
+    the extant policy's deterministic action flies that run from then on.
+
+    It wraps the run group's recorder: every step of every phase passes through :meth:`__call__`, which
+    keeps each plant's step within its episode; :attr:`phase` says what the step belongs to.
+    """
+
+    def __init__(self, recorder: _Recorder, watched: Sequence[bool]) -> None:
+        self.recorder = recorder
+        self.watched = np.asarray(watched, dtype=bool)
+        self.episodes_needed, self.tolerance = live_gate_settings()
+        n = len(self.watched)
+        self.phase = "buffer"
+        self.t = np.ones(n, dtype=np.int64)  # the plant's first step (before the event) is behind it
+        self.buffer_reward = np.zeros(n)
+        self.buffer_steps = np.zeros(n, dtype=np.int64)
+        self.buffer_missing = np.zeros(n, dtype=np.int64)
+        self.episode_return = np.zeros(n)
+        self.episode_steps = np.zeros(n, dtype=np.int64)
+        self.whole = np.zeros(n, dtype=bool)
+        self.worse_in_a_row = np.zeros(n, dtype=np.int64)
+        self.episodes: list[list[dict[str, Any]]] = [[] for _ in range(n)]
+        self.rollback: list[dict[str, Any] | None] = [None] * n
+        self.steps_done = 0  # steps since the buffer ended
+
+    def reference(self, row: int) -> float:
+        """The extant policy's reward per step over the buffer (its missed steps counted)."""
+        return float(self.buffer_reward[row] / max(self.buffer_steps[row] + self.buffer_missing[row], 1))
+
+    def start_final(self) -> None:
+        """The final controllers fly from the next step; an episode under way is not theirs whole."""
+        self.phase = "final"
+        self.episode_return[:] = 0.0
+        self.episode_steps[:] = 0
+        self.whole[:] = self.t == 0
+
+    def __call__(self, out: dict[str, Any]) -> list[int]:
+        """Record one step of every plant; the rows that roll back to the extant policy now."""
+        self.recorder(out)
+        reward = np.asarray(out["reward"], dtype=np.float64)
+        terminated, truncated = np.asarray(out["terminated"]), np.asarray(out["truncated"])
+        done = terminated | truncated
+        self.t += 1
+        missing = np.where(terminated & ~truncated, np.maximum(MAX_EPISODE_STEPS - self.t, 0), 0)
+        rolled: list[int] = []
+        if self.phase == "buffer":
+            self.buffer_reward += reward
+            self.buffer_steps += 1
+            self.buffer_missing += missing
+        else:
+            self.steps_done += 1
+        if self.phase == "final":
+            self.episode_return += reward
+            self.episode_steps += 1
+            for row in np.flatnonzero(done & self.watched).tolist():
+                if self.whole[row] and self.rollback[row] is None:
+                    rolled += self._judge(row, int(missing[row]))
+        self.t[done] = 0
+        self.episode_return[done] = 0.0
+        self.episode_steps[done] = 0
+        self.whole[done] = True
+        return rolled
+
+    def _judge(self, row: int, missing: int) -> list[int]:
+        steps, total = int(self.episode_steps[row]), float(self.episode_return[row])
+        reference = self.reference(row)
+        per_step = total / (steps + missing)
+        worse = per_step < reference - self.tolerance * abs(reference)
+        self.episodes[row].append({"steps": steps, "missing_steps": missing, "live_return": total,
+                                   "reward_per_step": per_step, "clearly_worse": bool(worse)})
+        self.worse_in_a_row[row] = self.worse_in_a_row[row] + 1 if worse else 0
+        if self.worse_in_a_row[row] < self.episodes_needed:
+            return []
+        self.rollback[row] = {"after_steps": self.steps_done, "episodes": int(self.worse_in_a_row[row]),
+                              "extant_reward_per_step": reference,
+                              "reward_per_step": [e["reward_per_step"] for e in
+                                                  self.episodes[row][-self.episodes_needed:]]}
+        return [row]
+
+    def record(self, row: int) -> dict[str, Any] | None:
+        """The run's live gate record (None when it was not watched)."""
+        if not self.watched[row]:
+            return None
+        return {"basis": "extant", "extant_reward_per_step": self.reference(row),
+                "extant_missing_steps": int(self.buffer_missing[row]), "tolerance": self.tolerance,
+                "episodes_needed": self.episodes_needed, "episodes": self.episodes[row],
+                "rollback": self.rollback[row]}
+
+
 def _fly(runs: Sequence[Run], flights: Sequence[Flight], config: ExperimentConfig,
          extant: Mapping[str, torch.Tensor], learn: bool) -> list[dict[str, np.ndarray]]:
     """Fly a group of runs with one interim length, all learning online or none: the buffer, the
@@ -258,22 +370,35 @@ def _fly(runs: Sequence[Run], flights: Sequence[Flight], config: ExperimentConfi
                for run, flight in zip(runs, flights, strict=True)]
     cohort = PPOCohort(members, n_envs=1)
     recorder = _Recorder()
-    _buffer_phase(cohort, extant, config.buffer_steps, recorder)
+    gate = _LiveGate(recorder, [f.live_gate and not learn for f in flights])
+    _buffer_phase(cohort, extant, config.buffer_steps, gate)
+    gate.phase = "interim"
 
-    def fly(actors: _Actors, steps: int) -> None:
+    def fly(controllers: list[Controller | None], steps: int) -> None:
+        actors = _Actors(controllers, config.mpc_horizon)
         for _ in range(steps):
             levels, _ = cohort.state()
-            recorder(cohort.step_plants(actors.act(levels).reshape(-1, 1, N_VALVES)))
+            rolled = gate(cohort.step_plants(actors.act(levels).reshape(-1, 1, N_VALVES)))
+            if rolled:  # the extant policy's deterministic action flies those runs from now on
+                for row in rolled:
+                    controllers[row] = Controller("policy", EXTANT, weights=dict(extant))
+                actors = _Actors(controllers, config.mpc_horizon)
 
     if interim:
-        fly(_Actors([f.interim for f in flights], config.mpc_horizon), interim)
+        fly([f.interim for f in flights], interim)
     remaining = config.budget - interim
     if remaining > 0 and learn:
         cohort.reset(cohort.state())
         cohort.learn(remaining, on_step=recorder)
     elif remaining > 0:
-        fly(_Actors([f.final for f in flights], config.mpc_horizon), remaining)
-    return [recorder.arrays(r, 1, config.span) for r in range(len(runs))]
+        gate.start_final()
+        fly([f.final for f in flights], remaining)
+    results = [recorder.arrays(r, 1, config.span) for r in range(len(runs))]
+    for row, result in enumerate(results):
+        record = gate.record(row)
+        if record is not None:
+            result["live_gate"] = np.array(json.dumps(record, default=json_default))
+    return results
 
 
 def _signature(run: Run, flight: Flight) -> tuple[Any, ...]:
@@ -294,7 +419,7 @@ def _signature(run: Run, flight: Flight) -> tuple[Any, ...]:
     if interim == of(flight.final) and not flight.learns:  # one controller throughout
         interim = ()
     return (run.target, run.seed, flight.learns, of(flight.final), interim, flight.interim_steps if interim
-            else 0)
+            else 0, flight.live_gate and not flight.learns)
 
 
 def execute_adapt(runs: Sequence[Run], config: ExperimentConfig, policies: Mapping[str, bytes]

@@ -146,3 +146,109 @@ def test_a_tiny_experiment_reports_the_twin_pipelines(tiny_library, tmp_path) ->
     raw = json.loads((tmp_path / "results.json").read_text())
     assert raw["plan"]["methods"] == ["mpc-twin", "twin-norehearsal"]
     assert raw["units"][0]["adapted"]["MPC (twin)"]["decision"]["identification"]["explained"] is True
+
+
+def _step(n: int, reward: float, end: bool = False, early: bool = False) -> dict:
+    """One step's output of a cohort of ``n`` plants (as PPOCohort.step_plants gives it)."""
+    return {"reward": np.full(n, reward), "terminated": np.full(n, end and early),
+            "truncated": np.full(n, end and not early),
+            "components": {name: np.zeros(n) for name in ("centre", "balance", "activity", "deficit")}}
+
+
+def _episode(gate, n: int, reward: float, steps: int = 300, early: bool = False) -> list[int]:
+    rolled: list[int] = []
+    for t in range(steps):
+        rolled += gate(_step(n, reward, end=t == steps - 1, early=early))
+    return rolled
+
+
+def test_the_live_gate_rolls_back_after_m_clearly_worse_whole_episodes(monkeypatch) -> None:
+    """The untrusted twin's live gate, as the controller runs it: reward per step of whole episodes
+    against the extant policy's over the buffer, early ends counting their missed steps as no reward."""
+    from service.experiments import twin_runs
+
+    class Sink:
+        def __call__(self, out) -> None:
+            pass
+
+    gate = twin_runs._LiveGate(Sink(), [True])
+    assert (gate.episodes_needed, gate.tolerance) == (3, 0.25)  # the controller's defaults
+    for _ in range(200):  # the buffer: the extant policy earns 1.0 per step, never ends early
+        gate(_step(1, 1.0))
+    assert gate.reference(0) == pytest.approx(1.0)
+    gate.start_final()
+    # the episode under way when the final controller took over is not its own whole: not judged
+    assert _episode(gate, 1, 0.1, steps=99) == [] and gate.episodes[0] == []
+    assert _episode(gate, 1, 0.8) == []  # within the tolerance (>= 0.75 per step)
+    assert _episode(gate, 1, 0.7) == [] and _episode(gate, 1, 0.7) == []  # worse, twice
+    assert _episode(gate, 1, 0.9) == []  # a good one breaks the run
+    assert _episode(gate, 1, 0.7) == [] and _episode(gate, 1, 0.7) == []
+    # an early end: 100 steps at 1.0 are 100 / 300 per step, clearly worse: the third in a row
+    assert _episode(gate, 1, 1.0, steps=100, early=True) == [0]
+    record = gate.record(0)
+    assert [e["clearly_worse"] for e in record["episodes"]] == [False, True, True, False, True, True, True]
+    assert record["episodes"][-1]["missing_steps"] == 200
+    assert record["rollback"]["episodes"] == 3 and record["rollback"]["after_steps"] == 99 + 6 * 300 + 100
+    assert _episode(gate, 1, 0.0) == []  # rolled back once: the extant policy is not judged
+
+
+def test_an_unwatched_run_never_rolls_back() -> None:
+    from service.experiments import twin_runs
+
+    gate = twin_runs._LiveGate(lambda out: None, [False, True])
+    for _ in range(50):
+        gate(_step(2, 1.0))
+    gate.start_final()
+    rolled = [row for _ in range(4) for row in _episode(gate, 2, 0.0)]
+    assert rolled == [1] and gate.record(0) is None and gate.record(1)["rollback"] is not None
+
+
+@pytest.mark.slow
+def test_an_untrusted_twins_unlearned_pick_rolls_back_to_the_extant_policy(tiny_library, monkeypatch) -> None:
+    """Twin (no exploration) on an unexplained buffer flies the model-free pick unlearned under the live
+    gate: once it rolls back, the extant policy's deterministic action flies the rest of the budget."""
+    from service.experiments import twin_runs
+
+    config = ExperimentConfig(budget=1500, buffer_steps=300, zero_shot_episodes=1, rehearsal_steps=0)
+    trial = make_trials("single-mode", categories=CATS, faults_by_category=TABLE, targets=["leaks-1"])[0]
+    run = adapt_run(trial, 0, "twin-noexplore")
+    real_identify = twin_runs.identify_buffer
+
+    def unexplained(buffer, kinds=()):
+        import dataclasses
+
+        return dataclasses.replace(real_identify(buffer, kinds), explained=False)
+
+    monkeypatch.setattr(twin_runs, "identify_buffer", unexplained)
+    from service.control import pipeline
+
+    class PickLeaks2(pipeline.RankStage):  # the model-free pick is another policy than the extant one
+        def __init__(self, scorer, **options):
+            super().__init__(scorer, pick="leaks-2", **options)
+
+    monkeypatch.setattr(pipeline, "RankStage", PickLeaks2)
+    import io
+
+    import torch
+    from stable_baselines3 import PPO
+
+    opener = PPO.load(io.BytesIO(tiny_library.zips["leaks-2"]), device="cpu")
+    with torch.no_grad():  # every valve open: unlike the extant policy's closed valves
+        opener.policy.action_net.bias.fill_(5.0)
+    blob = io.BytesIO()
+    opener.save(blob)
+    zips = {**tiny_library.zips, "leaks-2": blob.getvalue()}
+    monkeypatch.setattr(twin_runs, "live_gate_settings", lambda: (1, -1e6))  # every live episode is "worse"
+    gated = execute_adapt([run], config, zips)[0]
+    decision = json.loads(str(gated["decision"]))
+    assert decision["fallback"] == "seed-return" and not bool(gated["learns"])
+    record = json.loads(str(gated["live_gate"]))
+    assert record["basis"] == "extant" and record["rollback"] is not None
+    # the same flight without a live gate, and the extant policy flown deterministically all along
+    monkeypatch.setattr(twin_runs, "live_gate_settings", lambda: (10**6, -1e6))
+    ungated = execute_adapt([run], config, zips)[0]
+    assert json.loads(str(ungated["live_gate"]))["rollback"] is None
+    switch = config.buffer_steps + int(record["rollback"]["after_steps"])
+    np.testing.assert_array_equal(gated["reward"][:switch], ungated["reward"][:switch])
+    assert decision["choice"] == "leaks-2"  # after the rollback the extant policy flies, not the pick
+    assert not np.array_equal(gated["reward"][switch:], ungated["reward"][switch:])
