@@ -49,10 +49,11 @@ DEMO_TRAIN_STEPS = 20_000
 #: the gate chose (a rule flies them unchanged; a PPO policy is fine-tuned live).
 DEMO_FINETUNE_STEPS = 5_000
 DEMO_BUFFER_STEPS = 500
-#: The rehearsal on the twin, demo-sized: at most this many PPO steps and wall seconds (after the MPC
-#: imitation; the wall bound counts it and is what stops it on a loaded 2-core machine).
+#: The rehearsal on the twin, demo-sized: at most this many PPO steps and wall seconds. On a loaded 2-core
+#: machine the wall bound is what stops it, after the MPC imitation (~20 s); the controller kills a
+#: rehearsal 30 s past its bound counted from the process's start (~25 s under load), so 20 s timed out.
 DEMO_REHEARSAL_STEPS = 5_000
-DEMO_REHEARSAL_WALL_S = 20.0
+DEMO_REHEARSAL_WALL_S = 30.0
 DEFAULT_SCENARIO = Path("scenarios/demo-leak.yaml")
 DEMO_PLANT_ID = "demo-plant"
 
