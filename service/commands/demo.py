@@ -49,11 +49,12 @@ DEMO_TRAIN_STEPS = 20_000
 #: the gate chose (a rule flies them unchanged; a PPO policy is fine-tuned live).
 DEMO_FINETUNE_STEPS = 5_000
 DEMO_BUFFER_STEPS = 500
-#: The rehearsal on the twin, demo-sized: at most this many PPO steps and wall seconds. On a loaded 2-core
-#: machine the wall bound is what stops it, after the MPC imitation (~20 s); the controller kills a
-#: rehearsal 30 s past its bound counted from the process's start (~25 s under load), so 20 s timed out.
-DEMO_REHEARSAL_STEPS = 5_000
-DEMO_REHEARSAL_WALL_S = 30.0
+#: The rehearsal on the twin, demo-sized: at most this many PPO steps and wall seconds. The controller kills
+#: a rehearsal 30 s past its bound counted from the rehearsal process's start, which takes ~25 s on a
+#: loaded 2-core machine, as the MPC imitation before PPO takes ~20 s: 20 s and 30 s timed out under a load
+#: of 10. The PPO steps bound keeps a quiet machine's rehearsal (and the interim steps) short.
+DEMO_REHEARSAL_STEPS = 3_000
+DEMO_REHEARSAL_WALL_S = 60.0
 DEFAULT_SCENARIO = Path("scenarios/demo-leak.yaml")
 DEMO_PLANT_ID = "demo-plant"
 
