@@ -43,7 +43,7 @@ from simulator.plant import N_TANKS, NOMINAL_PARAMS
 from simulator.protocol import FINAL_ADAPTATION_STATUSES
 from simulator.results import EpisodeSummary, PlantRunResult
 from simulator.scenario import FaultEvent, Scenario
-from simulator.telemetry import StepRecord, TelemetryWriter
+from simulator.telemetry import StepRecord, TelemetryWriter, flying_of
 
 #: The simulator process's logger (its records keep the name they had before the loop left runner.py).
 logger = logging.getLogger("simulator.runner")
@@ -178,6 +178,8 @@ class _Command:
     mode: str
     latency_ms: float | None
     fallback: bool = False
+    #: what chose the valves (:func:`simulator.telemetry.flying_of`)
+    flying: str = ""
 
 
 class PlantRunner:
@@ -439,15 +441,20 @@ class PlantRunner:
         if answer is None:
             self.result.fallback_steps += 1
             flight.episode_fallbacks += 1
-            return _Command(FALLBACK_VALVES, None, mode="fallback", latency_ms=latency_ms, fallback=True)
+            return _Command(
+                FALLBACK_VALVES, None, mode="fallback", latency_ms=latency_ms, fallback=True,
+                flying=flying_of(None, None, fallback=True),
+            )
         flight.known = True
         mode = str(answer.get("mode", "nominal"))
         self._follow_adaptation(flight, mode)
+        policy_id = answer.get("policy_id")
         return _Command(
             valves=tuple(int(v) for v in answer["valves"]),
-            policy_id=answer.get("policy_id"),
+            policy_id=policy_id,
             mode=mode,
             latency_ms=latency_ms,
+            flying=flying_of(answer.get("flying"), policy_id, fallback=False),
         )
 
     def _follow_adaptation(self, flight: _Flight, mode: str) -> None:
@@ -486,6 +493,7 @@ class PlantRunner:
             truncated=bool(truncated),
             mode=command.mode,
             policy_id=command.policy_id,
+            flying=command.flying,
             fault=active_fault.name if active_fault is not None else "",
             fault_active=active_fault is not None,
             diagnosed=flight.diagnosed,

@@ -2,8 +2,9 @@
 
 The CSV is written as the run goes (a crash leaves every step so far on disk) and holds what an engineer
 looks at afterwards: the post-step tank levels, the valves applied, the reward and its components (from
-:mod:`simulator.reward` through the environment's ``info``), the controller's mode and policy id, whether
-a fault was active and whether the step used the safe fallback because the controller did not answer.
+:mod:`simulator.reward` through the environment's ``info``), the controller's mode, policy id and what
+flew the step (a policy or a rule), whether a fault was active and whether the step used the safe
+fallback because the controller did not answer.
 It also holds what rebuilds every transition ``(x_t, u_t, r_t, x_{t+1}, done_t, supplied_t)`` of the run,
 the first of each episode included (:func:`read_transitions`).
 
@@ -18,6 +19,7 @@ Format (one header line, then one row per plant step, rows of several plants int
 | ``supplied`` | fuel supplied to the engines over the step (m^3) |
 | ``terminated``, ``truncated`` | 0/1: the episode ended after this step |
 | ``mode``, ``policy_id`` | the controller's mode and policy with those valves (``fallback``: no answer) |
+| ``flying`` | what chose those valves (:func:`flying_of`): ``policy``, a rule's name, ``fallback``, or empty |
 | ``fault``, ``fault_active``, ``diagnosed``, ``fallback``, ``latency_ms`` | as in :class:`StepRecord` |
 | ``true_level_0`` .. ``true_level_5`` | post-step true levels, without sensor noise (empty when unknown) |
 | ``reset_level_0`` .. ``reset_level_5`` | on ``t = 0`` rows only: the reset levels as read (else empty) |
@@ -26,6 +28,14 @@ Format (one header line, then one row per plant step, rows of several plants int
 Levels, ``reward`` and ``supplied`` are written with full (round-trip) precision; booleans as 0/1; a
 missing value is an empty cell. The levels before step ``t > 0`` are the ``level_*`` of the same plant's
 row ``t - 1``; before ``t = 0``, the ``reset_level_*``.
+
+``flying`` is the step reply's field of that name: ``policy`` (``policy_id`` names it) or the name of the
+rule the twin adaptation's gate chose (``mpc``, ``closed``; ``policy_id`` is then empty). A step on the
+safe fallback says ``fallback`` (as its ``mode`` does). A controller that does not send the field (an
+older one) gives ``policy`` when it sent a policy id and an empty cell otherwise: empty means "not known"
+(a rule, most likely; ``ftc simulate`` without a controller leaves it empty too). CSVs written before the column existed lack it; their readers (:func:`read_transitions`,
+:func:`read_telemetry`, ``ftc identify``) read them as before, and :func:`row_flying` infers it from
+``policy_id`` and ``fallback`` the same way.
 
 The figure shows, per plant, the tank levels and the reward over the run, with the fault's injection and
 diagnosis marked and the controller's modes shaded.
@@ -36,7 +46,7 @@ from __future__ import annotations
 import csv
 import threading
 from collections.abc import Iterable, Sequence
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +57,8 @@ from simulator.protocol import Mode
 from simulator.reward import COMPONENTS
 
 FALLBACK_MODE = "fallback"
+#: ``flying`` of a step a policy answered (``policy_id`` names it); a rule's steps carry its name.
+POLICY_FLYING = "policy"
 
 MODE_COLOURS = {
     Mode.NOMINAL: "#d9f2d9",
@@ -70,7 +82,8 @@ class StepRecord:
 
     ``levels`` are after the step, as the sensors read them; ``valves`` were applied during it; ``mode``
     and ``policy_id`` are what the controller reported with those valves (``fallback`` when it did not
-    answer in time). ``true_levels`` are the post-step levels without sensor noise (None: unknown);
+    answer in time), ``flying`` what chose them (:func:`flying_of`; keyword-only, empty: not known).
+    ``true_levels`` are the post-step levels without sensor noise (None: unknown);
     ``reset_levels`` and ``reset_true_levels`` are set on an episode's first step (``t == 0``) only: the
     levels at the reset, before the step.
     """
@@ -88,6 +101,7 @@ class StepRecord:
     truncated: bool
     mode: str
     policy_id: int | None
+    flying: str = field(default="", kw_only=True)
     fault: str
     fault_active: bool
     diagnosed: bool
@@ -96,6 +110,23 @@ class StepRecord:
     true_levels: tuple[float, ...] | None = None
     reset_levels: tuple[float, ...] | None = None
     reset_true_levels: tuple[float, ...] | None = None
+
+
+def flying_of(answer_flying: object, policy_id: int | None, fallback: bool) -> str:
+    """What flew a step: ``fallback`` on the safe fallback; else the reply's ``flying`` when it sent one;
+    else (an older controller) ``policy`` when it named a policy, empty (not known) when it did not."""
+    if fallback:
+        return FALLBACK_MODE
+    if isinstance(answer_flying, str) and answer_flying:
+        return answer_flying
+    return POLICY_FLYING if policy_id is not None else ""
+
+
+def row_flying(row: dict[str, str]) -> str:
+    """A CSV row's ``flying``; for a CSV written before the column, inferred as :func:`flying_of` does."""
+    if "flying" in row and row["flying"] is not None:
+        return row["flying"]
+    return flying_of(None, int(row["policy_id"]) if row.get("policy_id") else None, row.get("fallback") == "1")
 
 
 #: Per-tank level columns after the scalar ones: record field -> column prefix.
