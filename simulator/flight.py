@@ -442,7 +442,11 @@ class PlantRunner:
             self.result.fallback_steps += 1
             flight.episode_fallbacks += 1
             return _Command(
-                FALLBACK_VALVES, None, mode="fallback", latency_ms=latency_ms, fallback=True,
+                FALLBACK_VALVES,
+                None,
+                mode="fallback",
+                latency_ms=latency_ms,
+                fallback=True,
                 flying=flying_of(None, None, fallback=True),
             )
         flight.known = True

@@ -19,7 +19,7 @@ Format (one header line, then one row per plant step, rows of several plants int
 | ``supplied`` | fuel supplied to the engines over the step (m^3) |
 | ``terminated``, ``truncated`` | 0/1: the episode ended after this step |
 | ``mode``, ``policy_id`` | the controller's mode and policy with those valves (``fallback``: no answer) |
-| ``flying`` | what chose those valves (:func:`flying_of`): ``policy``, a rule's name, ``fallback``, or empty |
+| ``flying`` | what chose those valves: ``policy``, a rule's name, ``fallback`` or empty (see below) |
 | ``fault``, ``fault_active``, ``diagnosed``, ``fallback``, ``latency_ms`` | as in :class:`StepRecord` |
 | ``true_level_0`` .. ``true_level_5`` | post-step true levels, without sensor noise (empty when unknown) |
 | ``reset_level_0`` .. ``reset_level_5`` | on ``t = 0`` rows only: the reset levels as read (else empty) |
@@ -29,11 +29,12 @@ Levels, ``reward`` and ``supplied`` are written with full (round-trip) precision
 missing value is an empty cell. The levels before step ``t > 0`` are the ``level_*`` of the same plant's
 row ``t - 1``; before ``t = 0``, the ``reset_level_*``.
 
-``flying`` is the step reply's field of that name: ``policy`` (``policy_id`` names it) or the name of the
-rule the twin adaptation's gate chose (``mpc``, ``closed``; ``policy_id`` is then empty). A step on the
-safe fallback says ``fallback`` (as its ``mode`` does). A controller that does not send the field (an
-older one) gives ``policy`` when it sent a policy id and an empty cell otherwise: empty means "not known"
-(a rule, most likely; ``ftc simulate`` without a controller leaves it empty too). CSVs written before the column existed lack it; their readers (:func:`read_transitions`,
+``flying`` is the step reply's field of that name (:func:`flying_of`): ``policy`` (``policy_id`` names
+it) or the name of the rule the twin adaptation's gate chose (``mpc``, ``closed``; ``policy_id`` is then
+empty). A step on the safe fallback says ``fallback`` (as its ``mode`` does). A controller that does not
+send the field (an older one) gives ``policy`` when it sent a policy id and an empty cell otherwise:
+empty means "not known" (a rule, most likely; ``ftc simulate`` without a controller leaves it empty
+too). CSVs written before the column existed lack it; their readers (:func:`read_transitions`,
 :func:`read_telemetry`, ``ftc identify``) read them as before, and :func:`row_flying` infers it from
 ``policy_id`` and ``fallback`` the same way.
 
@@ -126,7 +127,8 @@ def row_flying(row: dict[str, str]) -> str:
     """A CSV row's ``flying``; for a CSV written before the column, inferred as :func:`flying_of` does."""
     if "flying" in row and row["flying"] is not None:
         return row["flying"]
-    return flying_of(None, int(row["policy_id"]) if row.get("policy_id") else None, row.get("fallback") == "1")
+    policy_id = int(row["policy_id"]) if row.get("policy_id") else None
+    return flying_of(None, policy_id, row.get("fallback") == "1")
 
 
 #: Per-tank level columns after the scalar ones: record field -> column prefix.
