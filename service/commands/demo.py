@@ -40,6 +40,7 @@ from typing import Any
 import typer
 
 from service.commands.simulate import format_identification_line
+from simulator.telemetry import FALLBACK_MODE, POLICY_FLYING
 
 #: Catalogue faults the demo library holds besides the nominal policy: two leaks (the demo's fault, a
 #: leak in tank 0, is left out so that the controller must rank), a pump and a valve fault.
@@ -361,6 +362,22 @@ def _keep_serving(controller: RunningController, key_place: str) -> None:
     typer.echo(f"the controller exited with code {code}", err=True)
 
 
+def _flyer(record: Any) -> str:
+    """What flew a step for the progress bar: ``policy=3``, ``rule mpc``, or ``a rule flies`` (an older
+    controller's step without a policy id, which does not name the rule)."""
+    if record.policy_id is not None:
+        return f"policy={record.policy_id}"
+    rule = _rule_name(record)
+    if rule is not None:
+        return f"rule {rule}"
+    return "a rule flies"
+
+
+def _rule_name(record: Any) -> str | None:
+    """The rule a step's ``flying`` names (None: a policy, the fallback, or not known)."""
+    return record.flying if record.flying not in ("", POLICY_FLYING, FALLBACK_MODE) else None
+
+
 class _Progress:
     """A tqdm bar over plant steps that shows the controller's mode; it also keeps each step's wall time
     (``time.time()`` when the step was done, by run step), for the fault-to-swap time in seconds."""
@@ -369,17 +386,16 @@ class _Progress:
         from tqdm import tqdm
 
         self.bar = tqdm(unit="step", desc="flight", dynamic_ncols=True)
-        self.mode: tuple[str, int | None] | None = None
+        self.mode: tuple[str, int | None, str] | None = None
         self.wall: dict[int, float] = {}
 
     def update(self, record: Any) -> None:
         self.wall[record.step] = time.time()
         self.bar.update(1)
-        shown = (record.mode, record.policy_id)
+        shown = (record.mode, record.policy_id, record.flying)
         if shown != self.mode:
             self.mode = shown
-            flying = f"policy={record.policy_id}" if record.policy_id is not None else "a rule flies"
-            self.bar.set_postfix_str(f"mode={record.mode} {flying}")
+            self.bar.set_postfix_str(f"mode={record.mode} {_flyer(record)}")
 
     def close(self) -> None:
         self.bar.close()
@@ -452,9 +468,12 @@ def find_swap(
     """Locate the swap in the run's records.
 
     The gate's decision is the first step in mode ``adapting`` after the fault. The interim controller
-    (flown while rehearsing) starts at the controller's ``interim`` mark: a rule shows in the records
-    (``policy_id`` empty in mode ``ranking``); a policy is found by the mark's wall time against the
-    demo's step clock. When the gate kept the interim controller, that is where its choice began flying.
+    (flown while rehearsing) starts at the controller's ``interim`` mark: a rule shows in the records,
+    directly when the controller sends ``flying`` (the first step from the ranking on that names it),
+    else (an older controller) as ``policy_id`` empty in mode ``ranking``; a policy is found by the mark's
+    wall time against the demo's step clock. When the gate kept the interim controller, that is where its
+    choice began flying; a rule the gate chose that the records name flies from the first step naming it
+    (from the ranking on).
     """
     records = result.records
     fault = result.fault_steps[0] if result.fault_steps else None
@@ -465,12 +484,17 @@ def find_swap(
     chosen = gate.get("choice")
     after = [r for r in records if fault is not None and r.step >= fault]
     gate_step = next((r.step for r in after if r.mode == "adapting"), None)
+    ranking_step = next((r.step for r in after if r.mode == "ranking"), None)
+    ranked = [r for r in after if ranking_step is not None and r.step >= ranking_step]
     interim_step = None
     interim_marks = [m for m in marks if m.get("kind") == "interim"]
     if interim_marks:
         interim_name = interim_marks[-1].get("label") or interim_name
         if (interim_marks[-1].get("detail") or {}).get("kind") == "rule":
-            interim_step = next((r.step for r in after if r.mode == "ranking" and r.policy_id is None), None)
+            interim_step = next((r.step for r in ranked if r.flying == interim_name), None)
+            if interim_step is None:  # an older controller: no flying, a rule's steps have no policy id
+                unnamed = (r for r in after if r.mode == "ranking" and r.policy_id is None and not r.flying)
+                interim_step = next((r.step for r in unnamed), None)
         else:
             at = float(interim_marks[-1].get("time") or 0.0)
             interim_step = next((r.step for r in after if wall.get(r.step, 0.0) > at), None)
@@ -481,6 +505,8 @@ def find_swap(
     swap_step = gate_step
     if interim_step is not None and chosen is not None and chosen == interim_name:
         swap_step = interim_step
+    elif gate.get("kind") == "rule" and chosen is not None:
+        swap_step = next((r.step for r in ranked if r.flying == chosen), gate_step)
     seconds = None
     if fault is not None and swap_step is not None and fault in wall and swap_step in wall:
         seconds = wall[swap_step] - wall[fault]
@@ -768,12 +794,14 @@ def story_lines(
 
 
 def _policies_in_control(result: Any) -> str:
-    """What answered, in order (e.g. ``3 -> rule -> 7``; ``rule`` where the reply named no policy)."""
+    """What answered, in order (e.g. ``3 -> rule mpc -> 7``; ``rule`` where the reply named no policy and
+    no rule, as an older controller's did)."""
     sequence: list[str] = []
     for record in result.records:
         if record.fallback:
             continue
-        name = str(record.policy_id) if record.policy_id is not None else "rule"
+        rule = _rule_name(record)
+        name = str(record.policy_id) if record.policy_id is not None else f"rule {rule}" if rule else "rule"
         if not sequence or sequence[-1] != name:
             sequence.append(name)
     return " -> ".join(sequence) or "-"
@@ -797,8 +825,8 @@ def _figure(
 
 
 def _flown_by(records: Any, episode: Any, rule: str | None) -> str:
-    """What flew an episode, in order: ``policy 3 (ranking)``, ``mpc (adapting)`` (a step without a
-    policy id was flown by ``rule``, the gate's rule)."""
+    """What flew an episode, in order: ``policy 3 (ranking)``, ``mpc (adapting)`` (the rule a step's
+    ``flying`` names; a step without a policy id or a name was flown by ``rule``, the gate's rule)."""
     seen: list[str] = []
     for record in records[episode.first_step : episode.last_step + 1]:
         if record.fallback:
@@ -806,7 +834,7 @@ def _flown_by(records: Any, episode: Any, rule: str | None) -> str:
         elif record.policy_id is not None:
             what = f"policy {record.policy_id} ({record.mode})"
         else:
-            what = f"{rule or 'a rule'} ({record.mode})"
+            what = f"{_rule_name(record) or rule or 'a rule'} ({record.mode})"
         if not seen or seen[-1] != what:
             seen.append(what)
     return ", then ".join(seen[:3]) + (", ..." if len(seen) > 3 else "")

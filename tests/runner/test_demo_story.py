@@ -4,6 +4,7 @@ retirement of an earlier run's consolidated policy."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -11,6 +12,8 @@ import pytest
 
 from service.commands.demo import (
     STORY_PHASES,
+    _flown_by,
+    _flyer,
     _retire_earlier_results,
     find_swap,
     story_lines,
@@ -24,11 +27,12 @@ EPISODE = 10  # steps per synthetic episode
 FAULT, DIAGNOSIS, INTERIM, GATE, DONE = 10, 12, 25, 40, 60
 
 
-def _record(step: int, mode: str, policy_id: int | None) -> StepRecord:
+def _record(step: int, mode: str, policy_id: int | None, flying: str = "") -> StepRecord:
     return StepRecord(
         plant_id="p", step=step, episode=step // EPISODE, t=step % EPISODE, levels=(0.5,) * 6,
         valves=(1,) * 6, reward=1.0 + (step // EPISODE), components={}, supplied=0.1,
         terminated=step % EPISODE == EPISODE - 1, truncated=False, mode=mode, policy_id=policy_id,
+        flying=flying,
         fault="leaks-1" if step >= FAULT else "nominal", fault_active=step >= FAULT,
         diagnosed=step >= DIAGNOSIS, fallback=False, latency_ms=1.0,
         reset_levels=(0.6,) * 6 if step % EPISODE == 0 else None,
@@ -37,7 +41,7 @@ def _record(step: int, mode: str, policy_id: int | None) -> StepRecord:
 
 def _run(interim_policy: int | None) -> PlantRunResult:
     """80 steps, 8 episodes: nominal, buffering, ranking (the interim from step 25), adapting from 40,
-    nominal again from 60."""
+    nominal again from 60 (as an older controller answers: no ``flying``)."""
     records = []
     for step in range(80):
         if step < DIAGNOSIS:
@@ -53,6 +57,10 @@ def _run(interim_policy: int | None) -> PlantRunResult:
         else:
             mode, policy = "nominal", None
         records.append(_record(step, mode, policy))
+    return _result(records)
+
+
+def _result(records: list[StepRecord]) -> PlantRunResult:
     episodes = [
         EpisodeSummary(e, e * EPISODE, EPISODE, float(sum(r.reward for r in records[e * 10 : e * 10 + 10])),
                        "after fault" if e else "before fault", 0, "nominal")
@@ -160,6 +168,56 @@ def test_without_a_rehearsal_the_swap_is_the_gate_step() -> None:
     text = "\n".join(story_lines(result, adaptation, swap, story_phases(result, swap)))
     assert "rehearsal: skipped (FTC_REHEARSAL_STEPS is 0)" in text
     assert f"fault to swap: {GATE - FAULT} steps ({GATE - FAULT} s simulated) until mpc flew" in text
+
+
+def _flying_run(interim_mode: str) -> PlantRunResult:
+    """As a controller that sends ``flying`` answers: policy 3 until the interim rule ``mpc`` flies from
+    step 25 (in ``interim_mode``), the gate keeps it at 40, and it goes on flying after the adaptation."""
+    records = []
+    for step in range(80):
+        if step < DIAGNOSIS:
+            mode, policy, flying = "nominal", 3, "policy"
+        elif step < 20:
+            mode, policy, flying = "buffering", 3, "policy"
+        elif step < INTERIM:
+            mode, policy, flying = "ranking", 3, "policy"
+        elif step < GATE:
+            mode, policy, flying = interim_mode, None, "mpc"
+        elif step < DONE:
+            mode, policy, flying = "adapting", None, "mpc"
+        else:
+            mode, policy, flying = "nominal", None, "mpc"
+        records.append(_record(step, mode, policy, flying))
+    return _result(records)
+
+
+def test_a_rule_the_records_name_flies_from_its_first_named_step_whatever_the_mode() -> None:
+    # a newer controller's mode while the interim flies: the old inference (no policy id in mode
+    # ranking) does not see the interim rule, the flying column names it
+    result = _flying_run(interim_mode="rehearsing")
+    wall = {step: 1000.0 + 0.5 * step for step in range(80)}
+    marks = _interim_mark("rule", "mpc", 1005.0)
+    swap = find_swap(result, _adaptation(), marks, wall)
+    assert (swap.interim_step, swap.gate_step, swap.swap_step) == (INTERIM, GATE, INTERIM)
+    assert swap.interim == "mpc" and swap.seconds == pytest.approx(0.5 * (INTERIM - FAULT))
+    # the same records without the column (an older controller): the fallback inference misses it
+    unnamed = _result([replace(r, flying="") for r in result.records])
+    old = find_swap(unnamed, _adaptation(), marks, wall)
+    assert (old.interim_step, old.swap_step) == (None, GATE)
+    # the gate chose a rule the interim was not: it flies from its first named step
+    adaptation = _adaptation(choice="mpc", interim="closed")
+    closed = _result([replace(r, flying="closed") if INTERIM <= r.step < GATE + 3 else r
+                      for r in result.records])
+    swap = find_swap(closed, adaptation, _interim_mark("rule", "closed", 1005.0), wall)
+    assert (swap.interim_step, swap.gate_step, swap.swap_step) == (INTERIM, GATE, GATE + 3)
+
+    text = "\n".join(story_lines(result, _adaptation(), swap, story_phases(result, swap)))
+    assert "policies in control: 3 -> rule mpc" in text
+    assert _flyer(result.records[INTERIM]) == "rule mpc" and _flyer(result.records[0]) == "policy=3"
+    assert _flyer(unnamed.records[INTERIM]) == "a rule flies"
+    interim_episode = result.episodes[INTERIM // EPISODE]
+    assert _flown_by(result.records, interim_episode, None) == "policy 3 (ranking), then mpc (rehearsing)"
+    assert _flown_by(unnamed.records, interim_episode, None) == "policy 3 (ranking), then a rule (rehearsing)"
 
 
 def test_the_figure_shows_one_median_episode_per_phase(tmp_path: Path) -> None:
