@@ -97,6 +97,22 @@ def test_bad_input_is_one_line_and_exit_2(leak_csv: Path, tmp_path: Path) -> Non
     assert "several plants (standalone, p2)" in _one_error(["--telemetry", str(fleet)])
 
 
+def test_a_csv_written_before_the_flying_column_identifies_the_same(leak_csv: Path, tmp_path: Path) -> None:
+    rows = read_telemetry(leak_csv)
+    assert "flying" in rows[0]
+    old = tmp_path / "old.csv"
+    with old.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=[name for name in rows[0] if name != "flying"])
+        writer.writeheader()
+        writer.writerows({name: value for name, value in row.items() if name != "flying"} for row in rows)
+    arguments = ["--to-step", "150", "--diagnosis", "leak in tank 0", "--json"]
+    new_answer = CliRunner().invoke(app, ["identify", "--telemetry", str(leak_csv), *arguments])
+    old_answer = CliRunner().invoke(app, ["identify", "--telemetry", str(old), *arguments])
+    assert new_answer.exit_code == 0 and old_answer.exit_code == 0, old_answer.output
+    assert json.loads(old_answer.output) == json.loads(new_answer.output)
+    assert json.loads(old_answer.output)["diagnosis_agrees"] is True
+
+
 def test_the_flight_summary_line_of_an_identification_record(leak_csv: Path) -> None:
     """``ftc simulate --controller`` prints the controller's identification record in one line; the record
     here is the real one (identify's to_dict through JSON, as the API sends it)."""

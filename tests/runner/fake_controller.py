@@ -2,7 +2,8 @@
 
 It lets the runner's tests exercise real HTTP and WebSocket traffic (keep-alive, refused connections,
 restarts) without the learning controller: it answers a fixed valve pattern, walks through the modes
-after a fault event (buffering -> adapting -> nominal, with a new policy id) and records what it was sent.
+after a fault event (buffering -> adapting -> nominal, with a new policy id; optionally a rule flies the
+adapting steps, and the reply names what flew) and records what it was sent.
 """
 
 from __future__ import annotations
@@ -29,6 +30,10 @@ class FakeState:
     buffer_steps: int = 20
     adapt_steps: int = 30
     fault_seen_at: int | None = None
+    #: a rule that answers the adapting steps (policy_id null), as the twin adaptation's gate may choose
+    rule: str | None = None
+    #: send the step reply's ``flying`` (a newer controller's; the rule's name, else ``policy``)
+    send_flying: bool = False
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     def answer(self, message: dict[str, Any]) -> dict[str, Any]:
@@ -41,8 +46,15 @@ class FakeState:
                 mode = "buffering"
             else:
                 mode = "adapting"
-            policy = 2 if since is not None and since >= self.buffer_steps else 1
-            return {"seq": message["seq"], "valves": VALVES, "policy_id": policy, "mode": mode}
+            policy: int | None = 2 if since is not None and since >= self.buffer_steps else 1
+            rule = self.rule if mode == "adapting" else None
+            if rule is not None:
+                policy = None
+            reply: dict[str, Any] = {"seq": message["seq"], "valves": VALVES, "policy_id": policy}
+            reply["mode"] = mode
+            if self.send_flying:
+                reply["flying"] = rule or "policy"
+            return reply
 
 
 def make_app(state: FakeState) -> FastAPI:

@@ -157,6 +157,9 @@ def test_controller_stopped_mid_run_fallback_then_reconnect(server: FakeServer) 
     fallback = [r for r in result.records if r.fallback]
     assert fallback, "the outage should have produced fallback steps"
     assert all(r.valves == FALLBACK_VALVES and r.mode == "fallback" for r in fallback)
+    # what flew: the fallback, else (the fake sends no flying, as an older controller) the policy it named
+    assert all(r.flying == "fallback" for r in fallback)
+    assert all(r.flying == "policy" for r in result.records if not r.fallback)
     assert fallback[0].step == 61
     assert result.fallback_steps == len(fallback)
     assert result.reconnects == 1

@@ -23,6 +23,7 @@ from simulator.telemetry import (
     plot_run,
     read_telemetry,
     read_transitions,
+    row_flying,
 )
 from tests.runner.fake_controller import KEY, FakeServer
 
@@ -103,6 +104,50 @@ def test_runner_csv_sends_and_records_the_readings(server: FakeServer, tmp_path:
         _, reward, *_ , info = env.step(got.valves[k].astype(np.int8))
         np.testing.assert_array_equal(info["true_levels"], got.true_next_levels[k])
         assert reward == got.rewards[k]
+
+
+def _without_column(source: Path, target: Path, column: str) -> Path:
+    """``source`` as a CSV written before ``column`` existed: the same rows, that column left out."""
+    rows = read_telemetry(source)
+    with target.open("w", newline="", encoding="utf-8") as handle:
+        writer = csv.DictWriter(handle, fieldnames=[name for name in rows[0] if name != column])
+        writer.writeheader()
+        writer.writerows({name: value for name, value in row.items() if name != column} for row in rows)
+    return target
+
+
+@pytest.mark.parametrize("send_flying", [True, False], ids=["flying-sent", "older-controller"])
+def test_flying_column_says_what_flew_and_old_csvs_still_read(
+    server: FakeServer, tmp_path: Path, send_flying: bool
+) -> None:
+    server.state.rule, server.state.send_flying = "mpc", send_flying
+    scenario = parse_scenario(
+        {"seed": 2, "steps": 120, "events": [{"step": 10, "fault": 9, "diagnosis": {"delay": 2}}]}
+    )
+    config = RunnerConfig(controller_url=server.url, api_key=KEY, deadline_s=2.0)
+    path = tmp_path / "run.csv"
+    with TelemetryWriter(path) as telemetry:
+        result = PlantRunner(scenario, "p1", config, telemetry=telemetry).run()
+    rows = read_telemetry(path)
+    header = list(rows[0])
+    assert header[header.index("policy_id") + 1] == "flying"
+    # the rule flies the adapting steps (no policy id): named when the controller says so, else unknown
+    rule = "mpc" if send_flying else ""
+    seen = {(row["mode"], row["policy_id"], row["flying"]) for row in rows}
+    assert seen == {("nominal", "1", "policy"), ("buffering", "1", "policy"), ("adapting", "", rule),
+                    ("nominal", "2", "policy")}
+    assert [record.flying for record in result.records] == [row["flying"] for row in rows]
+    assert [row_flying(row) for row in rows] == [row["flying"] for row in rows]
+
+    # the same run as a CSV written before the column: it reads as before, flying inferred
+    old = _without_column(path, tmp_path / "old.csv", "flying")
+    assert "flying" not in read_telemetry(old)[0]
+    new_transitions, old_transitions = read_transitions(path), read_transitions(old)
+    for name in ("steps", "levels", "valves", "next_levels", "rewards", "dones", "true_next_levels"):
+        np.testing.assert_array_equal(getattr(old_transitions, name), getattr(new_transitions, name))
+    inferred = [row_flying(row) for row in read_telemetry(old)]
+    assert inferred == [("policy" if row["policy_id"] else "") for row in rows]
+    assert inferred.count("") == sum(row["mode"] == "adapting" for row in rows) > 0
 
 
 def test_step_range_and_plants(tmp_path: Path) -> None:
