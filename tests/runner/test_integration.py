@@ -96,6 +96,10 @@ def test_scenario_fault_diagnosis_and_adaptation_happen(controller: LiveServer, 
 
     rows = read_telemetry(telemetry)
     assert rows and all(row["fallback"] == "0" for row in rows)
+    # what flew each step, after the policy id: the paper's adaptation flies policies only
+    header = list(rows[0])
+    assert header[header.index("policy_id") + 1] == "flying"
+    assert {row["flying"] for row in rows} == {"policy"}
     assert [row["fault_active"] for row in rows[59:61]] == ["0", "1"]
     assert rows[60]["fault"] == "leaks-1"
     modes = [row["mode"] for row in rows]
