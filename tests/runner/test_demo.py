@@ -101,6 +101,12 @@ def test_demo_tells_the_twin_story_and_stops_the_controller(tmp_path: Path) -> N
 
     rows = read_telemetry(out_dir / "demo-leak.csv")
     assert {"buffering", "ranking"} <= {row["mode"] for row in rows}
+    # what flew: policies and the twin gate's rules, a rule by its name (and then without a policy id)
+    flown = {row["flying"] for row in rows if row["fallback"] == "0"}
+    assert "policy" in flown and flown <= {"policy", "mpc", "closed"}, flown
+    assert all(not row["policy_id"] for row in rows if row["flying"] in ("mpc", "closed"))
+    if gate.group(2).endswith("(rule)"):
+        assert gate.group(2).split()[0] in flown, (gate.group(2), flown)
     assert any(row["fault"] == "leaks-1" for row in rows)
     assert (out_dir / "demo-leak.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
