@@ -417,7 +417,9 @@ def main() -> None:
         server = LiveServer(
             database_url=database_url,
             data_dir=Path(workdir) / "data",
-            env_overrides={"FTC_BUFFER_STEPS": "64", "FTC_FINETUNE_STEPS": "100000000"},
+            # the paper's path: the adapting plant's PPO updates are what the update runs measure
+            env_overrides={"FTC_ADAPTATION": "paper", "FTC_BUFFER_STEPS": "64",
+                           "FTC_FINETUNE_STEPS": "100000000"},
         )
         server.start()
         try:

@@ -52,7 +52,9 @@ def test_an_fmatrix_run_is_the_curve_of_a_lockstep_controller_flown_by_the_simul
     _library(database_url)
     server = LiveServer(
         database_url=database_url, data_dir=tmp_path / "data", api_key=KEY,
-        env_overrides={"FTC_LOCKSTEP": "1", "FTC_SEED": str(SEED), "FTC_LOG_LEVEL": "WARNING",
+        # the F-matrix's finetune run is the paper's path: rank, then fine-tune the pick live
+        env_overrides={"FTC_ADAPTATION": "paper", "FTC_LOCKSTEP": "1", "FTC_SEED": str(SEED),
+                       "FTC_LOG_LEVEL": "WARNING",
                        "FTC_BUFFER_STEPS": str(CONFIG.buffer_steps),
                        "FTC_FINETUNE_STEPS": str(CONFIG.budget)},
     )
