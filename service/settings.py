@@ -76,6 +76,12 @@ class Settings(BaseSettings):
     rehearsal_imitation: bool = Field(
         default=True, description="twin: a rehearsal first imitates MPC on the twin (behaviour cloning)."
     )
+    twin_learning_rounds: int = Field(
+        default=3, ge=0,
+        description="twin: while a rule the gate chose flies, rehearsal rounds that go on fine-tuning the "
+        "best PPO policy found on the twin, each followed by the gate, until a policy beats the rule "
+        "(0: none).",
+    )
     max_rehearsals: int = Field(
         default=1, ge=0, description="twin: most rehearsals at once; a fault past it skips its rehearsal."
     )

@@ -37,6 +37,28 @@ class PendingCommand:
 
 
 @dataclass
+class TwinLearning:
+    """What the twin learning rounds after a gate that chose a rule need (``FTC_TWIN_LEARNING_ROUNDS``).
+
+    ``archive`` is the latest round's policy (at first the rehearsed one), the next round's start;
+    ``start`` the library candidate the rehearsal started from (the policies' parent); ``rule`` the rule
+    that flies meanwhile; ``twin_gate`` the adaptation's gate (its rules' scores reused); ``ranked`` the
+    ranking's scores by candidate identity; ``record`` the adaptation's ``twin_learning`` record.
+    """
+
+    archive: bytes
+    start: Any  # service.reuse.scorers.Candidate
+    rule: Any
+    twin_gate: Any  # service.control.pipeline.TwinGate
+    identification: Any
+    buffer: TransitionBuffer
+    extant: Any  # Candidate | None
+    ranked: dict[int, float]
+    record: dict[str, Any]
+    done: int = 0
+
+
+@dataclass
 class Adaptation:
     """In-memory state of one adaptation (the database row mirrors it through the outbox)."""
 
@@ -81,6 +103,10 @@ class Adaptation:
     #: ``{"archive": SB3 zip bytes, "model": the PPO, "parent_id": the policy it was rehearsed from,
     #: "twin": its twin evaluation}``; consolidated at the budget's end when no tuner runs
     best_ppo: dict[str, Any] | None = None
+    #: the twin learning rounds' record while a rule flies (``FTC_TWIN_LEARNING_ROUNDS``), once started
+    twin_learning: dict[str, Any] | None = None
+    #: their state while they may still run (None once they ended)
+    twin_learner: TwinLearning | None = None
     #: the gate's fallback (the best other controller of the gate) and its twin score, for the monitor
     fallback: Any = None  # (Candidate, score, fixed BehaviourPolicy | None) | None
     #: the live monitor's state and record (``FTC_ADAPTATION=twin``, a controller flying unchanged)
@@ -135,6 +161,8 @@ class Adaptation:
             progress["gate"] = dict(self.gate)
         if self.rehearsal is not None:
             progress["rehearsal"] = dict(self.rehearsal)
+        if self.twin_learning is not None:
+            progress["twin_learning"] = copy.deepcopy(self.twin_learning)
         if self.best_ppo is not None:
             progress["best_ppo_twin"] = dict(self.best_ppo["twin"])
         if self.monitor is not None:

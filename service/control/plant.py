@@ -45,7 +45,10 @@ over ``settings.gate_horizon`` steps, in the adaptation's worker) chooses what f
 PPO policy is rehearsed on the twin in a rehearsal process (:mod:`service.control.rehearsal_worker`);
 the gate then chooses among the rehearsed policy, the rules and the extant policy; what it chose is
 fine-tuned live, or (``settings.live_exploration`` off) flies unchanged, as a rule does, watched by the
-live monitor, which rolls back to the gate's fallback (docs/protocol.md has every case). When
+live monitor, which rolls back to the gate's fallback (docs/protocol.md has every case). While a rule
+flies, the rehearsed policy goes on learning on the twin for ``settings.twin_learning_rounds`` rounds in
+the rehearsal process (in lockstep: one round inline at each live episode end), each followed by the
+gate; a policy the gate chooses takes over from the rule. When
 identification failed or the fault family does not explain the buffer, the twin is not trusted: the
 library is ranked model-free (``settings.scorer``), the pick flies as in the paper's path, and a live gate
 (the monitor, judging its episodes against the extant policy's reward per step in the buffer) rolls back
@@ -53,7 +56,7 @@ to the extant policy.
 
 Restart: every plant resumes its active policy; an adaptation that was adapting resumes from its last
 checkpoint (same id, remaining budget), any other unfinished one (rehearsing, gating, or flying a
-controller unchanged among them) restarts from buffering under its id.
+controller unchanged among them, twin learning rounds or not) restarts from buffering under its id.
 
 The hub is :mod:`service.control.hub`, the write-behind queue :mod:`service.control.outbox`, an
 adaptation's in-memory state :mod:`service.control.adaptation`, the stages themselves
@@ -64,6 +67,7 @@ parts (stepping, events, ranking, fine-tuning, consolidation, restart) read as s
 
 from __future__ import annotations
 
+import copy
 import itertools
 import logging
 import threading
@@ -82,6 +86,7 @@ from service.control.adaptation import (
     UNKNOWN_FAULT_NAME,
     Adaptation,
     PendingCommand,
+    TwinLearning,
     UnknownFault,
     buffer_summary,
     fault_of,
@@ -415,6 +420,11 @@ class PlantController:
                 self._monitor_step(adaptation, reward, done, missing)
                 if adaptation.steps_offset + adaptation.steps >= adaptation.budget:
                     self._finish_fixed(adaptation)
+                elif done and adaptation.twin_learner is not None and self.hub.settings.lockstep:
+                    # lockstep: one twin learning round inline at each end of a live episode (a
+                    # failure fails the adaptation, as a worker's does)
+                    learning = adaptation.twin_learner
+                    self._launch(adaptation, lambda: self._twin_round(adaptation, learning))
         elif self._mode is Mode.ADAPTING and pending.from_tuner and adaptation.tuner is not None:
             if adaptation.finishing:
                 return
@@ -618,6 +628,7 @@ class PlantController:
         self._adaptation = None
         adaptation.token = -1  # workers holding it see it is no longer current
         adaptation.ended = True
+        self._stop_twin_learning(adaptation, "superseded")
         if adaptation.tuner is not None:
             adaptation.tuner.close(wait=False)
         self._pending = None
@@ -1098,6 +1109,175 @@ class PlantController:
             outcome.score, decision.choice.name,
         )
         self._gated(adaptation, final, decision, identification, rehearsed=rehearsed)
+        if decision.choice.kind == "rule" and settings.twin_learning_rounds > 0:
+            self._learn_on_twin(adaptation, TwinLearning(
+                archive=outcome.archive, start=start, rule=decision.choice, twin_gate=twin_gate,
+                identification=identification, buffer=buffer, extant=extant,
+                ranked=self._ranked_scores(ranking),
+                record={"rounds_planned": settings.twin_learning_rounds, "status": "learning",
+                        "rule": decision.choice.name, "start": rehearsed.name, "rounds": [], "steps": 0,
+                        "wall_s": 0.0, "took_over": None, "stopped_by": None},
+            ))
+
+    # ------------------------------------------------------------------ twin learning while a rule flies
+    def _learn_on_twin(self, adaptation: Adaptation, learning: TwinLearning) -> None:
+        """A rule flies after the rehearsal: the rehearsed policy goes on learning on the twin, round after
+        round (``FTC_TWIN_LEARNING_ROUNDS``), each a rehearsal from the previous round's policy (imitation
+        off) followed by the gate, until a policy beats the rule there and takes over. The rounds run here,
+        in the adaptation's worker (rehearsal process), back to back; in lockstep one round runs inline at
+        each end of a live episode the rule flew (:meth:`_complete_transition`)."""
+        with self._lock:
+            if not self._current(adaptation) or adaptation.finishing or adaptation.rule is not learning.rule:
+                return
+            adaptation.twin_learning = learning.record
+            adaptation.twin_learner = learning
+        self._write_progress(adaptation)
+        if self.hub.settings.lockstep:
+            return
+        while self._twin_round(adaptation, learning):
+            pass
+
+    def _twin_stop_reason(self, adaptation: Adaptation, learning: TwinLearning) -> str | None:
+        """Why the twin learning rounds must stop now (None: they may go on)."""
+        if not self._current(adaptation):
+            return "cancelled"  # superseded by a new fault event, or the controller is closing
+        if adaptation.twin_learner is not learning:
+            return learning.record.get("stopped_by") or "stopped"
+        if adaptation.finishing:
+            return "budget"
+        if adaptation.rule is not learning.rule or (adaptation.monitor or {}).get("rollback") is not None:
+            return "rollback"
+        return None
+
+    def _stop_twin_learning(self, adaptation: Adaptation, reason: str) -> None:
+        """End the twin learning rounds (under the plant's lock): ``reason`` is recorded as ``stopped_by``;
+        a round in flight is cancelled (its rehearsal process killed)."""
+        learning = adaptation.twin_learner
+        if learning is None:
+            return
+        adaptation.twin_learner = None
+        if learning.record["status"] == "learning":
+            learning.record.update(status="stopped", stopped_by=reason,
+                                   stopped_after_steps=adaptation.steps_offset + adaptation.steps)
+
+    def _twin_round(self, adaptation: Adaptation, learning: TwinLearning) -> bool:
+        """One twin learning round, then the gate over its policy, the rules (their scores reused) and the
+        extant policy; the gate's choice takes over when it is a policy. True: another round may follow."""
+        settings = self.hub.settings
+        record = learning.record
+        round_ = learning.done + 1
+        with self._lock:
+            reason = self._twin_stop_reason(adaptation, learning)
+            if reason is not None:
+                self._stop_twin_learning(adaptation, reason)
+                return False
+        runner = self.hub.rehearsals
+        if not runner.acquire():
+            with self._lock:
+                record["rounds"].append({"round": round_, "status": "skipped", "reason":
+                                         f"{runner.running} rehearsals already run "
+                                         f"(FTC_MAX_REHEARSALS={runner.slots})"})
+                self._stop_twin_learning(adaptation, "skipped")
+            self._write_progress(adaptation)
+            return False
+        seed = settings.seed if settings.seed is not None else 0
+        job = RehearsalJob(
+            start=learning.archive, start_name=f"{learning.start.name}, twin round {round_ - 1}",
+            identification=learning.identification, buffer=learning.buffer,
+            settings=RehearsalSettings(steps=settings.rehearsal_steps, wall_s=settings.rehearsal_wall_s,
+                                       imitation=False, seed=seed + round_),
+            score_settings=get_scorer(TWIN_SCORER).settings,
+        )
+        try:
+            outcome, wall = runner.run(
+                job, cancelled=lambda: self._twin_stop_reason(adaptation, learning) is not None)
+        except RehearsalCancelled:
+            with self._lock:
+                reason = self._twin_stop_reason(adaptation, learning) or "cancelled"
+                self._stop_twin_learning(adaptation, reason)
+            self._write_progress(adaptation)
+            return False
+        except RehearsalError as exc:
+            logger.error("plant %s: twin learning round %d of adaptation %d failed: %s", self.plant_id,
+                         round_, adaptation.ref.id, exc)
+            with self._lock:
+                record["rounds"].append({
+                    "round": round_, "status": "timed out" if isinstance(exc, RehearsalTimeout) else "failed",
+                    "error": str(exc)[-2000:]})
+                self._stop_twin_learning(adaptation, "failed")
+            self._write_progress(adaptation)
+            return False
+        finally:
+            runner.release()
+        from library_store import serialization
+
+        model = serialization.load_ppo(outcome.archive)
+        policy = Candidate(learning.start.policy_id, model, f"{learning.start.name}, twin round {round_}")
+        pool = [policy] + ([learning.extant] if learning.extant is not None else [])
+        decision, final = self._gate(learning.twin_gate, pool, {**learning.ranked, id(policy): outcome.score})
+        assert final.result is not None
+        gate_scores = {id(c): float(s) for c, s in zip(final.candidates, final.result.scores, strict=True)}
+        by_name = {c.name: float(s) for c, s in zip(final.candidates, final.result.scores, strict=True)}
+        policy_score = gate_scores[id(policy)]
+        entry: dict[str, Any] = {
+            "round": round_, "status": "done", "twin_score": policy_score, "rule": learning.rule.name,
+            "rule_score": by_name.get(learning.rule.name), "choice": decision.choice.name,
+            "score": outcome.score, "interval": list(outcome.interval),
+            "twin_return_before": outcome.record.get("twin_return_before"),
+            "twin_return_after": outcome.record.get("twin_return_after"),
+            "steps": outcome.record.get("steps"), "updates": outcome.record.get("updates"),
+            "stopped_by": outcome.record.get("stopped_by"), "wall_s": outcome.record.get("wall_s"),
+            "process_wall_s": wall, "gate_wall_s": decision.record.get("wall_s"),
+        }
+        take = False
+        with self._lock:
+            reason = self._twin_stop_reason(adaptation, learning)
+            entry["after_steps"] = adaptation.steps_offset + adaptation.steps
+            record["rounds"].append(entry)
+            record["steps"] += int(entry["steps"] or 0)
+            record["wall_s"] += float(wall)
+            if reason is not None:  # it ended meanwhile: its result is recorded, nothing more
+                entry["status"] = "done, not used"
+                self._stop_twin_learning(adaptation, reason)
+                return False
+            learning.done, learning.archive = round_, outcome.archive
+            best = adaptation.best_ppo
+            extant_score = (gate_scores.get(id(learning.extant), -np.inf) if learning.extant is not None
+                            else -np.inf)
+            best_score = best["twin"].get("gate_score", -np.inf) if best is not None else -np.inf
+            take = decision.choice.kind == "policy"
+            if (take and decision.choice is policy) or policy_score >= max(extant_score, best_score):
+                adaptation.best_ppo = {
+                    "archive": outcome.archive, "model": model, "parent_id": learning.start.policy_id,
+                    "twin": {"score": outcome.score, "interval": list(outcome.interval),
+                             "gate_score": policy_score, "gate_horizon": learning.twin_gate.horizon,
+                             "return_before": entry["twin_return_before"],
+                             "return_after": entry["twin_return_after"], "twin_learning_round": round_},
+                }
+                entry["best_ppo"] = True
+            if take:
+                record.update(status="took over", took_over={
+                    "round": round_, "after_steps": entry["after_steps"], "policy": decision.choice.name,
+                    "from": learning.rule.name})
+                previous = adaptation.monitor
+                if previous is not None:
+                    record["rule_monitor"] = copy.deepcopy(
+                        {k: v for k, v in previous.items() if not k.startswith("_")})
+                decision.record.update(stage=f"twin learning round {round_}", after_rehearsal=adaptation.gate)
+                adaptation.gate = decision.record
+                adaptation.twin_learner = None
+            elif round_ >= record["rounds_planned"]:
+                record.update(status="rule kept", stopped_by="rounds")
+                adaptation.twin_learner = None
+        self._write_progress(adaptation)
+        logger.info("plant %s: adaptation %d: twin learning round %d: the policy scores %.2f on the twin "
+                    "against %s's %s; the gate chose %s", self.plant_id, adaptation.ref.id, round_,
+                    policy_score, learning.rule.name, entry["rule_score"], decision.choice.name)
+        if take:
+            self.telemetry.mark("takeover", decision.choice.name, dict(record["took_over"]))
+            self._gated(adaptation, final, decision, learning.identification, rehearsed=policy)
+            return False
+        return round_ < record["rounds_planned"]
 
     def _start_archive(self, start: Candidate) -> bytes:
         """The SB3 zip of a ranking's library candidate (its artifact, sha256 checked when first read)."""
@@ -1158,7 +1338,7 @@ class PlantController:
         policy becomes the plant's active one."""
         actor = self._fixed_actor(policy_id, model)
         with self._lock:
-            if not self._current(adaptation):
+            if not self._current(adaptation) or adaptation.finishing:
                 return
             adaptation.rule, adaptation.fixed_policy = None, actor
             adaptation.chosen_policy_id = policy_id
@@ -1233,6 +1413,7 @@ class PlantController:
         """The live plant did clearly worse than the twin predicted: the gate's fallback flies unchanged
         from now on (once per adaptation; recorded in the monitor and the telemetry)."""
         fallback = adaptation.fallback
+        self._stop_twin_learning(adaptation, "rollback")  # what flies now is the fallback
         judged = monitor["episodes"][-monitor["consecutive_worse"]:]
         event: dict[str, Any] = {
             "after_steps": adaptation.steps_offset + adaptation.steps, "from": monitor["flying"],
@@ -1333,6 +1514,7 @@ class PlantController:
         """
         adaptation.finishing = True
         self._pending = None
+        self._stop_twin_learning(adaptation, "budget")
         if adaptation.best_ppo is not None:
             if adaptation.rule is not None:
                 self._rule = adaptation.rule  # it goes on flying; the consolidated policy is the extant one
@@ -1397,7 +1579,7 @@ class PlantController:
             archive_offset=adaptation.updates_offset,
         )
         with self._lock:
-            if not self._current(adaptation):
+            if not self._current(adaptation) or adaptation.finishing:
                 tuner.close(wait=False)
                 return
             adaptation.chosen_policy_id = chosen_id
@@ -1631,6 +1813,8 @@ class PlantController:
             # the twin adaptation's records still hold (the checkpoint descends from what the gate chose)
             adaptation.gate = progress.get("gate")
             adaptation.rehearsal = progress.get("rehearsal")
+            if progress.get("twin_learning") is not None:
+                adaptation.twin_learning = dict(progress["twin_learning"])
             if progress.get("best_ppo_twin") is not None:
                 adaptation.best_ppo = {"twin": dict(progress["best_ppo_twin"])}
             self._resume_live_gate(adaptation, progress)

@@ -100,8 +100,9 @@ def test_a_rehearsal_runs_in_its_own_process_while_the_rankings_best_controller_
     store: LibraryStore, library: dict[str, int], hub_factory
 ) -> None:
     # the start is only evaluated (PPO in a niced process on a loaded machine takes minutes)
+    # (no twin learning rounds after it: tests/control/test_twin_learning.py runs those in the process)
     hub = _twin_hub(hub_factory, lockstep=False, finetune_steps=10 * ROLLOUT, rehearsal_steps=NO_PPO,
-                    rehearsal_wall_s=300)
+                    rehearsal_wall_s=300, twin_learning_rounds=0)
     controller = hub.get(new_plant_id())
     loop, adaptation_id = _fault(controller)
     loop.run(BUFFER)
