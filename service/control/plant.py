@@ -1336,15 +1336,21 @@ class PlantController:
         """No live exploration: the gated PPO policy flies its deterministic action for the budget (nothing
         learns on live data); at its end the best PPO policy found is consolidated, or the flown library
         policy becomes the plant's active one."""
-        actor = self._fixed_actor(policy_id, model)
+        self._fly_unchanged(adaptation, None, self._fixed_actor(policy_id, model), policy_id)
+
+    def _fly_unchanged(self, adaptation: Adaptation, rule: Any, actor: Any, policy_id: int | None) -> None:
+        """What the gate chose flies unchanged from now on (a rule, or a PPO policy's deterministic
+        ``actor``): the plant's mode, the telemetry's mark, the adaptation's record; a budget already
+        spent finishes at once."""
         with self._lock:
             if not self._current(adaptation) or adaptation.finishing:
                 return
-            adaptation.rule, adaptation.fixed_policy = None, actor
+            adaptation.rule, adaptation.fixed_policy = rule, actor
             adaptation.chosen_policy_id = policy_id
             self._pending = None
             self._set_mode(Mode.ADAPTING)
-            self.telemetry.mark("gate", "policy", dict(adaptation.gate or {}))
+            flying = rule.name if rule is not None else "policy"
+            self.telemetry.mark("gate", flying, dict(adaptation.gate or {}))
             metrics.ADAPTATIONS.labels(state="adapting").inc()
             self._update_adaptation(
                 adaptation, status=AdaptationStatus.ADAPTING, chosen_policy_id=policy_id,
@@ -1487,21 +1493,7 @@ class PlantController:
 
     def _fly_rule(self, adaptation: Adaptation, rule: Any) -> None:
         """The gate chose a rule: it flies the plant for the budget (nothing learns live meanwhile)."""
-        with self._lock:
-            if not self._current(adaptation):
-                return
-            adaptation.rule = rule
-            adaptation.chosen_policy_id = None
-            self._pending = None
-            self._set_mode(Mode.ADAPTING)
-            self.telemetry.mark("gate", rule.name, dict(adaptation.gate or {}))
-            metrics.ADAPTATIONS.labels(state="adapting").inc()
-            self._update_adaptation(
-                adaptation, status=AdaptationStatus.ADAPTING, chosen_policy_id=None,
-                scores=adaptation.ranking, progress=adaptation.progress(),
-            )
-            if adaptation.steps_offset + adaptation.steps >= adaptation.budget:
-                self._finish_fixed(adaptation)
+        self._fly_unchanged(adaptation, rule, None, None)
 
     def _finish_fixed(self, adaptation: Adaptation) -> None:
         """Budget spent under a controller flying unchanged (a rule, or a PPO policy without live
