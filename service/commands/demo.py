@@ -744,6 +744,27 @@ def monitor_lines(adaptation: dict[str, Any]) -> list[str]:
     return [text]
 
 
+def twin_learning_lines(adaptation: dict[str, Any]) -> list[str]:
+    """The learning rounds on the twin while a rule flies (``FTC_TWIN_LEARNING_ROUNDS``): each round's
+    twin score against the rule's, and whether a PPO policy took over."""
+    learning = _progress(adaptation).get("twin_learning")
+    if not learning:
+        return []
+    rounds = learning.get("rounds") or []
+    text = (f"  learning on the twin while {learning.get('rule')} flies: {len(rounds)} of "
+            f"{learning.get('rounds_planned')} round(s)")
+    if rounds:
+        text += " (policy / rule: " + ", ".join(
+            f"{_num(r.get('twin_score'))} / {_num(r.get('rule_score'))}" for r in rounds) + ")"
+    took = learning.get("took_over")
+    if took:
+        text += (f"; {took.get('policy')} took over from {took.get('from')} after round {took.get('round')},"
+                 f" {took.get('after_steps')} live steps into the budget")
+    else:
+        text += f"; the rule still flies ({learning.get('stopped_by') or learning.get('status')})"
+    return [text]
+
+
 def story_lines(
     result: Any, adaptation: dict[str, Any] | None, swap: Swap, phases: dict[str, Phase]
 ) -> list[str]:
@@ -766,6 +787,7 @@ def story_lines(
         lines += rehearsal_lines(adaptation)
         lines += gate_lines(adaptation)
         lines += swap_lines(swap)
+        lines += twin_learning_lines(adaptation)
         lines += monitor_lines(adaptation)
         progress = _progress(adaptation)
         resulting = adaptation.get("resulting_policy_id")

@@ -256,3 +256,22 @@ def test_only_an_earlier_runs_consolidated_policy_for_the_diagnosed_fault_is_ret
         statuses = {p.id: p.status for p in store.list_policies()}
     assert statuses == {nominal.id: "active", trained.id: "active", adapted.id: "retired", other.id: "active"}
     assert _retire_earlier_results(url, scenario) == []
+
+
+def test_the_story_tells_the_learning_rounds_on_the_twin_while_a_rule_flies() -> None:
+    result = _run(interim_policy=None)
+    wall = {step: 1000.0 + 0.5 * step for step in range(80)}
+    adaptation = _adaptation()
+    swap = find_swap(result, adaptation, _interim_mark("rule", "mpc", 1005.0), wall)
+    assert "learning on the twin" not in "\n".join(story_lines(result, adaptation, swap,
+                                                               story_phases(result, swap)))
+    rounds = [{"twin_score": 205.5, "rule_score": 217.02}, {"twin_score": 211.25, "rule_score": 217.02}]
+    adaptation["progress"]["twin_learning"] = {"rule": "mpc", "rounds_planned": 3, "rounds": rounds,
+                                               "status": "done", "stopped_by": "rounds", "took_over": None}
+    text = "\n".join(story_lines(result, adaptation, swap, story_phases(result, swap)))
+    assert ("learning on the twin while mpc flies: 2 of 3 round(s) (policy / rule: 205.50 / 217.02, "
+            "211.25 / 217.02); the rule still flies (rounds)") in text
+    adaptation["progress"]["twin_learning"]["took_over"] = {"round": 2, "after_steps": 1234,
+                                                            "policy": "round 2 nominal", "from": "mpc"}
+    text = "\n".join(story_lines(result, adaptation, swap, story_phases(result, swap)))
+    assert "; round 2 nominal took over from mpc after round 2, 1234 live steps into the budget" in text
