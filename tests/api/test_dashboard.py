@@ -21,7 +21,7 @@ from starlette.testclient import TestClient
 from starlette.websockets import WebSocketDisconnect
 
 from library_store.store import LibraryStore
-from service.api.live import PUSH_HZ, TicketBook
+from service.api.live import MAX_SAMPLES_PER_FRAME, PUSH_HZ, TicketBook
 from service.api.main import create_app
 from service.control.hub import ControllerHub
 from service.settings import Settings
@@ -229,16 +229,19 @@ def test_plant_view_pushes_new_steps_at_a_bounded_rate(app_client: TestClient) -
         while time.monotonic() - began < 1.5:  # steps far faster than the push rate
             step(app_client, "push-1", seq)
             seq += 1
-        frames, seqs = 0, []
+        frames, seqs, sizes = 0, [], []
         while not seqs or seqs[-1] < seq - 1:  # the newest step arrives
             frame = websocket.receive_json()
             frames += 1
             assert frame["type"] == "plant" and frame["reset"] is False
             seqs.extend(s["seq"] for s in frame["samples"])
+            sizes.append(frame["samples"])
             assert time.monotonic() - began < 30
         elapsed = time.monotonic() - began
     assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)  # nothing twice, in order
-    assert len(seqs) < seq - 1  # a viewer far behind gets evenly spaced steps, not all of them
+    # a viewer far behind gets evenly spaced steps, not all of them: at most this many a frame, at most
+    # PUSH_HZ frames a second (stepping slower than the push carries, on a loaded machine, thins nothing)
+    assert all(len(frame) <= MAX_SAMPLES_PER_FRAME for frame in sizes)
     assert frames <= math.ceil(elapsed * PUSH_HZ) + 1
 
 

@@ -51,8 +51,9 @@ def test_demo_keep_leaves_the_dashboard_running_until_ctrl_c(tmp_path: Path) -> 
         sys.executable, "-m", "service.cli", "demo", "--keep", "--finetune-steps", "500",
         "--buffer-steps", "50", "--rehearsal-steps", "0", "--out-dir", str(tmp_path / "out"),
     ]
-    demo = subprocess.Popen(
-        command, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    demo = subprocess.Popen(  # a session of its own, so that a failed test kills the controller it started
+        command, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        start_new_session=True,
     )
     lines: list[str] = []
     try:
@@ -85,12 +86,12 @@ def test_demo_keep_leaves_the_dashboard_running_until_ctrl_c(tmp_path: Path) -> 
         assert history.status_code == 200 and history.json()["episodes"]
 
         demo.send_signal(signal.SIGINT)  # what Ctrl-C sends
-        rest, _ = demo.communicate(timeout=60)
+        rest, _ = demo.communicate(timeout=120)  # the controller is killed 15 s after its SIGINT
         assert demo.returncode == 0, output + rest
         port = int(url.rsplit(":", 1)[1])
         with socket.socket() as sock, pytest.raises(OSError):
             sock.connect(("127.0.0.1", port))
     finally:
         if demo.poll() is None:
-            demo.kill()
+            os.killpg(demo.pid, signal.SIGKILL)
             demo.communicate()
