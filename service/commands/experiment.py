@@ -93,6 +93,12 @@ MethodSeedsOpt = Annotated[
     typer.Option("--method-seeds", min=1, help="Fly the twin pipelines on the first N seeds only (a reduced "
                  "run); default: every seed."),
 ]
+SensorNoiseOpt = Annotated[
+    float,
+    typer.Option("--sensor-noise", min=0.0, max=0.1, help="Standard deviation (m) of the level sensors in "
+                 "every run (the policies, rules and buffers see the readings, the rewards are the true "
+                 "levels'; the twin pipelines' identification assumes it); 0: noise-free."),
+]
 DEFAULT_METHODS = "mpc-twin,twin-norehearsal,twin,twin-noexplore"
 
 
@@ -175,6 +181,7 @@ def _run(
     composite: tuple[str, ...] | None = None,
     custom: tuple[str, ...] | None = None,
     method_seeds: int | None = None,
+    sensor_noise: float = 0.0,
 ) -> None:
     from service.experiments import ExperimentConfig, ExperimentPlan, run_experiment, write_report
     from service.experiments.pipeline import needed_policies
@@ -188,7 +195,7 @@ def _run(
     try:
         config = ExperimentConfig(budget=steps, buffer_steps=buffer_steps, mpc_horizon=mpc_horizon,
                                   plants=plants, engine=engine.value, rehearsal_steps=rehearsal_steps,
-                                  twin_rate=twin_rate, gate_margin=gate_margin)
+                                  twin_rate=twin_rate, gate_margin=gate_margin, sensor_noise=sensor_noise)
         plan = ExperimentPlan(
             splits=splits,
             seeds=tuple(range(seeds)),
@@ -239,6 +246,7 @@ _OPTIONS: tuple[tuple[str, object, object], ...] = (
     ("twin_rate", RateOpt, 500.0),
     ("gate_margin", MarginOpt, 0.005),
     ("method_seeds", MethodSeedsOpt, None),
+    ("sensor_noise", SensorNoiseOpt, 0.0),
 )
 ALL_CATEGORIES = "valves25,valves50,leaks,pumps"
 _CATALOGUE_OPTIONS: tuple[tuple[str, object, object], ...] = (

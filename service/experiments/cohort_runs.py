@@ -10,7 +10,8 @@ cohort (up to float rounding of batched products) and the cache stays valid acro
 
 Per run (target fault f, seed s), the stages of :mod:`service.control.pipeline` on one plant:
 
-- the plant has f, seeded s (as ``FuelTanksVecEnv``);
+- the plant has f, seeded s (as ``FuelTanksVecEnv``), its level sensors reading with the configuration's
+  ``sensor_noise`` (the policies and the buffer see the readings, the rewards are the true levels');
 - ``buffer`` / ``finetune`` / ``vanilla``: first the extant policy controls the plant for the buffer's
   steps, valves sampled from the run's own buffer stream (seeded by s alone), its actor evaluated run by
   run so the buffer is the same bits in the ``buffer`` run and in every learning run of (f, s); then the
@@ -163,7 +164,7 @@ def execute_cohort(runs: Sequence[Run], config: ExperimentConfig, policies: Mapp
         else:
             weights = None
         members.append(CohortRun(run.target, run.seed, weights))
-    cohort = PPOCohort(members, n_envs=config.plants)
+    cohort = PPOCohort(members, n_envs=config.plants, sensor_noise=config.sensor_noise)
     recorder = _Recorder()
     results: list[dict[str, np.ndarray]] = [{} for _ in runs]
     length = config.span
@@ -189,7 +190,8 @@ def execute_cohort(runs: Sequence[Run], config: ExperimentConfig, policies: Mapp
 
 def execute_rules(runs: Sequence[Run], config: ExperimentConfig) -> list[dict[str, np.ndarray]]:
     """Rule runs of one rule, all plants stepped together (each as ``execute_run`` flies it: the plant
-    with the run's target fault seeded by the run's seed, the rule from the reset for the span)."""
+    with the run's target fault seeded by the run's seed, the rule from the reset for the span; the rule
+    acts on the level readings, with the configuration's sensor noise)."""
     from service.reuse.rules import ModelPredictive, make_rule
     from simulator.vector import PlantBatch
 
@@ -198,7 +200,8 @@ def execute_rules(runs: Sequence[Run], config: ExperimentConfig) -> list[dict[st
         raise ValueError(f"a rule cohort flies one rule, got {sorted(rules)}")
     rule = rules.pop()
     started = time.perf_counter()
-    plants = PlantBatch(len(runs), [CohortRun(run.target, run.seed).fault_obj for run in runs])
+    plants = PlantBatch(len(runs), [CohortRun(run.target, run.seed).fault_obj for run in runs],
+                        sensor_noise=config.sensor_noise)
     for row, run in enumerate(runs):
         plants.seed(row, run.seed)
     plants.reset_rows(range(len(runs)))
@@ -213,7 +216,7 @@ def execute_rules(runs: Sequence[Run], config: ExperimentConfig) -> list[dict[st
         def act(levels: np.ndarray) -> np.ndarray:
             return np.vstack([c.act(levels[i:i + 1]) for i, c in enumerate(controllers)])
     recorder = _Recorder()
-    levels = plants.levels.copy()
+    levels = plants.measured.copy()  # the sensors' first readings (the levels without noise)
     for _ in range(config.span):
         out = plants.step(np.asarray(act(levels), dtype=np.float32).reshape(len(runs), N_VALVES))
         recorder(out)

@@ -17,7 +17,9 @@ Engines: ``sb3`` computes ``buffer``, ``finetune`` and ``vanilla`` with the lock
 (:mod:`service.experiments.live`) and ``scratch`` with SB3's ``learn()``; ``cohort`` computes the
 learning runs many at a time (:mod:`service.experiments.cohort_runs`). Pairing: a seed fixes the plant's
 resets and the learning's random streams, so every method meets the same initial levels in the same
-order.
+order. With ``ExperimentConfig.sensor_noise`` > 0 every run's plants read their levels with that noise
+(the policies, rules and buffers see the readings; the rewards are the true levels'), each plant's noise
+drawn from a generator derived from its seed, so a noisy run is as reproducible as a noise-free one.
 
 Cache: one ``.npz`` per run under ``<out>/cache/``, named by the run and a hash of everything that
 determines its result (budget, buffer size, PPO configuration, the sha256 of the starting and the
@@ -135,11 +137,12 @@ class RunCache:
 # --------------------------------------------------------------------------------------------------
 
 
-def _make_env(target: str, seed: int, n_envs: int) -> Any:
-    """``n_envs`` plants with the target fault, seeded (plant i's first reset draws from seed + i)."""
+def _make_env(target: str, seed: int, n_envs: int, sensor_noise: float = 0.0) -> Any:
+    """``n_envs`` plants with the target fault, seeded (plant i's first reset draws from seed + i), their
+    level sensors reading with ``sensor_noise`` (m)."""
     from service.rl.vecenv import FuelTanksVecEnv
 
-    return FuelTanksVecEnv(n_envs, faults=target, seed=seed)
+    return FuelTanksVecEnv(n_envs, faults=target, seed=seed, sensor_noise=sensor_noise)
 
 
 def load_model(zip_bytes: bytes) -> Any:
@@ -224,7 +227,8 @@ def execute_run(run: Run, config: ExperimentConfig, policies: Mapping[str, bytes
         from service.rl.training import evaluate
 
         evaluation = evaluate(load_model(policies[run.start]), run.target,
-                              episodes=config.zero_shot_episodes, seed=ZERO_SHOT_SEED)
+                              episodes=config.zero_shot_episodes, seed=ZERO_SHOT_SEED,
+                              sensor_noise=config.sensor_noise)
         out["returns"] = np.asarray(evaluation["returns"], dtype=np.float64)
         out["seconds"] = np.array(time.perf_counter() - started)
         return out
@@ -235,7 +239,7 @@ def execute_run(run: Run, config: ExperimentConfig, policies: Mapping[str, bytes
         out["seconds"] = np.array(time.perf_counter() - started)
         return out
     n_envs = config.plants
-    env = _make_env(run.target, run.seed, n_envs)
+    env = _make_env(run.target, run.seed, n_envs, config.sensor_noise)
     curves = _Curves(env)
     length = config.span
     if run.kind == "scratch":

@@ -12,6 +12,8 @@ the second step, the first one the adaptation answers; the hub's ranking takes t
 the scores (:attr:`~service.control.hub.ControllerHub.pick`). So a run is exactly what the service does
 after a fault event, on the same seed (``settings.seed``; see :mod:`service.control.pipeline`), and the
 curves are the plant's own rewards (equation 4 with the true fault), step by step from the event.
+With sensor noise the plant's level sensors read with ``config.sensor_noise`` (the controller sees and
+buffers the readings; the rewards are the true levels') and the controller's settings assume it.
 """
 
 from __future__ import annotations
@@ -48,10 +50,11 @@ class PlantFlight:
     there, in the layout of the F-matrix's curves.
     """
 
-    def __init__(self, controller: PlantController, target: Any, seed: int) -> None:
+    def __init__(self, controller: PlantController, target: Any, seed: int,
+                 sensor_noise: float = 0.0) -> None:
         self.controller = controller
         self.fault = parse_fault(target)
-        self.env = FuelTanksEnv(fault=self.fault)
+        self.env = FuelTanksEnv(fault=self.fault, sensor_noise=sensor_noise)  # the controller sees readings
         self.levels, _ = self.env.reset(seed=int(seed))
         self.supplied = 0.0
         self.seq = 0
@@ -134,11 +137,12 @@ def execute_live(run: Run, config: ExperimentConfig, policies: Mapping[str, byte
         settings = Settings(
             data_dir=Path(directory), buffer_steps=config.buffer_steps, finetune_steps=config.budget,
             checkpoint_every=_NO_CHECKPOINTS, lockstep=True, seed=run.seed, scorer=scorer,
+            sensor_noise=config.sensor_noise,  # what its identification assumes: the plant's noise
         )
         hub = ControllerHub(store, settings, pick=start)
         try:
             controller = hub.get(PLANT_ID)
-            flight = PlantFlight(controller, run.target, run.seed)
+            flight = PlantFlight(controller, run.target, run.seed, config.sensor_noise)
             flight.fly(1)  # the plant's first step, under the extant policy's deterministic action
             flight.forget()
             controller.fault_event(EVENT_ID, parse_fault(run.target).to_dict())

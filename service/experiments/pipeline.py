@@ -188,7 +188,7 @@ def run_experiment(
                     kinds = trial.identify_kinds if trial.mismatched else ()
                     key = (trial.target, seed, kinds)
                     if key not in identified:  # the adapt runs' identification of the same buffer
-                        identified[key] = identify_buffer(buffer, kinds)
+                        identified[key] = identify_buffer(buffer, kinds, plan.config.sensor_noise)
                     identification = identified[key]
                 # the controller's rank stage, so a pick here is the service's pick on this buffer
                 ranking = RankStage(name).run(StageInput(buffer, identification=identification), candidates)

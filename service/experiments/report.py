@@ -303,6 +303,13 @@ def _estimate(result: ExperimentResult) -> dict[str, Any]:
             "seconds_per_step_by_kind": per_step, "workers": result.workers, "estimated_seconds": seconds}
 
 
+def sensor_noise_text(sigma: float) -> str:
+    """How the report names a run's sensor noise (the level sensors' standard deviation, m)."""
+    if not sigma:
+        return "noise-free sensors (sensor noise 0 m)"
+    return f"level sensors with noise {sigma:g} m (standard deviation)"
+
+
 def _markdown(result: ExperimentResult, summary: dict[str, Any], estimate: dict[str, Any],
               figures: list[str]) -> str:
     plan, cfg = result.plan, result.plan.config
@@ -330,6 +337,11 @@ def _markdown(result: ExperimentResult, summary: dict[str, Any], estimate: dict[
         f"and 4,000 at 40,000 steps, scaled to the budget); learning speed = steps until the "
         f"{speed:,}-step moving average (at least one episode of every plant) reaches 98 % of "
         f"Vanilla's final moving average",
+        f"- sensor noise: {sensor_noise_text(cfg.sensor_noise)}"
+        + ("" if not cfg.sensor_noise else
+           ": every plant reads true level + N(0, sigma^2), clipped to the tank, from a generator seeded "
+           "per run; the policies, rules and buffers see the readings, the rewards are the true levels', "
+           "the twin pipelines' identification assumes this noise"),
         f"- engine: {cfg.engine}"
         + (" (learning runs computed many at a time as PPO cohorts, service/rl/cohort.py; each "
            "run's randomness from its own seed)" if cfg.engine == "cohort" else
@@ -445,7 +457,8 @@ def _gap(value: float) -> str:
 def _twin_markdown(summary: dict[str, Any], cfg: Any) -> list[str]:
     """Issue 13's section: each twin pipeline against its targets, and what flew."""
     lines = ["", "## The twin pipelines (issue 13)", "",
-             "Each pipeline identifies the fault from the buffer alone (noise-free sensors), then: "
+             "Each pipeline identifies the fault from the buffer alone "
+             f"({sensor_noise_text(cfg.sensor_noise)}), then: "
              "MPC (twin) plans with the identified fault; Twin (no rehearsal) ranks the extant policy, the "
              "library and the rules on the twin and gates; Twin also rehearses the best-ranked policy on "
              f"the twin (imitation of MPC, then at most {cfg.rehearsal_steps:,} PPO steps), the live plant "
@@ -522,6 +535,7 @@ def write_report(result: ExperimentResult, out: Path) -> dict[str, Path]:
             "targets": list(result.plan.targets) if result.plan.targets else None,
             "methods": list(result.plan.methods),
             "config": {k: v for k, v in result.plan.config.fingerprint().items()},
+            "sensor_noise": result.plan.config.sensor_noise,
         },
         "timing": result.timing,
         "wall_seconds": result.wall_seconds,

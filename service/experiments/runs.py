@@ -30,6 +30,11 @@ RUN_KINDS = ("buffer", "finetune", "vanilla", "scratch", "rule", "zero-shot", "a
 ADAPT_METHODS = ("mpc-twin", "twin-norehearsal", "twin", "twin-noexplore")
 #: ExperimentConfig fields only ``adapt`` runs depend on (left out of every other run's cache key).
 ADAPT_FIELDS = frozenset({"rehearsal_steps", "twin_rate", "gate_margin", "gate_horizon"})
+#: ExperimentConfig fields left out of every run's cache key at their zero default, so that the keys of
+#: the runs computed before those fields existed (noise-free sensors) stay what they were.
+ZERO_DEFAULT_FIELDS = frozenset({"sensor_noise"})
+#: The largest sensor noise (m) a run takes: the controller's own bound (``FTC_SENSOR_NOISE``).
+MAX_SENSOR_NOISE = 0.1
 #: PPO_CONFIG keys that do not affect any run of the F-matrix (library training only; it never calls
 #: train_policy).
 NOT_IN_FINGERPRINT = frozenset({"total_steps", "select_every", "select_episodes"})
@@ -57,6 +62,12 @@ class ExperimentConfig:
     (relative): over the ranking's 50 steps a rule's lead is compressed (on valves25-1, MPC 76.9 against
     75.7 for the extant policy, which fine-tuned ends 3.0-3.7 % below MPC on the twin over 40,000
     steps, docs/results), so the gate looks a whole episode ahead.
+
+    ``sensor_noise`` (m) is the standard deviation of every plant's level sensors in every run (0: noise-
+    free). The policies, rules and buffers see the readings (true level + N(0, sigma^2), clipped to the
+    tank, from each plant's generator derived from its seed, as :class:`~simulator.vector.PlantBatch`
+    draws it), the plant integrates and rewards the true levels, and the twin pipelines' identification
+    assumes that noise level. It enters the cache key only when non-zero.
     """
 
     budget: int = FINETUNE_BUDGET
@@ -69,6 +80,7 @@ class ExperimentConfig:
     twin_rate: float = 500.0
     gate_margin: float = 0.005
     gate_horizon: int = MAX_EPISODE_STEPS
+    sensor_noise: float = 0.0
 
     def __post_init__(self) -> None:
         if self.engine not in ENGINES:
@@ -88,6 +100,11 @@ class ExperimentConfig:
         if not 0 <= self.gate_margin < 1 or self.gate_horizon < 1:
             raise ValueError(f"gate_margin must be in [0, 1) and gate_horizon >= 1, got {self.gate_margin}, "
                              f"{self.gate_horizon}")
+        if (isinstance(self.sensor_noise, bool) or not isinstance(self.sensor_noise, int | float)
+                or not 0.0 <= self.sensor_noise <= MAX_SENSOR_NOISE):
+            raise ValueError(f"sensor_noise must be a number of metres in [0, {MAX_SENSOR_NOISE}], got "
+                             f"{self.sensor_noise!r}")
+        object.__setattr__(self, "sensor_noise", float(self.sensor_noise))
 
     @property
     def span(self) -> int:
@@ -98,10 +115,13 @@ class ExperimentConfig:
         """What goes into every run's cache hash: this configuration and the PPO configuration.
 
         ``total_steps`` is left out of the PPO part: it is the library's training budget, which no
-        run here uses (a run's budget is :attr:`budget`), so changing it must not void the cache.
+        run here uses (a run's budget is :attr:`budget`), so changing it must not void the cache. The
+        fields of :data:`ZERO_DEFAULT_FIELDS` are left out at 0, so the noise-free runs keep the keys
+        they had before sensor noise was an option.
         """
         ppo = {k: v for k, v in PPO_CONFIG.items() if k not in NOT_IN_FINGERPRINT}
-        return {"schema": CACHE_SCHEMA, **asdict(self), "ppo": _jsonable(ppo)}
+        fields = {k: v for k, v in asdict(self).items() if not (k in ZERO_DEFAULT_FIELDS and v == 0)}
+        return {"schema": CACHE_SCHEMA, **fields, "ppo": _jsonable(ppo)}
 
 
 @dataclass(frozen=True)

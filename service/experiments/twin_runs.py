@@ -4,9 +4,11 @@ An ``adapt`` run (target f, seed s, library L, identification kinds K) is, like 
 F-matrix, one plant with f seeded s: the plant's first step and the buffer's N steps under the extant
 policy (sampled; the same bits as the ``buffer`` run of (f, s): :func:`cohort_runs._buffer_phase`), then
 what the run's method flies for the budget. Every method first identifies the fault from the buffer
-alone (:func:`~service.reuse.identification.identify`, no diagnosis, noise-free sensors, the family
+alone (:func:`~service.reuse.identification.identify`, no diagnosis, the sensor noise of the runs
+(``ExperimentConfig.sensor_noise``: 0, noise-free sensors, by default) as its noise level, the family
 restricted to K in the mismatch split, seed 0: the identification the ``twin`` scorer makes of the same
-buffer). Then:
+buffer). With sensor noise every controller flies on the plant's readings (the buffer holds them) and
+the rewards are the true levels'. Then:
 
 - ``mpc-twin``: model-predictive control planning with the identified fault, for the budget.
 - ``twin-norehearsal``: the controller's rank stage with the ``twin`` scorer over the extant policy, L and
@@ -109,19 +111,22 @@ def buffer_of(arrays: Mapping[str, np.ndarray]) -> Any:
     )
 
 
-def identification_settings(kinds: Sequence[str] = ()) -> Any:
-    """The identification settings of the experiments (noise-free sensors; the family restricted to
-    ``kinds`` when given)."""
+def identification_settings(kinds: Sequence[str] = (), sensor_noise: float = 0.0) -> Any:
+    """The identification settings of the experiments: the runs' sensor noise (m; 0, noise-free sensors,
+    by default) as the noise level, and the family restricted to ``kinds`` when given."""
     from service.reuse.identification import IdentificationSettings
 
-    return IdentificationSettings(kinds=tuple(kinds)) if kinds else IdentificationSettings()
+    if kinds:
+        return IdentificationSettings(sensor_noise=float(sensor_noise), kinds=tuple(kinds))
+    return IdentificationSettings(sensor_noise=float(sensor_noise))
 
 
-def identify_buffer(buffer: Any, kinds: Sequence[str] = ()) -> Any:
-    """The identification every twin method and the Twin-rank row use for a buffer."""
+def identify_buffer(buffer: Any, kinds: Sequence[str] = (), sensor_noise: float = 0.0) -> Any:
+    """The identification every twin method and the Twin-rank row use for a buffer read with
+    ``sensor_noise`` (m)."""
     from service.reuse.identification import identify
 
-    return identify(buffer, None, identification_settings(kinds), seed=IDENTIFY_SEED)
+    return identify(buffer, None, identification_settings(kinds, sensor_noise), seed=IDENTIFY_SEED)
 
 
 def _controller(candidate: Any, identification: Any) -> Controller:
@@ -166,6 +171,8 @@ def _decide(methods: Sequence[str], buffer: Any, identification: Any, run: Run, 
 
     ident = {"fault": identification.fault.key, "explained": bool(identification.explained),
              "unidentified": list(identification.unidentified), "kinds": list(run.kinds) or None}
+    if identification.sensor_noise:  # recorded when non-zero (the noise-free records stay as they were)
+        ident["sensor_noise"] = float(identification.sensor_noise)
     flights: dict[str, Flight] = {}
     mpc = Controller("mpc", "mpc", fault=identification.fault)
     if "mpc-twin" in methods:
@@ -368,7 +375,7 @@ def _fly(runs: Sequence[Run], flights: Sequence[Flight], config: ExperimentConfi
     interim = interims.pop()
     members = [CohortRun(run.target, run.seed, flight.final.weights if learn else None)
                for run, flight in zip(runs, flights, strict=True)]
-    cohort = PPOCohort(members, n_envs=1)
+    cohort = PPOCohort(members, n_envs=1, sensor_noise=config.sensor_noise)
     recorder = _Recorder()
     gate = _LiveGate(recorder, [f.live_gate and not learn for f in flights])
     _buffer_phase(cohort, extant, config.buffer_steps, gate)
@@ -436,7 +443,8 @@ def execute_adapt(runs: Sequence[Run], config: ExperimentConfig, policies: Mappi
     started = time.perf_counter()
     extant = _state_dict(policies[EXTANT])
     plants = list(dict.fromkeys((run.target, run.seed) for run in runs))
-    cohort = PPOCohort([CohortRun(target, seed, None) for target, seed in plants], n_envs=1)
+    cohort = PPOCohort([CohortRun(target, seed, None) for target, seed in plants], n_envs=1,
+                       sensor_noise=config.sensor_noise)
     buffers = {plant: buffer_of(arrays) for plant, arrays in
                zip(plants, _buffer_phase(cohort, extant, config.buffer_steps, _Recorder()), strict=True)}
     keys: dict[tuple[str, int, tuple[str, ...], tuple[str, ...]], list[str]] = {}
@@ -449,7 +457,7 @@ def execute_adapt(runs: Sequence[Run], config: ExperimentConfig, policies: Mappi
         target, seed, library, kinds = key
         began = time.perf_counter()
         if (target, seed, kinds) not in identifications:
-            identification = identify_buffer(buffers[(target, seed)], kinds)
+            identification = identify_buffer(buffers[(target, seed)], kinds, config.sensor_noise)
             identifications[(target, seed, kinds)] = (identification, time.perf_counter() - began)
         identification, identify_s = identifications[(target, seed, kinds)]
         probe = Run("adapt", methods[0], target, seed, library, kinds)

@@ -132,10 +132,13 @@ class PPOCohort:
     :param n_envs: plants per run (default the configuration's ``n_envs``); a rollout is
         ``rollout_steps // n_envs`` steps of each
     :param max_episode_steps: the plants' time limit (the environment's 300)
+    :param sensor_noise: standard deviation (m) of every plant's level sensors: the runs observe the
+        readings, the plants reward the true levels (:class:`~simulator.vector.PlantBatch`)
     """
 
     def __init__(self, runs: Sequence[CohortRun], config: dict[str, Any] | None = None,
-                 n_envs: int | None = None, max_episode_steps: int = MAX_EPISODE_STEPS) -> None:
+                 n_envs: int | None = None, max_episode_steps: int = MAX_EPISODE_STEPS,
+                 sensor_noise: float = 0.0) -> None:
         if not runs:
             raise ValueError("a cohort needs at least one run")
         unknown = set(config or {}) - set(PPO_CONFIG)
@@ -172,7 +175,7 @@ class PPOCohort:
         self.action_rngs = [random_stream(run.seed, _ACTIONS) for run in self.runs]
         self.minibatch_rngs = [random_stream(run.seed, _MINIBATCHES) for run in self.runs]
         faults = [run.fault_obj for run in self.runs for _ in range(self.n_envs)]
-        self.plants = PlantBatch(self.n_runs * self.n_envs, faults, max_episode_steps)
+        self.plants = PlantBatch(self.n_runs * self.n_envs, faults, max_episode_steps, sensor_noise)
         for r, run in enumerate(self.runs):
             if run.plant_params is None:
                 continue
@@ -215,7 +218,7 @@ class PPOCohort:
             for i in range(self.n_envs):
                 self.plants.seed(r * self.n_envs + i, run.seed + i)
         self.plants.reset_rows(range(self.plants.n))
-        self._last_levels = self.plants.levels.copy()
+        self._last_levels = self.plants.measured.copy()  # the readings (the levels without noise)
         self._last_dones = np.ones(self.plants.n, dtype=bool)
 
     def state(self) -> tuple[np.ndarray, np.ndarray]:

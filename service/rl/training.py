@@ -85,6 +85,7 @@ def evaluate(
     episodes: int = EVAL_EPISODES,
     seed: int = EVAL_SEED,
     deterministic: bool = True,
+    sensor_noise: float = 0.0,
 ) -> dict[str, Any]:
     """Mean return of a PPO model (or a rule from :mod:`service.reuse.rules`) on ``fault``.
 
@@ -92,12 +93,13 @@ def evaluate(
     terminates or truncates; all episodes advance together (one batched policy call per step). Returns
     ``mean_return``, ``std_return``, ``returns``, ``lengths``, ``components`` (per-episode sums of each
     reward component, averaged over episodes), ``episodes``, ``seed``, ``deterministic``.
+    ``sensor_noise`` (m): the policy or rule acts on noisy level readings; the returns are the plant's.
     """
     from simulator.env import FuelTanksEnv
 
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
-    envs = [FuelTanksEnv() for _ in range(episodes)]
+    envs = [FuelTanksEnv(sensor_noise=sensor_noise) for _ in range(episodes)]  # it acts on the readings
     options = {"fault": fault} if fault is not None else None
     levels = np.stack([env.reset(seed=seed + i, options=options)[0] for i, env in enumerate(envs)])
     alive = np.ones(episodes, dtype=bool)
