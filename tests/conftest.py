@@ -1,7 +1,8 @@
 """Shared fixtures: a fresh database per test module, on SQLite and on PostgreSQL, and a store on it.
 
 ``database_url`` is parametrised: ``sqlite`` (a new file) and ``postgresql`` (a new, uniquely named
-database created through the admin URL in ``FTC_TEST_POSTGRES_URL`` and dropped afterwards). The
+database created through the admin URL in ``FTC_TEST_POSTGRES_URL`` and dropped afterwards); a module
+whose subject is not the store may name fewer in ``DATABASE_BACKENDS`` (say ``("sqlite",)``). The
 PostgreSQL case is skipped only when the server is unreachable and ``FTC_REQUIRE_POSTGRES`` is not
 ``"1"``; otherwise an unreachable server fails the tests. The database is shared by the tests of one
 module, so tests must not assume it is empty.
@@ -47,7 +48,18 @@ def _postgres_database(admin_url: str) -> Iterator[str]:
             admin.execute(sql.SQL("DROP DATABASE IF EXISTS {} WITH (FORCE)").format(sql.Identifier(name)))
 
 
-@pytest.fixture(scope="module", params=["sqlite", "postgresql"])
+#: the backends every test module runs on unless it sets its own ``DATABASE_BACKENDS``
+DATABASE_BACKENDS = ("sqlite", "postgresql")
+
+
+def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
+    """Parametrise ``database_url`` over the module's ``DATABASE_BACKENDS`` (both by default)."""
+    if "database_url" in metafunc.fixturenames:
+        backends = getattr(metafunc.module, "DATABASE_BACKENDS", DATABASE_BACKENDS)
+        metafunc.parametrize("database_url", backends, indirect=True, scope="module")
+
+
+@pytest.fixture(scope="module")
 def database_url(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     """URL of a fresh, empty database (no schema) for this test module."""
     if request.param == "sqlite":

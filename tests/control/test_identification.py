@@ -29,6 +29,10 @@ from tests.control import (
     new_plant_id,
 )
 
+#: The adaptation pipeline, not the store, is under test here, so SQLite only (tests/conftest.py):
+#: tests/library_store and tests/api run both backends, the controller's restart and outage tests included.
+DATABASE_BACKENDS = ("sqlite",)
+
 
 def _components(record: dict[str, Any]) -> list[tuple[str, tuple[int, ...], float]]:
     fault = parse_fault(record["fault"])

@@ -20,6 +20,10 @@ from library_store import LibraryStore
 from service.control.plant import Mode
 from tests.control import BUFFER, LEAK_1, ROLLOUT, PlantLoop, modes, new_plant_id
 
+#: The adaptation pipeline, not the store, is under test here, so SQLite only (tests/conftest.py):
+#: tests/library_store and tests/api run both backends, the controller's restart and outage tests included.
+DATABASE_BACKENDS = ("sqlite",)
+
 #: PPO steps of a small rehearsal (whole rollouts of the cohort of 10 plants)
 SMALL = 1_000
 #: a rehearsal with no PPO at all: the start is only evaluated (and comes back as the rehearsed policy)

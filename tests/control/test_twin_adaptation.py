@@ -21,6 +21,10 @@ from service.settings import Settings
 from service.vocabulary import AdaptationMethod
 from tests.control import BUFFER, LEAK_1, ROLLOUT, PlantLoop, modes, new_plant_id
 
+#: The adaptation pipeline, not the store, is under test here, so SQLite only (tests/conftest.py):
+#: tests/library_store and tests/api run both backends, the controller's restart and outage tests included.
+DATABASE_BACKENDS = ("sqlite",)
+
 
 def _twin_hub(hub_factory, **overrides):
     return hub_factory(adaptation="twin", finetune_steps=ROLLOUT, rehearsal_steps=0, **overrides)

@@ -22,6 +22,10 @@ from service.reuse.scorers import SCORERS, ScoreResult, SeedReturnScorer, regist
 from tests.control import LEAK_1, ROLLOUT, PlantLoop, new_plant_id
 from tests.control.conftest import IDENTIFICATION_FAILURE
 
+#: The adaptation pipeline, not the store, is under test here, so SQLite only (tests/conftest.py):
+#: tests/library_store and tests/api run both backends, the controller's restart and outage tests included.
+DATABASE_BACKENDS = ("sqlite",)
+
 #: the buffer: one whole episode of the extant policy
 BUFFER = 300
 #: a fault the buffer never saw, injected in the live plant after the swap: the pick does clearly worse

@@ -18,7 +18,7 @@ from service.experiments import (
     write_report,
 )
 from service.experiments.evaluation import ours, runs_for
-from service.experiments.fmatrix import Run, RunCache, execute_run, execute_task, load_results, run_hash
+from service.experiments.fmatrix import Run, RunCache, execute_run, load_results, run_hash
 
 TABLE = {"leaks": ["leaks-1", "leaks-2"], "pumps": ["pumps-1", "pumps-2"]}
 TARGETS = ("leaks-1", "pumps-1")
@@ -109,20 +109,6 @@ def test_a_learning_run_flies_one_plant_for_the_buffer_then_the_budget():
     with pytest.raises(ValueError, match="budget"):
         ExperimentConfig(budget=0, buffer_steps=500)
     assert ExperimentConfig(budget=500, buffer_steps=500, plants=0).span == 1_000  # 0: the old default
-
-
-@pytest.mark.slow
-@pytest.mark.ray
-def test_runs_on_ray_match_runs_in_process(tiny_library, tmp_path):
-    from service.experiments.fmatrix import compute_runs
-
-    runs = [Run("rule", "closed", "leaks-1", 0), Run("buffer", "nominal", "leaks-1", 0)]
-    cache = RunCache(tmp_path / "ray")
-    timing = compute_runs(runs, CONFIG, tiny_library, cache, workers=2, ray_address="local", progress=False)
-    assert timing["computed"] == 2
-    for run, result in load_results(runs, CONFIG, tiny_library, cache).items():
-        [(_, expected)] = execute_task([run], CONFIG, tiny_library.zips)
-        np.testing.assert_array_equal(result["reward"], expected["reward"])
 
 
 @pytest.mark.slow

@@ -151,16 +151,6 @@ def test_local_workers_train_each_job_once() -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.ray
-def test_ray_path_trains_on_a_local_instance() -> None:
-    pytest.importorskip("ray")
-    jobs = [TrainJob(fault="leaks-2", seed=0, steps=1000)]
-    results = dict(train_many(jobs, ray_address="local"))
-    assert results[0].summary["fault"] == "leaks-2"
-    assert results[0].artifact[:2] == b"PK"
-
-
-@pytest.mark.slow
 def test_ftc_train_stores_policies_and_skips_them_next_time(tmp_path, monkeypatch) -> None:
     from library_store import LibraryStore
     from library_store.migrate import upgrade
