@@ -25,6 +25,8 @@ FINETUNE_BUDGET = 40_000
 #: light: no torch)
 GATE_HORIZON = 300
 GATE_MARGIN = 0.005
+#: twin: K, live steps between re-identifications of the twin while a controller flies unchanged
+REIDENTIFY_EVERY = 2_000
 
 
 class Settings(BaseSettings):
@@ -81,6 +83,15 @@ class Settings(BaseSettings):
         description="twin: while a rule the gate chose flies, rehearsal rounds that go on fine-tuning the "
         "best PPO policy found on the twin, each followed by the gate, until a policy beats the rule "
         "(0: none).",
+    )
+    reidentify_every: int = Field(
+        default=REIDENTIFY_EVERY, ge=0,
+        description="K; twin: while a controller flies unchanged on a trusted twin (a rule; a PPO policy "
+        "without live exploration), the fault is re-identified from the latest N live transitions every K "
+        "live steps, in the adaptation's worker; an explained fit becomes the twin (0: off). 2000 = 6.7 "
+        "episodes: 20 refits over the default 40,000-step budget from windows of N = 500 that never "
+        "overlap, each fit 0.5-2 s of one core (docs/performance.md), and longer than the 900 steps the "
+        "monitor's M = 3 episodes take, so each prediction can be judged before the next refit.",
     )
     max_rehearsals: int = Field(
         default=1, ge=0, description="twin: most rehearsals at once; a fault past it skips its rehearsal."

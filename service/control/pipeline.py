@@ -9,6 +9,8 @@ One adaptation goes through these stages; its state is an :class:`~simulator.pro
     REHEARSING   (issue 13)        fine-tune on the twin, off the live plant
     GATING       (issue 13)        choose what flies among the rehearsed policy, the rules, the extant
     ADAPTING     FineTuneStage     the pick's PPO model -> an OnlineFineTuner, for the budget
+                 ReidentifyStage   (a controller flying unchanged on a trusted twin) the latest live
+                                   window (LiveWindow) + the current twin -> Reidentified, every K steps
     COMPLETED    ConsolidateStage  the fine-tuned policy, stored under the fault the data support
 
 Each stage is a small object with explicit inputs and outputs and no transport: the controller
@@ -42,9 +44,11 @@ the reference):
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
-from collections.abc import Sequence
+from collections import deque
+from collections.abc import MutableSequence, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -100,7 +104,7 @@ class BufferStage:
         if size is not None and size < 1:
             raise ValueError(f"the buffer needs at least one transition, got {size}")
         self.size = size
-        self._rows: dict[str, list[Any]] = {k: [] for k in
+        self._rows: dict[str, MutableSequence[Any]] = {k: [] for k in
                                             ("levels", "valves", "rewards", "next_levels", "dones",
                                              "log_probs", "supplied")}
 
@@ -134,6 +138,15 @@ class BufferStage:
             rows["levels"], rows["valves"], rows["rewards"], rows["next_levels"], rows["dones"],
             rows["log_probs"], supplied=rows["supplied"],
         )
+
+
+class LiveWindow(BufferStage):
+    """The latest ``size`` live transitions (older ones dropped), filled as the buffer is: what the twin is
+    re-identified from while a controller flies unchanged (``FTC_REIDENTIFY_EVERY``)."""
+
+    def __init__(self, size: int) -> None:
+        super().__init__(size)
+        self._rows = {k: deque(maxlen=size) for k in self._rows}
 
 
 def plain_json(value: Any) -> Any:
@@ -234,6 +247,109 @@ class IdentifyStage:
             wall_s=round(time.perf_counter() - started, 6),
         )
         return out
+
+
+#: the re-identifications a record keeps (the latest)
+REIDENTIFICATIONS_KEPT = 10
+#: a magnitude differs from the current twin's beyond their uncertainty when the two estimates are more
+#: than this many combined standard deviations apart (and more than ``CHANGE_FLOOR`` of the parameter's
+#: scale: at zero sensor noise the posterior is nearly a point, and refits of one fault differ in the
+#: last digits)
+CHANGE_SIGMAS = 3.0
+CHANGE_FLOOR = 1e-3
+
+
+def twin_changes(current: Any, new: Any) -> list[str]:
+    """The parameters (by name) where ``new`` differs from ``current`` (two
+    :class:`~service.reuse.identification.Identification`): among those the new window excited, a
+    different structure (faulty in one, nominal in the other) or magnitudes apart by more than
+    ``CHANGE_SIGMAS`` combined standard deviations (and ``CHANGE_FLOOR`` of the parameter's scale)."""
+    from service.reuse.identification import NOMINAL_THETA, PARAMETER_NAMES, SCALE
+    from service.reuse.identification_family import magnitude
+
+    changed = []
+    for p, name in enumerate(PARAMETER_NAMES):
+        if name in new.unidentified:
+            continue  # the window says nothing of it: it is carried from the current twin
+        old_value, new_value = float(current.estimate[name]), float(new.estimate[name])
+        faulty_old = magnitude(p, old_value) != NOMINAL_THETA[p]
+        faulty_new = magnitude(p, new_value) != NOMINAL_THETA[p]
+        spread = float(np.hypot(current.uncertainty[name], new.uncertainty[name]))
+        tolerance = max(CHANGE_SIGMAS * spread, CHANGE_FLOOR * float(SCALE[p]))
+        if faulty_old != faulty_new or abs(new_value - old_value) > tolerance:
+            changed.append(name)
+    return changed
+
+
+def carry_unexcited(new: Any, current: Any, seed: int = 0) -> tuple[Any, list[str]]:
+    """``new`` with the parameters its window did not excite but ``current`` identified taken from
+    ``current`` (estimate, uncertainty and posterior samples: the same rows of ``current``'s samples for
+    all of them, so their correlations stay), and the names carried.
+
+    A controller flying unchanged excites less than the buffer's sampled policy did (all valves closed
+    never shows a stuck valve): what the live window cannot see, the twin keeps knowing."""
+    from service.reuse.identification import PARAMETER_NAMES, theta_to_fault
+
+    carried = [name for name in new.unidentified if name not in current.unidentified]
+    if not carried:
+        return new, []
+    estimate, uncertainty = dict(new.estimate), dict(new.uncertainty)
+    samples = np.array(new.samples, dtype=np.float64, copy=True)
+    rows = np.random.default_rng(seed).choice(len(current.samples), size=len(samples),
+                                              replace=len(samples) > len(current.samples))
+    for name in carried:
+        p = PARAMETER_NAMES.index(name)
+        estimate[name], uncertainty[name] = current.estimate[name], current.uncertainty[name]
+        samples[:, p] = np.asarray(current.samples)[rows, p]
+    theta = np.array([estimate[name] for name in PARAMETER_NAMES])
+    merged = dataclasses.replace(
+        new, fault=theta_to_fault(theta), estimate=estimate, uncertainty=uncertainty, samples=samples,
+        unidentified=tuple(name for name in new.unidentified if name not in carried),
+    )
+    return merged, carried
+
+
+@dataclass
+class Reidentified:
+    """The re-identify stage's output: its ``record`` (an entry of the adaptation's
+    ``progress.reidentification``) and, when the fault family explains the window, the new twin
+    (``identification``, the current twin's unexcited parameters carried), else None (the twin is kept)."""
+
+    record: dict[str, Any]
+    identification: Any = None
+
+
+class ReidentifyStage:
+    """Identify the fault again from the latest live window (:class:`IdentifyStage`, the current twin as a
+    start of the search beside the nominal plant) and compare the fit with the current twin.
+
+    Never raises (a failed fit is recorded as ``error``). Heavy: call it off the control thread."""
+
+    def __init__(self, sensor_noise: float = 0.0, seed: int = 0) -> None:
+        self.identify = IdentifyStage(sensor_noise, seed)
+        self.seed = int(seed)
+
+    def run(self, window: TransitionBuffer, twin: Any) -> Reidentified:
+        started = time.perf_counter()
+        identified = self.identify.run(StageInput(window, diagnosis=twin.fault))
+        record: dict[str, Any] = {"window_steps": len(window)}
+        result = identified.result
+        if result is None:
+            record.update(error=identified.record.get("error"), explained=False, changed=None)
+        else:
+            merged, carried = carry_unexcited(result, twin, self.seed)
+            changes = twin_changes(twin, merged)
+            record.update(
+                fault=plain_json(merged.fault.to_dict()), explained=bool(result.explained),
+                changed=bool(changes), changed_parameters=changes, carried=carried,
+                residual=plain_json(result.residuals.get("identified")),
+                noise_floor=plain_json(result.residuals.get("noise_floor")),
+            )
+            if result.explained:
+                record["wall_s"] = round(time.perf_counter() - started, 6)
+                return Reidentified(record, merged)
+        record["wall_s"] = round(time.perf_counter() - started, 6)
+        return Reidentified(record)
 
 
 @dataclass

@@ -46,9 +46,17 @@ PPO policy is rehearsed on the twin in a rehearsal process (:mod:`service.contro
 the gate then chooses among the rehearsed policy, the rules and the extant policy; what it chose is
 fine-tuned live, or (``settings.live_exploration`` off) flies unchanged, as a rule does, watched by the
 live monitor, which rolls back to the gate's fallback (docs/protocol.md has every case). While a rule
-flies, the rehearsed policy goes on learning on the twin for ``settings.twin_learning_rounds`` rounds in
-the rehearsal process (in lockstep: one round inline at each live episode end), each followed by the
-gate; a policy the gate chooses takes over from the rule. When
+or (no live exploration) a PPO policy flies unchanged, the rehearsed policy goes on learning on the twin
+for ``settings.twin_learning_rounds`` rounds in the rehearsal process (in lockstep: one round inline at
+each live episode end), each followed by the gate; a policy the gate chooses takes over from a rule, and
+a round's policy takes over from a flying policy when its gate score beats that policy's. Meanwhile,
+every ``settings.reidentify_every`` live steps (K; 0: never) the fault is re-identified from the latest
+``settings.buffer_steps`` live transitions (:class:`~service.control.pipeline.ReidentifyStage`, in the
+adaptation's worker; inline in lockstep), the parameters the window did not excite carried from the
+current twin; an explained fit becomes the twin (the reward's parameters, the monitor's predicted returns
+and the later rounds' gate are recomputed on it), an unexplained or failed one is recorded and the twin
+kept (``progress.reidentification``: the latest entries). The controller that flies is not changed by a
+re-identification (MPC keeps planning with the fault it was gated with). When
 identification failed or the fault family does not explain the buffer, the twin is not trusted: the
 library is ranked model-free (``settings.scorer``), the pick flies as in the paper's path, and a live gate
 (the monitor, judging its episodes against the extant policy's reward per step in the buffer) rolls back
@@ -56,7 +64,8 @@ to the extant policy.
 
 Restart: every plant resumes its active policy; an adaptation that was adapting resumes from its last
 checkpoint (same id, remaining budget), any other unfinished one (rehearsing, gating, or flying a
-controller unchanged among them, twin learning rounds or not) restarts from buffering under its id.
+controller unchanged among them, twin learning rounds or re-identifications or not) restarts from
+buffering under its id (the live window and the count of K steps start afresh with it).
 
 The hub is :mod:`service.control.hub`, the write-behind queue :mod:`service.control.outbox`, an
 adaptation's in-memory state :mod:`service.control.adaptation`, the stages themselves
@@ -74,7 +83,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -95,14 +104,17 @@ from service.control.adaptation import (
 )
 from service.control.outbox import TRANSIENT_DB_ERRORS, IdRef
 from service.control.pipeline import (
+    REIDENTIFICATIONS_KEPT,
     ConsolidateStage,
     FineTuneStage,
     Gate,
     GateStage,
     Identified,
     IdentifyStage,
+    LiveWindow,
     Ranking,
     RankStage,
+    ReidentifyStage,
     StageInput,
     TwinGate,
     seed_everything,
@@ -164,6 +176,55 @@ def predicted_episode_returns(controllers: list[Any], identification: Any) -> li
         spread = float(per_plant.std(ddof=1)) if len(per_plant) > 1 else 0.0
         out.append({"mean": float(per_plant.mean()), "low": float(per_plant.mean()) - spread})
     return out
+
+
+@dataclass
+class LiveReidentification:
+    """``FTC_REIDENTIFY_EVERY`` over one adaptation: while a controller flies unchanged on a trusted twin,
+    the latest ``buffer_steps`` live transitions (``window``) and, every ``every`` of them, a
+    re-identification in the adaptation's worker (:meth:`PlantController._reidentify`).
+
+    ``twin`` is the current twin's :class:`~service.reuse.identification.Identification` (at first the
+    buffer's); ``flying`` and ``fallback`` the controllers (a PPO model or a rule's policy) whose twin
+    returns the live monitor predicts; ``entries`` the latest re-identifications' records (the
+    adaptation's ``progress.reidentification``); ``active`` False once nothing flies unchanged any more.
+    """
+
+    every: int
+    window: LiveWindow
+    twin: Any
+    flying: Any = None
+    fallback: Any = None
+    since: int = 0
+    done: int = 0
+    running: bool = False
+    active: bool = True
+    entries: list[dict[str, Any]] = field(default_factory=list)
+
+    def record(self, entry: dict[str, Any]) -> None:
+        """Keep ``entry`` (numbered), the latest ``REIDENTIFICATIONS_KEPT`` only."""
+        self.done += 1
+        self.entries.append({"n": self.done, **entry})
+        del self.entries[:-REIDENTIFICATIONS_KEPT]
+
+
+@dataclass
+class PlantAdaptation(Adaptation):
+    """An :class:`~service.control.adaptation.Adaptation` with the live re-identification's state, whose
+    ``progress`` adds its record (``reidentification``, a list of the latest entries, once one ran)."""
+
+    reidentification: LiveReidentification | None = None
+
+    def progress(self) -> dict[str, Any]:
+        progress = super().progress()
+        if self.reidentification is not None and self.reidentification.entries:
+            progress["reidentification"] = copy.deepcopy(self.reidentification.entries)
+        return progress
+
+
+def live_reidentification(adaptation: Adaptation) -> LiveReidentification | None:
+    """The adaptation's live re-identification, if it has one."""
+    return adaptation.reidentification if isinstance(adaptation, PlantAdaptation) else None
 
 
 @dataclass(frozen=True)
@@ -420,7 +481,13 @@ class PlantController:
                 self._monitor_step(adaptation, reward, done, missing)
                 if adaptation.steps_offset + adaptation.steps >= adaptation.budget:
                     self._finish_fixed(adaptation)
-                elif done and adaptation.twin_learner is not None and self.hub.settings.lockstep:
+                    return
+                self._live_window_step(
+                    adaptation, pending.levels, valves, reward, levels, done, req.supplied
+                )
+                if not self._current(adaptation):
+                    return  # (lockstep) the re-identification failed the adaptation
+                if done and adaptation.twin_learner is not None and self.hub.settings.lockstep:
                     # lockstep: one twin learning round inline at each end of a live episode (a
                     # failure fails the adaptation, as a worker's does)
                     learning = adaptation.twin_learner
@@ -527,7 +594,7 @@ class PlantController:
                 self._events[event_id] = ref
                 self._supersede()
                 self._rule = None  # a rule a gate chose for the last fault stops: the extant policy buffers
-                adaptation = Adaptation(
+                adaptation = PlantAdaptation(
                     ref=ref,
                     event_id=event_id,
                     diagnosis=diagnosis,
@@ -1109,25 +1176,30 @@ class PlantController:
             outcome.score, decision.choice.name,
         )
         self._gated(adaptation, final, decision, identification, rehearsed=rehearsed)
-        if decision.choice.kind == "rule" and settings.twin_learning_rounds > 0:
+        flies_unchanged = decision.choice.kind == "rule" or not settings.live_exploration
+        if flies_unchanged and settings.twin_learning_rounds > 0:
+            is_rule = decision.choice.kind == "rule"
             self._learn_on_twin(adaptation, TwinLearning(
                 archive=outcome.archive, start=start, rule=decision.choice, twin_gate=twin_gate,
                 identification=identification, buffer=buffer, extant=extant,
                 ranked=self._ranked_scores(ranking),
                 record={"rounds_planned": settings.twin_learning_rounds, "status": "learning",
-                        "rule": decision.choice.name, "start": rehearsed.name, "rounds": [], "steps": 0,
-                        "wall_s": 0.0, "took_over": None, "stopped_by": None},
+                        "rule": decision.choice.name if is_rule else None, "flying": decision.choice.name,
+                        "start": rehearsed.name, "rounds": [], "steps": 0, "wall_s": 0.0, "took_over": None,
+                        "stopped_by": None},
             ))
 
-    # ------------------------------------------------------------------ twin learning while a rule flies
+    # ------------------------------------------- twin learning while a controller flies unchanged
     def _learn_on_twin(self, adaptation: Adaptation, learning: TwinLearning) -> None:
-        """A rule flies after the rehearsal: the rehearsed policy goes on learning on the twin, round after
-        round (``FTC_TWIN_LEARNING_ROUNDS``), each a rehearsal from the previous round's policy (imitation
-        off) followed by the gate, until a policy beats the rule there and takes over. The rounds run here,
-        in the adaptation's worker (rehearsal process), back to back; in lockstep one round runs inline at
-        each end of a live episode the rule flew (:meth:`_complete_transition`)."""
+        """A controller flies unchanged after the rehearsal (a rule, or without live exploration a PPO
+        policy's deterministic action; ``learning.rule`` is that controller's candidate, whichever it is):
+        the rehearsed policy goes on learning on the twin, round after round (``FTC_TWIN_LEARNING_ROUNDS``),
+        each a rehearsal from the previous round's policy (imitation off) followed by the gate, until a
+        policy beats the flying controller there and takes over. The rounds run here, in the adaptation's
+        worker (rehearsal process), back to back; in lockstep one round runs inline at each end of a live
+        episode the controller flew (:meth:`_complete_transition`)."""
         with self._lock:
-            if not self._current(adaptation) or adaptation.finishing or adaptation.rule is not learning.rule:
+            if not self._current(adaptation) or adaptation.finishing or not self._flies(adaptation, learning):
                 return
             adaptation.twin_learning = learning.record
             adaptation.twin_learner = learning
@@ -1145,9 +1217,18 @@ class PlantController:
             return learning.record.get("stopped_by") or "stopped"
         if adaptation.finishing:
             return "budget"
-        if adaptation.rule is not learning.rule or (adaptation.monitor or {}).get("rollback") is not None:
+        if not self._flies(adaptation, learning) or (adaptation.monitor or {}).get("rollback") is not None:
             return "rollback"
         return None
+
+    @staticmethod
+    def _flies(adaptation: Adaptation, learning: TwinLearning) -> bool:
+        """Whether the controller the twin learning rounds started under still flies unchanged: the rule
+        itself, or (a PPO policy flying its deterministic action) a policy with no live fine-tuning (a
+        rollback, which changes the policy, is told by the monitor)."""
+        if learning.rule.kind == "rule":
+            return adaptation.rule is learning.rule
+        return adaptation.rule is None and adaptation.fixed_policy is not None and adaptation.tuner is None
 
     def _stop_twin_learning(self, adaptation: Adaptation, reason: str) -> None:
         """End the twin learning rounds (under the plant's lock): ``reason`` is recorded as ``stopped_by``;
@@ -1161,8 +1242,11 @@ class PlantController:
                                    stopped_after_steps=adaptation.steps_offset + adaptation.steps)
 
     def _twin_round(self, adaptation: Adaptation, learning: TwinLearning) -> bool:
-        """One twin learning round, then the gate over its policy, the rules (their scores reused) and the
-        extant policy; the gate's choice takes over when it is a policy. True: another round may follow."""
+        """One twin learning round, then the gate over its policy, the rules (their scores reused), the
+        extant policy and, when a PPO policy flies, that policy; under a rule the gate's choice takes over
+        when it is a policy; under a PPO policy the round's policy takes over when the gate chooses it and
+        its gate score beats the flying policy's (PPO against PPO: no margin). True: another round may
+        follow. The gate is the twin's current one (a re-identification may have replaced it)."""
         settings = self.hub.settings
         record = learning.record
         round_ = learning.done + 1
@@ -1213,15 +1297,20 @@ class PlantController:
 
         model = serialization.load_ppo(outcome.archive)
         policy = Candidate(learning.start.policy_id, model, f"{learning.start.name}, twin round {round_}")
-        pool = [policy] + ([learning.extant] if learning.extant is not None else [])
-        decision, final = self._gate(learning.twin_gate, pool, {**learning.ranked, id(policy): outcome.score})
+        flying = learning.rule  # the controller flying unchanged: a rule, or a PPO policy
+        under_rule = flying.kind == "rule"
+        pool = [policy] + ([flying] if not under_rule and flying is not learning.extant else [])
+        pool += [learning.extant] if learning.extant is not None else []
+        twin_gate = learning.twin_gate
+        decision, final = self._gate(twin_gate, pool, {**learning.ranked, id(policy): outcome.score})
         assert final.result is not None
         gate_scores = {id(c): float(s) for c, s in zip(final.candidates, final.result.scores, strict=True)}
-        by_name = {c.name: float(s) for c, s in zip(final.candidates, final.result.scores, strict=True)}
         policy_score = gate_scores[id(policy)]
+        flying_score = gate_scores.get(id(flying))
         entry: dict[str, Any] = {
-            "round": round_, "status": "done", "twin_score": policy_score, "rule": learning.rule.name,
-            "rule_score": by_name.get(learning.rule.name), "choice": decision.choice.name,
+            "round": round_, "status": "done", "twin_score": policy_score,
+            "rule": flying.name if under_rule else None, "rule_score": flying_score if under_rule else None,
+            "flying": flying.name, "flying_score": flying_score, "choice": decision.choice.name,
             "score": outcome.score, "interval": list(outcome.interval),
             "twin_return_before": outcome.record.get("twin_return_before"),
             "twin_return_after": outcome.record.get("twin_return_after"),
@@ -1245,12 +1334,15 @@ class PlantController:
             extant_score = (gate_scores.get(id(learning.extant), -np.inf) if learning.extant is not None
                             else -np.inf)
             best_score = best["twin"].get("gate_score", -np.inf) if best is not None else -np.inf
-            take = decision.choice.kind == "policy"
+            if under_rule:
+                take = decision.choice.kind == "policy"
+            else:
+                take = decision.choice is policy and policy_score > (flying_score or -np.inf)
             if (take and decision.choice is policy) or policy_score >= max(extant_score, best_score):
                 adaptation.best_ppo = {
                     "archive": outcome.archive, "model": model, "parent_id": learning.start.policy_id,
                     "twin": {"score": outcome.score, "interval": list(outcome.interval),
-                             "gate_score": policy_score, "gate_horizon": learning.twin_gate.horizon,
+                             "gate_score": policy_score, "gate_horizon": twin_gate.horizon,
                              "return_before": entry["twin_return_before"],
                              "return_after": entry["twin_return_after"], "twin_learning_round": round_},
                 }
@@ -1258,21 +1350,21 @@ class PlantController:
             if take:
                 record.update(status="took over", took_over={
                     "round": round_, "after_steps": entry["after_steps"], "policy": decision.choice.name,
-                    "from": learning.rule.name})
+                    "from": flying.name})
                 previous = adaptation.monitor
-                if previous is not None:
-                    record["rule_monitor"] = copy.deepcopy(
+                if previous is not None:  # the monitor of what flew before (a rule's, or a policy's)
+                    record["rule_monitor" if under_rule else "flying_monitor"] = copy.deepcopy(
                         {k: v for k, v in previous.items() if not k.startswith("_")})
                 decision.record.update(stage=f"twin learning round {round_}", after_rehearsal=adaptation.gate)
                 adaptation.gate = decision.record
                 adaptation.twin_learner = None
             elif round_ >= record["rounds_planned"]:
-                record.update(status="rule kept", stopped_by="rounds")
+                record.update(status="rule kept" if under_rule else "policy kept", stopped_by="rounds")
                 adaptation.twin_learner = None
         self._write_progress(adaptation)
         logger.info("plant %s: adaptation %d: twin learning round %d: the policy scores %.2f on the twin "
                     "against %s's %s; the gate chose %s", self.plant_id, adaptation.ref.id, round_,
-                    policy_score, learning.rule.name, entry["rule_score"], decision.choice.name)
+                    policy_score, flying.name, flying_score, decision.choice.name)
         if take:
             self.telemetry.mark("takeover", decision.choice.name, dict(record["took_over"]))
             self._gated(adaptation, final, decision, learning.identification, rehearsed=policy)
@@ -1321,6 +1413,11 @@ class PlantController:
             adaptation.steps_offset += adaptation.steps  # the interim steps are spent budget
             adaptation.steps = 0
             adaptation.monitor = monitor
+            if watched:  # it flies unchanged on the trusted twin: re-identified from live data
+                self._watch_twin(adaptation, identification, choice.policy,
+                                 fallback[0].policy if fallback is not None else None)
+            elif (state := live_reidentification(adaptation)) is not None:
+                state.active = False  # PPO explores live from now on (a takeover): no more refits
         if choice.kind == "rule":
             self._fly_rule(adaptation, choice)
         elif not self.hub.settings.live_exploration:
@@ -1485,6 +1582,118 @@ class PlantController:
 
         self.hub.outbox.submit(f"adaptation {ref.id} of {self.plant_id} stops fine-tuning", work)
         self._retire_checkpoints(adaptation)
+
+    # ------------------------------------------------------------- re-identification from live data
+    def _watch_twin(self, adaptation: Adaptation, identification: Any, flying: Any, fallback: Any) -> None:
+        """A controller flies unchanged on the trusted twin ``identification`` (under the plant's lock):
+        re-identify from the live window every ``FTC_REIDENTIFY_EVERY`` steps (0: never). After a takeover
+        the window, the step count and the record go on; the monitor's controllers are the new ones."""
+        every = self.hub.settings.reidentify_every
+        if every <= 0 or identification is None or not isinstance(adaptation, PlantAdaptation):
+            return
+        state = adaptation.reidentification
+        if state is None:
+            state = LiveReidentification(every, LiveWindow(self.hub.settings.buffer_steps), identification)
+            adaptation.reidentification = state
+        state.flying, state.fallback, state.active = flying, fallback, True
+
+    def _live_window_step(
+        self, adaptation: Adaptation, levels: np.ndarray, valves: np.ndarray, reward: float,
+        next_levels: np.ndarray, done: bool, supplied: float,
+    ) -> None:
+        """Keep one live transition of a controller flying unchanged in the live window (under the plant's
+        lock); every K of them, start a re-identification from the window in the adaptation's worker
+        (inline in lockstep), unless the last one still runs (recorded as skipped)."""
+        state = live_reidentification(adaptation)
+        if state is None or not state.active:
+            return
+        state.window.add(levels, valves, reward, next_levels, done, 0.0, supplied)
+        state.since += 1
+        if state.since < state.every:
+            return
+        state.since = 0
+        after = adaptation.steps_offset + adaptation.steps
+        if state.running:
+            state.record({"after_steps": after, "status": "skipped",
+                          "reason": "the last re-identification still runs"})
+            self._write_progress(adaptation)
+            return
+        state.running = True
+        window = state.window.buffer()
+        self._launch(adaptation, lambda: self._reidentify(adaptation, state, window, after))
+
+    def _reidentify(
+        self, adaptation: Adaptation, state: LiveReidentification, window: TransitionBuffer, after: int,
+    ) -> None:
+        """Re-identify the fault from the live ``window`` (:class:`ReidentifyStage`, off the plant's lock)
+        and record it; an explained fit becomes the twin (:meth:`_adopt_twin`), an unexplained or failed
+        one is recorded and the twin kept. Never fails the adaptation: an error is recorded."""
+        settings = self.hub.settings
+        started = time.perf_counter()
+        try:
+            out = ReidentifyStage(settings.sensor_noise).run(window, state.twin)
+            entry = {"after_steps": after, "status": "replaced" if out.identification is not None else "kept",
+                     **out.record}
+            entry["fit_wall_s"] = entry.pop("wall_s")
+            predictions = gate = None
+            monitor = adaptation.monitor
+            if out.identification is not None and monitor is not None and monitor.get("basis") != "extant":
+                predicting = time.perf_counter()  # (MPC's whole episodes: most of a refit's time)
+                controllers = [state.flying] + ([state.fallback] if state.fallback is not None else [])
+                predictions = predicted_episode_returns(controllers, out.identification)
+                entry["prediction_s"] = round(time.perf_counter() - predicting, 6)
+            if out.identification is not None:
+                learning = adaptation.twin_learner
+                if learning is not None:  # the next rounds' gate: the same controllers on the new twin
+                    old = learning.twin_gate
+                    gate = TwinGate(window, out.identification, horizon=old.horizon, margin=old.margin,
+                                    rules=old.rules)
+        except Exception as exc:  # noqa: BLE001 - the plant flies on whatever a refit does
+            logger.exception("plant %s: re-identification of adaptation %d failed", self.plant_id,
+                             adaptation.ref.id)
+            out, entry = None, {"after_steps": after, "status": "failed", "error": f"{type(exc).__name__}: "
+                                f"{exc}", "explained": False, "changed": None}
+        entry["wall_s"] = round(time.perf_counter() - started, 6)
+        with self._lock:
+            state.running = False
+            if not self._current(adaptation) or adaptation.finishing or not state.active:
+                return  # it ended (or nothing flies unchanged any more) meanwhile: nothing to record
+            if out is not None and out.identification is not None:
+                self._adopt_twin(adaptation, state, out.identification, window, predictions or [], gate,
+                                 entry)
+            state.record(entry)
+        self._write_progress(adaptation)
+        logger.info("plant %s: adaptation %d re-identified %s from %d live steps after %d (explained %s, "
+                    "changed %s): twin %s", self.plant_id, adaptation.ref.id,
+                    (entry.get("fault") or {}).get("name", "nothing"), len(window), after,
+                    entry.get("explained"), entry.get("changed"), entry["status"])
+
+    def _adopt_twin(
+        self, adaptation: Adaptation, state: LiveReidentification, twin: Any, window: TransitionBuffer,
+        predictions: list[dict[str, float]], gate: TwinGate | None, entry: dict[str, Any],
+    ) -> None:
+        """``twin`` becomes the adaptation's twin (under the plant's lock): the reward's parameters, the
+        live monitor's predicted returns (the flying controller's and the fallback's), the twin learning
+        rounds' identification, start states and gate. ``entry`` records the predictions before and after."""
+        state.twin = twin
+        params = twin.fault.apply()
+        adaptation.reward_params = params
+        self._reward_params = params
+        monitor = adaptation.monitor
+        if monitor is not None and monitor.get("basis") != "extant" and predictions:
+            flying = predictions[0]
+            fallback = predictions[1] if state.fallback is not None and len(predictions) > 1 else None
+            before = monitor["predicted_return"]
+            if fallback is not None:
+                monitor["fallback_predicted_return"] = fallback["low"]
+            if monitor["rollback"] is None:
+                monitor.update(predicted_return=flying["low"], predicted_mean=flying["mean"])
+            elif fallback is not None:  # the fallback flies: its prediction is the one judged
+                monitor["predicted_return"] = fallback["low"]
+            entry["predicted_return"] = {"before": before, "after": monitor["predicted_return"]}
+        learning = adaptation.twin_learner
+        if learning is not None and gate is not None:
+            learning.identification, learning.buffer, learning.twin_gate = twin, window, gate
 
     def _scorer_name(self) -> str:
         """The scorer a ranking uses: the twin's under ``FTC_ADAPTATION=twin``, else ``FTC_SCORER``."""
@@ -1752,6 +1961,8 @@ class PlantController:
                     self._mode in (Mode.IDENTIFYING, Mode.RANKING)
                     or adaptation.identifying
                     or adaptation.finishing
+                    or (isinstance(adaptation, PlantAdaptation) and adaptation.reidentification is not None
+                        and adaptation.reidentification.running)
                     or (adaptation.tuner is not None and adaptation.tuner.pending_rollouts > 0)
                 )
             if not busy:
@@ -1766,7 +1977,7 @@ class PlantController:
         progress = dict(record.progress or {})
         diagnosis = progress.get("diagnosis")
         fault = fault_of(diagnosis)
-        adaptation = Adaptation(
+        adaptation = PlantAdaptation(
             ref=IdRef(record.id),
             event_id=str(progress.get("event_id", "")),
             diagnosis=diagnosis,
@@ -1809,6 +2020,12 @@ class PlantController:
                 adaptation.twin_learning = dict(progress["twin_learning"])
             if progress.get("best_ppo_twin") is not None:
                 adaptation.best_ppo = {"twin": dict(progress["best_ppo_twin"])}
+            if progress.get("reidentification"):  # (of a controller that flew unchanged before a takeover)
+                entries = [dict(entry) for entry in progress["reidentification"]]
+                adaptation.reidentification = LiveReidentification(
+                    self.hub.settings.reidentify_every, LiveWindow(self.hub.settings.buffer_steps), None,
+                    active=False, entries=entries, done=int(entries[-1].get("n", len(entries))),
+                )
             self._resume_live_gate(adaptation, progress)
             logger.info(
                 "plant %s: resuming adaptation %d from checkpoint %d (%d of %d steps done)", self.plant_id,
