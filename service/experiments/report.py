@@ -306,8 +306,8 @@ def _estimate(result: ExperimentResult) -> dict[str, Any]:
 def sensor_noise_text(sigma: float) -> str:
     """How the report names a run's sensor noise (the level sensors' standard deviation, m)."""
     if not sigma:
-        return "noise-free sensors (sensor noise 0 m)"
-    return f"level sensors with noise {sigma:g} m (standard deviation)"
+        return "noise-free sensors, sigma = 0 m"
+    return f"level sensors with noise sigma = {sigma:g} m (standard deviation)"
 
 
 def _markdown(result: ExperimentResult, summary: dict[str, Any], estimate: dict[str, Any],
@@ -458,7 +458,7 @@ def _twin_markdown(summary: dict[str, Any], cfg: Any) -> list[str]:
     """Issue 13's section: each twin pipeline against its targets, and what flew."""
     lines = ["", "## The twin pipelines (issue 13)", "",
              "Each pipeline identifies the fault from the buffer alone "
-             f"({sensor_noise_text(cfg.sensor_noise)}), then: "
+             f"with {sensor_noise_text(cfg.sensor_noise)}, then: "
              "MPC (twin) plans with the identified fault; Twin (no rehearsal) ranks the extant policy, the "
              "library and the rules on the twin and gates; Twin also rehearses the best-ranked policy on "
              f"the twin (imitation of MPC, then at most {cfg.rehearsal_steps:,} PPO steps), the live plant "

@@ -313,7 +313,15 @@ def test_a_noisy_experiment_reports_its_noise(tiny_library: PolicySet, tmp_path:
     result = run_experiment(plan, tiny_library, tmp_path, workers=1, progress=False, faults_by_category=table)
     assert noise_levels == [SIGMA, SIGMA]  # the adapt run's identification, then the Twin-rank row's
     report = write_report(result, tmp_path)["report"].read_text()
-    assert f"- sensor noise: level sensors with noise {SIGMA:g} m" in report
+    assert f"- sensor noise: level sensors with noise sigma = {SIGMA:g} m" in report
+    assert f"from the buffer alone with level sensors with noise sigma = {SIGMA:g} m" in report
     assert "noise-free" not in report
     raw = json.loads((tmp_path / "results.json").read_text())
     assert raw["plan"]["sensor_noise"] == SIGMA and raw["plan"]["config"]["sensor_noise"] == SIGMA
+
+
+def test_the_report_names_the_noise_level() -> None:
+    from service.experiments.report import sensor_noise_text
+
+    assert sensor_noise_text(0.0) == "noise-free sensors, sigma = 0 m"
+    assert "sigma = 0.002 m" in sensor_noise_text(SIGMA) and "noise-free" not in sensor_noise_text(SIGMA)
