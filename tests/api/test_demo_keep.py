@@ -86,7 +86,11 @@ def test_demo_keep_leaves_the_dashboard_running_until_ctrl_c(tmp_path: Path) -> 
         assert history.status_code == 200 and history.json()["episodes"]
 
         demo.send_signal(signal.SIGINT)  # what Ctrl-C sends
-        rest, _ = demo.communicate(timeout=120)  # the controller is killed 15 s after its SIGINT
+        try:
+            rest, _ = demo.communicate(timeout=120)  # the controller is killed 15 s after its SIGINT
+        except subprocess.TimeoutExpired:
+            log = (tmp_path / "out" / "controller.log").read_text(errors="replace")[-4000:]
+            pytest.fail(f"the demo did not stop within 120 s of Ctrl-C; the controller's log ends:\n{log}")
         assert demo.returncode == 0, output + rest
         port = int(url.rsplit(":", 1)[1])
         with socket.socket() as sock, pytest.raises(OSError):

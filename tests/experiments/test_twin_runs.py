@@ -214,10 +214,10 @@ def test_an_untrusted_twins_unlearned_pick_rolls_back_to_the_extant_policy(tiny_
     run = adapt_run(trial, 0, "twin-noexplore")
     real_identify = twin_runs.identify_buffer
 
-    def unexplained(buffer, kinds=()):
+    def unexplained(buffer, kinds=(), sensor_noise=0.0):
         import dataclasses
 
-        return dataclasses.replace(real_identify(buffer, kinds), explained=False)
+        return dataclasses.replace(real_identify(buffer, kinds, sensor_noise), explained=False)
 
     monkeypatch.setattr(twin_runs, "identify_buffer", unexplained)
     from service.control import pipeline
