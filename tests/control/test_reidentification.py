@@ -8,9 +8,9 @@ the twin kept. Without live exploration, the twin learning rounds also run while
 and a round's policy takes over when its gate score beats the flying policy's.
 
 As in test_twin_learning.py, the test library's policies are untrained and MPC on the twin beats them, so a
-rule flies unless a test adds a bonus to a candidate's gate score. Every controller test takes 15-45 s
-on the 2-core machine (the gate scores MPC on the twin), so they are marked slow; the stage's parts are
-tested alone, fast.
+rule flies unless a test adds a bonus to a candidate's gate score. The controller tests take 2-5 s on an
+idle core (4-10 times that on the loaded 2-core machine: the gate scores MPC on the twin); the ones over
+5 s (MPC's whole episodes on a new twin, the process outside lockstep) are marked slow.
 """
 
 from __future__ import annotations
@@ -30,6 +30,8 @@ from service.reuse.scorers import ScoreResult
 from tests.control import BUFFER, LEAK_1, ROLLOUT, PlantLoop, new_plant_id
 from tests.control.test_twin_learning import GATE_HORIZON, NO_PPO
 
+#: the adaptation pipeline's controller tests run on SQLite only (the store's tests cover both backends)
+DATABASE_BACKENDS = ("sqlite",)
 #: K of these tests (live steps between re-identifications)
 EVERY = 150
 #: a leak the buffer never saw, in every tank: injected after the gate, the live window shows it
@@ -143,7 +145,6 @@ def test_what_the_window_did_not_excite_is_carried_from_the_current_twin() -> No
 
 
 # ------------------------------------------------------------------------------ in the controller
-@pytest.mark.slow
 def test_the_twin_is_reidentified_every_k_live_steps_and_recorded(
     store: LibraryStore, library: dict[str, int], hub_factory
 ) -> None:
@@ -214,7 +215,6 @@ def test_an_explained_new_fit_replaces_the_twin_and_the_monitors_prediction(
     assert all(a is b for a, b in zip(learning.twin_gate.rules, first_gate.rules, strict=True))
 
 
-@pytest.mark.slow
 def test_an_unexplained_fit_is_recorded_and_the_twin_kept(
     store: LibraryStore, library: dict[str, int], hub_factory, refits_unexplained: None
 ) -> None:
@@ -236,7 +236,6 @@ def test_an_unexplained_fit_is_recorded_and_the_twin_kept(
     assert adaptation.monitor["predicted_return"] == prediction and controller._reward_params == reward_params
 
 
-@pytest.mark.slow
 def test_k_zero_never_reidentifies(store: LibraryStore, library: dict[str, int], hub_factory) -> None:
     hub = _hub(hub_factory, reidentify_every=0, live_exploration=False, max_mpc_plants=0)
     controller = hub.get(new_plant_id())
@@ -249,7 +248,6 @@ def test_k_zero_never_reidentifies(store: LibraryStore, library: dict[str, int],
     assert "reidentification" not in store.get_adaptation(adaptation_id).progress
 
 
-@pytest.mark.slow
 def test_a_policy_fine_tuned_live_is_not_reidentified(
     store: LibraryStore, library: dict[str, int], hub_factory, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -263,7 +261,6 @@ def test_a_policy_fine_tuned_live_is_not_reidentified(
 
 
 # ------------------------------------------------------------ twin learning under a no-explore policy
-@pytest.mark.slow
 def test_twin_learning_rounds_run_while_a_no_explore_policy_flies_and_one_takes_over(
     store: LibraryStore, library: dict[str, int], hub_factory, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -373,3 +370,28 @@ def test_outside_lockstep_a_reidentification_runs_in_a_worker_while_the_steps_go
         time.sleep(0.05)
     assert not state.running and state.entries and state.entries[0]["after_steps"] == EVERY
     assert state.entries[0]["status"] in ("replaced", "kept")
+
+
+@pytest.mark.slow
+def test_a_restart_while_reidentifying_restarts_the_adaptation_and_the_count(
+    store: LibraryStore, library: dict[str, int], hub_factory
+) -> None:
+    plant_id = new_plant_id()
+    first_hub = _hub(hub_factory, monitor_episodes=0)
+    controller = first_hub.get(plant_id)
+    loop, adaptation_id = _fault(controller)
+    loop.run(BUFFER + EVERY + 20)
+    assert [e["after_steps"] for e in controller._adaptation.reidentification.entries] == [EVERY]
+    first_hub.close()
+    assert store.get_adaptation(adaptation_id).progress["reidentification"][0]["after_steps"] == EVERY
+
+    hub = _hub(hub_factory, monitor_episodes=0)
+    resumed = hub.get(plant_id, create=False)
+    assert resumed.mode is Mode.BUFFERING and resumed.adaptation_id == adaptation_id
+    assert resumed._adaptation.reidentification is None
+    loop.controller = resumed
+    loop.run(BUFFER + EVERY + 20)  # a new buffer, a new gate, then K live steps again
+    assert hub.flush(timeout=60)
+    record = store.get_adaptation(adaptation_id)
+    assert record.progress["restarts"] == 1
+    assert [(e["n"], e["after_steps"]) for e in record.progress["reidentification"]] == [(1, EVERY)]

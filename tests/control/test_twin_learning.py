@@ -22,6 +22,8 @@ from service.control.rehearsal_worker import RehearsalCancelled
 from service.reuse.scorers import ScoreResult
 from tests.control import BUFFER, LEAK_1, LEAK_4, ROLLOUT, PlantLoop, modes, new_plant_id
 
+#: the adaptation pipeline's controller tests run on SQLite only (the store's tests cover both backends)
+DATABASE_BACKENDS = ("sqlite",)
 #: PPO steps of a small rehearsal (whole rollouts of the cohort of 10 plants)
 SMALL = 1_000
 #: a rehearsal with no PPO at all: the start is only evaluated
