@@ -63,6 +63,9 @@ from simulator.protocol import AdaptationStatus
 
 logger = logging.getLogger(__name__)
 
+#: where the gate's twin roll-outs start (:class:`TwinGate`): seeded reset levels
+GATE_STARTS_FROM = "reset"
+
 #: The stages of an adaptation, in the order it goes through them (the bracketed ones of the module
 #: docstring are issue 13's and are skipped until they exist).
 STAGES: tuple[AdaptationStatus, ...] = (
@@ -480,6 +483,13 @@ class TwinGate:
     """The gate as the experiments measured it: every candidate re-scored by the ``twin`` scorer over
     ``horizon`` steps (the ranking's short horizon only orders the library), then :class:`GateStage`.
 
+    The gate's roll-outs start from reset levels (``starts_from="reset"``: episodes seeded 0 .. K-1),
+    not from the buffer's recent states as the ranking's do: what flies after the gate flies whole
+    episodes from the plant's next reset on. From late-episode buffer states, 300 steps mostly measured
+    how the fuel left runs out, and on a composite fault (pump[1,4]@0.3777+valve_stuck[5]@0.4063) the
+    gate chose closed valves or a library policy within 0.5 % of MPC there, which then lost 3-5 % to
+    Vanilla live while MPC gained 4-6 % (docs/results/composite); from reset levels MPC leads by 2 %.
+
     One instance serves every gate of one buffer and identification (the gate right after ranking and the
     one after rehearsal): the rules' scores depend on those only, so they are computed once, at the first
     gate, and reused (they are most of the cost: MPC plans every step). Heavy: call it off the control
@@ -501,7 +511,7 @@ class TwinGate:
             rules = rule_candidates(identification, TWIN_RULES, mpc_horizon=mpc_horizon)
         self.buffer, self.identification = buffer, identification
         self.horizon, self.margin = int(horizon), float(margin)
-        self.scorer = get_scorer("twin", horizon=self.horizon)
+        self.scorer = get_scorer("twin", horizon=self.horizon, starts_from=GATE_STARTS_FROM)
         self.rules = list(rules)
         self._rule_scores: ScoreResult | None = None
 
@@ -533,6 +543,7 @@ class TwinGate:
         gate.record["scores"] = {c.name: float(score)
                                  for c, score in zip(ranking.candidates, ranking.result.scores, strict=True)}
         gate.record["horizon"] = self.horizon
+        gate.record["starts_from"] = GATE_STARTS_FROM
         return gate, ranking
 
 

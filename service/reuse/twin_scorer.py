@@ -9,7 +9,11 @@ model of the faulty plant:
    gives ``samples`` posterior plants (:meth:`Twin.from_identification`; ``samples=0`` is the point
    estimate alone). A ready :class:`~service.reuse.twin.Twin` may be passed instead.
 2. **Start states.** ``starts`` level rows of the buffer, evenly spread over its last ``recent`` rows
-   (the most recent row included): the states the plant is in now, not a reset distribution.
+   (the most recent row included): the states the plant is in now, not a reset distribution. With
+   ``starts_from="reset"`` they are instead the reset levels of ``starts`` seeded episodes
+   (:func:`~service.reuse.twin.start_levels`): what the live plant flies from its next reset on, which
+   is what the gate judges (a 300-step roll-out from a late-episode buffer state mostly measures how
+   the fuel left runs out, and ranked closed valves or a policy above MPC where live they lost 3-5 %).
 3. **Roll-outs.** Every candidate, PPO policy (deterministic action) or rule, flies ``horizon`` steps
    from every start on every posterior plant, all in one :meth:`Twin.returns` call (C x S x K episodes
    per batched plant step).
@@ -48,12 +52,14 @@ from service.reuse.buffer import TransitionBuffer
 from service.reuse.identification import Identification, IdentificationSettings, identify
 from service.reuse.rules import ModelPredictive, make_rule
 from service.reuse.scorers import Candidate, Scorer, ScoreResult, register_scorer
-from service.reuse.twin import Twin
+from service.reuse.twin import Twin, start_levels
 
 logger = logging.getLogger(__name__)
 
 #: The rules offered beside the library by default: all valves closed, and MPC on the identified twin.
 DEFAULT_RULES = ("closed", "mpc")
+#: where the roll-outs start: the buffer's recent states, or seeded reset levels
+START_SOURCES = ("buffer", "reset")
 
 
 @dataclass(frozen=True)
@@ -68,8 +74,10 @@ class TwinScoreSettings:
 
     :param horizon: steps each candidate flies on the twin from each start
     :param samples: posterior plants of the twin (0: the point estimate only)
-    :param starts: start states taken from the buffer
+    :param starts: start states (K)
     :param recent: the last ``recent`` buffer rows the starts are spread over (0: the whole buffer)
+    :param starts_from: ``"buffer"`` (the buffer's recent states) or ``"reset"`` (the reset levels of
+        episodes seeded 0 .. K-1; ``recent`` is then unused)
     :param k: width of the confidence bound, in posterior standard deviations (the score is
         ``mean - k * sd``; 0 ranks by the posterior mean)
     :param seed: seeds the posterior draw (and the identification made here)
@@ -83,8 +91,12 @@ class TwinScoreSettings:
     k: float = 1.0
     seed: int = 0
     mpc_horizon: int = 10
+    starts_from: str = "buffer"
 
     def __post_init__(self) -> None:
+        if self.starts_from not in START_SOURCES:
+            known = ", ".join(START_SOURCES)
+            raise ValueError(f"starts_from must be one of {known}, got {self.starts_from!r}")
         if self.horizon < 1 or self.starts < 1:
             raise ValueError(f"horizon and starts must be >= 1, got {self.horizon}, {self.starts}")
         if self.samples < 0 or self.recent < 0 or self.mpc_horizon < 1:
@@ -203,7 +215,10 @@ class TwinScorer(Scorer):
             ident = self.identification_for(buffer, identification, diagnosis)
             twin = self.twin_for(ident)
         identified = time.perf_counter()
-        starts = recent_states(buffer, settings.starts, settings.recent)
+        if settings.starts_from == "reset":
+            starts = start_levels(range(settings.starts))
+        else:
+            starts = recent_states(buffer, settings.starts, settings.recent)
         returns = twin.returns([c.policy for c in candidates], starts, settings.horizon)  # (C, S, K)
         mean, spread = _confidence(returns.mean(axis=2))
         low, high = mean - settings.k * spread, mean + settings.k * spread

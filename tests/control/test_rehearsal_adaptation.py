@@ -30,8 +30,9 @@ SMALL = 1_000
 NO_PPO = 1
 #: a fault the twin knows nothing of, injected in the live plant after the gate: it does clearly worse
 SEVERE = "leak[0,1,2,3,4,5]@0.02"
-#: the gate's horizon in these tests (shorter than the default whole episode, so they stay fast)
-GATE_HORIZON = 100
+#: the gate's horizon in these tests: the default whole episode (from reset levels, a shorter one barely
+#: separates MPC from the untrained policies on this leak)
+GATE_HORIZON = 300
 
 
 def _twin_hub(hub_factory, **overrides):

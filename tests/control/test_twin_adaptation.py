@@ -106,11 +106,12 @@ def test_the_default_adaptation_is_the_twins_with_the_measured_gate(tmp_path) ->
         Settings(data_dir=tmp_path, gate_horizon=0)
 
 
-def test_over_the_rankings_horizon_the_gate_scores_as_the_ranking_does(
+def test_the_gate_scores_episodes_from_reset_levels_not_the_rankings_buffer_states(
     store: LibraryStore, library: dict[str, int], hub_factory
 ) -> None:
-    """The gate's scores are the twin scorer's over FTC_GATE_HORIZON: at the ranking's 50 steps (same
-    posterior plants and start states) they are the ranking's scores."""
+    """The gate's scores are the twin scorer's over FTC_GATE_HORIZON from seeded reset levels (what
+    flies after the gate flies whole episodes from the next reset): even over the ranking's 50 steps,
+    with the same posterior plants, they are not the ranking's scores from the buffer's states."""
     hub = _twin_hub(hub_factory, gate_horizon=50)
     controller = hub.get(new_plant_id())
     loop = PlantLoop(controller, seed=4)
@@ -119,9 +120,9 @@ def test_over_the_rankings_horizon_the_gate_scores_as_the_ranking_does(
     loop.run(BUFFER + 5)
     assert hub.flush(timeout=60)
     gate = store.get_adaptation(adaptation_id).progress["gate"]
-    assert gate["horizon"] == 50
-    for entry in gate["candidates"]:
-        assert entry["gate_score"] == pytest.approx(entry["score"], rel=1e-9, abs=1e-9), entry["name"]
+    assert gate["horizon"] == 50 and gate["starts_from"] == "reset"
+    differ = [e["name"] for e in gate["candidates"] if e["gate_score"] != pytest.approx(e["score"], rel=1e-6)]
+    assert differ, gate["candidates"]
 
 
 def test_the_gate_runs_in_the_adaptation_worker_while_the_extant_policy_flies(
@@ -153,5 +154,6 @@ def test_the_gate_runs_in_the_adaptation_worker_while_the_extant_policy_flies(
         held.set()
     assert controller.wait_idle(timeout=60)
     assert hub.flush(timeout=60)
-    assert store.get_adaptation(adaptation_id).progress["gate"]["horizon"] == 20
-    assert loop.run(1)[0].flying == "mpc"
+    gate = store.get_adaptation(adaptation_id).progress["gate"]
+    assert gate["horizon"] == 20
+    assert loop.run(1)[0].flying == (gate["choice"] if gate["choice"] in ("mpc", "closed") else "policy")

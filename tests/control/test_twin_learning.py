@@ -28,7 +28,8 @@ DATABASE_BACKENDS = ("sqlite",)
 SMALL = 1_000
 #: a rehearsal with no PPO at all: the start is only evaluated
 NO_PPO = 1
-GATE_HORIZON = 100
+#: the gate's horizon: the default whole episode (from reset levels, MPC then leads the untrained policies)
+GATE_HORIZON = 300
 #: what a round's policy gains on its gate score when a test wants it to beat the rule
 BONUS = 1e4
 

@@ -11,7 +11,7 @@ from service.reuse.buffer import TransitionBuffer
 from service.reuse.identification import IdentificationSettings, identify, measured
 from service.reuse.rules import ClosedValves, ModelPredictive, RandomValves
 from service.reuse.scorers import SCORERS, Candidate, get_scorer
-from service.reuse.twin import Twin
+from service.reuse.twin import Twin, start_levels
 from service.reuse.twin_scorer import TwinScorer, TwinScoreSettings, recent_states, rule_candidates
 from simulator.faults import CATALOGUE, parse_fault
 from simulator.plant import NOMINAL_PARAMS
@@ -52,6 +52,23 @@ def test_start_states_are_spread_over_the_recent_part_of_the_buffer(leak_buffer)
     assert recent_states(leak_buffer, 1000, recent=10).shape == (10, 6)  # no more than there are
     with pytest.raises(ValueError, match="empty"):
         recent_states(TransitionBuffer(), 4)
+
+
+def test_starts_from_reset_scores_seeded_reset_episodes_whatever_the_buffer(leak_buffer) -> None:
+    """The gate's setting: roll-outs from the reset levels of episodes seeded 0 .. K-1, so the scores
+    do not depend on where in an episode the buffer ended."""
+    settings = dataclasses.replace(FAST, starts_from="reset")
+    candidates = [_rule(ClosedValves(), "closed"), _rule(ModelPredictive(LEAK), "mpc")]
+    twin = Twin.from_fault(LEAK)
+    result = TwinScorer(settings).score(candidates, leak_buffer, twin=twin)
+    other = random_valve_buffer(LEAK.apply(), steps=120, seed=9)
+    assert TwinScorer(settings).score(candidates, other, twin=twin).scores == result.scores
+    np.testing.assert_array_equal(result.diagnostics["start_levels"], start_levels(range(FAST.starts)))
+    expected = twin.returns([ModelPredictive(LEAK)], start_levels(range(FAST.starts)), FAST.horizon).mean()
+    assert result.scores[1] == pytest.approx(expected)
+    assert TwinScorer(FAST).score(candidates, leak_buffer, twin=twin).scores != result.scores
+    with pytest.raises(ValueError, match="starts_from"):
+        TwinScoreSettings(starts_from="somewhere")
 
 
 def test_on_a_perfect_twin_mpc_for_the_fault_ranks_above_random_valves(leak_buffer) -> None:
