@@ -745,23 +745,28 @@ def monitor_lines(adaptation: dict[str, Any]) -> list[str]:
 
 
 def twin_learning_lines(adaptation: dict[str, Any]) -> list[str]:
-    """The learning rounds on the twin while a rule flies (``FTC_TWIN_LEARNING_ROUNDS``): each round's
-    twin score against the rule's, and whether a PPO policy took over."""
+    """The learning rounds on the twin while a rule or a deterministic policy flies
+    (``FTC_TWIN_LEARNING_ROUNDS``): each round's twin score against the flying controller's, and whether a
+    PPO policy took over."""
     learning = _progress(adaptation).get("twin_learning")
     if not learning:
         return []
     rounds = learning.get("rounds") or []
-    text = (f"  learning on the twin while {learning.get('rule')} flies: {len(rounds)} of "
+    flying = learning.get("flying") or learning.get("rule")
+    under_rule = learning.get("rule") is not None
+    text = (f"  learning on the twin while {flying} flies: {len(rounds)} of "
             f"{learning.get('rounds_planned')} round(s)")
     if rounds:
-        text += " (policy / rule: " + ", ".join(
-            f"{_num(r.get('twin_score'))} / {_num(r.get('rule_score'))}" for r in rounds) + ")"
+        text += f" (policy / {'rule' if under_rule else 'flying policy'}: " + ", ".join(
+            f"{_num(r.get('twin_score'))} / {_num(r.get('flying_score', r.get('rule_score')))}"
+            for r in rounds) + ")"
     took = learning.get("took_over")
     if took:
         text += (f"; {took.get('policy')} took over from {took.get('from')} after round {took.get('round')},"
                  f" {took.get('after_steps')} live steps into the budget")
     else:
-        text += f"; the rule still flies ({learning.get('stopped_by') or learning.get('status')})"
+        still = "the rule" if under_rule else flying
+        text += f"; {still} still flies ({learning.get('stopped_by') or learning.get('status')})"
     return [text]
 
 

@@ -18,6 +18,7 @@ from service.commands.demo import (
     find_swap,
     story_lines,
     story_phases,
+    twin_learning_lines,
 )
 from service.commands.demo_figure import PhasePanel, plot_phases, representative
 from simulator.results import EpisodeSummary, PlantRunResult
@@ -275,3 +276,15 @@ def test_the_story_tells_the_learning_rounds_on_the_twin_while_a_rule_flies() ->
                                                             "policy": "round 2 nominal", "from": "mpc"}
     text = "\n".join(story_lines(result, adaptation, swap, story_phases(result, swap)))
     assert "; round 2 nominal took over from mpc after round 2, 1234 live steps into the budget" in text
+
+
+def test_the_story_names_the_flying_policy_when_the_rounds_run_under_a_deterministic_policy() -> None:
+    """With live exploration off the rounds run while the gated PPO policy flies: the line names it (the
+    record's ``rule`` is then None) and its gate score, not a rule's."""
+    rounds = [{"twin_score": 201.0, "rule_score": None, "flying": "rehearsed nominal", "flying_score": 204.5}]
+    adaptation = {"progress": {"twin_learning": {
+        "rule": None, "flying": "rehearsed nominal", "rounds_planned": 2, "rounds": rounds,
+        "status": "done", "stopped_by": "rounds", "took_over": None}}}
+    (line,) = twin_learning_lines(adaptation)
+    assert line == ("  learning on the twin while rehearsed nominal flies: 1 of 2 round(s) (policy / flying "
+                    "policy: 201.00 / 204.50); rehearsed nominal still flies (rounds)")
