@@ -350,15 +350,29 @@ def register(app: typer.Typer) -> None:
                 _keep_serving(controller, key_place)
 
 
+def _stop_request(signum: int, frame: Any) -> None:
+    """SIGINT or SIGTERM while ``--keep`` waits: stop the controller (as Ctrl-C does)."""
+    raise KeyboardInterrupt
+
+
 def _keep_serving(controller: RunningController, key_place: str) -> None:
-    """Say where the dashboard and the key are, then wait until the controller stops or Ctrl-C."""
+    """Say where the dashboard and the key are, then wait until the controller stops, Ctrl-C or SIGTERM.
+
+    Both signals get a handler of their own for the wait: a process started in the background by a
+    non-interactive shell (or by a parent that ignores SIGINT) inherits SIGINT ignored, and Python then
+    installs no KeyboardInterrupt for it, so Ctrl-C (``kill -INT``) did nothing and the demo hung; SIGTERM,
+    a process manager's stop, killed the demo and left its controller running."""
     typer.echo(f"the controller keeps running: dashboard {controller.url}/ui")
     typer.echo(f"  API key: {key_place} (the page asks for it once); Ctrl-C stops the controller")
+    previous = {sig: signal.signal(sig, _stop_request) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         code = controller.process.wait()
     except KeyboardInterrupt:
         typer.echo("stopping the controller")
         return
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     typer.echo(f"the controller exited with code {code}", err=True)
 
 

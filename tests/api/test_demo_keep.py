@@ -41,6 +41,12 @@ def seed_demo_library(database_url: str) -> None:
             store.add_policy(model, name=fault.name, fault=fault, training={"note": "untrained"})
 
 
+def _ignore_sigint() -> None:
+    """The demo starts with SIGINT ignored, as a background job of a non-interactive shell (CI) does:
+    Ctrl-C must stop it all the same (Python then installs no KeyboardInterrupt of its own)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def test_demo_keep_leaves_the_dashboard_running_until_ctrl_c(tmp_path: Path) -> None:
     data_dir = tmp_path / "ftc"
     data_dir.mkdir()
@@ -53,7 +59,7 @@ def test_demo_keep_leaves_the_dashboard_running_until_ctrl_c(tmp_path: Path) -> 
     ]
     demo = subprocess.Popen(  # a session of its own, so that a failed test kills the controller it started
         command, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-        start_new_session=True,
+        start_new_session=True, preexec_fn=_ignore_sigint,
     )
     lines: list[str] = []
     try:
