@@ -100,3 +100,12 @@ def modes(replies: list[StepReply]) -> list[str]:
         if not sequence or sequence[-1] != reply.mode.value:
             sequence.append(reply.mode.value)
     return sequence
+
+
+def leak_fault(controller: PlantController, seed: int = 4) -> tuple[PlantLoop, int]:
+    """A plant loop that flies 3 nominal steps, then has LEAK_1 injected and diagnosed (a fault event):
+    the loop and the adaptation's id."""
+    loop = PlantLoop(controller, seed=seed)
+    loop.run(3)
+    loop.inject(LEAK_1)
+    return loop, controller.fault_event("leak", LEAK_1.to_dict())

@@ -18,7 +18,7 @@ import pytest
 import service.control.rehearsal_worker as rehearsal_worker
 from library_store import LibraryStore
 from service.control.plant import Mode
-from tests.control import BUFFER, LEAK_1, ROLLOUT, PlantLoop, modes, new_plant_id
+from tests.control import BUFFER, ROLLOUT, leak_fault, modes, new_plant_id
 
 #: The adaptation pipeline, not the store, is under test here, so SQLite only (tests/conftest.py):
 #: tests/library_store and tests/api run both backends, the controller's restart and outage tests included.
@@ -42,19 +42,12 @@ def _twin_hub(hub_factory, **overrides):
     return hub_factory(**values)
 
 
-def _fault(controller, seed: int = 4) -> tuple[PlantLoop, int]:
-    loop = PlantLoop(controller, seed=seed)
-    loop.run(3)
-    loop.inject(LEAK_1)
-    return loop, controller.fault_event("leak", LEAK_1.to_dict())
-
-
 def test_lockstep_rehearses_in_the_triggering_step_then_the_gate_decides_and_the_best_policy_is_kept(
     store: LibraryStore, library: dict[str, int], hub_factory
 ) -> None:
     hub = _twin_hub(hub_factory)
     controller = hub.get(new_plant_id())
-    loop, adaptation_id = _fault(controller)
+    loop, adaptation_id = leak_fault(controller)
     replies = loop.run(BUFFER + ROLLOUT + 20)
     assert hub.flush(timeout=60)
 
@@ -109,7 +102,7 @@ def test_a_rehearsal_runs_in_its_own_process_while_the_rankings_best_controller_
     hub = _twin_hub(hub_factory, lockstep=False, finetune_steps=10 * ROLLOUT, rehearsal_steps=NO_PPO,
                     rehearsal_wall_s=300, twin_learning_rounds=0)
     controller = hub.get(new_plant_id())
-    loop, adaptation_id = _fault(controller)
+    loop, adaptation_id = leak_fault(controller)
     loop.run(BUFFER)
     seen_status, seen_pids, interim, durations = set(), set(), [], []
     deadline = time.monotonic() + 400
@@ -150,7 +143,7 @@ def test_a_rehearsal_past_its_bound_is_killed_and_the_ranking_gates(
     monkeypatch.setattr(rehearsal_worker, "GRACE_S", 0.0)
     hub = _twin_hub(hub_factory, lockstep=False, rehearsal_wall_s=0.3, finetune_steps=10 * ROLLOUT)
     controller = hub.get(new_plant_id())
-    loop, adaptation_id = _fault(controller)
+    loop, adaptation_id = leak_fault(controller)
     loop.run(BUFFER)
     deadline = time.monotonic() + 120
     while controller.mode is not Mode.ADAPTING and time.monotonic() < deadline:
@@ -169,7 +162,7 @@ def test_rehearsals_past_the_cap_are_skipped_and_recorded(
 ) -> None:
     hub = _twin_hub(hub_factory, max_rehearsals=0)
     controller = hub.get(new_plant_id())
-    loop, adaptation_id = _fault(controller)
+    loop, adaptation_id = leak_fault(controller)
     loop.run(BUFFER + 5)
     assert hub.flush(timeout=60)
     progress = store.get_adaptation(adaptation_id).progress
@@ -184,7 +177,7 @@ def test_without_live_exploration_the_gated_policy_flies_deterministically_and_n
     # MPC capped: the rehearsed policy ties the closed valves on the twin, and a PPO policy is preferred
     hub = _twin_hub(hub_factory, live_exploration=False, max_mpc_plants=0, rehearsal_steps=NO_PPO)
     controller = hub.get(new_plant_id())
-    loop, adaptation_id = _fault(controller)
+    loop, adaptation_id = leak_fault(controller)
     replies = loop.run(BUFFER + ROLLOUT + 20)
     assert hub.flush(timeout=60)
     record = store.get_adaptation(adaptation_id)
@@ -207,11 +200,11 @@ def test_the_monitor_rolls_back_when_the_live_plant_does_clearly_worse_than_the_
     hub = _twin_hub(hub_factory, live_exploration=False, max_mpc_plants=0, rehearsal_steps=0,
                     monitor_episodes=1, monitor_tolerance=0.2, finetune_steps=2 * ROLLOUT)
     healthy = hub.get(new_plant_id())
-    healthy_loop, healthy_id = _fault(healthy)
+    healthy_loop, healthy_id = leak_fault(healthy)
     healthy_loop.run(BUFFER + 2 * ROLLOUT + 5)
 
     faulty = hub.get(new_plant_id())
-    loop, adaptation_id = _fault(faulty)
+    loop, adaptation_id = leak_fault(faulty)
     loop.run(BUFFER + 2)
     gated = faulty._adaptation.gate
     loop.inject(SEVERE)  # the twin does not know of it

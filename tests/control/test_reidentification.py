@@ -27,7 +27,7 @@ from service.control.pipeline import LiveWindow, TwinGate, carry_unexcited, twin
 from service.control.plant import Mode
 from service.reuse.identification import NOMINAL_THETA, PARAMETER_NAMES, Identification, theta_to_fault
 from service.reuse.scorers import ScoreResult
-from tests.control import BUFFER, LEAK_1, ROLLOUT, PlantLoop, new_plant_id
+from tests.control import BUFFER, ROLLOUT, leak_fault, new_plant_id
 from tests.control.test_twin_learning import GATE_HORIZON, NO_PPO
 
 #: the adaptation pipeline's controller tests run on SQLite only (the store's tests cover both backends)
@@ -44,13 +44,6 @@ def _hub(hub_factory, **overrides: Any):
               "twin_learning_rounds": 0, "reidentify_every": EVERY, "monitor_episodes": 100}
     values.update(overrides)
     return hub_factory(**values)
-
-
-def _fault(controller, seed: int = 4) -> tuple[PlantLoop, int]:
-    loop = PlantLoop(controller, seed=seed)
-    loop.run(3)
-    loop.inject(LEAK_1)
-    return loop, controller.fault_event("leak", LEAK_1.to_dict())
 
 
 def _bonus(monkeypatch: pytest.MonkeyPatch, bonuses: dict[str, float]) -> None:
@@ -151,7 +144,7 @@ def test_the_twin_is_reidentified_every_k_live_steps_and_recorded(
     # (no monitor: nothing to predict, so a refit is the fit alone, a few seconds)
     hub = _hub(hub_factory, finetune_steps=ROLLOUT, monitor_episodes=0)
     controller = hub.get(new_plant_id())
-    loop, adaptation_id = _fault(controller)
+    loop, adaptation_id = leak_fault(controller)
     replies = loop.run(BUFFER + ROLLOUT + 5)
     assert hub.flush(timeout=60)
     record = store.get_adaptation(adaptation_id)
@@ -179,7 +172,7 @@ def test_an_explained_new_fit_replaces_the_twin_and_the_monitors_prediction(
 ) -> None:
     hub = _hub(hub_factory, twin_learning_rounds=3, finetune_steps=2 * EVERY + 50)
     controller = hub.get(new_plant_id())
-    loop, adaptation_id = _fault(controller)
+    loop, adaptation_id = leak_fault(controller)
     loop.run(BUFFER + 2)
     adaptation = controller._adaptation
     state = adaptation.reidentification
@@ -221,7 +214,7 @@ def test_an_unexplained_fit_is_recorded_and_the_twin_kept(
     # (no MPC to fly: what flies unchanged is all valves closed or an untrained policy's action)
     hub = _hub(hub_factory, live_exploration=False, max_mpc_plants=0)
     controller = hub.get(new_plant_id())
-    loop, adaptation_id = _fault(controller)
+    loop, adaptation_id = leak_fault(controller)
     loop.run(BUFFER + 2)
     adaptation = controller._adaptation
     first_twin, prediction = adaptation.reidentification.twin, adaptation.monitor["predicted_return"]
@@ -239,7 +232,7 @@ def test_an_unexplained_fit_is_recorded_and_the_twin_kept(
 def test_k_zero_never_reidentifies(store: LibraryStore, library: dict[str, int], hub_factory) -> None:
     hub = _hub(hub_factory, reidentify_every=0, live_exploration=False, max_mpc_plants=0)
     controller = hub.get(new_plant_id())
-    loop, adaptation_id = _fault(controller)
+    loop, adaptation_id = leak_fault(controller)
     loop.run(BUFFER + 2 * EVERY)
     adaptation = controller._adaptation
     assert controller.mode is Mode.ADAPTING and adaptation.tuner is None  # it flies unchanged
@@ -254,7 +247,7 @@ def test_a_policy_fine_tuned_live_is_not_reidentified(
     _bonus(monkeypatch, {"rehearsed nominal": 1e4})  # the gate chooses the rehearsed policy
     hub = _hub(hub_factory, live_exploration=True, max_mpc_plants=0)
     controller = hub.get(new_plant_id())
-    loop, adaptation_id = _fault(controller)
+    loop, adaptation_id = leak_fault(controller)
     loop.run(BUFFER + 2 * EVERY)
     adaptation = controller._adaptation
     assert adaptation.tuner is not None and adaptation.reidentification is None
@@ -269,7 +262,7 @@ def test_twin_learning_rounds_run_while_a_no_explore_policy_flies_and_one_takes_
     hub = _hub(hub_factory, live_exploration=False, twin_learning_rounds=3, finetune_steps=ROLLOUT,
                reidentify_every=2 * EVERY, max_mpc_plants=0)
     controller = hub.get(new_plant_id())
-    loop, adaptation_id = _fault(controller)
+    loop, adaptation_id = leak_fault(controller)
     replies = loop.run(BUFFER + ROLLOUT + 5)
     assert hub.flush(timeout=60)
     record = store.get_adaptation(adaptation_id)
@@ -309,7 +302,7 @@ def test_a_no_explore_policy_that_stays_better_flies_on_after_the_rounds(
     hub = _hub(hub_factory, live_exploration=False, twin_learning_rounds=2, reidentify_every=0,
                finetune_steps=ROLLOUT, max_mpc_plants=0)
     controller = hub.get(new_plant_id())
-    loop, adaptation_id = _fault(controller)
+    loop, adaptation_id = leak_fault(controller)
     loop.run(BUFFER + ROLLOUT + 5)
     assert hub.flush(timeout=60)
     progress = store.get_adaptation(adaptation_id).progress
@@ -353,7 +346,7 @@ def test_outside_lockstep_a_reidentification_runs_in_a_worker_while_the_steps_go
     monkeypatch.setattr(ReidentifyStage, "run", held)
     hub = _hub(hub_factory, lockstep=False, rehearsal_steps=0, monitor_episodes=0, finetune_steps=40 * EVERY)
     controller = hub.get(new_plant_id())
-    loop, adaptation_id = _fault(controller)
+    loop, adaptation_id = leak_fault(controller)
     deadline = time.monotonic() + 300
     while controller.mode is not Mode.ADAPTING and time.monotonic() < deadline:
         loop.run(1)
@@ -379,7 +372,7 @@ def test_a_restart_while_reidentifying_restarts_the_adaptation_and_the_count(
     plant_id = new_plant_id()
     first_hub = _hub(hub_factory, monitor_episodes=0)
     controller = first_hub.get(plant_id)
-    loop, adaptation_id = _fault(controller)
+    loop, adaptation_id = leak_fault(controller)
     loop.run(BUFFER + EVERY + 20)
     assert [e["after_steps"] for e in controller._adaptation.reidentification.entries] == [EVERY]
     first_hub.close()

@@ -20,7 +20,7 @@ from service.control.pipeline import TwinGate
 from service.control.plant import Mode
 from service.control.rehearsal_worker import RehearsalCancelled
 from service.reuse.scorers import ScoreResult
-from tests.control import BUFFER, LEAK_1, LEAK_4, ROLLOUT, PlantLoop, modes, new_plant_id
+from tests.control import BUFFER, LEAK_4, ROLLOUT, leak_fault, modes, new_plant_id
 
 #: the adaptation pipeline's controller tests run on SQLite only (the store's tests cover both backends)
 DATABASE_BACKENDS = ("sqlite",)
@@ -40,13 +40,6 @@ def _hub(hub_factory, **overrides):
               "twin_learning_rounds": 2}
     values.update(overrides)
     return hub_factory(**values)
-
-
-def _fault(controller, seed: int = 4) -> tuple[PlantLoop, int]:
-    loop = PlantLoop(controller, seed=seed)
-    loop.run(3)
-    loop.inject(LEAK_1)
-    return loop, controller.fault_event("leak", LEAK_1.to_dict())
 
 
 def _boost(monkeypatch: pytest.MonkeyPatch, name_end: str) -> None:
@@ -69,7 +62,7 @@ def test_without_rounds_the_rule_flies_and_nothing_learns_on_the_twin(
 ) -> None:
     hub = _hub(hub_factory, twin_learning_rounds=0, finetune_steps=2 * ROLLOUT)
     controller = hub.get(new_plant_id())
-    loop, adaptation_id = _fault(controller)
+    loop, adaptation_id = leak_fault(controller)
     replies = loop.run(BUFFER + 2 * ROLLOUT + 5)
     assert hub.flush(timeout=60)
     record = store.get_adaptation(adaptation_id)
@@ -85,7 +78,7 @@ def test_a_rule_that_stays_better_flies_on_after_the_rounds(
 ) -> None:
     hub = _hub(hub_factory, rehearsal_steps=SMALL)
     controller = hub.get(new_plant_id())
-    loop, adaptation_id = _fault(controller)
+    loop, adaptation_id = leak_fault(controller)
     replies = loop.run(BUFFER + 4 * ROLLOUT + 5)
     assert hub.flush(timeout=60)
     record = store.get_adaptation(adaptation_id)
@@ -122,7 +115,7 @@ def test_a_policy_that_beats_the_rule_after_a_round_takes_over(
     hub = _hub(hub_factory, finetune_steps=2 * ROLLOUT, live_exploration=live_exploration,
                twin_learning_rounds=3)
     controller = hub.get(new_plant_id())
-    loop, adaptation_id = _fault(controller)
+    loop, adaptation_id = leak_fault(controller)
     replies = loop.run(BUFFER + 2 * ROLLOUT + 5)
     assert hub.flush(timeout=60)
     record = store.get_adaptation(adaptation_id)
@@ -176,7 +169,7 @@ def test_a_new_fault_event_during_a_round_cancels_the_rounds(
         raise RehearsalCancelled("the rehearsal is no longer wanted")
 
     runner.run = run  # type: ignore[method-assign]
-    loop, adaptation_id = _fault(controller)
+    loop, adaptation_id = leak_fault(controller)
     replies = loop.run(BUFFER + 2 * ROLLOUT)
     assert hub.flush(timeout=60)
     assert seen["before"] is False and seen["after"] is True
@@ -202,7 +195,7 @@ def test_a_rollback_of_the_monitor_stops_the_rounds(
     hub = _hub(hub_factory, live_exploration=False, monitor_episodes=1, monitor_tolerance=0.2,
                twin_learning_rounds=3)
     controller = hub.get(new_plant_id())
-    loop, adaptation_id = _fault(controller)
+    loop, adaptation_id = leak_fault(controller)
     loop.run(BUFFER + 2)
     assert controller.flying == "mpc"
     loop.inject("leak[0,1,2,3,4,5]@0.02")  # a fault the twin knows nothing of: MPC does clearly worse
@@ -225,7 +218,7 @@ def test_outside_lockstep_the_rounds_run_in_the_rehearsal_process_and_a_fault_ev
     hub = _hub(hub_factory, lockstep=False, finetune_steps=40 * ROLLOUT, rehearsal_wall_s=300,
                twin_learning_rounds=1_000)
     controller = hub.get(new_plant_id())
-    loop, adaptation_id = _fault(controller)
+    loop, adaptation_id = leak_fault(controller)
     loop.run(BUFFER)
     pids, flown = set(), []
     deadline = time.monotonic() + 400
