@@ -18,7 +18,9 @@ least 5 pairs); then every flyer step's latency by what answered it (the reply's
 ``mpc`` or ``closed``; target for MPC-flown steps: p99 <= 5 ms), and what the gate chose.
 The probe is policy-flown throughout. While the flyer rehearses, the ranking's best controller flies it
 (MPC when it ranks first, unless ``--no-mpc`` sets ``FTC_MAX_MPC_PLANTS=0``): that compute is part of what
-the probe sees. Lines end with the load averages; figures compare only on a quiet machine.
+the probe sees. MPC plans in the planner process, a step ahead (service.control.mpc_planner), unless
+``--mpc-inline`` sets ``FTC_MPC_PLANNER=false`` (each MPC step planned in the serving process, as
+before). Lines end with the load averages; figures compare only on a quiet machine.
 
     nice -n 10 .venv/bin/python benchmarks/bench_rehearsal_latency.py --pairs 5
 """
@@ -150,6 +152,8 @@ def main() -> None:
     parser.add_argument("--fault", default="leaks-1")
     parser.add_argument("--rehearsal-wall", type=float, default=40.0, help="FTC_REHEARSAL_WALL_S")
     parser.add_argument("--no-mpc", action="store_true", help="FTC_MAX_MPC_PLANTS=0: no plant flies MPC")
+    parser.add_argument("--mpc-inline", action="store_true",
+                        help="FTC_MPC_PLANNER=false: MPC plans each step inline in the serving process")
     parser.add_argument("--database-url", default=None)
     args = parser.parse_args()
 
@@ -162,12 +166,15 @@ def main() -> None:
                      "FTC_LIVE_EXPLORATION": "false"}
         if args.no_mpc:
             overrides["FTC_MAX_MPC_PLANTS"] = "0"
+        if args.mpc_inline:
+            overrides["FTC_MPC_PLANNER"] = "false"
         server = LiveServer(database_url=database_url, data_dir=Path(workdir) / "data",
                             env_overrides=overrides)
         server.start()
         ratios: list[float] = []
         flyer_rows: list[tuple[float, str, str]] = []
         choices: list[str] = []
+        planning: dict[str, int] = {}
         try:
             print(f"controller at {server.base_url} (twin adaptation, rehearsal wall "
                   f"{args.rehearsal_wall:.0f} s, MPC {'off' if args.no_mpc else 'allowed'}); flyer at "
@@ -195,6 +202,9 @@ def main() -> None:
                     record = wait_for(client, flyer, {"adapting", "completed", "failed"},
                                       args.rehearsal_wall + 120)
                     time.sleep(2.0)  # a few steps of what the gate chose
+                    counts = client.get(f"/v1/plants/{flyer}").json().get("mpc_planning") or {}
+                    for how, count in counts.items():
+                        planning[how] = planning.get(how, 0) + int(count)
                     stop.set()
                     feeder.join(60)
                     flyer_rows += [tuple(row) for row in json.loads(Path(out).read_text())]
@@ -220,6 +230,11 @@ def main() -> None:
                       f"{percentile(values, 50):.3f} ms, p99 {percentile(values, 99):.3f} ms, "
                       f"max {max(values) * 1e3:.3f} ms"
                       f"{'; target p99 <= 5 ms' if flying == 'mpc' else ''}")
+            if planning:
+                print("MPC-flown flyer steps after the gate, how they were planned: "
+                      + ", ".join(f"{how} {count}" for how, count in sorted(planning.items()))
+                      + " (hit: planned a step ahead in the planner process; miss: planned there for the"
+                      " measured levels; inline: in the serving process)")
         finally:
             server.stop()
 

@@ -67,6 +67,16 @@ class Settings(BaseSettings):
     max_mpc_plants: int = Field(
         default=50, ge=0, description="twin: most plants that fly MPC at once (each MPC step costs 1-4 ms)."
     )
+    mpc_planner: bool = Field(
+        default=True,
+        description="twin: plan MPC-flown steps one step ahead in a planner process, off the serving "
+        "process (false: plan each MPC step inline, holding the interpreter lock 2-4 ms). Never in lockstep.",
+    )
+    mpc_plan_tolerance: float = Field(
+        default=1e-4, ge=0.0, le=0.1, allow_inf_nan=False,
+        description="twin: most distance (m, every level) between a measurement and the levels the planner "
+        "predicted for a plan made ahead to fly; else the step waits for a plan of the measured levels.",
+    )
     rehearsal_steps: int = Field(
         default=20_000, ge=0,
         description="twin: most PPO steps a rehearsal of the best-ranked policy takes on the twin (0: none).",

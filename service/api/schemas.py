@@ -223,6 +223,12 @@ class PlantOut(BaseModel):
     finetune: FinetuneOut | None = None
     recent_components: dict[str, float] = Field(default_factory=dict)
     steps: int
+    flying: str = Field(default="policy", description="What answers the steps: 'policy' or a rule's name.")
+    mpc_planning: dict[str, int] | None = Field(
+        default=None,
+        description="While MPC flies through the planner process: its steps planned one step ahead and "
+        "used ('hit'), planned for the measured levels after a miss ('miss'), and planned inline ('inline').",
+    )
 
 
 class PlantList(BaseModel):

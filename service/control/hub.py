@@ -14,6 +14,7 @@ from library_store import serialization
 from library_store.records import PolicyRecord
 from library_store.store import LibraryStore
 from service.control.adaptation import FINAL_STATUSES, stub_adaptation
+from service.control.mpc_planner import MPCPlanner, PlannedMPC
 from service.control.outbox import TRANSIENT_DB_ERRORS, IdRef, Outbox
 from service.control.plant import WRITE_WAIT_S, PlantController, PlantLimitError, UnknownPlantError
 from service.control.rehearsal_worker import RehearsalRunner
@@ -61,6 +62,7 @@ class ControllerHub:
         self._active_records: list[PolicyRecord] = []
         self._unknown_fault: Any = None
         self._learner: LearnerProcess | None = None
+        self._planner: MPCPlanner | None = None
         #: the plants' rehearsals on the twin (``FTC_MAX_REHEARSALS`` at once; inline in lockstep)
         self.rehearsals = RehearsalRunner(settings.max_rehearsals, in_process=settings.lockstep)
         self._learner_lock = threading.Lock()
@@ -196,6 +198,26 @@ class ControllerHub:
                 self._learner = LearnerProcess(name="ftc-learner")
             return self._learner
 
+    def mpc_flight(self, mpc: Any) -> PlannedMPC | None:
+        """A flight of ``mpc`` (a ModelPredictive a gate chose) through the MPC planner process, started on
+        first use and again when it has died; None where MPC plans inline (lockstep, ``FTC_MPC_PLANNER``
+        off). See :mod:`service.control.mpc_planner`."""
+        planner = self.mpc_planner()
+        if planner is None:
+            return None
+        return PlannedMPC(mpc, planner, tolerance=self.settings.mpc_plan_tolerance)
+
+    def mpc_planner(self) -> MPCPlanner | None:
+        """The MPC planner process (started now if it is not running; a twin fault event starts it, so its
+        start-up overlaps buffering); None in lockstep, with ``FTC_MPC_PLANNER`` off, or no MPC allowed."""
+        settings = self.settings
+        if settings.lockstep or not settings.mpc_planner or settings.max_mpc_plants == 0:
+            return None
+        with self._learner_lock:
+            if self._planner is None or not self._planner.alive:
+                self._planner = MPCPlanner()
+            return self._planner
+
     # -------------------------------------------------------------------------------------- plants
     def _resume_plants(self) -> None:
         plants = self._read(lambda store: store.list_plants(), default=[])
@@ -280,6 +302,10 @@ class ControllerHub:
             learner, self._learner = self._learner, None
         if learner is not None:
             learner.stop(LEARNER_JOIN_S)  # what it was learning is dropped; checkpoints are in the library
+        with self._learner_lock:
+            planner, self._planner = self._planner, None
+        if planner is not None:
+            planner.stop()
         self.outbox.close(timeout)
 
 

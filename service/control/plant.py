@@ -102,6 +102,7 @@ from service.control.adaptation import (
     finetune_summary,
     retire_checkpoints_work,
 )
+from service.control.mpc_planner import PlannedMPC
 from service.control.outbox import TRANSIENT_DB_ERRORS, IdRef
 from service.control.pipeline import (
     REIDENTIFICATIONS_KEPT,
@@ -129,6 +130,7 @@ from service.control.rehearsal_worker import (
 )
 from service.control.telemetry_ring import TelemetryRing
 from service.reuse.buffer import TransitionBuffer
+from service.reuse.rules import ModelPredictive
 from service.reuse.scorers import Candidate, ScoreResult, get_scorer
 from service.rl.online import BehaviourPolicy, Decision, OnlineFineTuner, UpdateReport
 from service.rl.training import scale_reward
@@ -310,6 +312,8 @@ class PlantController:
         self._adaptation: Adaptation | None = None
         #: a rule (a gate's choice) that goes on flying after its adaptation ended, until the next event
         self._rule: Any = None
+        #: the MPC flight through the hub's planner process, while an MPC rule flies (None: none, or inline)
+        self._mpc_flight: PlannedMPC | None = None
         self._events: dict[str, IdRef] = {}
         self._tokens = itertools.count(1)
         self.steps = 0
@@ -407,7 +411,14 @@ class PlantController:
                 "finetune": finetune,
                 "recent_components": recent,
                 "steps": self.steps,
+                "flying": self.flying,
+                "mpc_planning": self._mpc_planning(),
             }
+
+    def _mpc_planning(self) -> dict[str, int] | None:
+        """How the MPC flight's steps were planned (None: MPC does not fly through the planner)."""
+        flight = self._mpc_flight
+        return dict(flight.counts) if flight is not None and self.flying == "mpc" else None
 
     def buffered(self) -> TransitionBuffer | None:
         """The transitions the current (or last running) adaptation buffered after its event, if any."""
@@ -535,7 +546,7 @@ class PlantController:
             self._mode is Mode.ADAPTING or adaptation.state in (AdaptationStatus.REHEARSING,
                                                                 AdaptationStatus.GATING))
         if rule is not None and (adaptation is None or unchanged):
-            valves = np.asarray(rule.policy.act(levels.reshape(1, -1)), dtype=np.int8).reshape(-1)
+            valves = self._rule_valves(rule, levels, bool(req.terminated or req.truncated))
             decision = Decision(valves, valves.astype(np.float32), 0.0, 0.0, 0)
             if not (req.terminated or req.truncated):
                 self._pending = PendingCommand(req.seq, req.episode, levels, decision, False, False)
@@ -564,6 +575,20 @@ class PlantController:
         if not (req.terminated or req.truncated):
             self._pending = PendingCommand(req.seq, req.episode, levels, decision, from_tuner, sampled)
         return StepReply(req.seq, decision.valves.tolist(), policy_id, self._mode)
+
+    def _rule_valves(self, rule: Any, levels: np.ndarray, final: bool) -> np.ndarray:
+        """The valves (6,) a rule candidate chooses: MPC through the hub's planner process where there is
+        one (planned a step ahead, off the serving process; service.control.mpc_planner), else inline."""
+        policy = rule.policy
+        if isinstance(policy, ModelPredictive) and policy.plant_params is None:
+            flight = self._mpc_flight
+            if flight is None or flight.mpc is not policy:
+                if flight is not None:
+                    flight.close()
+                flight = self._mpc_flight = self.hub.mpc_flight(policy)
+            if flight is not None:
+                return flight.act(levels, final)
+        return np.asarray(policy.act(levels.reshape(1, -1)), dtype=np.int8).reshape(-1)
 
     def _set_mode(self, mode: Mode) -> None:
         if mode is not self._mode:
@@ -631,6 +656,8 @@ class PlantController:
             settings = self.hub.settings
             if settings.adaptation is AdaptationMethod.TWIN and settings.rehearsal_steps > 0:
                 self.hub.rehearsals.warm()  # the same for the rehearsal processes
+            if settings.adaptation is AdaptationMethod.TWIN:
+                self.hub.mpc_planner()  # and for the MPC planner, should the gate choose MPC
         ticket.wait(self.hub.write_wait_s)
         return ref.id
 
