@@ -6,22 +6,23 @@ process, it holds the interpreter lock that long at every step: the MPC-flown st
 load (target 5 ms) and every other plant's step waited behind it (the probe's p99 grew 2.4-7.4x while
 another plant flew MPC; docs/performance.md).
 
-How: when an MPC-flown step has chosen valves ``a`` for levels ``x``, the plant asks the planner process to
-predict the next levels on the twin, ``x' = f(x, a)``, and to plan for ``x'`` while the plant's next
-measurement is on its way. When that measurement arrives and lies within ``tolerance`` of ``x'`` (every
-level, metres), the step answers with the plan at once (a *hit*). Otherwise (a reset, sensor noise, a
-twin that predicts imperfectly: a *miss*) it asks the planner for a plan for the measured levels and waits
-for it; the serving process only waits, without holding the interpreter lock. A planner that does not
-answer within ``wait_s``, or is not running (starting, dead), is replaced by planning inline, as before
-(*inline*), so a step is never lost. With ``tolerance`` 0 a hit is exactly the plan an inline step would
-have made; the default, 0.1 mm, changed no decision in the benchmark (benchmarks/bench_mpc_planner.py).
+How: when an MPC-flown step has chosen valves ``a`` for levels ``x``, the plant predicts the next levels
+on the twin, ``x' = f(x, a)`` (one plant step, about 0.1 ms), and asks the planner process to plan for
+``x'`` while the plant's next measurement is on its way. When that measurement arrives and lies within
+``tolerance`` of ``x'`` (every level, metres), the step answers with that plan, at once when it is ready
+(a *hit*). Otherwise (a reset, sensor noise, a twin that predicts imperfectly: a *miss*) it asks the
+planner for a plan of the measured levels and waits for it; the serving process only waits, without
+holding the interpreter lock. While none of the last few predictions came true (sensor noise), no plan
+ahead is asked for. A planner that does not answer within ``wait_s``, or is not running (starting,
+dead), is replaced by planning inline, as before (*inline*), so a step is never lost. A hit is the plan
+for levels within ``tolerance`` of the measured ones (0.1 mm by default: no decision differed from an
+inline plan in benchmarks/bench_mpc_planner.py); a miss is exactly the inline plan.
 
-Protocol: one duplex pipe, pickled tuples. Serving -> planner: ``("plan", key, ticket, levels, valves,
-config)`` (``valves`` None: plan for ``levels``; else predict the next levels from them and plan for
-those; ``config`` the MPC's fault parameters and look-ahead, sent once per key, then None), ``("forget",
-key)``, ``("stop",)``. Planner -> serving: ``("ready",)`` once imported, ``("planned", ticket, levels,
-valves)`` (the levels planned for). The planner drains its pipe before planning and plans only the newest
-request of each key (older ones are stale: their steps have been answered).
+Protocol: one duplex pipe, pickled tuples. Serving -> planner: ``("plan", key, ticket, levels, config)``
+(``config``: the MPC's fault parameters and look-ahead, sent with a key's first request, then None),
+``("forget", key)``, ``("stop",)``. Planner -> serving: ``("ready",)`` once imported, ``("planned",
+ticket, valves)`` (None: superseded or unknown key). The planner drains its pipe before planning and
+plans only the newest request of each key (an older one is a plan ahead that missed).
 
 One planner per controller (:class:`service.control.hub.ControllerHub`), started on first use, at the
 serving process's priority (it is on the control path), a daemon that reads end-of-file and exits when the
@@ -35,6 +36,7 @@ import logging
 import multiprocessing
 import signal
 import threading
+from collections import deque
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
 from typing import Any
@@ -57,7 +59,6 @@ class _Ticket:
     """One request's answer, filled by the receiver thread."""
 
     done: threading.Event = field(default_factory=threading.Event)
-    levels: np.ndarray | None = None
     valves: np.ndarray | None = None
 
 
@@ -102,9 +103,8 @@ class MPCPlanner:
         """A key for one MPC (one plant's flight): its configuration is sent with its first request."""
         return next(self._keys)
 
-    def request(self, key: int, config: dict[str, Any], levels: np.ndarray,
-                valves: np.ndarray | None) -> _Ticket | None:
-        """Ask for a plan (see the module docstring); None when the process is not running."""
+    def request(self, key: int, config: dict[str, Any], levels: np.ndarray) -> _Ticket | None:
+        """Ask for the plan of ``levels`` (1, 6) with the key's MPC; None when the process is not running."""
         ticket = _Ticket()
         with self._lock:
             if self._dead or self._stopping:
@@ -113,7 +113,7 @@ class MPCPlanner:
             self._tickets[number] = ticket
             sent_config = None if key in self._configured else config
             try:
-                self._conn.send(("plan", key, number, levels, valves, sent_config))
+                self._conn.send(("plan", key, number, levels, sent_config))
             except (OSError, ValueError):
                 self._tickets.pop(number, None)
                 self._dead = True
@@ -158,11 +158,11 @@ class MPCPlanner:
             if message[0] == "ready":
                 self._ready.set()
                 continue
-            _, number, levels, valves = message
+            _, number, valves = message
             with self._lock:
                 ticket = self._tickets.pop(number, None)
             if ticket is not None:
-                ticket.levels, ticket.valves = levels, valves
+                ticket.valves = valves
                 ticket.done.set()
         with self._lock:
             self._dead = True
@@ -183,14 +183,21 @@ def mpc_config(mpc: Any) -> dict[str, Any]:
 class PlannedMPC:
     """One plant's MPC flight through the planner: :meth:`act` answers a step (see the module docstring).
 
-    ``counts`` says how each step was answered (``hit``, ``miss``, ``inline``). Used by one plant's
-    controller under its lock, so not thread-safe itself.
+    ``counts`` says how each step was answered (``hit``, ``miss``, ``inline``). The prediction of the next
+    levels is made here (one batched plant step of one row, about 0.1 ms), so a measurement is judged at
+    once; a plan ahead is asked for only while predictions come true (one of the last ``RECENT``): with
+    sensor noise none does, and each step asks for a plan of its measured levels without first waiting
+    for a plan nobody will use. Used by one plant's controller under its lock, so not thread-safe.
     """
 
     name = "mpc"
+    #: how many of the last predictions decide whether a plan ahead is asked for
+    RECENT = 3
 
     def __init__(self, mpc: Any, planner: MPCPlanner | None, tolerance: float = PLAN_TOLERANCE,
                  wait_s: float = PLAN_WAIT_S) -> None:
+        from simulator.plant import BatchParams
+
         if tolerance < 0 or wait_s < 0:
             raise ValueError(f"tolerance and wait_s must be >= 0, got {tolerance}, {wait_s}")
         self.mpc = mpc
@@ -200,35 +207,44 @@ class PlannedMPC:
         self.counts = {"hit": 0, "miss": 0, "inline": 0}
         self._key = planner.new_key() if planner is not None else 0
         self._config = mpc_config(mpc)
+        self._one = BatchParams.repeat(mpc.params, 1)
+        self._predicted: np.ndarray | None = None
         self._ahead: _Ticket | None = None
+        self._came_true: deque[bool] = deque(maxlen=self.RECENT)
 
     def act(self, levels: np.ndarray, final: bool = False) -> np.ndarray:
         """Valves (6,) int8 for one plant's levels (6,); ``final``: the episode ends here (no plan ahead)."""
+        from simulator.plant import step_batch
+
         x = np.asarray(levels, dtype=np.float64).reshape(1, -1)
         valves = self._planned(x)
         if valves is None:
             self.counts["inline"] += 1
             valves = np.asarray(self.mpc.act(x), dtype=np.int8).reshape(-1)
-        self._ahead = None
-        if not final and self.planner is not None and self.planner.ready:
-            self._ahead = self.planner.request(self._key, self._config, x, valves.reshape(1, -1))
+        self._predicted = self._ahead = None
+        planner = self.planner
+        if not final and planner is not None and planner.ready:
+            self._predicted = np.array(step_batch(x, valves.reshape(1, -1), self._one).levels)
+            if not self._came_true or any(self._came_true):
+                self._ahead = planner.request(self._key, self._config, self._predicted)
         return valves
 
     def _planned(self, x: np.ndarray) -> np.ndarray | None:
-        planner, ahead = self.planner, self._ahead
+        planner, predicted, ahead = self.planner, self._predicted, self._ahead
         if planner is None or not planner.ready:
             return None
-        if ahead is not None:
-            if not ahead.done.wait(self.wait_s):
-                return None  # the planner is behind: this step plans inline
-            if ahead.levels is not None and ahead.valves is not None \
-                    and float(np.max(np.abs(ahead.levels - x))) <= self.tolerance:
-                self.counts["hit"] += 1
-                return np.asarray(ahead.valves, dtype=np.int8).reshape(-1)
-        ticket = planner.request(self._key, self._config, x, None)
+        ticket = None
+        if predicted is not None:
+            came_true = float(np.max(np.abs(predicted - x))) <= self.tolerance
+            self._came_true.append(came_true)
+            if came_true and ahead is not None:
+                ticket = ahead
+        how = "hit" if ticket is not None else "miss"
+        if ticket is None:
+            ticket = planner.request(self._key, self._config, x)
         if ticket is None or not ticket.done.wait(self.wait_s) or ticket.valves is None:
-            return None
-        self.counts["miss"] += 1
+            return None  # the planner is gone or behind: this step plans inline
+        self.counts[how] += 1
         return np.asarray(ticket.valves, dtype=np.int8).reshape(-1)
 
     def close(self) -> None:
@@ -242,19 +258,18 @@ def _serve(conn: Connection) -> None:
     """The planner process: rebuild each key's MPC, answer the newest request of each key."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # a Ctrl-C is the server's to handle; it stops us
     from service.reuse.rules import ModelPredictive
-    from simulator.plant import BatchParams, step_batch
 
-    mpcs: dict[int, tuple[Any, Any]] = {}
+    mpcs: dict[int, Any] = {}
 
-    def build(config: dict[str, Any]) -> tuple[Any, Any]:
+    def build(config: dict[str, Any]) -> Any:
         mpc = ModelPredictive(horizon=config["horizon"], hold=config["hold"], gamma=config["gamma"])
         mpc.params = config["params"]
-        return mpc, BatchParams.repeat(config["params"], 1)
+        return mpc
 
     try:
         conn.send(("ready",))
         while True:
-            newest: dict[int, tuple[Any, ...]] = {}
+            newest: dict[int, tuple[int, np.ndarray]] = {}
             messages = [conn.recv()]
             while conn.poll():
                 messages.append(conn.recv())
@@ -264,22 +279,17 @@ def _serve(conn: Connection) -> None:
                     return
                 if kind == "forget":
                     mpcs.pop(message[1], None)
-                    newest.pop(message[1], None)
                     continue
-                _, key, number, levels, valves, config = message
+                _, key, number, levels, config = message
                 if config is not None:
                     mpcs[key] = build(config)
                 stale = newest.get(key)
-                if stale is not None:  # answered by the step itself meanwhile: nobody waits for it
-                    conn.send(("planned", stale[0], None, None))
-                newest[key] = (number, levels, valves)
-            for key, (number, levels, valves) in newest.items():
-                if key not in mpcs:
-                    conn.send(("planned", number, None, None))
-                    continue
-                mpc, one = mpcs[key]
-                x = levels if valves is None else step_batch(levels, valves, one).levels
-                x = np.array(x, dtype=np.float64)
-                conn.send(("planned", number, x, np.asarray(mpc.act(x), dtype=np.int8)))
+                if stale is not None:  # superseded by a newer request of the same plant: nobody waits
+                    conn.send(("planned", stale[0], None))
+                newest[key] = (number, levels)
+            for key, (number, levels) in newest.items():
+                mpc = mpcs.get(key)
+                valves = None if mpc is None else np.asarray(mpc.act(levels), dtype=np.int8).reshape(-1)
+                conn.send(("planned", number, valves))
     except (EOFError, OSError):
         return  # the serving process is gone
