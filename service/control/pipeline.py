@@ -44,6 +44,7 @@ the reference):
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import logging
 import time
@@ -490,18 +491,27 @@ class TwinGate:
     gate chose closed valves or a library policy within 0.5 % of MPC there, which then lost 3-5 % to
     Vanilla live while MPC gained 4-6 % (docs/results/composite); from reset levels MPC leads by 2 %.
 
+    A PPO candidate is scored as it will fly (``policy_actions``): ``"deterministic"`` (its deterministic
+    action: what flies without live exploration) or ``"sampled"`` (valves drawn from its Bernoulli
+    distribution, seeded: what flies while it is fine-tuned live, since PPO explores with its sampled
+    actions). A policy scored by its deterministic action within the margin of MPC, then flown sampled,
+    lost 1.5-4.9 % to MPC live on the composite split (docs/results). The rules are unaffected.
+
     One instance serves every gate of one buffer and identification (the gate right after ranking and the
     one after rehearsal): the rules' scores depend on those only, so they are computed once, at the first
-    gate, and reused (they are most of the cost: MPC plans every step). Heavy: call it off the control
-    thread (the controller's adaptation worker; inline in lockstep).
+    gate, and reused (they are most of the cost: MPC plans every step); :meth:`with_policy_actions` makes
+    a sibling that scores policies the other way and shares them. Heavy: call it off the control thread
+    (the controller's adaptation worker; inline in lockstep).
 
     :param rules: the rule candidates (None: ``closed`` and ``mpc`` planning with the identified fault,
         look-ahead ``mpc_horizon``)
+    :param policy_actions: how the PPO candidates fly on the twin (see above)
     """
 
     def __init__(
         self, buffer: TransitionBuffer, identification: Any, *, horizon: int = GATE_HORIZON,
         margin: float = GATE_MARGIN, rules: Sequence[Candidate] | None = None, mpc_horizon: int = 10,
+        policy_actions: str = "deterministic",
     ) -> None:
         if horizon < 1:
             raise ValueError(f"the gate's horizon must be >= 1, got {horizon}")
@@ -511,9 +521,22 @@ class TwinGate:
             rules = rule_candidates(identification, TWIN_RULES, mpc_horizon=mpc_horizon)
         self.buffer, self.identification = buffer, identification
         self.horizon, self.margin = int(horizon), float(margin)
-        self.scorer = get_scorer("twin", horizon=self.horizon, starts_from=GATE_STARTS_FROM)
+        self.policy_actions = str(policy_actions)
+        self.scorer = get_scorer("twin", horizon=self.horizon, starts_from=GATE_STARTS_FROM,
+                                 policy_actions=self.policy_actions)
         self.rules = list(rules)
-        self._rule_scores: ScoreResult | None = None
+        self._rules_scored: dict[str, ScoreResult] = {}  # shared with the siblings
+
+    def with_policy_actions(self, policy_actions: str) -> TwinGate:
+        """This gate (same buffer, identification, horizon, margin and rules, the rules' scores shared)
+        scoring the PPO candidates with ``policy_actions``."""
+        if policy_actions == self.policy_actions:
+            return self
+        sibling = copy.copy(self)
+        sibling.policy_actions = str(policy_actions)
+        sibling.scorer = get_scorer("twin", horizon=self.horizon, starts_from=GATE_STARTS_FROM,
+                                    policy_actions=sibling.policy_actions)
+        return sibling
 
     def _score(self, candidates: Sequence[Candidate]) -> ScoreResult:
         return self.scorer.score(list(candidates), self.buffer, identification=self.identification)
@@ -524,19 +547,21 @@ class TwinGate:
         policies = [c for c in candidates if c.kind == "policy"]
         if len(policies) != len(candidates):
             raise ValueError("the gate's candidates are PPO policies; it adds the rules itself")
-        if self._rule_scores is None:
-            self._rule_scores = self._score(self.rules) if self.rules else ScoreResult(scores=[])
+        if "rules" not in self._rules_scored:
+            self._rules_scored["rules"] = self._score(self.rules) if self.rules else ScoreResult(scores=[])
+        rule_scores = self._rules_scored["rules"]
         scored = self._score(policies) if policies else ScoreResult(scores=[])
         pool = [*policies, *self.rules]
-        result = ScoreResult(scores=[*scored.scores, *self._rule_scores.scores],
-                             intervals=[*(scored.intervals or []), *(self._rule_scores.intervals or [])])
+        result = ScoreResult(scores=[*scored.scores, *rule_scores.scores],
+                             intervals=[*(scored.intervals or []), *(rule_scores.intervals or [])])
         best = max(range(len(policies)), key=lambda i: result.scores[i]) if policies else 0
         return Ranking(pool, result, pool[best], "twin")
 
     def run(self, candidates: Sequence[Candidate], allow_mpc: bool = True) -> tuple[Gate, Ranking]:
         """The gate's decision among ``candidates`` and the rules, and the scored pool it chose from.
 
-        The decision's record adds ``scores`` (each candidate's gate score by name) and ``horizon``."""
+        The decision's record adds ``scores`` (each candidate's gate score by name), ``horizon``,
+        ``starts_from`` and ``policy_actions`` (how the PPO candidates were scored)."""
         ranking = self.score(candidates)
         gate = GateStage(self.margin, allow_mpc=allow_mpc).run(ranking)
         assert ranking.result is not None
@@ -544,6 +569,7 @@ class TwinGate:
                                  for c, score in zip(ranking.candidates, ranking.result.scores, strict=True)}
         gate.record["horizon"] = self.horizon
         gate.record["starts_from"] = GATE_STARTS_FROM
+        gate.record["policy_actions"] = self.policy_actions
         return gate, ranking
 
 

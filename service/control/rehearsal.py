@@ -206,7 +206,8 @@ class Rehearsal:
 
 class StateDictActor:
     """The deterministic valves of an SB3 policy state dict (each valve open where its logit is > 0, as
-    ``predict(deterministic=True)``), as a rule :meth:`Twin.returns` can fly."""
+    ``predict(deterministic=True)``), as a rule :meth:`Twin.returns` can fly; :meth:`probabilities`
+    lets ``Twin.returns(..., policy_actions="sampled")`` draw its valves instead."""
 
     name = "policy"
 
@@ -218,13 +219,21 @@ class StateDictActor:
         ]
 
     @torch.no_grad()
-    def act(self, levels: np.ndarray) -> np.ndarray:
+    def logits(self, levels: np.ndarray) -> torch.Tensor:
+        """The valves' logits (N, 6) for levels (N, 6)."""
         x = torch.as_tensor(np.asarray(levels, dtype=np.float32).reshape(-1, N_VALVES))
         for k, (weight, bias) in enumerate(self.layers):
             x = F.linear(x, weight, bias)
             if k < len(self.layers) - 1:
                 x = torch.tanh(x)
-        return (x > 0).numpy().astype(np.int8)
+        return x
+
+    def act(self, levels: np.ndarray) -> np.ndarray:
+        return (self.logits(levels) > 0).numpy().astype(np.int8)
+
+    def probabilities(self, levels: np.ndarray) -> np.ndarray:
+        """Each valve's open probability sigmoid(logit) (N, 6), as SB3's Bernoulli distribution has it."""
+        return torch.sigmoid(self.logits(levels)).numpy().astype(np.float64)
 
 
 def policy_state(start: Any) -> dict[str, torch.Tensor] | None:

@@ -29,7 +29,12 @@ RUN_KINDS = ("buffer", "finetune", "vanilla", "scratch", "rule", "zero-shot", "a
 #: without exploration on the live plant (the gated policy flies deterministically).
 ADAPT_METHODS = ("mpc-twin", "twin-norehearsal", "twin", "twin-noexplore")
 #: ExperimentConfig fields only ``adapt`` runs depend on (left out of every other run's cache key).
-ADAPT_FIELDS = frozenset({"rehearsal_steps", "twin_rate", "gate_margin", "gate_horizon"})
+ADAPT_FIELDS = frozenset({"rehearsal_steps", "twin_rate", "gate_margin", "gate_horizon",
+                          "gate_policy_actions"})
+#: How the twin pipelines' gate scores a PPO candidate (``ExperimentConfig.gate_policy_actions``):
+#: ``as-flown`` (sampled actions where the gated policy is fine-tuned live, Twin and Twin (no rehearsal);
+#: deterministic where it flies unlearned, Twin (no exploration)), or one way for every method.
+GATE_POLICY_ACTIONS = ("as-flown", "deterministic", "sampled")
 #: ExperimentConfig fields left out of every run's cache key at their zero default, so that the keys of
 #: the runs computed before those fields existed (noise-free sensors) stay what they were.
 ZERO_DEFAULT_FIELDS = frozenset({"sensor_noise"})
@@ -61,7 +66,10 @@ class ExperimentConfig:
     pessimistic twin returns over ``gate_horizon`` steps and prefers a PPO policy within ``gate_margin``
     (relative): over the ranking's 50 steps a rule's lead is compressed (on valves25-1, MPC 76.9 against
     75.7 for the extant policy, which fine-tuned ends 3.0-3.7 % below MPC on the twin over 40,000
-    steps, docs/results), so the gate looks a whole episode ahead.
+    steps, docs/results), so the gate looks a whole episode ahead. ``gate_policy_actions`` says how the
+    gate flies a PPO candidate on the twin (:data:`GATE_POLICY_ACTIONS`; ``as-flown`` by default: as the
+    method will fly it live; ``deterministic`` is the gate before the option existed). It is in every
+    ``adapt`` run's cache key, so runs of the old gate are not reused.
 
     ``sensor_noise`` (m) is the standard deviation of every plant's level sensors in every run (0: noise-
     free). The policies, rules and buffers see the readings (true level + N(0, sigma^2), clipped to the
@@ -81,6 +89,7 @@ class ExperimentConfig:
     gate_margin: float = 0.005
     gate_horizon: int = MAX_EPISODE_STEPS
     sensor_noise: float = 0.0
+    gate_policy_actions: str = "as-flown"
 
     def __post_init__(self) -> None:
         if self.engine not in ENGINES:
@@ -100,6 +109,9 @@ class ExperimentConfig:
         if not 0 <= self.gate_margin < 1 or self.gate_horizon < 1:
             raise ValueError(f"gate_margin must be in [0, 1) and gate_horizon >= 1, got {self.gate_margin}, "
                              f"{self.gate_horizon}")
+        if self.gate_policy_actions not in GATE_POLICY_ACTIONS:
+            raise ValueError(f"gate_policy_actions must be one of {', '.join(GATE_POLICY_ACTIONS)}, got "
+                             f"{self.gate_policy_actions!r}")
         if (isinstance(self.sensor_noise, bool) or not isinstance(self.sensor_noise, int | float)
                 or not 0.0 <= self.sensor_noise <= MAX_SENSOR_NOISE):
             raise ValueError(f"sensor_noise must be a number of metres in [0, {MAX_SENSOR_NOISE}], got "

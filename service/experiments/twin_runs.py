@@ -14,6 +14,10 @@ the rewards are the true levels'. Then:
 - ``twin-norehearsal``: the controller's rank stage with the ``twin`` scorer over the extant policy, L and
   the rules (all valves closed, MPC on the twin), then its gate (:class:`GateStage`, PPO preferred within
   ``gate_margin``); a policy is fine-tuned online as in a ``finetune`` run, a rule flies to the end.
+  The gate scores each PPO candidate as the method will fly it (``config.gate_policy_actions``,
+  ``as-flown`` by default, :func:`gate_policy_actions`): sampled actions where the gated policy is
+  fine-tuned live (``twin-norehearsal``, ``twin``), its deterministic action where it is not
+  (``twin-noexplore``).
 - ``twin``: the same ranking; the best-ranked PPO policy is rehearsed on the twin
   (:func:`~service.control.rehearsal.rehearse`, imitation of MPC then at most ``rehearsal_steps`` PPO
   steps; no wall bound here, so the result does not depend on the machine); meanwhile the live plant
@@ -21,8 +25,8 @@ the rewards are the true levels'. Then:
   rehearsal spent divided by ``twin_rate`` (twin steps per live second, a live step being 1 s). Then the
   gate over {the rehearsed policy, the extant policy, closed valves, MPC on the twin}, scored by the same
   twin scorer; a policy learns online for the rest of the budget, a rule flies it.
-- ``twin-noexplore``: the same decision as ``twin``; a policy flies deterministically, nothing learns on
-  the live plant.
+- ``twin-noexplore``: the same ranking and rehearsal as ``twin``, the gate scoring the policies by their
+  deterministic action (as-flown); a policy flies deterministically, nothing learns on the live plant.
 
 When the family does not explain the buffer, the twin is not trusted (issue 13, point 5): the twin
 methods fall back to the ``seed-return`` scorer over the extant policy and L (model-free), and the pick
@@ -58,6 +62,7 @@ import torch
 from service.experiments.cohort_runs import _actor_logits, _buffer_phase, _Recorder, _state_dict
 from service.experiments.protocol import EXTANT
 from service.experiments.runs import ExperimentConfig, Run
+from service.reuse.twin import POLICY_ACTIONS
 from service.rl.cohort import N_VALVES, CohortRun, PPOCohort
 from simulator.episode import MAX_EPISODE_STEPS
 
@@ -145,10 +150,26 @@ def _policy_of(name: str, zips: Mapping[str, bytes]) -> Any:
     return PPO.load(io.BytesIO(zips[name]), device="cpu").policy
 
 
+#: The methods whose gated PPO policy is fine-tuned live (it flies sampled actions)
+LIVE_LEARNING = ("twin-norehearsal", "twin")
+
+
+def gate_policy_actions(method: str, config: ExperimentConfig) -> str:
+    """How ``method``'s gate scores a PPO candidate on the twin (:data:`POLICY_ACTIONS`): with
+    ``config.gate_policy_actions`` ``as-flown``, ``sampled`` where the gated policy is fine-tuned live
+    (it flies PPO's sampled actions) and ``deterministic`` where it flies unlearned; else that mode."""
+    mode = config.gate_policy_actions
+    if mode == "as-flown":
+        return "sampled" if method in LIVE_LEARNING else "deterministic"
+    if mode not in POLICY_ACTIONS:
+        raise ValueError(f"unknown gate_policy_actions {mode!r}")
+    return mode
+
+
 class _Gate:
     """The controller's gate (:class:`~service.control.pipeline.TwinGate`: every candidate and the rules
     re-scored by the twin scorer over ``config.gate_horizon`` steps, the rules once per buffer), as the
-    experiments call it."""
+    experiments call it, PPO candidates scored with each method's :func:`gate_policy_actions`."""
 
     def __init__(self, buffer: Any, identification: Any, config: ExperimentConfig) -> None:
         from service.control.pipeline import TwinGate
@@ -156,9 +177,9 @@ class _Gate:
         self.gate = TwinGate(buffer, identification, horizon=config.gate_horizon, margin=config.gate_margin,
                              mpc_horizon=config.mpc_horizon)
 
-    def __call__(self, candidates: Sequence[Any]) -> tuple[Any, dict[str, Any]]:
+    def __call__(self, candidates: Sequence[Any], policy_actions: str) -> tuple[Any, dict[str, Any]]:
         """The chosen candidate (a policy of ``candidates`` or a rule) and the gate's record."""
-        gate, _ = self.gate.run(candidates)
+        gate, _ = self.gate.with_policy_actions(policy_actions).run(candidates)
         return gate.choice, dict(gate.record)
 
 
@@ -198,7 +219,7 @@ def _decide(methods: Sequence[str], buffer: Any, identification: Any, run: Run, 
     base = {"identification": ident, "ranking": ranking.records, "rank_s": rank_s}
     gates = _Gate(buffer, identification, config)
     if "twin-norehearsal" in wanted:
-        choice, gate = gates(candidates)
+        choice, gate = gates(candidates, gate_policy_actions("twin-norehearsal", config))
         final = _controller(choice, identification)
         flights["twin-norehearsal"] = Flight(final, learns=final.kind == "policy",
                                              record={**base, "gate": gate})
@@ -216,11 +237,15 @@ def _decide(methods: Sequence[str], buffer: Any, identification: Any, run: Run, 
     pool = [Candidate(None, rehearsal.model.policy, f"rehearsed {start.name}")]
     if start.name != EXTANT:
         pool.append(next(c for c in candidates if c.name == EXTANT))
-    choice, gate = gates(pool)
-    final = _controller(choice, identification)
-    record = {**base, "rehearsal": _rehearsal_record(rehearsal), "rehearsed_from": start.name,
-              "interim": interim.name, "interim_steps": interim_steps, "twin_steps": twin_steps, "gate": gate}
+    rehearsed = {"rehearsal": _rehearsal_record(rehearsal), "rehearsed_from": start.name,
+                 "interim": interim.name, "interim_steps": interim_steps, "twin_steps": twin_steps}
+    decided: dict[str, tuple[Controller, dict[str, Any]]] = {}  # by gate mode: one gate for each
     for method in rehearsed_methods:
+        mode = gate_policy_actions(method, config)
+        if mode not in decided:
+            choice, gate = gates(pool, mode)
+            decided[mode] = (_controller(choice, identification), {**base, **rehearsed, "gate": gate})
+        final, record = decided[mode]
         flights[method] = Flight(final, learns=method == "twin" and final.kind == "policy",
                                  interim=interim, interim_steps=interim_steps, record=record)
     return flights

@@ -7,9 +7,16 @@ once per step on its S x K rows (torch, no grad). Episodes follow the environmen
 (simulator/episode.py): the reward of simulator/reward.py with each plant's own parameters, termination
 after a step that leaves a wing's summed level below 0.01 m, truncation at ``horizon`` steps.
 
-Controllers are SB3 PPO models or their ``ActorCriticPolicy`` (deterministic action: each valve open when
-its Bernoulli probability exceeds 0.5, as ``predict(deterministic=True)``), or rules with
-``act(levels (N, 6)) -> valves (N, 6)`` (:mod:`service.reuse.rules`).
+Controllers are SB3 PPO models or their ``ActorCriticPolicy``, or rules with
+``act(levels (N, 6)) -> valves (N, 6)`` (:mod:`service.reuse.rules`). A PPO policy flies its
+deterministic action by default (each valve open when its Bernoulli probability exceeds 0.5, as
+``predict(deterministic=True)``); with ``policy_actions="sampled"`` its valves are drawn from its
+Bernoulli distribution (each open with probability sigmoid(logit), as SB3 samples a MultiBinary action
+and as live fine-tuning flies it). A rule that also has ``probabilities(levels) -> (N, 6)`` (a policy in
+another form, :class:`~service.control.rehearsal.StateDictActor`) is a policy too when sampled. The
+draws are common random numbers: one seeded stream of uniforms (K, 6) per step, shared by every
+candidate and every plant (valve open when its uniform is below its probability), so a sampled return is
+a function of the seed, and candidates and plants are compared on the same draws.
 """
 
 from __future__ import annotations
@@ -23,6 +30,11 @@ from simulator.episode import MAX_EPISODE_STEPS, wings_empty
 from simulator.faults import parse_fault
 from simulator.plant import N_TANKS, BatchParams, PlantParams, step_batch
 from simulator.reward import compute_reward
+
+#: how a PPO policy's valves are chosen in a roll-out: its deterministic action, or drawn from it
+POLICY_ACTIONS = ("deterministic", "sampled")
+#: the stream (beside the seed) of the sampled valves' uniforms
+_ACTION_STREAM = 7_919
 
 if TYPE_CHECKING:
     from service.reuse.identification import Identification
@@ -42,16 +54,29 @@ def _actor(controller: Any) -> Any | None:
     return policy if hasattr(policy, "get_distribution") else None
 
 
-def _act(controller: Any, levels: np.ndarray) -> np.ndarray:
-    """Deterministic valves (N, 6) of one controller for levels (N, 6)."""
-    policy = _actor(controller)
-    if policy is None:
-        return np.asarray(controller.act(levels), dtype=np.int8).reshape(-1, N_TANKS)
+def _probabilities(policy: Any, levels: np.ndarray) -> Any:
+    """The valve-open probabilities (torch, N x 6) of an ActorCriticPolicy for levels (N, 6)."""
     import torch
 
     with torch.no_grad():
         obs = torch.as_tensor(levels, dtype=torch.float32, device=policy.device)
-        probs = policy.get_distribution(obs).distribution.probs
+        return policy.get_distribution(obs).distribution.probs
+
+
+def _act(controller: Any, levels: np.ndarray, uniforms: np.ndarray | None = None) -> np.ndarray:
+    """Valves (N, 6) of one controller for levels (N, 6): a policy's deterministic action, or, given
+    ``uniforms`` (N, 6), each valve open where its uniform is below its probability (rules ignore them)."""
+    policy = _actor(controller)
+    if policy is None:
+        sampler = getattr(controller, "probabilities", None)
+        if uniforms is not None and callable(sampler):
+            probs = np.asarray(sampler(levels), dtype=np.float64).reshape(-1, N_TANKS)
+            return (uniforms < probs).astype(np.int8)
+        return np.asarray(controller.act(levels), dtype=np.int8).reshape(-1, N_TANKS)
+    probs = _probabilities(policy, levels)
+    if uniforms is not None:
+        sampled = uniforms < probs.cpu().numpy().astype(np.float64).reshape(-1, N_TANKS)
+        return sampled.astype(np.int8)
     return (probs > 0.5).cpu().numpy().astype(np.int8).reshape(-1, N_TANKS)
 
 
@@ -85,14 +110,20 @@ class Twin:
         return cls(identification.posterior_params(samples, seed=seed))
 
     def returns(
-        self, controllers: Sequence[Any], start_levels: np.ndarray, horizon: int = MAX_EPISODE_STEPS
+        self, controllers: Sequence[Any], start_levels: np.ndarray, horizon: int = MAX_EPISODE_STEPS,
+        *, policy_actions: str = "deterministic", seed: int = 0,
     ) -> np.ndarray:
         """Undiscounted episode returns (C, S, K) of each controller on each plant from each start.
 
         :param controllers: C PPO models / policies or rules
         :param start_levels: (K, 6) initial levels within [0, H]
         :param horizon: truncation (steps)
+        :param policy_actions: ``"deterministic"`` or ``"sampled"`` (see the module docstring)
+        :param seed: seeds the sampled valves' uniforms (unused when deterministic)
         """
+        if policy_actions not in POLICY_ACTIONS:
+            known = ", ".join(POLICY_ACTIONS)
+            raise ValueError(f"policy_actions must be one of {known}, got {policy_actions!r}")
         starts = np.asarray(start_levels, dtype=np.float64).reshape(-1, N_TANKS)
         c, s, k = len(controllers), self.samples, starts.shape[0]
         if c == 0:
@@ -104,10 +135,14 @@ class Twin:
         alive = np.ones(c * per, dtype=bool)
         total = np.zeros(c * per)
         valves = np.zeros((c * per, N_TANKS), dtype=np.int8)
+        rng = np.random.default_rng([int(seed), _ACTION_STREAM]) if policy_actions == "sampled" else None
+        uniforms = None
         for _ in range(horizon):
+            if rng is not None:  # one draw per start and valve, shared by every plant and candidate
+                uniforms = np.tile(rng.random((k, N_TANKS)), (s, 1))
             for i, controller in enumerate(controllers):
                 rows = slice(i * per, (i + 1) * per)
-                valves[rows] = _act(controller, x[rows])
+                valves[rows] = _act(controller, x[rows], uniforms)
             out = step_batch(x, valves, params)
             reward, _ = compute_reward(out.levels, valves, out.supplied, params)
             total += np.where(alive, reward, 0.0)

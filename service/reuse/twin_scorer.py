@@ -14,9 +14,11 @@ model of the faulty plant:
    (:func:`~service.reuse.twin.start_levels`): what the live plant flies from its next reset on, which
    is what the gate judges (a 300-step roll-out from a late-episode buffer state mostly measures how
    the fuel left runs out, and ranked closed valves or a policy above MPC where live they lost 3-5 %).
-3. **Roll-outs.** Every candidate, PPO policy (deterministic action) or rule, flies ``horizon`` steps
-   from every start on every posterior plant, all in one :meth:`Twin.returns` call (C x S x K episodes
-   per batched plant step).
+3. **Roll-outs.** Every candidate, PPO policy or rule, flies ``horizon`` steps from every start on every
+   posterior plant, all in one :meth:`Twin.returns` call (C x S x K episodes per batched plant step). A
+   PPO policy flies its deterministic action, or, with ``policy_actions="sampled"``, valves drawn from its
+   Bernoulli distribution (seeded ``seed``, common to all candidates and plants): how it flies while it
+   is fine-tuned live, which is what the gate must judge when live exploration is on.
 4. **Score.** For each candidate, the per-plant return ``R_s`` (mean over the starts) gives the posterior
    mean ``m`` and spread ``sd`` (standard deviation over the S plants). The score is the lower
    confidence bound ``m - k * sd`` and the interval ``(m - k * sd, m + k * sd)``: pessimism about what
@@ -52,7 +54,7 @@ from service.reuse.buffer import TransitionBuffer
 from service.reuse.identification import Identification, IdentificationSettings, identify
 from service.reuse.rules import ModelPredictive, make_rule
 from service.reuse.scorers import Candidate, Scorer, ScoreResult, register_scorer
-from service.reuse.twin import Twin, start_levels
+from service.reuse.twin import POLICY_ACTIONS, Twin, start_levels
 
 logger = logging.getLogger(__name__)
 
@@ -82,6 +84,8 @@ class TwinScoreSettings:
         ``mean - k * sd``; 0 ranks by the posterior mean)
     :param seed: seeds the posterior draw (and the identification made here)
     :param mpc_horizon: look-ahead of the MPC rule that :func:`rule_candidates` builds
+    :param policy_actions: ``"deterministic"`` (a PPO policy's deterministic action) or ``"sampled"``
+        (valves drawn from its Bernoulli distribution, the draws seeded ``seed``); rules are unaffected
     """
 
     horizon: int = 50
@@ -92,8 +96,12 @@ class TwinScoreSettings:
     seed: int = 0
     mpc_horizon: int = 10
     starts_from: str = "buffer"
+    policy_actions: str = "deterministic"
 
     def __post_init__(self) -> None:
+        if self.policy_actions not in POLICY_ACTIONS:
+            known = ", ".join(POLICY_ACTIONS)
+            raise ValueError(f"policy_actions must be one of {known}, got {self.policy_actions!r}")
         if self.starts_from not in START_SOURCES:
             known = ", ".join(START_SOURCES)
             raise ValueError(f"starts_from must be one of {known}, got {self.starts_from!r}")
@@ -219,7 +227,8 @@ class TwinScorer(Scorer):
             starts = start_levels(range(settings.starts))
         else:
             starts = recent_states(buffer, settings.starts, settings.recent)
-        returns = twin.returns([c.policy for c in candidates], starts, settings.horizon)  # (C, S, K)
+        returns = twin.returns([c.policy for c in candidates], starts, settings.horizon,
+                               policy_actions=settings.policy_actions, seed=settings.seed)  # (C, S, K)
         mean, spread = _confidence(returns.mean(axis=2))
         low, high = mean - settings.k * spread, mean + settings.k * spread
         finished = time.perf_counter()
