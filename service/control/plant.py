@@ -926,9 +926,11 @@ class PlantController:
         best = ranking.chosen
         gate = twin_gate = None
         if twin:
+            # a PPO policy is scored as it will fly: sampled when it is fine-tuned live (exploring)
             twin_gate = TwinGate(buffer, identification, horizon=settings.gate_horizon,
                                  margin=settings.gate_margin,
-                                 rules=[c for c in ranking.candidates if c.kind == "rule"])
+                                 rules=[c for c in ranking.candidates if c.kind == "rule"],
+                                 policy_actions="sampled" if settings.live_exploration else "deterministic")
             gate, scored = self._gate(twin_gate, ranking.candidates, self._ranked_scores(ranking))
             best = gate.choice
         with self._lock:
@@ -1674,7 +1676,7 @@ class PlantController:
                 if learning is not None:  # the next rounds' gate: the same controllers on the new twin
                     old = learning.twin_gate
                     gate = TwinGate(window, out.identification, horizon=old.horizon, margin=old.margin,
-                                    rules=old.rules)
+                                    rules=old.rules, policy_actions=old.policy_actions)
         except Exception as exc:  # noqa: BLE001 - the plant flies on whatever a refit does
             logger.exception("plant %s: re-identification of adaptation %d failed", self.plant_id,
                              adaptation.ref.id)

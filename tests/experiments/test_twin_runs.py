@@ -107,8 +107,15 @@ def test_adapt_runs_fly_the_buffer_then_the_decision(tiny_library: PolicySet) ->
     assert twin["rehearsal"]["imitation_steps"] > 0
     assert twin["interim_steps"] == int(results["twin"]["interim_steps"])
     assert twin["interim_steps"] == int(np.ceil(twin["twin_steps"] / CONFIG.twin_rate))
-    # without exploration the decision is the same; only the live phase differs (and only for a policy)
-    assert json.loads(str(results["twin-noexplore"]["decision"])) == twin
+    # without exploration the ranking and rehearsal are the same; the gate scores the policies as each
+    # method flies them live: sampled for Twin (fine-tuned live), deterministic without exploration
+    noexplore = json.loads(str(results["twin-noexplore"]["decision"]))
+    assert {k: v for k, v in noexplore.items() if k != "gate"} == {k: v for k, v in twin.items()
+                                                                  if k != "gate"}
+    modes = (twin["gate"]["policy_actions"], noexplore["gate"]["policy_actions"])
+    assert modes == ("sampled", "deterministic")
+    assert noexplore["gate"]["scores"]["mpc"] == twin["gate"]["scores"]["mpc"]
+    assert gate["policy_actions"] == "sampled"  # Twin (no rehearsal) fine-tunes its pick live
     assert not bool(results["twin-noexplore"]["learns"])
     if str(results["twin"]["flies"]) == "mpc" and twin["interim"] == "mpc":  # one controller throughout
         np.testing.assert_array_equal(results["twin"]["reward"], results["mpc-twin"]["reward"])
