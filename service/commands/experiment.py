@@ -82,6 +82,11 @@ MarginOpt = Annotated[
     float, typer.Option("--gate-margin", min=0.0, max=0.99, help="The gate prefers a PPO policy within this "
                         "share of the best rule's twin return.")
 ]
+GatePolicyActionsOpt = Annotated[
+    str, typer.Option("--gate-policy-actions", help="How the gate scores a PPO policy: 'as-flown' (sampled "
+                      "where it is fine-tuned live, deterministic for Twin (no exploration)), "
+                      "'deterministic' (the gate before 2026-12-20) or 'sampled'.")
+]
 CompositeOpt = Annotated[
     int, typer.Option("--composite-targets", min=1, help="Random composite targets of the composite split.")
 ]
@@ -178,6 +183,7 @@ def _run(
     rehearsal_steps: int = 5_000,
     twin_rate: float = 500.0,
     gate_margin: float = 0.005,
+    gate_policy_actions: str = "as-flown",
     composite: tuple[str, ...] | None = None,
     custom: tuple[str, ...] | None = None,
     method_seeds: int | None = None,
@@ -195,7 +201,8 @@ def _run(
     try:
         config = ExperimentConfig(budget=steps, buffer_steps=buffer_steps, mpc_horizon=mpc_horizon,
                                   plants=plants, engine=engine.value, rehearsal_steps=rehearsal_steps,
-                                  twin_rate=twin_rate, gate_margin=gate_margin, sensor_noise=sensor_noise)
+                                  twin_rate=twin_rate, gate_margin=gate_margin, sensor_noise=sensor_noise,
+                                  gate_policy_actions=gate_policy_actions)
         plan = ExperimentPlan(
             splits=splits,
             seeds=tuple(range(seeds)),
@@ -245,6 +252,7 @@ _OPTIONS: tuple[tuple[str, object, object], ...] = (
     ("rehearsal_steps", RehearsalOpt, 5_000),
     ("twin_rate", RateOpt, 500.0),
     ("gate_margin", MarginOpt, 0.005),
+    ("gate_policy_actions", GatePolicyActionsOpt, "as-flown"),
     ("method_seeds", MethodSeedsOpt, None),
     ("sensor_noise", SensorNoiseOpt, 0.0),
 )

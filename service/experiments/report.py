@@ -454,6 +454,15 @@ def _gap(value: float) -> str:
     return "-" if math.isnan(value) else f"{value:.2f}"
 
 
+def _policy_actions_text(cfg: Any) -> str:
+    """How the gate scored the PPO policies, in words."""
+    mode = getattr(cfg, "gate_policy_actions", "deterministic")
+    if mode == "as-flown":
+        return ("a PPO policy scored as it flies live: sampled where it is fine-tuned, deterministic "
+                "without exploration")
+    return f"every PPO policy scored by its {mode} actions"
+
+
 def _twin_markdown(summary: dict[str, Any], cfg: Any) -> list[str]:
     """Issue 13's section: each twin pipeline against its targets, and what flew."""
     lines = ["", "## The twin pipelines (issue 13)", "",
@@ -465,7 +474,8 @@ def _twin_markdown(summary: dict[str, Any], cfg: Any) -> list[str]:
              f"flown meanwhile by the ranking's best for the interim (twin steps / {cfg.twin_rate:g} per "
              f"live second), then gates over the rehearsed policy, the extant one and the rules "
              f"(twin return over {cfg.gate_horizon} steps, a policy preferred within "
-             f"{cfg.gate_margin:.1%}); a gated policy is fine-tuned live (Twin (no exploration): flown "
+             f"{cfg.gate_margin:.1%}, {_policy_actions_text(cfg)}); a gated policy is fine-tuned live "
+             "(Twin (no exploration): flown "
              "deterministically), a gated rule flies to the end of the budget. When the family does not "
              "explain the buffer, the twin is not trusted: the pick is the seed-return scorer's; flown "
              "unlearned, it is judged live against the extant policy's reward per step over the buffer "

@@ -21,6 +21,13 @@ def test_unknown_target_is_refused(tmp_path):
     assert "leaks-9" in result.output
 
 
+def test_an_unknown_gate_policy_mode_is_refused_with_the_known_ones(tmp_path):
+    result = runner.invoke(app, ["composite", "--composite-targets", "1", "--gate-policy-actions", "greedy",
+                                 "--out", str(tmp_path)])
+    assert result.exit_code == 2
+    assert "greedy" in result.output and "as-flown" in result.output and "deterministic" in result.output
+
+
 def test_missing_library_says_how_to_get_one(tmp_path):
     url = f"sqlite:///{tmp_path / 'empty.db'}"
     result = runner.invoke(
