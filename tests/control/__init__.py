@@ -7,16 +7,21 @@ after an episode ends, whose answer is not applied), so the tests exercise what 
 
 from __future__ import annotations
 
+import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import pytest
 
+from service.control.adaptation import FINAL_STATUSES
 from service.control.plant import PlantController, StepReply, StepRequest
 from service.rl.training import PPO_CONFIG, make_ppo
 from simulator.env import FuelTanksEnv
 from simulator.faults import CATALOGUE
+from simulator.protocol import AdaptationStatus
 
 ROLLOUT = int(PPO_CONFIG["rollout_steps"])
 #: N, the transitions a test hub buffers after a fault event
@@ -109,3 +114,45 @@ def leak_fault(controller: PlantController, seed: int = 4) -> tuple[PlantLoop, i
     loop.run(3)
     loop.inject(LEAK_1)
     return loop, controller.fault_event("leak", LEAK_1.to_dict())
+
+
+def fly_the_fault(
+    loop: PlantLoop, *, timeout_s: float, pause_s: float = 0.005,
+    observe: Callable[[StepReply, float], None] | None = None,
+) -> list[StepReply]:
+    """Outside lockstep: fly ``loop``'s plant one step at a time through its controller's adaptation
+    until what the gate chose flies (the adaptation ``adapting``, the plant's mode too) or the adaptation
+    completed under it (interim steps, flown while a rehearsal ran, may spend the whole budget); the
+    replies.
+
+    ``observe(reply, seconds)`` sees each reply and how long its step took. Every step is followed by a
+    ``pause_s`` sleep: identification, ranking and the gates run in this process, in the adaptation's
+    worker thread, and a loop stepping flat out takes the interpreter (and a core) from them (in the
+    rehearsal test on a loaded 2-core machine they took 2-3 times as long). Fails, saying where the
+    adaptation stands, when it ends otherwise (failed, superseded) or ``timeout_s`` passes first. Returns
+    once the transition is complete: the adaptation's state is set under the plant's lock just before its
+    record is queued, so a ``hub.flush()`` right after the state changed could miss that write.
+    """
+    controller = loop.controller
+    adaptation = controller._adaptation
+    if adaptation is None:
+        pytest.fail(f"no adaptation to fly through (mode {controller.mode.value})")
+    started = time.monotonic()
+    replies: list[StepReply] = []
+    while adaptation.state not in (AdaptationStatus.ADAPTING, AdaptationStatus.COMPLETED):
+        waited = time.monotonic() - started
+        if adaptation.state in FINAL_STATUSES or waited > timeout_s:
+            where = (f"ended {adaptation.state}" if adaptation.state in FINAL_STATUSES
+                     else f"was still {adaptation.state} after {waited:.0f} s")
+            pytest.fail(f"the adaptation {where} (mode {controller.mode.value}, {len(replies)} steps flown; "
+                        f"rehearsal {adaptation.rehearsal})")
+        step_started = time.perf_counter()
+        reply = loop.run(1)[0]
+        took = time.perf_counter() - step_started
+        replies.append(reply)
+        if observe is not None:
+            observe(reply, took)
+        time.sleep(pause_s)
+    with controller._lock:  # (what set the state has released it: the record's write is queued)
+        pass
+    return replies

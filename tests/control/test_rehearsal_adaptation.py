@@ -11,14 +11,13 @@ the evaluation of the start) so the tests stay fast; what they check is the pipe
 from __future__ import annotations
 
 import os
-import time
 
 import pytest
 
 import service.control.rehearsal_worker as rehearsal_worker
 from library_store import LibraryStore
-from service.control.plant import Mode
-from tests.control import BUFFER, ROLLOUT, leak_fault, modes, new_plant_id
+from service.control.plant import Mode, StepReply
+from tests.control import BUFFER, ROLLOUT, fly_the_fault, leak_fault, modes, new_plant_id
 
 #: The adaptation pipeline, not the store, is under test here, so SQLite only (tests/conftest.py):
 #: tests/library_store and tests/api run both backends, the controller's restart and outage tests included.
@@ -33,6 +32,13 @@ SEVERE = "leak[0,1,2,3,4,5]@0.02"
 #: the gate's horizon in these tests: the default whole episode (from reset levels, a shorter one barely
 #: separates MPC from the untrained policies on this leak)
 GATE_HORIZON = 300
+#: the wall bound of the rehearsal that runs in a process of its own (its process is killed a grace,
+#: rehearsal_worker.GRACE_S, after it)
+REHEARSAL_WALL_S = 300
+#: what the stages in this process (identification, ranking and the first gate, the gate after the
+#: rehearsal) may take besides: 100 s were seen on the loaded 2-core machine while the test stepped flat
+#: out outside the rehearsal, 6-25 s since it pauses between steps
+IN_PROCESS_S = 270
 
 
 def _twin_hub(hub_factory, **overrides):
@@ -98,27 +104,27 @@ def test_a_rehearsal_runs_in_its_own_process_while_the_rankings_best_controller_
     store: LibraryStore, library: dict[str, int], hub_factory
 ) -> None:
     # the start is only evaluated (PPO in a niced process on a loaded machine takes minutes)
-    # (no twin learning rounds after it: tests/control/test_twin_learning.py runs those in the process)
+    # (no twin learning rounds after it: tests/control/test_twin_learning.py runs those in the process;
+    # no live monitor: its twin predictions of MPC's whole episodes, in this process, are not under test)
     hub = _twin_hub(hub_factory, lockstep=False, finetune_steps=10 * ROLLOUT, rehearsal_steps=NO_PPO,
-                    rehearsal_wall_s=300, twin_learning_rounds=0)
+                    rehearsal_wall_s=REHEARSAL_WALL_S, twin_learning_rounds=0, monitor_episodes=0)
     controller = hub.get(new_plant_id())
     loop, adaptation_id = leak_fault(controller)
     loop.run(BUFFER)
     seen_status, seen_pids, interim, durations = set(), set(), [], []
-    deadline = time.monotonic() + 400
-    while controller.adaptation_id is not None and time.monotonic() < deadline:
-        started = time.perf_counter()
-        reply = loop.run(1)[0]
-        took = time.perf_counter() - started
-        seen_pids |= set(hub.rehearsals.rehearsing_pids)
+
+    def observe(reply: StepReply, took: float) -> None:
+        seen_pids.update(hub.rehearsals.rehearsing_pids)
         state = controller._adaptation.state if controller._adaptation is not None else None
         seen_status.add(state)
         if state == "rehearsing":
             interim.append(reply)
             durations.append(took)
-            time.sleep(0.005)
-        elif state == "adapting":
-            break
+
+    # the rehearsal may take its whole bound (and the grace before its process is killed); identification,
+    # ranking and the gates, in this process, take the rest
+    fly_the_fault(loop, timeout_s=REHEARSAL_WALL_S + rehearsal_worker.GRACE_S + IN_PROCESS_S,
+                  pause_s=0.01, observe=observe)
     assert hub.flush(timeout=60)
     record = store.get_adaptation(adaptation_id)
     rehearsal = record.progress["rehearsal"]
@@ -145,10 +151,7 @@ def test_a_rehearsal_past_its_bound_is_killed_and_the_ranking_gates(
     controller = hub.get(new_plant_id())
     loop, adaptation_id = leak_fault(controller)
     loop.run(BUFFER)
-    deadline = time.monotonic() + 120
-    while controller.mode is not Mode.ADAPTING and time.monotonic() < deadline:
-        loop.run(1)
-        time.sleep(0.01)
+    fly_the_fault(loop, timeout_s=120, pause_s=0.01)
     assert hub.flush(timeout=60)
     progress = store.get_adaptation(adaptation_id).progress
     assert progress["rehearsal"]["status"] == "timed out" and "0.3 s" in progress["rehearsal"]["error"]

@@ -27,7 +27,7 @@ from service.control.pipeline import LiveWindow, TwinGate, carry_unexcited, twin
 from service.control.plant import Mode
 from service.reuse.identification import NOMINAL_THETA, PARAMETER_NAMES, Identification, theta_to_fault
 from service.reuse.scorers import ScoreResult
-from tests.control import BUFFER, ROLLOUT, leak_fault, new_plant_id
+from tests.control import BUFFER, ROLLOUT, fly_the_fault, leak_fault, new_plant_id
 from tests.control.test_twin_learning import GATE_HORIZON, NO_PPO
 
 #: the adaptation pipeline's controller tests run on SQLite only (the store's tests cover both backends)
@@ -347,10 +347,7 @@ def test_outside_lockstep_a_reidentification_runs_in_a_worker_while_the_steps_go
     hub = _hub(hub_factory, lockstep=False, rehearsal_steps=0, monitor_episodes=0, finetune_steps=40 * EVERY)
     controller = hub.get(new_plant_id())
     loop, adaptation_id = leak_fault(controller)
-    deadline = time.monotonic() + 300
-    while controller.mode is not Mode.ADAPTING and time.monotonic() < deadline:
-        loop.run(1)
-        time.sleep(0.002)
+    fly_the_fault(loop, timeout_s=300, pause_s=0.002)
     assert controller.mode is Mode.ADAPTING and controller.flying == "mpc"
     loop.run(EVERY + 10)  # (an episode's first step completes no transition)
     assert started.wait(30), (controller._adaptation.reidentification, controller._adaptation.steps)
