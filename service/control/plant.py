@@ -56,7 +56,8 @@ adaptation's worker; inline in lockstep), the parameters the window did not exci
 current twin; an explained fit becomes the twin (the reward's parameters, the monitor's predicted returns
 and the later rounds' gate are recomputed on it), an unexplained or failed one is recorded and the twin
 kept (``progress.reidentification``: the latest entries). The controller that flies is not changed by a
-re-identification (MPC keeps planning with the fault it was gated with). When
+re-identification, but MPC on the twin plans with the new twin from the next step (``mpc_replanned`` in
+the entry; so do a fallback MPC and the rounds' gate). When
 identification failed or the fault family does not explain the buffer, the twin is not trusted: the
 library is ranked model-free (``settings.scorer``), the pick flies as in the paper's path, and a live gate
 (the monitor, judging its episodes against the extant policy's reward per step in the buffer) rolls back
@@ -83,7 +84,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -1665,18 +1666,24 @@ class PlantController:
                      **out.record}
             entry["fit_wall_s"] = entry.pop("wall_s")
             predictions = gate = None
+            replanned: dict[int, Any] = {}
             monitor = adaptation.monitor
+            if out.identification is not None:
+                # MPC on the twin plans with the new twin from now on (flying, fallback, the rounds' gate)
+                replanned = self._replanned_mpc(adaptation, out.identification.fault)
             if out.identification is not None and monitor is not None and monitor.get("basis") != "extant":
                 predicting = time.perf_counter()  # (MPC's whole episodes: most of a refit's time)
                 controllers = [state.flying] + ([state.fallback] if state.fallback is not None else [])
+                controllers = [replanned[id(c)].policy if id(c) in replanned else c for c in controllers]
                 predictions = predicted_episode_returns(controllers, out.identification)
                 entry["prediction_s"] = round(time.perf_counter() - predicting, 6)
             if out.identification is not None:
                 learning = adaptation.twin_learner
                 if learning is not None:  # the next rounds' gate: the same controllers on the new twin
                     old = learning.twin_gate
+                    rules = [replanned.get(id(c.policy), c) for c in old.rules]
                     gate = TwinGate(window, out.identification, horizon=old.horizon, margin=old.margin,
-                                    rules=old.rules, policy_actions=old.policy_actions)
+                                    rules=rules, policy_actions=old.policy_actions)
         except Exception as exc:  # noqa: BLE001 - the plant flies on whatever a refit does
             logger.exception("plant %s: re-identification of adaptation %d failed", self.plant_id,
                              adaptation.ref.id)
@@ -1689,7 +1696,7 @@ class PlantController:
                 return  # it ended (or nothing flies unchanged any more) meanwhile: nothing to record
             if out is not None and out.identification is not None:
                 self._adopt_twin(adaptation, state, out.identification, window, predictions or [], gate,
-                                 entry)
+                                 entry, replanned)
             state.record(entry)
         self._write_progress(adaptation)
         logger.info("plant %s: adaptation %d re-identified %s from %d live steps after %d (explained %s, "
@@ -1697,13 +1704,44 @@ class PlantController:
                     (entry.get("fault") or {}).get("name", "nothing"), len(window), after,
                     entry.get("explained"), entry.get("changed"), entry["status"])
 
+    def _replanned_mpc(self, adaptation: Adaptation, fault: Any) -> dict[int, Candidate]:
+        """A new MPC rule candidate planning with ``fault`` for each MPC (on the twin) the adaptation may
+        fly or gate with (what flies, the fallback, the twin learning rounds' rules), keyed by the id of
+        the old one's policy."""
+        olds = [adaptation.rule, adaptation.fallback[0] if adaptation.fallback is not None else None]
+        if adaptation.twin_learner is not None:
+            olds += list(adaptation.twin_learner.twin_gate.rules)
+        replanned: dict[int, Candidate] = {}
+        for old in olds:
+            policy = getattr(old, "policy", None)
+            if old is None or not isinstance(policy, ModelPredictive) or policy.plant_params is not None:
+                continue
+            if id(policy) not in replanned:
+                mpc = ModelPredictive(fault, horizon=policy.horizon, hold=policy.hold, gamma=policy.gamma)
+                replanned[id(policy)] = replace(old, policy=mpc)
+        return replanned
+
     def _adopt_twin(
         self, adaptation: Adaptation, state: LiveReidentification, twin: Any, window: TransitionBuffer,
         predictions: list[dict[str, float]], gate: TwinGate | None, entry: dict[str, Any],
+        replanned: dict[int, Candidate] | None = None,
     ) -> None:
-        """``twin`` becomes the adaptation's twin (under the plant's lock): the reward's parameters, the
+        """``twin`` becomes the adaptation's twin (under the plant's lock): the reward's parameters, MPC's
+        plans (``replanned``: the MPC rules planning with the new twin, by the old ones' policy ids), the
         live monitor's predicted returns (the flying controller's and the fallback's), the twin learning
         rounds' identification, start states and gate. ``entry`` records the predictions before and after."""
+        replanned = replanned or {}
+        learning = adaptation.twin_learner
+        if adaptation.rule is not None and id(adaptation.rule.policy) in replanned:
+            if learning is not None and learning.rule is adaptation.rule:  # the rule the rounds fly under
+                learning.rule = replanned[id(adaptation.rule.policy)]
+            adaptation.rule = replanned[id(adaptation.rule.policy)]
+            entry["mpc_replanned"] = True  # the flying MPC plans with the new twin from the next step
+        if adaptation.fallback is not None and id(adaptation.fallback[0].policy) in replanned:
+            adaptation.fallback = (replanned[id(adaptation.fallback[0].policy)], *adaptation.fallback[1:])
+        state.flying = replanned[id(state.flying)].policy if id(state.flying) in replanned else state.flying
+        if state.fallback is not None and id(state.fallback) in replanned:
+            state.fallback = replanned[id(state.fallback)].policy
         state.twin = twin
         params = twin.fault.apply()
         adaptation.reward_params = params
@@ -1720,7 +1758,6 @@ class PlantController:
             elif fallback is not None:  # the fallback flies: its prediction is the one judged
                 monitor["predicted_return"] = fallback["low"]
             entry["predicted_return"] = {"before": before, "after": monitor["predicted_return"]}
-        learning = adaptation.twin_learner
         if learning is not None and gate is not None:
             learning.identification, learning.buffer, learning.twin_gate = twin, window, gate
 

@@ -205,7 +205,18 @@ def test_an_explained_new_fit_replaces_the_twin_and_the_monitors_prediction(
     assert all(r["rule_score"] == progress["gate"]["scores"]["mpc"] for r in before)
     assert all(r["rule_score"] != progress["gate"]["scores"]["mpc"] for r in after)
     assert learning.twin_gate is not first_gate and learning.twin_gate.identification is not first_twin
-    assert all(a is b for a, b in zip(learning.twin_gate.rules, first_gate.rules, strict=True))
+    # MPC on the twin plans with the new twin from then on: the rounds' rule, and the MPC that flies
+    names = [(rule.name, rule.kind) for rule in learning.twin_gate.rules]
+    assert names == [(rule.name, rule.kind) for rule in first_gate.rules]
+    new_twin = state.twin.fault.apply()
+    for new, old in zip(learning.twin_gate.rules, first_gate.rules, strict=True):
+        if new.name == "mpc":
+            assert new is not old and old.policy.params != new.policy.params == new_twin
+        else:
+            assert new is old
+    assert progress["reidentification"][0]["mpc_replanned"] is True
+    flying = controller._adaptation.rule if controller._adaptation is not None else controller._rule
+    assert flying.name == "mpc" and flying.policy.params == new_twin
 
 
 def test_an_unexplained_fit_is_recorded_and_the_twin_kept(
