@@ -87,6 +87,11 @@ GatePolicyActionsOpt = Annotated[
                       "where it is fine-tuned live, deterministic for Twin (no exploration)), "
                       "'deterministic' (the gate before 2026-12-20) or 'sampled'.")
 ]
+GateObjectiveOpt = Annotated[
+    str, typer.Option("--gate-objective", help="What the gate's twin roll-outs measure: 'rate' (reward per "
+                      "step, times the horizon: what a live plant restarting after an early end earns) or "
+                      "'return' (the episode return: the gate before 2026-12-20).")
+]
 CompositeOpt = Annotated[
     int, typer.Option("--composite-targets", min=1, help="Random composite targets of the composite split.")
 ]
@@ -184,6 +189,7 @@ def _run(
     twin_rate: float = 500.0,
     gate_margin: float = 0.005,
     gate_policy_actions: str = "as-flown",
+    gate_objective: str = "rate",
     composite: tuple[str, ...] | None = None,
     custom: tuple[str, ...] | None = None,
     method_seeds: int | None = None,
@@ -202,7 +208,7 @@ def _run(
         config = ExperimentConfig(budget=steps, buffer_steps=buffer_steps, mpc_horizon=mpc_horizon,
                                   plants=plants, engine=engine.value, rehearsal_steps=rehearsal_steps,
                                   twin_rate=twin_rate, gate_margin=gate_margin, sensor_noise=sensor_noise,
-                                  gate_policy_actions=gate_policy_actions)
+                                  gate_policy_actions=gate_policy_actions, gate_objective=gate_objective)
         plan = ExperimentPlan(
             splits=splits,
             seeds=tuple(range(seeds)),
@@ -253,6 +259,7 @@ _OPTIONS: tuple[tuple[str, object, object], ...] = (
     ("twin_rate", RateOpt, 500.0),
     ("gate_margin", MarginOpt, 0.005),
     ("gate_policy_actions", GatePolicyActionsOpt, "as-flown"),
+    ("gate_objective", GateObjectiveOpt, "rate"),
     ("method_seeds", MethodSeedsOpt, None),
     ("sensor_noise", SensorNoiseOpt, 0.0),
 )

@@ -66,6 +66,9 @@ logger = logging.getLogger(__name__)
 
 #: where the gate's twin roll-outs start (:class:`TwinGate`): seeded reset levels
 GATE_STARTS_FROM = "reset"
+#: what the gate's roll-outs measure by default: the reward rate (per step, times the horizon), which a
+#: live plant that restarts after an early episode end earns over its budget (see :class:`TwinGate`)
+GATE_OBJECTIVE = "rate"
 
 #: The stages of an adaptation, in the order it goes through them (the bracketed ones of the module
 #: docstring are issue 13's and are skipped until they exist).
@@ -497,6 +500,14 @@ class TwinGate:
     actions). A policy scored by its deterministic action within the margin of MPC, then flown sampled,
     lost 1.5-4.9 % to MPC live on the composite split (docs/results). The rules are unaffected.
 
+    What a roll-out scores is its reward rate by default (``objective="rate"``: the return per step it
+    lasted, times the horizon), not its return: a live plant whose episode ends early (a wing dry) starts
+    a new one, so over the budget a controller earns its rate. On
+    leak[1]@0.00588+leak[3]@0.00228+pump[5]@0.3166, a rehearsed library policy's episode returns were
+    within 0.4 % of MPC's from every reset, but its episodes lasted 246-268 steps against MPC's 221-235:
+    flown live it earned 12 % less per step, and the return gate had chosen it (Twin (no exploration)).
+    ``objective="return"`` gives the gate before 2026-12-20.
+
     One instance serves every gate of one buffer and identification (the gate right after ranking and the
     one after rehearsal): the rules' scores depend on those only, so they are computed once, at the first
     gate, and reused (they are most of the cost: MPC plans every step); :meth:`with_policy_actions` makes
@@ -506,12 +517,13 @@ class TwinGate:
     :param rules: the rule candidates (None: ``closed`` and ``mpc`` planning with the identified fault,
         look-ahead ``mpc_horizon``)
     :param policy_actions: how the PPO candidates fly on the twin (see above)
+    :param objective: ``"rate"`` or ``"return"`` (see above)
     """
 
     def __init__(
         self, buffer: TransitionBuffer, identification: Any, *, horizon: int = GATE_HORIZON,
         margin: float = GATE_MARGIN, rules: Sequence[Candidate] | None = None, mpc_horizon: int = 10,
-        policy_actions: str = "deterministic",
+        policy_actions: str = "deterministic", objective: str = GATE_OBJECTIVE,
     ) -> None:
         if horizon < 1:
             raise ValueError(f"the gate's horizon must be >= 1, got {horizon}")
@@ -521,9 +533,9 @@ class TwinGate:
             rules = rule_candidates(identification, TWIN_RULES, mpc_horizon=mpc_horizon)
         self.buffer, self.identification = buffer, identification
         self.horizon, self.margin = int(horizon), float(margin)
-        self.policy_actions = str(policy_actions)
+        self.policy_actions, self.objective = str(policy_actions), str(objective)
         self.scorer = get_scorer("twin", horizon=self.horizon, starts_from=GATE_STARTS_FROM,
-                                 policy_actions=self.policy_actions)
+                                 policy_actions=self.policy_actions, objective=self.objective)
         self.rules = list(rules)
         self._rules_scored: dict[str, ScoreResult] = {}  # shared with the siblings
 
@@ -535,7 +547,7 @@ class TwinGate:
         sibling = copy.copy(self)
         sibling.policy_actions = str(policy_actions)
         sibling.scorer = get_scorer("twin", horizon=self.horizon, starts_from=GATE_STARTS_FROM,
-                                    policy_actions=sibling.policy_actions)
+                                    policy_actions=sibling.policy_actions, objective=self.objective)
         return sibling
 
     def _score(self, candidates: Sequence[Candidate]) -> ScoreResult:
@@ -569,6 +581,7 @@ class TwinGate:
                                  for c, score in zip(ranking.candidates, ranking.result.scores, strict=True)}
         gate.record["horizon"] = self.horizon
         gate.record["starts_from"] = GATE_STARTS_FROM
+        gate.record["objective"] = self.objective
         gate.record["policy_actions"] = self.policy_actions
         return gate, ranking
 

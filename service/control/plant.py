@@ -1683,7 +1683,7 @@ class PlantController:
                     old = learning.twin_gate
                     rules = [replanned.get(id(c.policy), c) for c in old.rules]
                     gate = TwinGate(window, out.identification, horizon=old.horizon, margin=old.margin,
-                                    rules=rules, policy_actions=old.policy_actions)
+                                    rules=rules, policy_actions=old.policy_actions, objective=old.objective)
         except Exception as exc:  # noqa: BLE001 - the plant flies on whatever a refit does
             logger.exception("plant %s: re-identification of adaptation %d failed", self.plant_id,
                              adaptation.ref.id)

@@ -463,6 +463,13 @@ def _policy_actions_text(cfg: Any) -> str:
     return f"every PPO policy scored by its {mode} actions"
 
 
+def _objective_text(cfg: Any) -> str:
+    """What the gate's roll-outs measured, in words."""
+    if getattr(cfg, "gate_objective", "return") == "rate":
+        return "each roll-out scored by its reward per step times the horizon (its rate)"
+    return "each roll-out scored by its episode return"
+
+
 def _twin_markdown(summary: dict[str, Any], cfg: Any) -> list[str]:
     """Issue 13's section: each twin pipeline against its targets, and what flew."""
     lines = ["", "## The twin pipelines (issue 13)", "",
@@ -474,7 +481,8 @@ def _twin_markdown(summary: dict[str, Any], cfg: Any) -> list[str]:
              f"flown meanwhile by the ranking's best for the interim (twin steps / {cfg.twin_rate:g} per "
              f"live second), then gates over the rehearsed policy, the extant one and the rules "
              f"(twin return over {cfg.gate_horizon} steps, a policy preferred within "
-             f"{cfg.gate_margin:.1%}, {_policy_actions_text(cfg)}); a gated policy is fine-tuned live "
+             f"{cfg.gate_margin:.1%}, {_policy_actions_text(cfg)}, {_objective_text(cfg)}); a gated "
+             "policy is fine-tuned live "
              "(Twin (no exploration): flown "
              "deterministically), a gated rule flies to the end of the budget. When the family does not "
              "explain the buffer, the twin is not trusted: the pick is the seed-return scorer's; flown "

@@ -30,7 +30,7 @@ RUN_KINDS = ("buffer", "finetune", "vanilla", "scratch", "rule", "zero-shot", "a
 ADAPT_METHODS = ("mpc-twin", "twin-norehearsal", "twin", "twin-noexplore")
 #: ExperimentConfig fields only ``adapt`` runs depend on (left out of every other run's cache key).
 ADAPT_FIELDS = frozenset({"rehearsal_steps", "twin_rate", "gate_margin", "gate_horizon",
-                          "gate_policy_actions"})
+                          "gate_policy_actions", "gate_objective"})
 #: How the twin pipelines' gate scores a PPO candidate (``ExperimentConfig.gate_policy_actions``):
 #: ``as-flown`` (sampled actions where the gated policy is fine-tuned live, Twin and Twin (no rehearsal);
 #: deterministic where it flies unlearned, Twin (no exploration)), or one way for every method.
@@ -68,8 +68,11 @@ class ExperimentConfig:
     75.7 for the extant policy, which fine-tuned ends 3.0-3.7 % below MPC on the twin over 40,000
     steps, docs/results), so the gate looks a whole episode ahead. ``gate_policy_actions`` says how the
     gate flies a PPO candidate on the twin (:data:`GATE_POLICY_ACTIONS`; ``as-flown`` by default: as the
-    method will fly it live; ``deterministic`` is the gate before the option existed). It is in every
-    ``adapt`` run's cache key, so runs of the old gate are not reused.
+    method will fly it live; ``deterministic`` is the gate before the option existed).
+    ``gate_objective`` says what a gate roll-out measures (``rate``, the default: its reward per step
+    times the horizon, what a live plant earns when it restarts after an early end; ``return``: the
+    episode return, the gate before 2026-12-20; :class:`~service.control.pipeline.TwinGate`). Both are in
+    every ``adapt`` run's cache key, so runs of an old gate are not reused.
 
     ``sensor_noise`` (m) is the standard deviation of every plant's level sensors in every run (0: noise-
     free). The policies, rules and buffers see the readings (true level + N(0, sigma^2), clipped to the
@@ -90,6 +93,7 @@ class ExperimentConfig:
     gate_horizon: int = MAX_EPISODE_STEPS
     sensor_noise: float = 0.0
     gate_policy_actions: str = "as-flown"
+    gate_objective: str = "rate"
 
     def __post_init__(self) -> None:
         if self.engine not in ENGINES:
@@ -109,6 +113,8 @@ class ExperimentConfig:
         if not 0 <= self.gate_margin < 1 or self.gate_horizon < 1:
             raise ValueError(f"gate_margin must be in [0, 1) and gate_horizon >= 1, got {self.gate_margin}, "
                              f"{self.gate_horizon}")
+        if self.gate_objective not in ("rate", "return"):
+            raise ValueError(f"gate_objective must be one of rate, return, got {self.gate_objective!r}")
         if self.gate_policy_actions not in GATE_POLICY_ACTIONS:
             raise ValueError(f"gate_policy_actions must be one of {', '.join(GATE_POLICY_ACTIONS)}, got "
                              f"{self.gate_policy_actions!r}")

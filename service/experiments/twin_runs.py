@@ -175,7 +175,7 @@ class _Gate:
         from service.control.pipeline import TwinGate
 
         self.gate = TwinGate(buffer, identification, horizon=config.gate_horizon, margin=config.gate_margin,
-                             mpc_horizon=config.mpc_horizon)
+                             mpc_horizon=config.mpc_horizon, objective=config.gate_objective)
 
     def __call__(self, candidates: Sequence[Any], policy_actions: str) -> tuple[Any, dict[str, Any]]:
         """The chosen candidate (a policy of ``candidates`` or a rule) and the gate's record."""

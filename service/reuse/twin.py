@@ -33,6 +33,8 @@ from simulator.reward import compute_reward
 
 #: how a PPO policy's valves are chosen in a roll-out: its deterministic action, or drawn from it
 POLICY_ACTIONS = ("deterministic", "sampled")
+#: what a roll-out's score measures: the episode return, or the reward rate (per step, times the horizon)
+OBJECTIVES = ("return", "rate")
 #: the stream (beside the seed) of the sampled valves' uniforms
 _ACTION_STREAM = 7_919
 
@@ -111,7 +113,7 @@ class Twin:
 
     def returns(
         self, controllers: Sequence[Any], start_levels: np.ndarray, horizon: int = MAX_EPISODE_STEPS,
-        *, policy_actions: str = "deterministic", seed: int = 0,
+        *, policy_actions: str = "deterministic", seed: int = 0, objective: str = "return",
     ) -> np.ndarray:
         """Undiscounted episode returns (C, S, K) of each controller on each plant from each start.
 
@@ -120,10 +122,18 @@ class Twin:
         :param horizon: truncation (steps)
         :param policy_actions: ``"deterministic"`` or ``"sampled"`` (see the module docstring)
         :param seed: seeds the sampled valves' uniforms (unused when deterministic)
+        :param objective: ``"return"``: the episode's return (no reward after it ends early); ``"rate"``:
+            its reward per step over the steps it lasted, times ``horizon``. A live plant starts a new
+            episode when one ends early, so over a long budget what a controller earns is its reward rate:
+            of two controllers with the same episode return, the one whose episodes end sooner earns more
+            (docs/results: MPC's episodes of a composite fault ended 30 steps before a library policy's,
+            at the same return, and it earned 12 % more per live step)
         """
         if policy_actions not in POLICY_ACTIONS:
             known = ", ".join(POLICY_ACTIONS)
             raise ValueError(f"policy_actions must be one of {known}, got {policy_actions!r}")
+        if objective not in OBJECTIVES:
+            raise ValueError(f"objective must be one of {', '.join(OBJECTIVES)}, got {objective!r}")
         starts = np.asarray(start_levels, dtype=np.float64).reshape(-1, N_TANKS)
         c, s, k = len(controllers), self.samples, starts.shape[0]
         if c == 0:
@@ -134,6 +144,7 @@ class Twin:
         x = np.tile(starts, (c * s, 1))
         alive = np.ones(c * per, dtype=bool)
         total = np.zeros(c * per)
+        lasted = np.zeros(c * per)
         valves = np.zeros((c * per, N_TANKS), dtype=np.int8)
         rng = np.random.default_rng([int(seed), _ACTION_STREAM]) if policy_actions == "sampled" else None
         uniforms = None
@@ -146,8 +157,11 @@ class Twin:
             out = step_batch(x, valves, params)
             reward, _ = compute_reward(out.levels, valves, out.supplied, params)
             total += np.where(alive, reward, 0.0)
+            lasted += alive
             x = np.where(alive[:, None], out.levels, x)
             alive &= ~wings_empty(x)
             if not alive.any():
                 break
+        if objective == "rate":
+            total = total / np.maximum(lasted, 1.0) * horizon
         return total.reshape(c, s, k)

@@ -54,7 +54,7 @@ from service.reuse.buffer import TransitionBuffer
 from service.reuse.identification import Identification, IdentificationSettings, identify
 from service.reuse.rules import ModelPredictive, make_rule
 from service.reuse.scorers import Candidate, Scorer, ScoreResult, register_scorer
-from service.reuse.twin import POLICY_ACTIONS, Twin, start_levels
+from service.reuse.twin import OBJECTIVES, POLICY_ACTIONS, Twin, start_levels
 
 logger = logging.getLogger(__name__)
 
@@ -86,6 +86,8 @@ class TwinScoreSettings:
     :param mpc_horizon: look-ahead of the MPC rule that :func:`rule_candidates` builds
     :param policy_actions: ``"deterministic"`` (a PPO policy's deterministic action) or ``"sampled"``
         (valves drawn from its Bernoulli distribution, the draws seeded ``seed``); rules are unaffected
+    :param objective: ``"return"`` (each roll-out's return) or ``"rate"`` (its reward per step times the
+        horizon: what a live plant that restarts after an early end earns; :meth:`Twin.returns`)
     """
 
     horizon: int = 50
@@ -97,11 +99,14 @@ class TwinScoreSettings:
     mpc_horizon: int = 10
     starts_from: str = "buffer"
     policy_actions: str = "deterministic"
+    objective: str = "return"
 
     def __post_init__(self) -> None:
         if self.policy_actions not in POLICY_ACTIONS:
             known = ", ".join(POLICY_ACTIONS)
             raise ValueError(f"policy_actions must be one of {known}, got {self.policy_actions!r}")
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"objective must be one of {', '.join(OBJECTIVES)}, got {self.objective!r}")
         if self.starts_from not in START_SOURCES:
             known = ", ".join(START_SOURCES)
             raise ValueError(f"starts_from must be one of {known}, got {self.starts_from!r}")
@@ -228,7 +233,8 @@ class TwinScorer(Scorer):
         else:
             starts = recent_states(buffer, settings.starts, settings.recent)
         returns = twin.returns([c.policy for c in candidates], starts, settings.horizon,
-                               policy_actions=settings.policy_actions, seed=settings.seed)  # (C, S, K)
+                               policy_actions=settings.policy_actions, seed=settings.seed,
+                               objective=settings.objective)  # (C, S, K)
         mean, spread = _confidence(returns.mean(axis=2))
         low, high = mean - settings.k * spread, mean + settings.k * spread
         finished = time.perf_counter()
