@@ -40,6 +40,18 @@ def test_the_mode_is_in_the_config_and_every_adapt_runs_key_only() -> None:
         ExperimentConfig(gate_policy_actions="sometimes")
 
 
+def test_the_gates_objective_is_in_the_config_and_every_adapt_runs_key_only() -> None:
+    assert CONFIG.gate_objective == "rate" and "gate_objective" in ADAPT_FIELDS
+    old = ExperimentConfig(budget=600, buffer_steps=200, zero_shot_episodes=1, rehearsal_steps=0,
+                           gate_objective="return")
+    run = Run("adapt", "twin", "leaks-1", 0, ("leaks-2",))
+    assert run_hash(run, CONFIG, KEY_POLICIES) != run_hash(run, old, KEY_POLICIES)
+    finetune = Run("finetune", "leaks-2", "leaks-1", 1)
+    assert run_hash(finetune, CONFIG, KEY_POLICIES) == run_hash(finetune, old, KEY_POLICIES)
+    with pytest.raises(ValueError, match="gate_objective"):
+        ExperimentConfig(gate_objective="profit")
+
+
 def test_each_method_gates_as_it_flies() -> None:
     as_flown = {m: twin_runs.gate_policy_actions(m, CONFIG) for m in ("twin", "twin-norehearsal",
                                                                           "twin-noexplore")}

@@ -77,3 +77,40 @@ def test_a_twin_needs_a_plant() -> None:
     with pytest.raises(ValueError, match="at least one plant"):
         Twin([])
     assert Twin.from_fault(0).returns([], start_levels([0])).shape == (0, 1, 1)
+
+
+class _AllOpen:
+    name = "open"
+
+    def act(self, levels: np.ndarray) -> np.ndarray:
+        return np.ones(np.asarray(levels).reshape(-1, 6).shape, dtype=np.int8)
+
+
+def test_the_rate_objective_is_the_return_per_step_lasted_times_the_horizon() -> None:
+    # on this composite fault both rules' episodes end early (a wing dry) before 300 steps: a live plant
+    # would start a new episode then, so what a controller earns over a budget is its rate
+    twin = Twin.from_fault("leak[1]@0.00588+leak[3]@0.00228+pump[5]@0.3166")
+    starts = start_levels(range(2))
+    controllers = [ClosedValves(), _AllOpen()]
+    returns = twin.returns(controllers, starts, 300)
+    rates = twin.returns(controllers, starts, 300, objective="rate")
+    assert np.all(rates > returns)  # the episodes ended early: the rate counts only the steps they lasted
+    # the steps each lasted, from the environment: rate = return / lasted * horizon
+    from simulator.env import FuelTanksEnv
+
+    for c, controller in enumerate(controllers):
+        for k, levels in enumerate(starts):
+            env = FuelTanksEnv(fault="leak[1]@0.00588+leak[3]@0.00228+pump[5]@0.3166")
+            obs, _ = env.reset(options={"levels": levels})
+            total, lasted, done = 0.0, 0, False
+            while not done:
+                obs, reward, terminated, truncated, _ = env.step(controller.act(obs.reshape(1, -1))[0])
+                total, lasted, done = total + reward, lasted + 1, terminated or truncated
+            assert lasted < 300
+            assert returns[c, 0, k] == pytest.approx(total, rel=1e-9)
+            assert rates[c, 0, k] == pytest.approx(total / lasted * 300, rel=1e-9)
+    # episodes that last the whole horizon: the rate is the return
+    short = twin.returns(controllers, starts, 20), twin.returns(controllers, starts, 20, objective="rate")
+    np.testing.assert_allclose(short[0], short[1])
+    with pytest.raises(ValueError, match="objective"):
+        twin.returns(controllers, starts, 20, objective="profit")

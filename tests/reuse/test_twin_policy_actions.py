@@ -166,10 +166,12 @@ def test_the_gate_scores_as_told_records_it_and_shares_the_rules_scores(leak_buf
     gate = TwinGate(leak_buffer, identification, horizon=HORIZON, rules=rules)
     decided, _ = gate.run(policies)
     assert gate.policy_actions == decided.record["policy_actions"] == "deterministic"
+    assert decided.record["objective"] == "rate"  # the gate scores reward rates by default
     sampled = gate.with_policy_actions("sampled")
     assert gate.with_policy_actions("deterministic") is gate
     flown, _ = sampled.run(policies)
     assert flown.record["policy_actions"] == "sampled" and gate.policy_actions == "deterministic"
+    assert flown.record["objective"] == "rate"  # a sibling keeps the objective
     assert calls == [("deterministic", ["closed"]), ("deterministic", ["uncertain", "saturated"]),
                      ("sampled", ["uncertain", "saturated"])]  # the rules scored once for both
     scores, sampled_scores = decided.record["scores"], flown.record["scores"]
