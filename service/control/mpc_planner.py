@@ -92,8 +92,9 @@ class MPCPlanner:
 
     @property
     def ready(self) -> bool:
-        """Whether the process has started (imported numpy and the plant) and answers requests."""
-        return self._ready.is_set() and self.alive
+        """Whether the process has started (imported numpy and the plant) and answers requests (from the
+        receiver's flags alone, no system call: it is asked at every MPC step)."""
+        return self._ready.is_set() and not self._dead and not self._stopping
 
     def wait_ready(self, timeout: float) -> bool:
         """Wait up to ``timeout`` s for the process to start; whether it did."""
