@@ -43,6 +43,8 @@ from typing import Any
 
 import numpy as np
 
+from simulator.plant import BatchParams, step_batch
+
 logger = logging.getLogger(__name__)
 
 #: Default most distance (m, every level) between a measurement and the predicted levels a plan was made
@@ -197,8 +199,6 @@ class PlannedMPC:
 
     def __init__(self, mpc: Any, planner: MPCPlanner | None, tolerance: float = PLAN_TOLERANCE,
                  wait_s: float = PLAN_WAIT_S) -> None:
-        from simulator.plant import BatchParams
-
         if tolerance < 0 or wait_s < 0:
             raise ValueError(f"tolerance and wait_s must be >= 0, got {tolerance}, {wait_s}")
         self.mpc = mpc
@@ -215,8 +215,6 @@ class PlannedMPC:
 
     def act(self, levels: np.ndarray, final: bool = False) -> np.ndarray:
         """Valves (6,) int8 for one plant's levels (6,); ``final``: the episode ends here (no plan ahead)."""
-        from simulator.plant import step_batch
-
         x = np.asarray(levels, dtype=np.float64).reshape(1, -1)
         valves = self._planned(x)
         if valves is None:
@@ -263,9 +261,8 @@ def _serve(conn: Connection) -> None:
     mpcs: dict[int, Any] = {}
 
     def build(config: dict[str, Any]) -> Any:
-        mpc = ModelPredictive(horizon=config["horizon"], hold=config["hold"], gamma=config["gamma"])
-        mpc.params = config["params"]
-        return mpc
+        return ModelPredictive.from_params(config["params"], horizon=config["horizon"], hold=config["hold"],
+                                           gamma=config["gamma"])
 
     try:
         conn.send(("ready",))

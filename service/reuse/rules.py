@@ -87,6 +87,15 @@ class ModelPredictive:
         self.gamma = gamma
         self._batches: dict[int, Any] = {}
 
+    @classmethod
+    def from_params(
+        cls, params: Any, horizon: int = 10, hold: int = 1, gamma: float = GAMMA
+    ) -> ModelPredictive:
+        """An MPC planning with ``params`` (a :class:`~simulator.plant.PlantParams`) rather than a fault."""
+        mpc = cls(horizon=horizon, hold=hold, gamma=gamma)
+        mpc.params = params
+        return mpc
+
     def _batch(self, n: int) -> Any:
         from simulator.plant import BatchParams
 
