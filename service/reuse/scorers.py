@@ -208,6 +208,18 @@ class PolicyStack:
         return torch.stack(out)
 
     @torch.no_grad()
+    def probabilities_each(self, levels: np.ndarray) -> torch.Tensor:
+        """Probability each policy opens each valve in its own states: ``levels`` (C, T, 6), one block of
+        states per policy (a roll-out of C policies side by side), -> (C, T, 6) float32, as SB3's
+        ``get_distribution(obs).distribution.probs`` gives them one policy at a time."""
+        obs = torch.as_tensor(np.asarray(levels, dtype=np.float32).reshape(len(self.policies), -1, 6))
+        if self.batched:
+            logits = torch.cat([self._action(self._actor(obs[rows], rows), rows) for rows in self._chunks()])
+            return torch.sigmoid(logits)
+        return torch.stack([policy.get_distribution(o).distribution.probs for policy, o in
+                            zip(self.policies, obs, strict=True)])
+
+    @torch.no_grad()
     def open_probabilities(self, levels: np.ndarray) -> np.ndarray:
         """Probability each policy opens each valve in each state, (C, T, 6)."""
         return torch.sigmoid(self.logits(levels)).double().numpy()

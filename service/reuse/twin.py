@@ -2,8 +2,10 @@
 
 A :class:`Twin` holds S plants (posterior samples of an identification, or one perfect plant of a known
 fault) and rolls out C controllers from K start states on every plant at once: all C x S x K episodes
-advance in one :func:`~simulator.plant.step_batch` call per time step, and each PPO actor is evaluated
-once per step on its S x K rows (torch, no grad). Episodes follow the environment's rules
+advance in one :func:`~simulator.plant.step_batch` call per time step, and the PPO actors are
+evaluated together once per step, each on its own S x K rows (torch, no grad; the stacked weights of
+:class:`~service.reuse.scorers.PolicyStack`, one batched product per layer instead of an SB3 forward pass
+per policy, which was most of a ranking's cost). Episodes follow the environment's rules
 (simulator/episode.py): the reward of simulator/reward.py with each plant's own parameters, termination
 after a step that leaves a wing's summed level below 0.01 m, truncation at ``horizon`` steps.
 
@@ -82,6 +84,26 @@ def _act(controller: Any, levels: np.ndarray, uniforms: np.ndarray | None = None
     return (probs > 0.5).cpu().numpy().astype(np.int8).reshape(-1, N_TANKS)
 
 
+def _policy_stack(controllers: Sequence[Any]) -> tuple[list[int], Any]:
+    """The indices of the SB3 PPO policies among ``controllers`` and a
+    :class:`~service.reuse.scorers.PolicyStack` of them that evaluates them all in one batched pass
+    (([], None) when fewer than two, or when their networks do not share a layout: then each is
+    evaluated on its own, with the same numbers)."""
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    from service.reuse.scorers import PolicyStack
+
+    indices = [i for i, controller in enumerate(controllers)
+               if isinstance(_actor(controller), ActorCriticPolicy)]
+    if len(indices) < 2:
+        return [], None
+    try:
+        stack = PolicyStack([_actor(controllers[i]) for i in indices])
+    except (TypeError, ValueError):  # not a valve policy: the one-at-a-time path says why
+        return [], None
+    return (indices, stack) if stack.batched else ([], None)
+
+
 class Twin:
     """S plants that roll out controllers together.
 
@@ -148,12 +170,21 @@ class Twin:
         valves = np.zeros((c * per, N_TANKS), dtype=np.int8)
         rng = np.random.default_rng([int(seed), _ACTION_STREAM]) if policy_actions == "sampled" else None
         uniforms = None
+        stacked, stack = _policy_stack(controllers)
+        others = [i for i in range(c) if i not in set(stacked)]
+        by_policy = valves.reshape(c, per, N_TANKS)  # a view: writes land in valves
         for _ in range(horizon):
             if rng is not None:  # one draw per start and valve, shared by every plant and candidate
                 uniforms = np.tile(rng.random((k, N_TANKS)), (s, 1))
-            for i, controller in enumerate(controllers):
+            if stack is not None:  # every PPO policy in one batched forward pass
+                probs = stack.probabilities_each(x.reshape(c, per, N_TANKS)[stacked]).numpy()
+                if uniforms is None:
+                    by_policy[stacked] = probs > 0.5
+                else:
+                    by_policy[stacked] = uniforms[None] < probs.astype(np.float64)
+            for i in others:
                 rows = slice(i * per, (i + 1) * per)
-                valves[rows] = _act(controller, x[rows], uniforms)
+                valves[rows] = _act(controllers[i], x[rows], uniforms)
             out = step_batch(x, valves, params)
             reward, _ = compute_reward(out.levels, valves, out.supplied, params)
             total += np.where(alive, reward, 0.0)

@@ -183,3 +183,30 @@ def test_the_gate_scores_as_told_records_it_and_shares_the_rules_scores(leak_buf
     assert again.record["scores"] == sampled_scores  # reproducible, and a sibling scores as a new gate
     with pytest.raises(ValueError, match="policy_actions"):
         TwinGate(leak_buffer, identification, horizon=HORIZON, rules=rules, policy_actions="both")
+
+
+def test_policies_flown_together_fly_as_each_alone(twin, starts) -> None:
+    """The twin evaluates its PPO policies in one batched pass (a PolicyStack): each policy's roll-outs
+    are the ones it has flown alone (one SB3 forward pass per step), deterministic and sampled; policies
+    of another network layout are flown one at a time beside them, with the same numbers."""
+    from stable_baselines3 import PPO
+    from torch import nn
+
+    from service.reuse.twin import _policy_stack
+    from tests.reuse import TinyValveEnv
+
+    models = [make_model(seed=s) for s in (1, 2, 3)]
+    indices, stack = _policy_stack([ClosedValves(), *models])
+    assert indices == [1, 2, 3] and stack is not None
+    narrow = PPO("MlpPolicy", TinyValveEnv(), n_steps=20, batch_size=20, seed=4, device="cpu",
+                 policy_kwargs={"net_arch": [16], "activation_fn": nn.Tanh})
+    assert _policy_stack([models[0], narrow]) == ([], None)  # layouts differ: one at a time
+    for mode in ("deterministic", "sampled"):
+        together = twin.returns([ClosedValves(), *models], starts, HORIZON, policy_actions=mode, seed=2)
+        mixed = twin.returns([narrow, *models], starts, HORIZON, policy_actions=mode, seed=2)
+        for i, model in enumerate(models, start=1):
+            alone = twin.returns([model], starts, HORIZON, policy_actions=mode, seed=2)
+            np.testing.assert_allclose(together[i], alone[0], rtol=1e-9, atol=1e-9)
+            np.testing.assert_allclose(mixed[i], alone[0], rtol=1e-9, atol=1e-9)
+        alone = twin.returns([narrow], starts, HORIZON, policy_actions=mode, seed=2)
+        np.testing.assert_allclose(mixed[0], alone[0], rtol=1e-9, atol=1e-9)
