@@ -50,7 +50,7 @@ import logging
 import time
 from collections import deque
 from collections.abc import MutableSequence, Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -538,6 +538,35 @@ class TwinGate:
                                  policy_actions=self.policy_actions, objective=self.objective)
         self.rules = list(rules)
         self._rules_scored: dict[str, ScoreResult] = {}  # shared with the siblings
+        #: (policy_actions, id(candidate)) -> (score, interval) adopted from a ranking (shared too)
+        self._policies_scored: dict[tuple[str, int], tuple[float, tuple[float, float] | None]] = {}
+
+    def adopt(self, ranking: Ranking) -> bool:
+        """Take the scores of a ranking that scored as this gate does (the same twin settings, the same
+        rules): the rules' scores, and each policy's under the ranking's ``policy_actions``, so the gate
+        (and its siblings) roll out only what the ranking did not (a rehearsed policy, a policy scored
+        the other way). The scores are the ones the gate would compute: a candidate's roll-outs do not
+        depend on the others beside it. Returns whether the ranking was adopted."""
+        result = ranking.result
+        if result is None or "settings" not in result.diagnostics:
+            return False
+        theirs, mine = dict(result.diagnostics["settings"]), asdict(self.scorer.settings)
+        actions = theirs.pop("policy_actions")
+        mine.pop("policy_actions")
+        rules = [c for c in ranking.candidates if c.kind == "rule"]
+        if theirs != mine or [id(c) for c in rules] != [id(c) for c in self.rules]:
+            return False
+        intervals = result.intervals or [None] * len(ranking.candidates)
+        rule_scores, rule_intervals = [], []
+        for c, score, interval in zip(ranking.candidates, result.scores, intervals, strict=True):
+            if c.kind == "rule":
+                rule_scores.append(float(score))
+                rule_intervals.append(interval)
+            else:
+                self._policies_scored[(actions, id(c))] = (float(score), interval)
+        if self.rules and "rules" not in self._rules_scored:
+            self._rules_scored["rules"] = ScoreResult(scores=rule_scores, intervals=rule_intervals)
+        return True
 
     def with_policy_actions(self, policy_actions: str) -> TwinGate:
         """This gate (same buffer, identification, horizon, margin and rules, the rules' scores shared)
@@ -562,10 +591,18 @@ class TwinGate:
         if "rules" not in self._rules_scored:
             self._rules_scored["rules"] = self._score(self.rules) if self.rules else ScoreResult(scores=[])
         rule_scores = self._rules_scored["rules"]
-        scored = self._score(policies) if policies else ScoreResult(scores=[])
+        known = {id(c): self._policies_scored[(self.policy_actions, id(c))] for c in policies
+                 if (self.policy_actions, id(c)) in self._policies_scored}
+        fresh = [c for c in policies if id(c) not in known]
+        scored = self._score(fresh) if fresh else ScoreResult(scores=[])
+        fresh_intervals = scored.intervals or [None] * len(fresh)
+        for c, score, interval in zip(fresh, scored.scores, fresh_intervals, strict=True):
+            known[id(c)] = (float(score), interval)
         pool = [*policies, *self.rules]
-        result = ScoreResult(scores=[*scored.scores, *rule_scores.scores],
-                             intervals=[*(scored.intervals or []), *(rule_scores.intervals or [])])
+        rule_intervals = rule_scores.intervals or [None] * len(self.rules)
+        intervals = [*(known[id(c)][1] for c in policies), *rule_intervals]
+        result = ScoreResult(scores=[*(known[id(c)][0] for c in policies), *rule_scores.scores],
+                             intervals=intervals)
         best = max(range(len(policies)), key=lambda i: result.scores[i]) if policies else 0
         return Ranking(pool, result, pool[best], "twin")
 

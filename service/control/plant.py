@@ -932,6 +932,7 @@ class PlantController:
                                  margin=settings.gate_margin,
                                  rules=[c for c in ranking.candidates if c.kind == "rule"],
                                  policy_actions="sampled" if settings.live_exploration else "deterministic")
+            twin_gate.adopt(ranking)  # scored as the gate scores (the default settings): not rolled out again
             gate, scored = self._gate(twin_gate, ranking.candidates, self._ranked_scores(ranking))
             best = gate.choice
         with self._lock:

@@ -30,7 +30,7 @@ RUN_KINDS = ("buffer", "finetune", "vanilla", "scratch", "rule", "zero-shot", "a
 ADAPT_METHODS = ("mpc-twin", "twin-norehearsal", "twin", "twin-noexplore")
 #: ExperimentConfig fields only ``adapt`` runs depend on (left out of every other run's cache key).
 ADAPT_FIELDS = frozenset({"rehearsal_steps", "twin_rate", "gate_margin", "gate_horizon",
-                          "gate_policy_actions", "gate_objective"})
+                          "gate_policy_actions", "gate_objective", "rank"})
 #: How the twin pipelines' gate scores a PPO candidate (``ExperimentConfig.gate_policy_actions``):
 #: ``as-flown`` (sampled actions where the gated policy is fine-tuned live, Twin and Twin (no rehearsal);
 #: deterministic where it flies unlearned, Twin (no exploration)), or one way for every method.
@@ -135,11 +135,17 @@ class ExperimentConfig:
         ``total_steps`` is left out of the PPO part: it is the library's training budget, which no
         run here uses (a run's budget is :attr:`budget`), so changing it must not void the cache. The
         fields of :data:`ZERO_DEFAULT_FIELDS` are left out at 0, so the noise-free runs keep the keys
-        they had before sensor noise was an option.
+        they had before sensor noise was an option. ``rank`` is the ``twin`` scorer's settings
+        (:class:`~service.reuse.twin_scorer.TwinScoreSettings`), which only ``adapt`` runs use: a run
+        ranked the old way is not reused.
         """
+        from service.reuse.twin_scorer import TwinScoreSettings
+
         ppo = {k: v for k, v in PPO_CONFIG.items() if k not in NOT_IN_FINGERPRINT}
         fields = {k: v for k, v in asdict(self).items() if not (k in ZERO_DEFAULT_FIELDS and v == 0)}
-        return {"schema": CACHE_SCHEMA, **fields, "ppo": _jsonable(ppo)}
+        # the twin scorer's settings, which the adapt runs' rank stage uses (and so the rehearsal's start)
+        rank = asdict(TwinScoreSettings())
+        return {"schema": CACHE_SCHEMA, **fields, "rank": rank, "ppo": _jsonable(ppo)}
 
 
 @dataclass(frozen=True)

@@ -171,11 +171,15 @@ class _Gate:
     re-scored by the twin scorer over ``config.gate_horizon`` steps, the rules once per buffer), as the
     experiments call it, PPO candidates scored with each method's :func:`gate_policy_actions`."""
 
-    def __init__(self, buffer: Any, identification: Any, config: ExperimentConfig) -> None:
+    def __init__(self, buffer: Any, identification: Any, config: ExperimentConfig,
+                 ranking: Any = None) -> None:
         from service.control.pipeline import TwinGate
 
+        rules = None if ranking is None else [c for c in ranking.candidates if c.kind == "rule"]
         self.gate = TwinGate(buffer, identification, horizon=config.gate_horizon, margin=config.gate_margin,
-                             mpc_horizon=config.mpc_horizon, objective=config.gate_objective)
+                             mpc_horizon=config.mpc_horizon, objective=config.gate_objective, rules=rules)
+        if ranking is not None:  # its scores, where it scored as the gate does (the controller does the same)
+            self.gate.adopt(ranking)
 
     def __call__(self, candidates: Sequence[Any], policy_actions: str) -> tuple[Any, dict[str, Any]]:
         """The chosen candidate (a policy of ``candidates`` or a rule) and the gate's record."""
@@ -217,7 +221,7 @@ def _decide(methods: Sequence[str], buffer: Any, identification: Any, run: Run, 
     ranking = RankStage("twin", rules=TWIN_RULES, mpc_horizon=config.mpc_horizon).run(inputs, candidates)
     rank_s = time.perf_counter() - ranked_at
     base = {"identification": ident, "ranking": ranking.records, "rank_s": rank_s}
-    gates = _Gate(buffer, identification, config)
+    gates = _Gate(buffer, identification, config, ranking)
     if "twin-norehearsal" in wanted:
         choice, gate = gates(candidates, gate_policy_actions("twin-norehearsal", config))
         final = _controller(choice, identification)

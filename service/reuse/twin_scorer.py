@@ -8,17 +8,18 @@ model of the faulty plant:
    here from the buffer and an optional diagnosis by :func:`~service.reuse.identification.identify`)
    gives ``samples`` posterior plants (:meth:`Twin.from_identification`; ``samples=0`` is the point
    estimate alone). A ready :class:`~service.reuse.twin.Twin` may be passed instead.
-2. **Start states.** ``starts`` level rows of the buffer, evenly spread over its last ``recent`` rows
-   (the most recent row included): the states the plant is in now, not a reset distribution. With
-   ``starts_from="reset"`` they are instead the reset levels of ``starts`` seeded episodes
-   (:func:`~service.reuse.twin.start_levels`): what the live plant flies from its next reset on, which
-   is what the gate judges (a 300-step roll-out from a late-episode buffer state mostly measures how
-   the fuel left runs out, and ranked closed valves or a policy above MPC where live they lost 3-5 %).
+2. **Start states.** The reset levels of ``starts`` seeded episodes
+   (:func:`~service.reuse.twin.start_levels`; ``starts_from="reset"``, the default): what the live plant
+   flies from its next reset on, which is what a pick is judged on (a 300-step roll-out from a
+   late-episode buffer state mostly measures how the fuel left runs out, and ranked closed valves or a
+   policy above MPC where live they lost 3-5 %). With ``starts_from="buffer"`` they are instead
+   ``starts`` level rows of the buffer, evenly spread over its last ``recent`` rows (the most recent row
+   included): the states the plant is in now.
 3. **Roll-outs.** Every candidate, PPO policy or rule, flies ``horizon`` steps from every start on every
    posterior plant, all in one :meth:`Twin.returns` call (C x S x K episodes per batched plant step). A
-   PPO policy flies its deterministic action, or, with ``policy_actions="sampled"``, valves drawn from its
-   Bernoulli distribution (seeded ``seed``, common to all candidates and plants): how it flies while it
-   is fine-tuned live, which is what the gate must judge when live exploration is on.
+   PPO policy flies valves drawn from its Bernoulli distribution (``policy_actions="sampled"``, the
+   default; seeded ``seed``, common to all candidates and plants): how it flies while it is fine-tuned
+   live; or, with ``policy_actions="deterministic"``, its deterministic action (how it flies unlearned).
 4. **Score.** For each candidate, the per-plant return ``R_s`` (mean over the starts) gives the posterior
    mean ``m`` and spread ``sd`` (standard deviation over the S plants). The score is the lower
    confidence bound ``m - k * sd`` and the interval ``(m - k * sd, m + k * sd)``: pessimism about what
@@ -26,10 +27,11 @@ model of the faulty plant:
    it. The starts are shared by all candidates (a paired comparison), so their spread is not counted
    as uncertainty; with one plant (a perfect twin, or ``samples=0``) the interval is a point.
 
-Scores are returns over ``horizon`` steps (sums of simulator/reward.py rewards), not 300-step episode
-returns: only their order matters. ``diagnostics`` records the identification used (``explained`` among
-it: when False the twin is not to be trusted, and the pipeline should fall back to a model-free scorer;
-this scorer still ranks and says so), the settings and each candidate's mean, spread and interval.
+Scores are returns (or, ``objective="rate"``, the default, reward rates times the horizon) over
+``horizon`` steps (sums of simulator/reward.py rewards): only their order matters. ``diagnostics``
+records the identification used (``explained`` among it: when False the twin is not to be trusted, and
+the pipeline should fall back to a model-free scorer; this scorer still ranks and says so), the settings
+and each candidate's mean, spread and interval.
 
 The controller's flow (identification first, so the MPC rule can be built on the identified fault)::
 
@@ -68,11 +70,16 @@ START_SOURCES = ("buffer", "reset")
 class TwinScoreSettings:
     """Knobs of the ``twin`` scorer.
 
-    The defaults rank 31 candidates (29 policies, closed valves, MPC) in 0.6-1.2 s on one core of the
-    loaded 2-core machine, MPC's roll-outs being most of it (docs/performance.md, "Ranking on the
-    twin"): 8 samples rank as 16 do at noise 0 and 2 mm, for half the cost; a 100-step horizon ranks
-    the library better (the short horizon favours doing little: the pay-off of a transfer comes later
-    than its activity cost) at about twice the cost.
+    The defaults score what a pick is judged on: whole episodes (300 steps) from 4 seeded reset levels,
+    on 8 posterior plants, a PPO policy flying its sampled valves (as it flies while fine-tuned live),
+    each roll-out scored by its reward rate; the gate's own settings
+    (:class:`~service.control.pipeline.TwinGate`), so the gate reuses the ranking's scores. On the
+    catalogue protocol's F-matrix (80 buffers, 160 units, docs/performance.md, "Twin-rank's selection")
+    they cut the pick's normalised regret on the fine-tuned AuC from 0.36 (the defaults before
+    2026-12-20: 50 steps from the buffer's recent states, deterministic, return) to 0.083: over 50 steps
+    doing little wins, the activity cost of a transfer being paid before its pay-off, and a policy that is
+    fine-tuned live flies sampled. Their cost is MPC's roll-outs: the 29 policies of a ranking take
+    0.1-0.2 s, the MPC candidate 1-3 s (docs/performance.md, "Ranking on the twin").
 
     :param horizon: steps each candidate flies on the twin from each start
     :param samples: posterior plants of the twin (0: the point estimate only)
@@ -90,16 +97,16 @@ class TwinScoreSettings:
         horizon: what a live plant that restarts after an early end earns; :meth:`Twin.returns`)
     """
 
-    horizon: int = 50
+    horizon: int = 300
     samples: int = 8
     starts: int = 4
     recent: int = 100
     k: float = 1.0
     seed: int = 0
     mpc_horizon: int = 10
-    starts_from: str = "buffer"
-    policy_actions: str = "deterministic"
-    objective: str = "return"
+    starts_from: str = "reset"
+    policy_actions: str = "sampled"
+    objective: str = "rate"
 
     def __post_init__(self) -> None:
         if self.policy_actions not in POLICY_ACTIONS:
@@ -168,7 +175,7 @@ class TwinScorer(Scorer):
     """
 
     name = "twin"
-    description = "lower confidence bound of the return predicted on the identified twin, from recent states"
+    description = "lower confidence bound of the reward rate predicted on the identified twin from resets"
 
     def __init__(
         self,

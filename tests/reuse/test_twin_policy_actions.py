@@ -138,7 +138,8 @@ def identification(leak_buffer) -> Any:
 def test_the_scorer_scores_ppo_candidates_as_told(leak_buffer, identification) -> None:
     candidates = [Candidate(None, uncertain(), "uncertain"), Candidate(None, saturated(), "saturated"),
                   Candidate(None, ClosedValves(), "closed", kind="rule")]
-    settings = TwinScoreSettings(horizon=HORIZON, samples=3, starts=2, starts_from="reset")
+    settings = TwinScoreSettings(horizon=HORIZON, samples=3, starts=2, starts_from="reset",
+                                 policy_actions="deterministic")
     deterministic = TwinScorer(settings).score(candidates, leak_buffer, identification=identification)
     sampled = TwinScorer(settings, policy_actions="sampled")
     first = sampled.score(candidates, leak_buffer, identification=identification)
@@ -210,3 +211,40 @@ def test_policies_flown_together_fly_as_each_alone(twin, starts) -> None:
             np.testing.assert_allclose(mixed[i], alone[0], rtol=1e-9, atol=1e-9)
         alone = twin.returns([narrow], starts, HORIZON, policy_actions=mode, seed=2)
         np.testing.assert_allclose(mixed[0], alone[0], rtol=1e-9, atol=1e-9)
+
+
+def test_the_gate_adopts_a_ranking_scored_as_it_scores(leak_buffer, identification, monkeypatch) -> None:
+    """A ranking made with the gate's settings (the scorer's defaults but the horizon, here) hands the gate
+    its rules' and policies' scores: the gate rolls out only what the ranking did not score (a new policy,
+    or the policies scored the other way), with the numbers a fresh gate computes. A ranking made
+    otherwise is not adopted."""
+    from service.control.pipeline import Ranking
+
+    rules = [Candidate(None, ClosedValves(), "closed", kind="rule")]
+    policies = [Candidate(None, uncertain(), "uncertain"), Candidate(None, saturated(), "saturated")]
+    scorer = TwinScorer(horizon=HORIZON)
+    result = scorer.score([*policies, *rules], leak_buffer, identification=identification)
+    ranking = Ranking([*policies, *rules], result, policies[0], "twin")
+    calls: list[list[str]] = []
+    real = TwinGate._score
+
+    def counted(self: TwinGate, candidates: Any) -> Any:
+        calls.append([c.name for c in candidates])
+        return real(self, candidates)
+
+    monkeypatch.setattr(TwinGate, "_score", counted)
+    gate = TwinGate(leak_buffer, identification, horizon=HORIZON, rules=rules, policy_actions="sampled")
+    assert gate.adopt(ranking)
+    newcomer = Candidate(None, biased_policy(np.full(6, 1.0), seed=2), "newcomer")
+    decided, _ = gate.run([*policies, newcomer])
+    assert calls == [["newcomer"]]  # the ranked policies and the rules were not rolled out again
+    deterministic, _ = gate.with_policy_actions("deterministic").run(policies)
+    assert calls[-1] == ["uncertain", "saturated"]  # scored the other way: rolled out
+    fresh = TwinGate(leak_buffer, identification, horizon=HORIZON, rules=rules, policy_actions="sampled")
+    expected, _ = fresh.run([*policies, newcomer])
+    assert decided.record["scores"] == pytest.approx(expected.record["scores"], abs=1e-12)
+    other = TwinGate(leak_buffer, identification, horizon=HORIZON + 1, rules=rules)
+    assert not other.adopt(ranking)  # another horizon: its own roll-outs
+    elsewhere = TwinGate(leak_buffer, identification, horizon=HORIZON,
+                         rules=[Candidate(None, ClosedValves(), "closed", kind="rule")])
+    assert not elsewhere.adopt(ranking)  # other rule candidates: nothing to match them by

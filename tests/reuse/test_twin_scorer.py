@@ -19,7 +19,10 @@ from tests.reuse import constant_policy
 from tests.reuse.test_identification import random_valve_buffer
 
 LEAK = CATALOGUE[9]  # leaks-1: a leak in tank 0
-FAST = TwinScoreSettings(horizon=30, samples=4, starts=3)
+#: short roll-outs from the buffer's recent states, policies deterministic, returns (the scorer's defaults
+#: before 2026-12-20, which these tests exercise; the defaults are the gate's, tested below)
+FAST = TwinScoreSettings(horizon=30, samples=4, starts=3, starts_from="buffer",
+                         policy_actions="deterministic", objective="return")
 
 
 def _rule(rule, name: str) -> Candidate:
@@ -39,6 +42,13 @@ def test_the_twin_scorer_is_registered_and_takes_settings() -> None:
     assert scorer.settings.starts == TwinScoreSettings().starts  # the other fields keep their defaults
     with pytest.raises(ValueError, match="horizon"):
         TwinScoreSettings(horizon=0)
+    # the defaults score as the gate does when the pick is fine-tuned live: whole episodes from resets,
+    # sampled valves, reward rates (so the controller's gate adopts the ranking's scores)
+    from service.control.pipeline import TwinGate
+
+    gate = TwinGate(None, None, rules=[], policy_actions="sampled")  # type: ignore[arg-type]
+    assert gate.scorer.settings == TwinScoreSettings()
+    assert (TwinScoreSettings().horizon, TwinScoreSettings().starts_from) == (300, "reset")
     with pytest.raises(ValueError, match="k must"):
         TwinScoreSettings(k=-1.0)
 
