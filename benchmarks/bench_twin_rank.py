@@ -57,8 +57,11 @@ def _parse_setting(text: str) -> TwinScoreSettings:
     if len(parts) not in (3, 4):
         raise SystemExit(f"a setting is horizon:samples:starts[:k], got {text!r}")
     horizon, samples, starts = (int(p) for p in parts[:3])
-    k = float(parts[3]) if len(parts) == 4 else TwinScoreSettings.k
-    return TwinScoreSettings(horizon=horizon, samples=samples, starts=starts, k=k)
+    k = float(parts[3]) if len(parts) == 4 else TwinScoreSettings().k
+    # from the buffer's states, deterministic, returns: what the truth here measures (the scorer's defaults
+    # score whole episodes from resets since 2026-12-20; benchmarks/bench_twin_selection.py judges those)
+    return TwinScoreSettings(horizon=horizon, samples=samples, starts=starts, k=k, starts_from="buffer",
+                             policy_actions="deterministic", objective="return")
 
 
 def _label(s: TwinScoreSettings) -> str:

@@ -13,14 +13,15 @@ buffer as the experiment does (noise-free unless ``--sensor-noise``), then ranks
 candidates (the extant policy and its library; no rules: the F-matrix fine-tunes policies only) under
 each ``--setting`` and prints, per setting and split/category: the mean normalised regret with its 95 %
 bootstrap interval over the units, the mean Spearman against the fine-tuned AuC, the share of units
-where the pick is the oracle's, and the median wall time of one ranking (one torch thread, the
-identification given). Two reference rows need no twin: ``zero-shot`` picks by the F-matrix's true
-zero-shot return (3 deterministic episodes from reset on the true plant), and ``extant`` always keeps
-the extant policy (Vanilla).
+where the pick is the oracle's, and the median wall time of one ranking of the trial's candidates (one
+torch thread, the identification given); then the wall time of one ranking of 31 candidates (29
+policies and the two rules, closed valves and MPC on the identified fault). Two reference rows need
+no twin: ``zero-shot`` picks by the F-matrix's true zero-shot return (3 deterministic episodes from
+reset on the true plant), and ``extant`` always keeps the extant policy (Vanilla).
 
 A setting is ``horizon:samples:starts:start-source:policy-actions:objective``, for example
 ``50:8:4:buffer:deterministic:return`` (the scorer's defaults before 2026-12-20) or
-``300:4:4:reset:sampled:rate``; trailing fields may be left out (the scorer's defaults).
+``300:8:4:reset:sampled:rate`` (today's); trailing fields may be left out (the scorer's defaults).
 
     .venv/bin/python benchmarks/bench_twin_selection.py --out results/exp \\
         --database-url sqlite:///results/lib/library.db --seeds 5 [--split single-mode,novel] \\
@@ -48,7 +49,7 @@ from service.experiments.pipeline import ExperimentPlan, needed_policies, polici
 from service.experiments.protocol import EXTANT  # noqa: E402
 from service.experiments.twin_runs import buffer_of, identify_buffer  # noqa: E402
 from service.reuse.scorers import Candidate  # noqa: E402
-from service.reuse.twin_scorer import TwinScorer, TwinScoreSettings  # noqa: E402
+from service.reuse.twin_scorer import TwinScorer, TwinScoreSettings, rule_candidates  # noqa: E402
 
 #: the fields a setting's colon-separated parts fill, in order
 SETTING_FIELDS = ("horizon", "samples", "starts", "starts_from", "policy_actions", "objective")
@@ -108,7 +109,7 @@ def main() -> None:
     parser.add_argument("--targets", default=None, help="the experiment's --targets (default: all)")
     parser.add_argument("--composite-targets", type=int, default=None, help="the composite split's count")
     parser.add_argument("--setting", action="append", help="a twin setting (repeatable); see the docstring")
-    parser.add_argument("--repeats", type=int, default=3, help="timed rankings per setting")
+    parser.add_argument("--repeats", type=int, default=3, help="timed rankings of 31 candidates per setting")
     args = parser.parse_args()
     torch.set_num_threads(1)
     settings = [parse_setting(s) for s in (args.setting or DEFAULT_SETTINGS)]
@@ -166,6 +167,19 @@ def main() -> None:
                 walls.setdefault(label(setting), []).append(time.perf_counter() - began)
                 judge(rows, label(setting), key_row, aucs, np.array(result.scores))
 
+    # one ranking of 31 candidates (29 policies, the first trial's repeated, and the two rules), timed
+    first = trials[0]
+    buffer, identification = identified[(first.target, plan.seeds[0])]
+    pool = [Candidate(policies.ids.get(n), loaded[n], n) for n in first.candidates] * 3
+    pool = pool[:29] + rule_candidates(identification)
+    print(f"one ranking of 31 candidates (29 policies and the two rules), median of {args.repeats}:")
+    for setting in settings:
+        scorer, times = TwinScorer(setting), []
+        for _ in range(args.repeats):
+            began = time.perf_counter()
+            scorer.score(pool, buffer, identification=identification)
+            times.append(time.perf_counter() - began)
+        print(f"    {label(setting):<34}{statistics.median(times):.3f} s")
     print(f"{'ranking':<34}{'s/rank':>7} | {'split/category':<22}{'norm. regret [95 % CI]':>26}"
           f"{'Spearman':>10}{'top-1':>7}")
     for name, per_row in rows.items():

@@ -17,6 +17,8 @@ import torch
 import service.reuse.identification as identification_module
 from library_store import LibraryStore
 from service.control.hub import ControllerHub
+from service.reuse.scorers import SCORERS
+from service.reuse.twin_scorer import TwinScorer, TwinScoreSettings
 from service.settings import Settings
 from tests.control import BUFFER, LEAK_0, PUMP_1, ROLLOUT, library_model
 
@@ -80,3 +82,24 @@ def failing_identification(monkeypatch: pytest.MonkeyPatch) -> None:
         raise FloatingPointError(IDENTIFICATION_FAILURE)
 
     monkeypatch.setattr(identification_module, "identify", broken)
+
+
+#: the ``twin`` scorer's defaults before 2026-12-20: 50 steps from the buffer's recent states, PPO
+#: deterministic, returns (the gate keeps its own whole-episode settings either way)
+SHORT_RANKING = TwinScoreSettings(horizon=50, starts_from="buffer", policy_actions="deterministic",
+                                  objective="return")
+
+
+@pytest.fixture
+def short_ranking(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The controller ranks with :data:`SHORT_RANKING`, under which the tiny test library's nominal policy
+    is the best-ranked one on a leak (the rehearsal's start), as the tests of the rehearsal and the twin
+    learning rounds were written; with today's defaults the leak policy is. Those tests check the
+    mechanics (rehearsal, gate, rounds), which do not depend on which policy starts; the default ranking
+    is tested in test_twin_adaptation.py and tests/reuse."""
+
+    class ShortRanking(TwinScorer):
+        def __init__(self, settings: TwinScoreSettings | None = None, **options: Any) -> None:
+            super().__init__(settings or SHORT_RANKING, **options)
+
+    monkeypatch.setitem(SCORERS, "twin", ShortRanking)

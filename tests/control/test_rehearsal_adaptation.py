@@ -19,6 +19,9 @@ from library_store import LibraryStore
 from service.control.plant import Mode, StepReply
 from tests.control import BUFFER, ROLLOUT, fly_the_fault, leak_fault, modes, new_plant_id
 
+#: the rehearsal starts from the nominal policy, as these tests were written (conftest.short_ranking)
+pytestmark = pytest.mark.usefixtures("short_ranking")
+
 #: The adaptation pipeline, not the store, is under test here, so SQLite only (tests/conftest.py):
 #: tests/library_store and tests/api run both backends, the controller's restart and outage tests included.
 DATABASE_BACKENDS = ("sqlite",)

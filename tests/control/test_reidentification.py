@@ -30,6 +30,9 @@ from service.reuse.scorers import ScoreResult
 from tests.control import BUFFER, ROLLOUT, fly_the_fault, leak_fault, new_plant_id
 from tests.control.test_twin_learning import GATE_HORIZON, NO_PPO
 
+#: the rehearsal starts from the nominal policy, as these tests were written (conftest.short_ranking)
+pytestmark = pytest.mark.usefixtures("short_ranking")
+
 #: the adaptation pipeline's controller tests run on SQLite only (the store's tests cover both backends)
 DATABASE_BACKENDS = ("sqlite",)
 #: K of these tests (live steps between re-identifications)

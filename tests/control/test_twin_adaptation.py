@@ -64,7 +64,10 @@ def test_the_twin_ranks_policies_and_rules_and_a_rule_the_gate_chooses_flies(
         assert entry["score"] == ranked[name] and entry["gate_score"] == gate["scores"][name]
         low, high = entry["gate_interval"]
         assert low == entry["gate_score"] <= high
-    assert gate["best_rule"]["score"] == entries["mpc"]["gate_score"] > 2 * ranked["mpc"]  # 300 steps, not 50
+    # the ranking scored as the gate does (whole episodes from resets, the scorer's defaults): the gate
+    # adopted its scores rather than rolling every candidate out again
+    assert gate["best_rule"]["score"] == entries["mpc"]["gate_score"] == ranked["mpc"]
+    assert all(entry["gate_score"] == entry["score"] for entry in entries.values())
     assert gate["fallback"]["score"] == entries[gate["fallback"]["name"]]["gate_score"]
     assert gate["wall_s"] > 0
     # a rule is never stored as a policy; the rule flew from the gate on, and goes on flying after

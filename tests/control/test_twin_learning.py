@@ -22,6 +22,9 @@ from service.control.rehearsal_worker import RehearsalCancelled
 from service.reuse.scorers import ScoreResult
 from tests.control import BUFFER, LEAK_4, ROLLOUT, leak_fault, modes, new_plant_id
 
+#: the rehearsal starts from the nominal policy, as these tests were written (conftest.short_ranking)
+pytestmark = pytest.mark.usefixtures("short_ranking")
+
 #: the adaptation pipeline's controller tests run on SQLite only (the store's tests cover both backends)
 DATABASE_BACKENDS = ("sqlite",)
 #: PPO steps of a small rehearsal (whole rollouts of the cohort of 10 plants)
