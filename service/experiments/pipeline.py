@@ -128,13 +128,17 @@ def needed_policies(trials: Sequence[Trial]) -> list[str]:
 
 
 def true_returns(target: str, candidates: Sequence[Any], diagnostics: Mapping[str, Any]) -> list[float]:
-    """Each candidate's return on the true faulty plant from the start states and over the horizon a
-    twin ranking used: what its scores predict (for the rank correlation of the twin's scores)."""
+    """Each candidate's return on the true faulty plant from the start states, over the horizon and flown
+    and scored as a twin ranking did (PPO valves sampled with its seed, or deterministic; return or
+    rate): what its scores predict (for the rank correlation of the twin's scores)."""
     from service.reuse.twin import Twin
 
+    settings = diagnostics["settings"]
     starts = np.asarray(diagnostics["start_levels"], dtype=np.float64)
-    horizon = int(diagnostics["settings"]["horizon"])
-    returns = Twin.from_fault(target).returns([c.policy for c in candidates], starts, horizon)
+    returns = Twin.from_fault(target).returns(
+        [c.policy for c in candidates], starts, int(settings["horizon"]),
+        policy_actions=settings.get("policy_actions", "deterministic"), seed=int(settings.get("seed", 0)),
+        objective=settings.get("objective", "return"))
     return [float(v) for v in returns.mean(axis=(1, 2))]
 
 
