@@ -625,8 +625,8 @@ def ranking_lines(adaptation: dict[str, Any]) -> list[str]:
     gate_scores = {c.get("name"): c for c in scored}
     horizon = (gate.get("interim") or gate).get("horizon")
     lines = [
-        f"  the twin's ranking (scorer {adaptation.get('scorer')}: the lower bound of the twin return from "
-        "the buffer's states over posterior samples), best first:"
+        f"  the twin's ranking (scorer {adaptation.get('scorer')}: the lower bound over posterior samples of "
+        "the twin's reward rate, whole episodes from resets), best first:"
     ]
     ranked = sorted(scores, key=lambda e: -(float("-inf") if e.get("score") is None else e["score"]))
     for entry in ranked:
