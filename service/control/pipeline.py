@@ -538,8 +538,9 @@ class TwinGate:
                                  policy_actions=self.policy_actions, objective=self.objective)
         self.rules = list(rules)
         self._rules_scored: dict[str, ScoreResult] = {}  # shared with the siblings
-        #: (policy_actions, id(candidate)) -> (score, interval) adopted from a ranking (shared too)
-        self._policies_scored: dict[tuple[str, int], tuple[float, tuple[float, float] | None]] = {}
+        #: (policy_actions, id(candidate)) -> (candidate, score, interval) adopted from a ranking (shared
+        #: too; the candidate is held, so its id is not reused by another object while the gate lives)
+        self._policies_scored: dict[tuple[str, int], tuple[Candidate, float, Any]] = {}
 
     def adopt(self, ranking: Ranking) -> bool:
         """Take the scores of a ranking that scored as this gate does (the same twin settings, the same
@@ -563,7 +564,7 @@ class TwinGate:
                 rule_scores.append(float(score))
                 rule_intervals.append(interval)
             else:
-                self._policies_scored[(actions, id(c))] = (float(score), interval)
+                self._policies_scored[(actions, id(c))] = (c, float(score), interval)
         if self.rules and "rules" not in self._rules_scored:
             self._rules_scored["rules"] = ScoreResult(scores=rule_scores, intervals=rule_intervals)
         return True
@@ -591,8 +592,8 @@ class TwinGate:
         if "rules" not in self._rules_scored:
             self._rules_scored["rules"] = self._score(self.rules) if self.rules else ScoreResult(scores=[])
         rule_scores = self._rules_scored["rules"]
-        known = {id(c): self._policies_scored[(self.policy_actions, id(c))] for c in policies
-                 if (self.policy_actions, id(c)) in self._policies_scored}
+        adopted = {id(c): self._policies_scored.get((self.policy_actions, id(c))) for c in policies}
+        known = {key: entry[1:] for key, entry in adopted.items() if entry is not None}
         fresh = [c for c in policies if id(c) not in known]
         scored = self._score(fresh) if fresh else ScoreResult(scores=[])
         fresh_intervals = scored.intervals or [None] * len(fresh)
