@@ -362,10 +362,14 @@ def _rates_batch(
     limited: bool,
     ws: _Workspace,
     rates: np.ndarray,
+    transfer: bool = True,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """f(x, u) in the internal layout, into ``rates`` (6, N); also supply rate (N,), leak rate (N,) or None.
 
-    ``limited`` selects the guarded form of choice 2 (module docstring).
+    ``limited`` selects the guarded form of choice 2 (module docstring). ``transfer=False`` says that no
+    plant has more than one open tank: a lone open tank is its own source at the conduit's level, so
+    every flow is zero; they are skipped, which leaves every rate's value unchanged (only the sign of a
+    zero may differ).
     """
     if k.unit_cap:
         cap = x  # most a tank can give over the step (m^3/s)
@@ -405,6 +409,13 @@ def _rates_batch(
     # closed_offset is 0 for open tanks (x - 0 == x exactly) and 1e6 for closed ones, which keeps them
     # out of the max; a plant with no open tank gets a meaningless conduit level, but all its
     # conductances are 0, so nothing flows (a masked reduction would be 20x slower).
+    if not transfer:
+        np.negative(pumped, out=rates)
+        if leaking is not None:
+            rates -= leaking
+        if not k.unit_area:
+            rates /= k.area
+        return rates, pumped.sum(axis=0), None if leaking is None else leaking.sum(axis=0)
     conduit = np.max(np.subtract(x, closed_offset, out=ws.head), axis=0, out=ws.conduit)
     head = np.subtract(conduit, x, out=ws.head)
     inflow = np.multiply(head, conductance, out=rates)
@@ -435,10 +446,10 @@ def _rates_batch(
 
 def _heun_batch(
     x: np.ndarray, conductance: np.ndarray, closed_offset: np.ndarray, k: _Kernel, limited: bool,
-    ws: _Workspace,
+    ws: _Workspace, transfer: bool = True,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One Heun step; the new levels are left in ``ws.rates1``."""
-    rates1, supply1, leak1 = _rates_batch(x, conductance, closed_offset, k, limited, ws, ws.rates1)
+    rates1, supply1, leak1 = _rates_batch(x, conductance, closed_offset, k, limited, ws, ws.rates1, transfer)
     predicted = ws.predicted
     if k.dt == 1.0:
         np.add(x, rates1, out=predicted)
@@ -447,7 +458,9 @@ def _heun_batch(
         predicted += x
     if limited:
         np.maximum(predicted, 0.0, out=predicted)
-    rates2, supply2, leak2 = _rates_batch(predicted, conductance, closed_offset, k, limited, ws, ws.rates2)
+    rates2, supply2, leak2 = _rates_batch(
+        predicted, conductance, closed_offset, k, limited, ws, ws.rates2, transfer
+    )
     half = k.dt / 2.0
     rates1 += rates2
     rates1 *= half
@@ -478,12 +491,32 @@ def step_batch(levels: np.ndarray, valves: np.ndarray, params: BatchParams) -> S
     k = params.kernel
     ws = _workspace(k)
     x = np.take(levels.T, _ORDER, axis=0, out=ws.x)
-    commanded = valves.T[_ORDER] > 0.5
-    # g w / R per tank; bool * float selects exactly (1 * c == c, 0 * c == 0), faster than np.where
-    conductance = np.multiply(commanded, k.conductance_open, out=ws.conductance)
+    conductance, closed_offset = _conduit_batch(valves.T[_ORDER] > 0.5, k, ws.conductance, ws.offset, ws)
+    after, supplied, leaked = _advance_batch(x, conductance, closed_offset, k, ws)
+    out = np.empty_like(levels)
+    out[:, _ORDER] = after.T
+    return StepResult(out, supplied, leaked)
+
+
+def _conduit_batch(
+    commanded: np.ndarray, k: _Kernel, conductance: np.ndarray, closed_offset: np.ndarray, ws: _Workspace
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each tank's conductance g w / R and closed offset (6, N, internal layout) for the commanded-open
+    mask ``commanded`` (6, N), written into the two given arrays."""
+    # bool * float selects exactly (1 * c == c, 0 * c == 0), faster than np.where
+    np.multiply(commanded, k.conductance_open, out=conductance)
     conductance += np.multiply(~commanded, k.conductance_closed, out=ws.scratch)
-    closed_offset = np.multiply(np.less_equal(conductance, 0.0, out=ws.mask), _CLOSED_OFFSET, out=ws.offset)
-    after, supplied, leaked = _heun_batch(x, conductance, closed_offset, k, False, ws)
+    np.multiply(np.less_equal(conductance, 0.0, out=ws.mask), _CLOSED_OFFSET, out=closed_offset)
+    return conductance, closed_offset
+
+
+def _advance_batch(
+    x: np.ndarray, conductance: np.ndarray, closed_offset: np.ndarray, k: _Kernel, ws: _Workspace,
+    transfer: bool = True,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The step of :func:`step_batch` in the internal layout: levels (6, N, left in ``ws.rates1``),
+    supplied (N,) and leaked (N,). ``transfer=False``: no plant has two open tanks (:func:`_rates_batch`)."""
+    after, supplied, leaked = _heun_batch(x, conductance, closed_offset, k, False, ws, transfer)
     if k.height_scalar is not None:
         low, high = after.min(), after.max()
         outside_any = low < -BOUND_TOLERANCE or high > k.height_scalar + BOUND_TOLERANCE
@@ -497,16 +530,15 @@ def step_batch(levels: np.ndarray, valves: np.ndarray, params: BatchParams) -> S
         columns = np.flatnonzero(outside.any(axis=0))
         sub = k.take(columns)
         sub_after, sub_supplied, sub_leaked = _heun_batch(
-            x[:, columns], conductance[:, columns], closed_offset[:, columns], sub, True, _Workspace(sub.n)
+            x[:, columns], conductance[:, columns], closed_offset[:, columns], sub, True, _Workspace(sub.n),
+            transfer,
         )
         after[:, columns] = sub_after
         supplied[columns] = sub_supplied
         leaked[columns] = sub_leaked
     if outside_any or needs_clip:  # rounding residue only (the guarded step keeps within bounds)
         np.clip(after, 0.0, k.height_scalar if k.height_scalar is not None else k.height, out=after)
-    out = np.empty_like(levels)
-    out[:, _ORDER] = after.T
-    return StepResult(out, supplied, leaked)
+    return after, supplied, leaked
 
 
 # --------------------------------------------------------------------------------------------------

@@ -42,6 +42,15 @@ _ARMS = np.array(LEVER_ARMS)
 _SIGNED_ARMS = np.array([-a if i < N_TANKS // 2 else a for i, a in enumerate(LEVER_ARMS)])
 
 
+def _tank_sum(a: np.ndarray) -> np.ndarray:
+    """``a.sum(axis=-1)`` over a last axis of six tanks, as six column additions in the same order (the
+    same bits: numpy adds a short axis sequentially), without numpy's slow reduction over a short axis."""
+    total = a[..., 0] + a[..., 1]
+    for i in range(2, a.shape[-1]):
+        total = total + a[..., i]
+    return total
+
+
 def _spread_max(height: np.ndarray, area: np.ndarray) -> np.ndarray:
     outer = height[..., 0] * area[..., 0] + height[..., 5] * area[..., 5]
     outer_weighted = 9.0 * height[..., 0] * area[..., 0] + 9.0 * height[..., 5] * area[..., 5]
@@ -65,16 +74,16 @@ def reward_components(
     x = np.maximum(np.asarray(levels_after, dtype=np.float64), 0.0)
     u = np.asarray(valves, dtype=np.float64)
     mass = x * params.area
-    total_mass = mass.sum(axis=-1)
+    total_mass = _tank_sum(mass)
     denominator = total_mass + EPS
-    moment = (mass * _SIGNED_ARMS).sum(axis=-1)
+    moment = _tank_sum(mass * _SIGNED_ARMS)
     centre = np.where(total_mass > 0.0, moment / denominator / 3.0, 0.0)
-    activity = np.clip(u, params.vmin, params.vmax).mean(axis=-1)
+    activity = _tank_sum(np.clip(u, params.vmin, params.vmax)) / N_TANKS  # the mean, bit for bit
     deviation = (_ARMS - centre[..., None]) ** 2
-    spread = np.sqrt((deviation * mass).sum(axis=-1) / denominator) / _spread_max(
+    spread = np.sqrt(_tank_sum(deviation * mass) / denominator) / _spread_max(
         params.height, params.area
     )
-    level = x.sum(axis=-1) / params.height.sum(axis=-1)
+    level = _tank_sum(x) / _tank_sum(params.height)
     demand = params.engine_demand.sum(axis=-1) * params.dt
     deficit = np.clip((demand - np.asarray(supplied, dtype=np.float64)) / demand, 0.0, 1.0)
     return {

@@ -96,39 +96,30 @@ class ModelPredictive:
         mpc.params = params
         return mpc
 
-    def _batch(self, n: int) -> Any:
+    def _lookahead(self, n: int) -> Any:
+        """The look-ahead of the 64 patterns from n states (built once per n)."""
+        from simulator.lookahead import PatternLookahead
         from simulator.plant import BatchParams
 
         if n not in self._batches:
             if self.plant_params is None:
-                self._batches[n] = BatchParams.repeat(self.params, n * len(_PATTERNS))
+                params = BatchParams.repeat(self.params, n * len(_PATTERNS))
             elif n != len(self.plant_params):
                 raise ValueError(f"this MPC plans for {len(self.plant_params)} plants, got {n} rows")
             else:
-                rows = [params for params in self.plant_params for _ in range(len(_PATTERNS))]
-                self._batches[n] = BatchParams.stack(rows)
+                params = BatchParams.stack(
+                    [params for params in self.plant_params for _ in range(len(_PATTERNS))]
+                )
+            self._batches[n] = PatternLookahead(params, np.tile(_PATTERNS, (n, 1)))
         return self._batches[n]
 
     def predicted_returns(self, levels: np.ndarray) -> np.ndarray:
-        """Discounted predicted reward of each pattern from each state, (N, 64) in sorted pattern order."""
-        from simulator.episode import wings_empty
-        from simulator.plant import step_batch
-        from simulator.reward import compute_reward
-
+        """Discounted predicted reward of each pattern from each state, (N, 64) in sorted pattern order
+        (simulator/lookahead.py: the plant and the reward stepped ``horizon`` times, each pattern held
+        ``hold`` steps and then all valves closed)."""
         x = np.repeat(np.asarray(levels, dtype=np.float64).reshape(-1, 6), len(_PATTERNS), axis=0)
         n = x.shape[0] // len(_PATTERNS)
-        params = self._batch(n)
-        patterns = np.tile(_PATTERNS, (n, 1))
-        closed = np.zeros_like(patterns)
-        alive = np.ones(x.shape[0], dtype=bool)
-        total = np.zeros(x.shape[0])
-        for k in range(self.horizon):
-            valves = patterns if k < self.hold else closed
-            result = step_batch(x, valves, params)
-            reward, _ = compute_reward(result.levels, valves, result.supplied, params)
-            total += np.where(alive, reward, 0.0) * self.gamma**k
-            x = np.asarray(result.levels)
-            alive &= ~wings_empty(x)
+        total = self._lookahead(n).returns(x, self.horizon, self.hold, self.gamma)
         return total.reshape(n, len(_PATTERNS))
 
     def act(self, levels: np.ndarray) -> np.ndarray:

@@ -1,0 +1,147 @@
+"""Batched look-ahead of valve patterns: the predictor the model-predictive rule plans with.
+
+The rule (:class:`service.reuse.rules.ModelPredictive`) scores each of the 64 valve patterns from each
+state by the discounted reward of holding it for ``hold`` steps and then closing every valve, over
+``horizon`` steps: ``64 N`` plants advanced ``horizon`` times per decision, which made MPC most of what
+a ranking on the twin, an MPC-flown experiment run and an MPC-flown control step cost.
+
+:meth:`PatternLookahead.returns` computes exactly what :func:`plain_returns`, the plain loop of
+:func:`~simulator.plant.step_batch` and :func:`~simulator.reward.compute_reward` (the definition, kept
+as the reference), computes: the same floating-point operations in the same order, so the same bits
+(tests/simulator/test_lookahead.py), but about 3x faster (benchmarks/bench_mpc_lookahead.py):
+
+* the levels stay in the batched step's internal layout (feed order, tanks first) over the whole
+  horizon instead of being transposed in and out at every step;
+* each phase's conductances (the patterns, then all closed) are built once per call, not per step;
+* a closed phase with at most one stuck valve per plant has no transfer at all (a single open tank is
+  its own source), so the conduit's flows are skipped;
+* the reward's parameter-only terms (activity of each phase, the levels' and the demand's
+  normalisers, the spread's maximum) are computed once per batch, and its sums over the six tanks are
+  five additions of contiguous rows in tank order, which is what numpy's reduction over a length-6
+  axis does, instead of a reduction over a short axis (slow in numpy).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from simulator.episode import WING_EMPTY_LEVEL, wings_empty
+from simulator.plant import (
+    _ORDER,
+    FEED_ORDER,
+    N_TANKS,
+    BatchParams,
+    _advance_batch,
+    _conduit_batch,
+    _workspace,
+    step_batch,
+)
+from simulator.reward import _ARMS, _SIGNED_ARMS, EPS, _spread_max, compute_reward
+
+#: the internal-layout row of each tank (tank order)
+_ROW = tuple(FEED_ORDER.index(tank) for tank in range(N_TANKS))
+_LEFT = _ROW[:3]
+_RIGHT = _ROW[3:]
+
+
+def plain_returns(levels: np.ndarray, patterns: np.ndarray, params: BatchParams, horizon: int, hold: int,
+                  gamma: float) -> np.ndarray:
+    """The reference :meth:`PatternLookahead.returns` must equal: each row (levels (N, 6), patterns
+    (N, 6), one plant each) holds its pattern ``hold`` steps, then closes every valve, for ``horizon``
+    steps of :func:`step_batch`, summing :func:`compute_reward` discounted by ``gamma`` until a wing
+    empties."""
+    x = np.asarray(levels, dtype=np.float64)
+    patterns = np.asarray(patterns, dtype=np.float64)
+    closed = np.zeros_like(patterns)
+    alive = np.ones(x.shape[0], dtype=bool)
+    total = np.zeros(x.shape[0])
+    for k in range(horizon):
+        valves = patterns if k < hold else closed
+        result = step_batch(x, valves, params)
+        reward, _ = compute_reward(result.levels, valves, result.supplied, params)
+        total += np.where(alive, reward, 0.0) * gamma**k
+        x = np.asarray(result.levels)
+        alive &= ~wings_empty(x)
+    return total
+
+
+def _tank_sum(a: np.ndarray) -> np.ndarray:
+    """sum over tanks 0..5, in that order, of a (6, N) internal-layout array (numpy's order for a
+    reduction over the last axis of an (N, 6) array)."""
+    total = a[_ROW[0]] + a[_ROW[1]]
+    for tank in range(2, N_TANKS):
+        total += a[_ROW[tank]]
+    return total
+
+
+class PatternLookahead:
+    """The constants of one look-ahead batch: ``params`` holds one plant per row of the batch (a state
+    and a pattern each, ``(N * P, 6)`` for N states and P patterns, state-major) and ``patterns`` the
+    valves of each row (``(N * P, 6)``); built once per batch size, reused by every decision."""
+
+    def __init__(self, params: BatchParams, patterns: np.ndarray) -> None:
+        patterns = np.asarray(patterns, dtype=np.float64)
+        if patterns.shape != (params.n, N_TANKS):
+            raise ValueError(f"patterns must have shape ({params.n}, {N_TANKS}), got {patterns.shape}")
+        self.params = params
+        self.patterns = patterns
+        self.kernel = k = params.kernel
+        ws = _workspace(k)
+        self.open_conductance, self.open_offset = _conduit_batch(
+            np.ascontiguousarray(patterns.T[_ORDER] > 0.5), k, np.empty((N_TANKS, k.n)),
+            np.empty((N_TANKS, k.n)), ws,
+        )
+        closed = np.zeros((N_TANKS, k.n), dtype=bool)
+        self.closed_conductance, self.closed_offset = _conduit_batch(
+            closed, k, np.empty((N_TANKS, k.n)), np.empty((N_TANKS, k.n)), ws,
+        )
+        # with all valves closed only stuck valves are open; one open tank is its own source and its
+        # conduit's level, so fuel moves only where two or more are open
+        self.closed_transfer = bool(np.any(np.count_nonzero(self.closed_conductance > 0.0, axis=0) > 1))
+        # reward terms that depend on the parameters and valves only (simulator/reward.py's arithmetic)
+        self.activity_open = np.clip(patterns, params.vmin, params.vmax).mean(axis=-1)
+        self.activity_closed = np.clip(np.zeros_like(patterns), params.vmin, params.vmax).mean(axis=-1)
+        self.spread_max = _spread_max(params.height, params.area)
+        self.height_total = params.height.sum(axis=-1)
+        self.demand = params.engine_demand.sum(axis=-1) * params.dt
+        self.area = None if k.unit_area else np.ascontiguousarray(params.area.T[_ORDER])
+
+    def reward(self, levels: np.ndarray, activity: np.ndarray, supplied: np.ndarray) -> np.ndarray:
+        """simulator/reward.py's reward of post-step ``levels`` (6, N, internal layout)."""
+        x = np.maximum(levels, 0.0)
+        mass = x if self.area is None else x * self.area  # x * 1.0 == x
+        total_mass = _tank_sum(mass)
+        denominator = total_mass + EPS
+        moment = _tank_sum(mass * _SIGNED_ARMS[list(FEED_ORDER)][:, None])
+        centre = np.where(total_mass > 0.0, moment / denominator / 3.0, 0.0)
+        deviation = (_ARMS[list(FEED_ORDER)][:, None] - centre[None]) ** 2
+        spread = np.sqrt(_tank_sum(deviation * mass) / denominator) / self.spread_max
+        level = _tank_sum(x) / self.height_total
+        deficit = np.clip((self.demand - supplied) / self.demand, 0.0, 1.0)
+        return (level + (1.0 - np.abs(centre)) + spread / 2.0 - activity / 4.0) * (1.0 - deficit)
+
+    def returns(self, levels: np.ndarray, horizon: int, hold: int, gamma: float) -> np.ndarray:
+        """Discounted reward (N * P,) of each row: its pattern held ``hold`` steps, then all valves
+        closed, over ``horizon`` steps from ``levels`` (N * P, 6, tank order); no reward after a step that
+        leaves a wing's summed level below the empty level (simulator/episode.py)."""
+        k = self.kernel
+        ws = _workspace(k)
+        x = np.ascontiguousarray(np.asarray(levels, dtype=np.float64).T[_ORDER])
+        alive = np.ones(k.n, dtype=bool)
+        total = np.zeros(k.n)
+        for step in range(horizon):
+            held = step < hold
+            after, supplied, _ = _advance_batch(
+                x,
+                self.open_conductance if held else self.closed_conductance,
+                self.open_offset if held else self.closed_offset,
+                k, ws, transfer=held or self.closed_transfer,
+            )
+            reward = self.reward(after, self.activity_open if held else self.activity_closed, supplied)
+            total += np.where(alive, reward, 0.0) * gamma**step
+            np.copyto(x, after)
+            left = x[_LEFT[0]] + x[_LEFT[1]] + x[_LEFT[2]]
+            right = x[_RIGHT[0]] + x[_RIGHT[1]] + x[_RIGHT[2]]
+            alive &= ~((left < WING_EMPTY_LEVEL) | (right < WING_EMPTY_LEVEL))
+        return total
+
