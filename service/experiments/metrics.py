@@ -196,6 +196,41 @@ def bootstrap_ci(
     return mean, float(result.confidence_interval.low), float(result.confidence_interval.high)
 
 
+def normalised_of_means_ci(
+    values: Values, closed_values: Values, mpc_values: Values, level: float = 0.95,
+    n_resamples: int = 10_000, seed: int = 0,
+) -> tuple[float, float, float]:
+    """The normalised score of a row's means, (mean J - mean J_closed) / (mean J_mpc - mean J_closed),
+    with a percentile bootstrap interval over units (resampled whole, so each unit's three values stay
+    together): (value, low, high).
+
+    The mean of per-unit ratios (:func:`normalised_score` per unit) swings far from 1 on a unit where MPC
+    is barely above closed valves (a small denominator), so one such unit can decide a row; the ratio
+    of the means weighs each unit by its margin and says how much of MPC's lead over closed valves the
+    method took in the row as a whole. Units with a NaN are dropped; fewer than two units, or no margin in
+    the resamples, give a zero-width interval.
+    """
+    data = np.array([values, closed_values, mpc_values], dtype=np.float64).reshape(3, -1)
+    data = data[:, ~np.isnan(data).any(axis=0)]
+    if data.shape[1] == 0:
+        return float("nan"), float("nan"), float("nan")
+
+    def ratio(j: np.ndarray, closed: np.ndarray, mpc: np.ndarray, axis: int = -1) -> np.ndarray:
+        closed_mean = closed.mean(axis=axis)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return (j.mean(axis=axis) - closed_mean) / (mpc.mean(axis=axis) - closed_mean)
+
+    value = float(ratio(*data))
+    if data.shape[1] == 1 or not np.isfinite(value):
+        return value, value, value
+    result = stats.bootstrap(
+        tuple(data), ratio, paired=True, vectorized=True, n_resamples=n_resamples,
+        confidence_level=level, method="percentile", rng=np.random.default_rng(seed),
+    )
+    low, high = float(result.confidence_interval.low), float(result.confidence_interval.high)
+    return (value, low, high) if np.isfinite(low) and np.isfinite(high) else (value, value, value)
+
+
 def bootstrap_band(
     curves: np.ndarray, level: float = 0.95, n_resamples: int = 1_000, seed: int = 0
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

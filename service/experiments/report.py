@@ -85,9 +85,14 @@ def _twin_rows(units: Sequence[UnitOutcome], methods: Sequence[str]) -> dict[str
             scores, best = gate.get("scores", {}), gate.get("best_policy")
             if best and "mpc" in scores and scores["mpc"]:
                 gaps.append((scores["mpc"] - best["score"]) / abs(scores["mpc"]) * 100.0)
+        flown = [u for u in units if name in u.adapted]
+        value, low, high = metrics.normalised_of_means_ci(
+            *([u.methods[m]["auc"] for u in flown] for m in (name, "Closed", "MPC"))
+        )
         out[name] = {
             "units": len(adapted),
             "vs": {ref: _paired(units, name, ref) for ref in TWIN_REFERENCES},
+            "normalised_of_means": {"mean": value, "low": low, "high": high, "n": len(flown)},
             "flies": flies,
             "learns": float(np.mean([a["learns"] for a in adapted])),
             "rehearsed_flies": float(np.mean([a["flies"].startswith("rehearsed") for a in adapted])),
@@ -492,11 +497,15 @@ def _twin_markdown(summary: dict[str, Any], cfg: Any) -> list[str]:
              "",
              "Paired differences per unit in % of Vanilla's AuC, with 95 % bootstrap intervals. Targets: "
              "vs Vanilla lower bound >= -0.25 %, above Closed and Average; >= Oracle and normalised >= 0.8 "
-             "(catalogue and composite rows, where the MPC margin over Closed is >= 1 %).", "",
+             "(catalogue and composite rows, where the MPC margin over Closed is >= 1 %). Normalised: "
+             "the mean of the per-unit ratios (J - J_closed) / (J_mpc - J_closed), and the ratio of the "
+             "row's means (mean J - mean J_closed) / (mean J_mpc - mean J_closed), which a unit where "
+             "MPC is barely above closed valves cannot swing.", "",
              "| split/category | method | units | vs Vanilla % | vs Closed | vs Average | vs Oracle "
-             "| vs MPC (true) | normalised | flies (policy / closed / MPC) | best policy behind MPC on "
-             "the twin % (median) | fallbacks (rolled back) | decision s (median) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| vs MPC (true) | normalised (per unit) | normalised (row means) | flies (policy / closed / "
+             "MPC) | best policy behind MPC on the twin % (median) | fallbacks (rolled back) | decision s "
+             "(median) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for key, group in summary.items():
         twin = group.get("twin", {})
         for name, row in twin.items():
@@ -508,7 +517,8 @@ def _twin_markdown(summary: dict[str, Any], cfg: Any) -> list[str]:
                 f"| {key} | {name} | {row['units']} | {_fmt(m['diff_auc_pct'])} | "
                 f"{_fmt(row['vs']['Closed'])} | "
                 f"{_fmt(row['vs']['Average'])} | {_fmt(row['vs']['Oracle'])} | {_fmt(row['vs']['MPC'])} | "
-                f"{_fmt(m['normalised'], 3, False)} | {flies.get('policy', 0)} / {flies.get('closed', 0)} / "
+                f"{_fmt(m['normalised'], 3, False)} | {_fmt(row['normalised_of_means'], 3, False)} | "
+                f"{flies.get('policy', 0)} / {flies.get('closed', 0)} / "
                 f"{flies.get('mpc', 0)} | {_gap(row['policy_gap_pct'])} | "
                 f"{row['fallback']} ({row.get('rollbacks', 0)}) | "
                 f"{row['decide_seconds']:.1f} |")

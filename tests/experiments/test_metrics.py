@@ -73,6 +73,25 @@ def test_normalised_score_maps_closed_to_zero_and_mpc_to_one():
     assert math.isnan(metrics.normalised_score(1.0, 2.0, 2.0))
 
 
+def test_normalised_of_means_is_not_swung_by_a_unit_without_mpc_margin():
+    """Three units take 90 % of a 10-unit MPC margin; a fourth, where MPC is 0.1 above closed valves,
+    is 1 below closed: its per-unit ratio is -10 and drags the mean of ratios below 0, while the ratio
+    of the row's means stays near 0.9 (what the row took of MPC's lead as a whole)."""
+    closed = np.array([100.0, 100.0, 100.0, 100.0])
+    mpc = np.array([110.0, 110.0, 110.0, 100.1])
+    j = np.array([109.0, 109.0, 109.0, 99.0])
+    per_unit = np.mean([metrics.normalised_score(a, b, c) for a, b, c in zip(j, closed, mpc, strict=True)])
+    assert per_unit < 0
+    value, low, high = metrics.normalised_of_means_ci(j, closed, mpc)
+    assert value == pytest.approx((j.mean() - 100.0) / (mpc.mean() - 100.0))
+    assert 0.8 < value < 0.9 and low <= value <= high
+    # paired resampling: a row that equals MPC on every unit is exactly 1 in every resample
+    assert metrics.normalised_of_means_ci(mpc, closed, mpc) == (1.0, 1.0, 1.0)
+    # NaN units are dropped; one unit has a zero-width interval
+    assert metrics.normalised_of_means_ci([109.0, np.nan], [100.0, 1.0], [110.0, 2.0]) == (
+        pytest.approx(0.9), pytest.approx(0.9), pytest.approx(0.9))
+
+
 def test_relative_difference_in_percent():
     assert metrics.relative_difference(100.67, 100.0) == pytest.approx(0.67)
     assert metrics.relative_difference(-90.0, -100.0) == pytest.approx(10.0)

@@ -143,6 +143,7 @@ def test_a_tiny_experiment_reports_the_twin_pipelines(tiny_library, tmp_path) ->
     result = run_experiment(plan, tiny_library, tmp_path, workers=1, progress=False, faults_by_category=TABLE)
     report = write_report(result, tmp_path)["report"].read_text()
     assert "## The twin pipelines (issue 13)" in report
+    assert "| normalised (per unit) | normalised (row means) |" in report
     for name in ("MPC (twin)", "Twin (no rehearsal)"):
         assert f"| single-mode/leaks | {name} |" in report
     unit = result.units[0]
