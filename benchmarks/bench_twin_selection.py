@@ -132,11 +132,12 @@ def main() -> None:
     cache = RunCache(args.out / "cache")
 
     def cached(run: Run) -> dict:
-        path = cache.path(run, run_hash(run, config, policies))
+        digest = run_hash(run, config, policies)
+        path = cache.path(run, digest)
         if not path.exists():
             raise SystemExit(f"{path} is not in the cache: run the same `ftc experiment` first "
                              "(same library, seeds, steps and noise)")
-        return cache.load(run, run_hash(run, config, policies))
+        return cache.load(run, digest)
 
     load = os.getloadavg()
     print(f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}, {os.cpu_count()} cores; "

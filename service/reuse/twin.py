@@ -171,7 +171,8 @@ class Twin:
         rng = np.random.default_rng([int(seed), _ACTION_STREAM]) if policy_actions == "sampled" else None
         uniforms = None
         stacked, stack = _policy_stack(controllers)
-        others = [i for i in range(c) if i not in set(stacked)]
+        in_stack = set(stacked)
+        others = [i for i in range(c) if i not in in_stack]
         by_policy = valves.reshape(c, per, N_TANKS)  # a view: writes land in valves
         for _ in range(horizon):
             if rng is not None:  # one draw per start and valve, shared by every plant and candidate
