@@ -71,15 +71,18 @@ class TwinScoreSettings:
     """Knobs of the ``twin`` scorer.
 
     The defaults score what a pick is judged on: whole episodes (300 steps) from 4 seeded reset levels,
-    on 8 posterior plants, a PPO policy flying its sampled valves (as it flies while fine-tuned live),
+    on 4 posterior plants, a PPO policy flying its sampled valves (as it flies while fine-tuned live),
     each roll-out scored by its reward rate; the gate's own settings
     (:class:`~service.control.pipeline.TwinGate`), so the gate reuses the ranking's scores. On the
     catalogue protocol's F-matrix (80 buffers, 160 units, docs/performance.md, "Twin-rank's selection")
     they cut the pick's normalised regret on the fine-tuned AuC from 0.36 (the defaults before
     2026-12-20: 50 steps from the buffer's recent states, deterministic, return) to 0.083: over 50 steps
     doing little wins, the activity cost of a transfer being paid before its pay-off, and a policy that is
-    fine-tuned live flies sampled. Their cost is MPC's roll-outs: the 29 policies of a ranking take
-    0.1-0.2 s, the MPC candidate 1-3 s (docs/performance.md, "Ranking on the twin").
+    fine-tuned live flies sampled. 4 posterior plants pick as 8 did on the composite split's F-matrices
+    (normalised regret 0.095 at noise 0 with 2, 4 or 8; 0.211 with 4 against 0.231 with 8 at 2 mm) at
+    two thirds of the cost; 2 start states instead of 4 lost (0.144). A ranking of 31 candidates still
+    takes 0.9-1.4 s on one idle core (more with two stuck valves, whose closed look-ahead moves fuel),
+    most of it MPC's roll-outs (docs/performance.md, "Ranking on the twin").
 
     :param horizon: steps each candidate flies on the twin from each start
     :param samples: posterior plants of the twin (0: the point estimate only)
@@ -98,7 +101,7 @@ class TwinScoreSettings:
     """
 
     horizon: int = 300
-    samples: int = 8
+    samples: int = 4
     starts: int = 4
     recent: int = 100
     k: float = 1.0
