@@ -81,8 +81,8 @@ class TwinScoreSettings:
     fine-tuned live flies sampled. 4 posterior plants pick as 8 did on the composite split's F-matrices
     (normalised regret 0.095 at noise 0 with 2, 4 or 8; 0.211 with 4 against 0.231 with 8 at 2 mm) at
     two thirds of the cost; 2 start states instead of 4 lost (0.144). A ranking of 31 candidates still
-    takes 0.9-1.4 s on one idle core (more with two stuck valves, whose closed look-ahead moves fuel),
-    most of it MPC's roll-outs (docs/performance.md, "Ranking on the twin").
+    takes more than a second on one core (MPC's look-ahead costs 20-40 % more with leaks or two stuck
+    valves), most of it MPC's roll-outs (docs/performance.md, "Ranking on the twin").
 
     :param horizon: steps each candidate flies on the twin from each start
     :param samples: posterior plants of the twin (0: the point estimate only)
