@@ -71,18 +71,20 @@ class TwinScoreSettings:
     """Knobs of the ``twin`` scorer.
 
     The defaults score what a pick is judged on: whole episodes (300 steps) from 4 seeded reset levels,
-    on 4 posterior plants, a PPO policy flying its sampled valves (as it flies while fine-tuned live),
+    on 8 posterior plants, a PPO policy flying its sampled valves (as it flies while fine-tuned live),
     each roll-out scored by its reward rate; the gate's own settings
     (:class:`~service.control.pipeline.TwinGate`), so the gate reuses the ranking's scores. On the
     catalogue protocol's F-matrix (80 buffers, 160 units, docs/performance.md, "Twin-rank's selection")
     they cut the pick's normalised regret on the fine-tuned AuC from 0.36 (the defaults before
     2026-12-20: 50 steps from the buffer's recent states, deterministic, return) to 0.083: over 50 steps
     doing little wins, the activity cost of a transfer being paid before its pay-off, and a policy that is
-    fine-tuned live flies sampled. 4 posterior plants pick as 8 did on the composite split's F-matrices
-    (normalised regret 0.095 at noise 0 with 2, 4 or 8; 0.211 with 4 against 0.231 with 8 at 2 mm) at
-    two thirds of the cost; 2 start states instead of 4 lost (0.144). A ranking of 31 candidates still
-    takes more than a second on one core (MPC's look-ahead costs 20-40 % more with leaks or two stuck
-    valves), most of it MPC's roll-outs (docs/performance.md, "Ranking on the twin").
+    fine-tuned live flies sampled. Fewer plants rank as well but gate worse: on the composite split's
+    F-matrices 2, 4 and 8 plants gave the same normalised regret at noise 0 (0.095) and 4 gave 0.211
+    against 0.231 at 2 mm, but with 4 the gate (which scores with these settings) chose a PPO policy
+    within its margin of MPC in 2 of 8 units at 2 mm, and Twin lost 0.54 % of AuC there
+    (docs/results). 2 start states instead of 4 rank worse (0.144). A ranking of 31 candidates takes more
+    than a second on one core, most of it MPC's roll-outs (MPC's look-ahead costs 20-40 % more with leaks
+    or two stuck valves; docs/performance.md, "Ranking on the twin").
 
     :param horizon: steps each candidate flies on the twin from each start
     :param samples: posterior plants of the twin (0: the point estimate only)
@@ -101,7 +103,7 @@ class TwinScoreSettings:
     """
 
     horizon: int = 300
-    samples: int = 4
+    samples: int = 8
     starts: int = 4
     recent: int = 100
     k: float = 1.0

@@ -32,16 +32,15 @@ KEY_POLICIES = PolicySet(zips={"nominal": b"extant policy", "leaks-2": b"candida
 #: existed (commit 9d946b7): the noise-free caches must stay valid. A change of the PPO configuration
 #: or of CACHE_SCHEMA changes them legitimately (and voids every cache); the adapt runs' keys changed
 #: when the gate's ``gate_policy_actions`` and then ``gate_objective`` joined their configuration, and
-#: again when the twin scorer's settings did (``rank``, 2026-12-20) and when its default posterior
-#: plants went from 8 to 4 (2026-12-22): runs of an old gate or ranking are void.
+#: again when the twin scorer's settings did (``rank``, 2026-12-20): runs of an old gate or ranking are void.
 KEYS_BEFORE_NOISE = {
     Run("buffer", "nominal", "leaks-1", 0): "e2d511cc6a7e9dca",
     Run("rule", "mpc", "leaks-1", 1): "74cd9ebcb5b5f8ab",
     Run("zero-shot", "leaks-2", "leaks-1", 0): "a68c22de62fde5b7",
     Run("finetune", "leaks-2", "leaks-1", 2): "a42dd8ccae406951",
     Run("scratch", "scratch", "leaks-1", 0): "d803e2523ee3f19c",
-    Run("adapt", "twin", "leaks-1", 0, ("leaks-2", "pumps-1")): "3211297a0ba7e19f",
-    Run("adapt", "mpc-twin", "leaks-1", 0, (), ("pump",)): "d45d73f6e535246a",
+    Run("adapt", "twin", "leaks-1", 0, ("leaks-2", "pumps-1")): "63decde5940abdf3",
+    Run("adapt", "mpc-twin", "leaks-1", 0, (), ("pump",)): "4f7a9f149b16f75f",
 }
 
 
