@@ -42,6 +42,9 @@ from simulator.reward import _ARMS, _SIGNED_ARMS, EPS, _spread_max, compute_rewa
 _ROW = tuple(FEED_ORDER.index(tank) for tank in range(N_TANKS))
 _LEFT = _ROW[:3]
 _RIGHT = _ROW[3:]
+#: the reward's lever arms, signed (centre) and plain (spread), per internal-layout row
+_SIGNED_ARMS_FED = _SIGNED_ARMS[list(FEED_ORDER)][:, None]
+_ARMS_FED = _ARMS[list(FEED_ORDER)][:, None]
 
 
 def plain_returns(levels: np.ndarray, patterns: np.ndarray, params: BatchParams, horizon: int, hold: int,
@@ -112,9 +115,9 @@ class PatternLookahead:
         mass = x if self.area is None else x * self.area  # x * 1.0 == x
         total_mass = _tank_sum(mass)
         denominator = total_mass + EPS
-        moment = _tank_sum(mass * _SIGNED_ARMS[list(FEED_ORDER)][:, None])
+        moment = _tank_sum(mass * _SIGNED_ARMS_FED)
         centre = np.where(total_mass > 0.0, moment / denominator / 3.0, 0.0)
-        deviation = (_ARMS[list(FEED_ORDER)][:, None] - centre[None]) ** 2
+        deviation = (_ARMS_FED - centre[None]) ** 2
         spread = np.sqrt(_tank_sum(deviation * mass) / denominator) / self.spread_max
         level = _tank_sum(x) / self.height_total
         deficit = np.clip((self.demand - supplied) / self.demand, 0.0, 1.0)

@@ -404,18 +404,19 @@ def _rates_batch(
                 leaking[rows] = np.where(positive, c - supply, np.where(over, 0.0, leak))
         demand -= pumped[rows]
 
-    # Transfer through the shared conduit: sinks get g (x_c - x_j) w_j / R_j, drawn from the sources
-    # (open tanks at the conduit's level, where x_c - x_j == 0 exactly) in proportion to conductance.
-    # closed_offset is 0 for open tanks (x - 0 == x exactly) and 1e6 for closed ones, which keeps them
-    # out of the max; a plant with no open tank gets a meaningless conduit level, but all its
-    # conductances are 0, so nothing flows (a masked reduction would be 20x slower).
-    if not transfer:
+    if not transfer:  # no plant has two open tanks: no flow (see the docstring)
         np.negative(pumped, out=rates)
         if leaking is not None:
             rates -= leaking
         if not k.unit_area:
             rates /= k.area
         return rates, pumped.sum(axis=0), None if leaking is None else leaking.sum(axis=0)
+
+    # Transfer through the shared conduit: sinks get g (x_c - x_j) w_j / R_j, drawn from the sources
+    # (open tanks at the conduit's level, where x_c - x_j == 0 exactly) in proportion to conductance.
+    # closed_offset is 0 for open tanks (x - 0 == x exactly) and 1e6 for closed ones, which keeps them
+    # out of the max; a plant with no open tank gets a meaningless conduit level, but all its
+    # conductances are 0, so nothing flows (a masked reduction would be 20x slower).
     conduit = np.max(np.subtract(x, closed_offset, out=ws.head), axis=0, out=ws.conduit)
     head = np.subtract(conduit, x, out=ws.head)
     inflow = np.multiply(head, conductance, out=rates)
