@@ -85,7 +85,7 @@ class ModelPredictive:
         self.horizon = horizon
         self.hold = hold
         self.gamma = gamma
-        self._batches: dict[int, Any] = {}
+        self._lookaheads: dict[int, Any] = {}
 
     @classmethod
     def from_params(
@@ -101,7 +101,7 @@ class ModelPredictive:
         from simulator.lookahead import PatternLookahead
         from simulator.plant import BatchParams
 
-        if n not in self._batches:
+        if n not in self._lookaheads:
             if self.plant_params is None:
                 params = BatchParams.repeat(self.params, n * len(_PATTERNS))
             elif n != len(self.plant_params):
@@ -110,8 +110,8 @@ class ModelPredictive:
                 params = BatchParams.stack(
                     [params for params in self.plant_params for _ in range(len(_PATTERNS))]
                 )
-            self._batches[n] = PatternLookahead(params, np.tile(_PATTERNS, (n, 1)))
-        return self._batches[n]
+            self._lookaheads[n] = PatternLookahead(params, np.tile(_PATTERNS, (n, 1)))
+        return self._lookaheads[n]
 
     def predicted_returns(self, levels: np.ndarray) -> np.ndarray:
         """Discounted predicted reward of each pattern from each state, (N, 64) in sorted pattern order
