@@ -99,11 +99,12 @@ def _ranking(data_dir: str, repeats: int) -> None:
                    for c in rules]
     pool = (policies * (29 // len(policies) + 1))[:29]
     scorer = TwinScorer(TwinScoreSettings())
-    settings = TwinScoreSettings()
+    settings = scorer.settings
     print(f"\nranking of {len(pool) + len(rules)} candidates ({len(pool)} policies, closed, mpc), "
           f"horizon {settings.horizon} from {settings.starts_from}s x {settings.starts}, "
           f"{settings.samples} posterior plants, {settings.policy_actions} PPO valves, {settings.objective}; "
           f"fault {fault.key}, identified {identification.fault.key}")
+
     def rank(candidates: list[Candidate]) -> Any:
         return scorer.score(candidates, buffer, identification=identification)
 

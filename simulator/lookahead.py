@@ -8,17 +8,16 @@ a ranking on the twin, an MPC-flown experiment run and an MPC-flown control step
 :meth:`PatternLookahead.returns` computes exactly what :func:`plain_returns`, the plain loop of
 :func:`~simulator.plant.step_batch` and :func:`~simulator.reward.compute_reward` (the definition, kept
 as the reference), computes: the same floating-point operations in the same order, so the same bits
-(tests/simulator/test_lookahead.py), but about 3x faster (benchmarks/bench_mpc_lookahead.py):
+(tests/simulator/test_lookahead.py), but 2-3x faster (benchmarks/bench_mpc_lookahead.py):
 
 * the levels stay in the batched step's internal layout (feed order, tanks first) over the whole
   horizon instead of being transposed in and out at every step;
 * each phase's conductances (the patterns, then all closed) are built once per call, not per step;
 * a closed phase with at most one stuck valve per plant has no transfer at all (a single open tank is
   its own source), so the conduit's flows are skipped;
-* the reward's parameter-only terms (activity of each phase, the levels' and the demand's
-  normalisers, the spread's maximum) are computed once per batch, and its sums over the six tanks are
-  five additions of contiguous rows in tank order, which is what numpy's reduction over a length-6
-  axis does, instead of a reduction over a short axis (slow in numpy).
+* the reward is :class:`~simulator.reward.FedReward`, the reward module's form for that layout: its
+  parameter-only terms (each phase's activity, the normalisers, the spread's maximum) computed once
+  per batch, its sums over the six tanks additions of contiguous rows.
 """
 
 from __future__ import annotations
@@ -36,15 +35,11 @@ from simulator.plant import (
     _workspace,
     step_batch,
 )
-from simulator.reward import _ARMS, _SIGNED_ARMS, EPS, _spread_max, compute_reward
+from simulator.reward import FedReward, compute_reward
 
-#: the internal-layout row of each tank (tank order)
-_ROW = tuple(FEED_ORDER.index(tank) for tank in range(N_TANKS))
-_LEFT = _ROW[:3]
-_RIGHT = _ROW[3:]
-#: the reward's lever arms, signed (centre) and plain (spread), per internal-layout row
-_SIGNED_ARMS_FED = _SIGNED_ARMS[list(FEED_ORDER)][:, None]
-_ARMS_FED = _ARMS[list(FEED_ORDER)][:, None]
+#: the internal-layout rows of each wing's tanks
+_LEFT = tuple(FEED_ORDER.index(tank) for tank in (0, 1, 2))
+_RIGHT = tuple(FEED_ORDER.index(tank) for tank in (3, 4, 5))
 
 
 def plain_returns(levels: np.ndarray, patterns: np.ndarray, params: BatchParams, horizon: int, hold: int,
@@ -65,15 +60,6 @@ def plain_returns(levels: np.ndarray, patterns: np.ndarray, params: BatchParams,
         total += np.where(alive, reward, 0.0) * gamma**k
         x = np.asarray(result.levels)
         alive &= ~wings_empty(x)
-    return total
-
-
-def _tank_sum(a: np.ndarray) -> np.ndarray:
-    """sum over tanks 0..5, in that order, of a (6, N) internal-layout array (numpy's order for a
-    reduction over the last axis of an (N, 6) array)."""
-    total = a[_ROW[0]] + a[_ROW[1]]
-    for tank in range(2, N_TANKS):
-        total += a[_ROW[tank]]
     return total
 
 
@@ -101,27 +87,9 @@ class PatternLookahead:
         # with all valves closed only stuck valves are open; one open tank is its own source and its
         # conduit's level, so fuel moves only where two or more are open
         self.closed_transfer = bool(np.any(np.count_nonzero(self.closed_conductance > 0.0, axis=0) > 1))
-        # reward terms that depend on the parameters and valves only (simulator/reward.py's arithmetic)
-        self.activity_open = np.clip(patterns, params.vmin, params.vmax).mean(axis=-1)
-        self.activity_closed = np.clip(np.zeros_like(patterns), params.vmin, params.vmax).mean(axis=-1)
-        self.spread_max = _spread_max(params.height, params.area)
-        self.height_total = params.height.sum(axis=-1)
-        self.demand = params.engine_demand.sum(axis=-1) * params.dt
-        self.area = None if k.unit_area else np.ascontiguousarray(params.area.T[_ORDER])
-
-    def reward(self, levels: np.ndarray, activity: np.ndarray, supplied: np.ndarray) -> np.ndarray:
-        """simulator/reward.py's reward of post-step ``levels`` (6, N, internal layout)."""
-        x = np.maximum(levels, 0.0)
-        mass = x if self.area is None else x * self.area  # x * 1.0 == x
-        total_mass = _tank_sum(mass)
-        denominator = total_mass + EPS
-        moment = _tank_sum(mass * _SIGNED_ARMS_FED)
-        centre = np.where(total_mass > 0.0, moment / denominator / 3.0, 0.0)
-        deviation = (_ARMS_FED - centre[None]) ** 2
-        spread = np.sqrt(_tank_sum(deviation * mass) / denominator) / self.spread_max
-        level = _tank_sum(x) / self.height_total
-        deficit = np.clip((self.demand - supplied) / self.demand, 0.0, 1.0)
-        return (level + (1.0 - np.abs(centre)) + spread / 2.0 - activity / 4.0) * (1.0 - deficit)
+        self.reward = FedReward(params)
+        self.activity_open = self.reward.activity(patterns)
+        self.activity_closed = self.reward.activity(np.zeros_like(patterns))
 
     def returns(self, levels: np.ndarray, horizon: int, hold: int, gamma: float) -> np.ndarray:
         """Discounted reward (N * P,) of each row: its pattern held ``hold`` steps, then all valves

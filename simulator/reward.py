@@ -25,6 +25,10 @@ The signed centre is what is logged and summed (positive = right-heavy); the rew
 :func:`reward_components` / :func:`compute_reward` work on numpy arrays, one plant (6,) or a batch
 (N, 6). :func:`compute_reward_scalar` is the same arithmetic on plain floats for the single-plant
 environment, whose step budget is a few microseconds; the tests check the two agree.
+:class:`FedReward` is the same arithmetic again, operation for operation, on levels in the batched
+step's internal layout (tanks first, feed order) with the parameter-only terms computed once: the MPC's
+look-ahead (simulator/lookahead.py) evaluates the reward 640 times per planned state, and
+:func:`compute_reward` on a transposed view cost it three times as much; its tests check the bits.
 """
 
 from __future__ import annotations
@@ -33,7 +37,7 @@ import math
 
 import numpy as np
 
-from simulator.plant import LEVER_ARMS, N_TANKS, BatchParams, PlantParams
+from simulator.plant import FEED_ORDER, LEVER_ARMS, N_TANKS, BatchParams, PlantParams
 
 EPS = 1e-5
 COMPONENTS = ("centre", "activity", "spread", "level", "deficit")
@@ -158,3 +162,51 @@ def compute_reward_scalar(
         "level": level,
         "deficit": deficit,
     }
+
+
+#: the internal-layout row (feed order) of each tank, in tank order
+_ROW = tuple(FEED_ORDER.index(tank) for tank in range(N_TANKS))
+_SIGNED_ARMS_FED = _SIGNED_ARMS[list(FEED_ORDER)][:, None]
+_ARMS_FED = _ARMS[list(FEED_ORDER)][:, None]
+
+
+def _fed_sum(a: np.ndarray) -> np.ndarray:
+    """The sum over tanks 0..5, in tank order, of a (6, N) internal-layout array: the additions (and the
+    bits) of ``sum(axis=-1)`` over the same values in tank layout."""
+    total = a[_ROW[0]] + a[_ROW[1]]
+    for tank in range(2, N_TANKS):
+        total += a[_ROW[tank]]
+    return total
+
+
+class FedReward:
+    """:func:`compute_reward` for N plants whose post-step levels are in the batched step's internal
+    layout (6, N), with the terms that depend on the parameters alone computed once."""
+
+    def __init__(self, params: BatchParams) -> None:
+        self.params = params
+        self.spread_max = _spread_max(params.height, params.area)
+        self.height_total = _tank_sum(params.height)
+        self.demand = params.engine_demand.sum(axis=-1) * params.dt
+        unit_area = bool(np.all(params.area == 1.0))
+        self.area = None if unit_area else np.ascontiguousarray(params.area.T[list(FEED_ORDER)])
+
+    def activity(self, valves: np.ndarray) -> np.ndarray:
+        """The activity component (N,) of commanded ``valves`` (N, 6), tank order."""
+        u = np.asarray(valves, dtype=np.float64)
+        return _tank_sum(np.clip(u, self.params.vmin, self.params.vmax)) / N_TANKS
+
+    def __call__(self, levels: np.ndarray, activity: np.ndarray, supplied: np.ndarray) -> np.ndarray:
+        """The reward (N,) of post-step ``levels`` (6, N, internal layout), the valves' ``activity`` and
+        the fuel ``supplied`` (N,)."""
+        x = np.maximum(levels, 0.0)
+        mass = x if self.area is None else x * self.area  # x * 1.0 == x
+        total_mass = _fed_sum(mass)
+        denominator = total_mass + EPS
+        moment = _fed_sum(mass * _SIGNED_ARMS_FED)
+        centre = np.where(total_mass > 0.0, moment / denominator / 3.0, 0.0)
+        deviation = (_ARMS_FED - centre[None]) ** 2
+        spread = np.sqrt(_fed_sum(deviation * mass) / denominator) / self.spread_max
+        level = _fed_sum(x) / self.height_total
+        deficit = np.clip((self.demand - supplied) / self.demand, 0.0, 1.0)
+        return (level + (1.0 - np.abs(centre)) + spread / 2.0 - activity / 4.0) * (1.0 - deficit)

@@ -69,7 +69,8 @@ def _twin_rows(units: Sequence[UnitOutcome], methods: Sequence[str]) -> dict[str
                   * 100.0 for u in units]
     for method in methods:
         name = METHOD_NAMES[method]
-        adapted = [u.adapted[name] for u in units if name in u.adapted]
+        flown = [u for u in units if name in u.adapted]
+        adapted = [u.adapted[name] for u in flown]
         if not adapted:
             continue
         flies: dict[str, int] = {}
@@ -85,7 +86,6 @@ def _twin_rows(units: Sequence[UnitOutcome], methods: Sequence[str]) -> dict[str
             scores, best = gate.get("scores", {}), gate.get("best_policy")
             if best and "mpc" in scores and scores["mpc"]:
                 gaps.append((scores["mpc"] - best["score"]) / abs(scores["mpc"]) * 100.0)
-        flown = [u for u in units if name in u.adapted]
         value, low, high = metrics.normalised_of_means_ci(
             *([u.methods[m]["auc"] for u in flown] for m in (name, "Closed", "MPC"))
         )

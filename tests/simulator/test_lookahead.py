@@ -68,3 +68,24 @@ def test_one_stuck_valve_moves_no_fuel_and_two_do(stuck: tuple[int, ...]) -> Non
     assert lookahead.closed_transfer == (len(stuck) > 1)
     np.testing.assert_array_equal(lookahead.returns(levels, 10, 1, 0.99),
                                   plain_returns(levels, patterns, params, 10, 1, 0.99))
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_the_internal_layout_reward_equals_compute_reward(seed: int) -> None:
+    """FedReward on levels in the batched step's layout gives compute_reward's bits, also for tanks of
+    other heights and areas than the spec's (every look-ahead above has unit areas)."""
+    from simulator.plant import FEED_ORDER
+    from simulator.reward import FedReward, compute_reward
+
+    rng = np.random.default_rng(seed)
+    plants = [random_fault(rng).apply().replace(area=rng.uniform(0.5, 2.0, 6),
+                                                height=rng.uniform(0.5, 2.0, 6)) for _ in range(40)]
+    params = BatchParams.stack(plants)
+    levels = random_levels(rng, 40) * params.height
+    levels[::7, 3] = 0.0  # an empty tank
+    valves = rng.integers(0, 2, size=(40, 6))
+    supplied = rng.uniform(0.0, 0.03, 40)
+    reward = FedReward(params)
+    fed = np.ascontiguousarray(levels.T[list(FEED_ORDER)])
+    expected, _ = compute_reward(levels, valves, supplied, params)
+    np.testing.assert_array_equal(reward(fed, reward.activity(valves), supplied), expected)
