@@ -4,8 +4,9 @@ For each fault (``--catalogue`` catalogue faults and ``--composite`` random comp
 ``random_fault`` from seed ``--seed``) a 500-step buffer of the extant policy (the library's nominal
 policy, sampling) is collected on the true faulty plant, the fault is identified from it
 (:func:`identify`, sensor noise ``--noise``), and :func:`rehearse` fine-tunes the extant policy on the
-twin for each budget of ``--steps`` (PPO alone, imitation off) and, with ``--imitation-steps``, once
-more with the MPC teacher's imitation first. Printed per fault and policy: the twin's evaluation
+twin for each budget of ``--steps`` (PPO alone, imitation off) and, for each ``--imitation-rounds``,
+once more with the MPC teacher's imitation first (1 round: MPC's own states; more: DAgger rounds), then
+``--imitation-steps`` PPO steps (0: the imitation alone). Printed per fault and policy: the twin's evaluation
 (posterior mean and lower bound over the evaluation twin's 8 plants, 4 buffer start states, 300
 steps) and the true return (the same deterministic policy on the true faulty plant from the same
 start states, 300 steps), the twin steps, the wall time and the checkpoint kept (PPO steps; ``i``:
@@ -57,7 +58,11 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--noise", type=float, default=0.0)
     parser.add_argument("--steps", default="20000,50000")
-    parser.add_argument("--imitation-steps", type=int, default=20_000, help="0: no imitation row")
+    parser.add_argument("--imitation-steps", type=int, default=20_000,
+                        help="PPO steps after the imitation; -1: no imitation row")
+    parser.add_argument("--imitation-rounds", default=str(RehearsalSettings.imitation_rounds),
+                        help="comma-separated imitation rounds, a row each (1: MPC's states; more: DAgger)")
+    parser.add_argument("--imitation-epochs", type=int, default=RehearsalSettings.imitation_epochs)
     parser.add_argument("--wall", type=float, default=600.0)
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -83,10 +88,13 @@ def main() -> None:
         runs = [(f"rehearsed {b // 1000}k",
                  RehearsalSettings(steps=b, wall_s=args.wall, seed=args.seed, imitation=False), b)
                 for b in budgets]
-        if args.imitation_steps:
-            runs.append((f"imit.+PPO {args.imitation_steps // 1000}k",
-                         RehearsalSettings(steps=args.imitation_steps, wall_s=args.wall, seed=args.seed,
-                                           imitation=True), args.imitation_steps))
+        if args.imitation_steps >= 0:
+            for rounds in (int(r) for r in args.imitation_rounds.split(",") if r):
+                runs.append((f"imit.{rounds}r+PPO {args.imitation_steps // 1000}k",
+                             RehearsalSettings(steps=args.imitation_steps, wall_s=args.wall, seed=args.seed,
+                                               imitation=True, imitation_rounds=rounds,
+                                               imitation_epochs=args.imitation_epochs),
+                             args.imitation_steps))
         starts = None
         start_true = None
         for name, settings, _ in runs:

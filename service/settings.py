@@ -88,6 +88,11 @@ class Settings(BaseSettings):
     rehearsal_imitation: bool = Field(
         default=True, description="twin: a rehearsal first imitates MPC on the twin (behaviour cloning)."
     )
+    rehearsal_imitation_rounds: int = Field(
+        default=4, ge=1, le=20,
+        description="twin: rounds of that imitation: 1 clones the states MPC visits; each further round "
+        "(DAgger) has MPC label the states the cloned policy reaches, and clones again on all of them.",
+    )
     twin_learning_rounds: int = Field(
         default=3, ge=0,
         description="twin: while a rule the gate chose flies, rehearsal rounds that go on fine-tuning the "

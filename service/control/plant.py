@@ -1149,6 +1149,7 @@ class PlantController:
             settings=RehearsalSettings(
                 steps=settings.rehearsal_steps, wall_s=settings.rehearsal_wall_s,
                 imitation=settings.rehearsal_imitation,
+                imitation_rounds=settings.rehearsal_imitation_rounds,
                 seed=settings.seed if settings.seed is not None else 0,
             ),
             score_settings=get_scorer(TWIN_SCORER).settings,

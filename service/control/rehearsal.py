@@ -15,11 +15,14 @@
    control (:class:`~service.reuse.rules.ModelPredictive` on the identified fault, the point estimate)
    fly the same posterior plants from the same starts; the actors are then fitted to MPC's valves by
    ``imitation_epochs`` epochs of behaviour cloning (binary cross-entropy, Adam, minibatches of the
-   configuration's ``batch_size``). The critics are left as they are. On by default: on 5 faults
-   (docs/performance.md, "Rehearsal on the twin") imitation then 20,000 PPO steps beat 20,000 and
-   50,000 PPO steps alone on average (+23.7 against +17.5 and +20.2 true return over the extant
-   policy), by 13-17 on the two faults where MPC's valves are open often enough for independent valves
-   to copy them, and equal elsewhere; it costs 8-18 s (MPC and cloning) on the loaded 2-core machine.
+   configuration's ``batch_size``). Each of the further ``imitation_rounds - 1`` rounds (DAgger) flies
+   every learner's clone (deterministic valves) on its own copy of those plants from the same starts for
+   ``imitation_steps`` steps, has MPC label the states the clone reaches, and clones again on every
+   state so far: a clone of MPC's own states drifts where its small errors lead, to states MPC never
+   visited. The critics are left as they are. On by default, 4 rounds: on 7 faults
+   (docs/performance.md, "Rehearsal on the twin") one round gained +20.5 true return over the extant
+   policy and 4 rounds +28.8, within 0-2.2 % of MPC on every fault, for 12,000 twin steps instead of
+   3,000 (about 5 s instead of 1 s at load 2).
 3. **PPO.** Whole rollouts (``rollout_steps`` per learner) and updates until the next rollout would take
    the twin steps of all learners together past ``steps``, or, checked on the clock between rollouts,
    the time spent plus the last rollout's duration would pass ``wall_s`` (the first rollout always
@@ -87,6 +90,10 @@ class RehearsalSettings:
     :param imitation_steps: MPC steps per plant collected for the imitation
     :param imitation_epochs: passes of behaviour cloning over those states
     :param imitation_lr: Adam's learning rate for the imitation
+    :param imitation_rounds: rounds of the imitation: the first clones the states MPC itself visits;
+        each further round (DAgger) flies every learner's cloned policy (deterministic) on the same
+        plants from the same starts, has MPC label the states it reaches, and clones again on all the
+        states so far, so the policy learns what MPC would do where the policy's own mistakes lead
     :param mpc_horizon: the MPC teacher's look-ahead (steps)
     :param eval_horizon: steps of each evaluation episode
     :param eval_starts: start states of the evaluation
@@ -104,6 +111,7 @@ class RehearsalSettings:
     imitation_steps: int = 300
     imitation_epochs: int = 5
     imitation_lr: float = 1e-3
+    imitation_rounds: int = 4
     mpc_horizon: int = 10
     eval_horizon: int = MAX_EPISODE_STEPS
     eval_starts: int = 4
@@ -118,6 +126,8 @@ class RehearsalSettings:
             raise ValueError("plants, eval_horizon, eval_starts and mpc_horizon must be >= 1")
         if self.imitation_steps < 1 or self.imitation_epochs < 0 or not self.imitation_lr > 0:
             raise ValueError("imitation_steps must be >= 1, imitation_epochs >= 0, imitation_lr > 0")
+        if self.imitation_rounds < 1:
+            raise ValueError(f"imitation_rounds must be >= 1, got {self.imitation_rounds}")
         if not np.isfinite(self.wall_s) or self.wall_s < 0:
             raise ValueError(f"wall_s must be a finite number >= 0, got {self.wall_s}")
         if not np.isfinite(self.k) or self.k < 0:
@@ -261,24 +271,45 @@ def evaluate_on_twin(actors: Sequence[Any], twin: Twin, starts: np.ndarray, hori
     return out
 
 
-def teacher_states(identification: Identification, plant_params: Sequence[PlantParams],
-                   starts: np.ndarray | None, settings: RehearsalSettings) -> tuple[np.ndarray, np.ndarray]:
-    """Levels (N, 6) and MPC's valves (N, 6) of ``imitation_steps`` steps of MPC on the identified fault
-    flying the given plants (resets seeded ``seed + i``; first episodes from ``starts`` when given)."""
-    mpc = ModelPredictive(identification.fault, horizon=settings.mpc_horizon)
-    plants = PlantBatch(len(plant_params))
-    for i, params in enumerate(plant_params):
-        plants.params.set_row(i, params)
-        plants.seed(i, settings.seed + i)
-    options = None if starts is None else [{"levels": starts[i % len(starts)]} for i in range(plants.n)]
+def _teacher_plants(plant_params: Sequence[PlantParams], copies: int, starts: np.ndarray | None,
+                    seed: int) -> PlantBatch:
+    """``copies`` blocks of the given plants (row ``c * P + i`` is plant i), reset as the teacher's:
+    plant i seeded ``seed + i``, its first episode from ``starts[i mod K]`` when given."""
+    count = len(plant_params)
+    plants = PlantBatch(count * copies)
+    for row in range(plants.n):
+        plants.params.set_row(row, plant_params[row % count])
+        plants.seed(row, seed + row % count)
+    options = None if starts is None else [
+        {"levels": starts[(row % count) % len(starts)]} for row in range(plants.n)
+    ]
     plants.reset_rows(range(plants.n), options)
+    return plants
+
+
+def teacher_states(identification: Identification, plant_params: Sequence[PlantParams],
+                   starts: np.ndarray | None, settings: RehearsalSettings,
+                   student: PPOCohort | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Levels (N, 6) and MPC's valves (N, 6) of ``imitation_steps`` steps on the given plants (resets
+    seeded ``seed + i``; first episodes from ``starts`` when given), MPC on the identified fault labelling
+    every state. MPC flies them itself, or, given a ``student`` cohort, each learner's actor flies its own
+    copy of the plants (its deterministic valves) and MPC only labels the states they reach (DAgger)."""
+    mpc = ModelPredictive(identification.fault, horizon=settings.mpc_horizon)
+    copies = 1 if student is None else student.n_runs
+    plants = _teacher_plants(plant_params, copies, starts, settings.seed)
     levels, valves = [], []
     observed = plants.measured.copy()
     for _ in range(settings.imitation_steps):
-        action = mpc.act(observed)
+        label = mpc.act(observed)
         levels.append(observed)
-        valves.append(action)
-        observed = plants.step(action)["obs"]
+        valves.append(label)
+        if student is None:
+            action = label
+        else:
+            with torch.no_grad():
+                obs = torch.as_tensor(observed.reshape(copies, -1, N_VALVES), dtype=torch.float32)
+                action = (torch.sigmoid(student.logits(obs)) > 0.5).numpy().reshape(-1, N_VALVES)
+        observed = plants.step(action.astype(np.int8))["obs"]
     return np.concatenate(levels), np.concatenate(valves).astype(np.float32)
 
 
@@ -381,10 +412,16 @@ def rehearse(
     if settings.imitation:
         t0 = clock()
         levels, valves = teacher_states(identification, plant_params, train_starts, settings)
-        imitation_steps = len(levels)
         loss = imitate(cohort, levels, valves, settings)
+        for _ in range(settings.imitation_rounds - 1):  # DAgger: MPC labels where the clones go
+            more_levels, more_valves = teacher_states(identification, plant_params, train_starts, settings,
+                                                      student=cohort)
+            levels, valves = np.concatenate([levels, more_levels]), np.concatenate([valves, more_valves])
+            loss = imitate(cohort, levels, valves, settings)
+        imitation_steps = len(levels)
         imitation_s = clock() - t0
-        logger.debug("rehearsal: imitation of MPC on %d twin states, loss %.4f", imitation_steps, loss)
+        logger.debug("rehearsal: imitation of MPC on %d twin states (%d rounds), loss %.4f",
+                     imitation_steps, settings.imitation_rounds, loss)
         evaluate("imitation")
 
     cohort.reset()

@@ -53,12 +53,14 @@ from service.experiments.runs import (  # noqa: F401 - re-exported for their use
     DEFAULT_COHORT_SIZE,
     ENGINES,
     NOT_IN_FINGERPRINT,
+    REHEARSED_METHODS,
     RULES,
     RUN_KINDS,
     ZERO_SHOT_SEED,
     ExperimentConfig,
     Run,
     _jsonable,
+    rehearsal_fingerprint,
 )
 
 logger = logging.getLogger(__name__)
@@ -93,6 +95,8 @@ def run_hash(run: Run, config: ExperimentConfig, policies: PolicySet) -> str:
     if run.kind != "adapt":
         fingerprint = {k: v for k, v in fingerprint.items() if k not in ADAPT_FIELDS}
     payload = {"config": fingerprint, "run": run.identity(), "policies": used}
+    if run.kind == "adapt" and run.start in REHEARSED_METHODS:
+        payload["rehearsal"] = rehearsal_fingerprint()
     if run.kind in ("buffer", "rule", "zero-shot"):  # no PPO involved
         payload["config"] = {k: v for k, v in payload["config"].items() if k != "ppo"}
     blob = json.dumps(payload, sort_keys=True).encode()

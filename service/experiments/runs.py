@@ -28,6 +28,9 @@ RUN_KINDS = ("buffer", "finetune", "vanilla", "scratch", "rule", "zero-shot", "a
 #: rules) and gate, without rehearsal; the whole pipeline (rank, rehearse, gate, then live PPO); the same
 #: without exploration on the live plant (the gated policy flies deterministically).
 ADAPT_METHODS = ("mpc-twin", "twin-norehearsal", "twin", "twin-noexplore")
+#: The adapt methods that rehearse on the twin: their cache keys also carry the rehearsal's own defaults
+#: (:func:`rehearsal_fingerprint`), so a run rehearsed the old way is not reused.
+REHEARSED_METHODS = ("twin", "twin-noexplore")
 #: ExperimentConfig fields only ``adapt`` runs depend on (left out of every other run's cache key).
 ADAPT_FIELDS = frozenset({"rehearsal_steps", "twin_rate", "gate_margin", "gate_horizon",
                           "gate_policy_actions", "gate_objective", "rank"})
@@ -146,6 +149,16 @@ class ExperimentConfig:
         # the twin scorer's settings, which the adapt runs' rank stage uses (and so the rehearsal's start)
         rank = asdict(TwinScoreSettings())
         return {"schema": CACHE_SCHEMA, **fields, "rank": rank, "ppo": _jsonable(ppo)}
+
+
+def rehearsal_fingerprint() -> dict[str, Any]:
+    """The rehearsal defaults a rehearsed adapt run uses
+    (:class:`~service.control.rehearsal.RehearsalSettings`), less the fields the experiment sets from
+    its own configuration or the run (steps, wall bound, seed, MPC look-ahead)."""
+    from service.control.rehearsal import RehearsalSettings
+
+    own = {"steps", "wall_s", "seed", "mpc_horizon"}
+    return {k: v for k, v in asdict(RehearsalSettings()).items() if k not in own}
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,7 @@ from library_store.serialization import (
 from service.control.rehearsal import RehearsalSettings, StateDictActor, imitate, rehearse, teacher_states
 from service.reuse.buffer import collect_buffer
 from service.reuse.identification import PARAMETER_NAMES, Identification, fault_to_theta
+from service.reuse.rules import ModelPredictive
 from service.reuse.twin import Twin
 from service.rl.cohort import CohortRun, PPOCohort, fresh_weights
 from simulator.faults import parse_fault
@@ -124,14 +125,51 @@ def test_imitation_copies_the_mpc_teacher_on_the_twin_plants() -> None:
     assert agreement() > before + 0.05  # before: all closed, right where MPC keeps a valve closed
 
 
+def test_a_dagger_round_has_mpc_label_the_states_each_clone_reaches() -> None:
+    identification = perfect_identification("leaks-1")
+    settings = RehearsalSettings(plants=3, imitation_steps=40)
+    plants = Twin.from_identification(identification, samples=3, seed=0).params
+    starts = np.random.default_rng(1).uniform(0.1, 0.6, (3, 6))
+    teacher_levels, _ = teacher_states(identification, plants, starts, settings)
+    # two learners: one keeps every valve closed, one opens every valve
+    cohort = PPOCohort([CohortRun(identification.fault, 0, fresh_weights(0, [96, 96], 0.1)),
+                        CohortRun(identification.fault, 1, fresh_weights(1, [96, 96], 0.9))], n_envs=3)
+    levels, labels = teacher_states(identification, plants, starts, settings, student=cohort)
+    assert levels.shape == labels.shape == (40 * 2 * 3, 6)
+    np.testing.assert_array_equal(levels[:6], np.vstack([starts, starts]))  # each clone's own copy
+    mpc = ModelPredictive(identification.fault, horizon=settings.mpc_horizon)
+    np.testing.assert_array_equal(labels, mpc.act(levels))  # MPC's valves where the clones went
+    closed, opened = levels.reshape(40, 2, 3, 6)[:, 0], levels.reshape(40, 2, 3, 6)[:, 1]
+    assert not np.array_equal(closed, opened)  # the clones, not MPC, chose where the plants went
+    assert not np.array_equal(closed.reshape(-1, 6), teacher_levels)
+
+
+@pytest.mark.slow
+def test_dagger_rounds_bring_the_clone_closer_to_mpc_on_the_twin() -> None:
+    """On a leak with a stuck valve (docs/performance.md, "Rehearsal on the twin") a clone of MPC's own
+    states falls short of MPC; cloning again where the clone goes closes most of the gap."""
+    identification = perfect_identification("leak[1,3]@0.00998+valve_stuck[0]@0.4353")
+    twin = Twin.from_identification(identification, samples=1, seed=0)
+    starts = np.random.default_rng(2).uniform(0.3, 0.9, (4, 6))
+    mpc = float(twin.returns([ModelPredictive(identification.fault)], starts).mean())
+    returns = {}
+    for rounds in (1, 4):
+        settings = RehearsalSettings(steps=0, plants=10, samples=1, imitation_rounds=rounds, wall_s=1e6)
+        result = rehearse(None, identification, settings)
+        returns[rounds] = float(twin.returns([result.model], starts).mean())
+        assert result.imitation_steps == rounds * settings.imitation_steps * settings.plants
+    assert returns[4] > returns[1] and mpc - returns[4] < 0.5 * (mpc - returns[1])
+
+
 def test_the_result_is_an_sb3_policy_of_the_project_spaces_and_starts_from_the_buffer() -> None:
     start = PPOCohort([CohortRun(None, 0)]).to_sb3(0)
     buffer = collect_buffer(start, "valves25-1", steps=60, seed=2)
     settings = RehearsalSettings(steps=500, plants=10, samples=2, eval_horizon=30, eval_starts=3,
-                                 imitation=True, imitation_steps=20, imitation_epochs=2, wall_s=1e6)
+                                 imitation=True, imitation_steps=20, imitation_epochs=2, imitation_rounds=2,
+                                 wall_s=1e6)
     result = rehearse(start, perfect_identification("valves25-1"), settings, buffer=buffer)
     np.testing.assert_array_equal(result.start_levels[-1], buffer.levels[-1])  # the most recent state
-    assert result.imitation_steps == 20 * 10 and result.steps == 500
+    assert result.imitation_steps == 2 * 20 * 10 and result.steps == 500  # both rounds' twin steps
     observation, action = expected_spaces()
     assert result.model.observation_space == observation and result.model.action_space == action
     content = model_to_bytes(result.model)

@@ -39,7 +39,8 @@ KEYS_BEFORE_NOISE = {
     Run("zero-shot", "leaks-2", "leaks-1", 0): "a68c22de62fde5b7",
     Run("finetune", "leaks-2", "leaks-1", 2): "a42dd8ccae406951",
     Run("scratch", "scratch", "leaks-1", 0): "d803e2523ee3f19c",
-    Run("adapt", "twin", "leaks-1", 0, ("leaks-2", "pumps-1")): "63decde5940abdf3",
+    # a rehearsed method's key also carries the rehearsal's defaults (since 2026-12-22, DAgger rounds)
+    Run("adapt", "twin", "leaks-1", 0, ("leaks-2", "pumps-1")): "2bf4d7542841d817",
     Run("adapt", "mpc-twin", "leaks-1", 0, (), ("pump",)): "4f7a9f149b16f75f",
 }
 

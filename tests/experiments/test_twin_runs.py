@@ -11,6 +11,7 @@ import json
 import numpy as np
 import pytest
 
+from service.experiments import fmatrix
 from service.experiments.cohort_runs import execute_cohort
 from service.experiments.evaluation import adapt_run, runs_for
 from service.experiments.fmatrix import ExperimentConfig, PolicySet, Run, adapt_tasks, run_hash
@@ -67,7 +68,9 @@ def test_custom_split_takes_a_targets_file_and_refuses_bad_ones(tmp_path) -> Non
         custom_targets(tmp_path / "missing.json")
 
 
-def test_adapt_runs_key_on_their_library_and_settings_and_leave_other_keys_alone(tiny_library) -> None:
+def test_adapt_runs_key_on_their_library_and_settings_and_leave_other_keys_alone(
+    tiny_library, monkeypatch: pytest.MonkeyPatch
+) -> None:
     trial = make_trials("single-mode", categories=CATS, faults_by_category=TABLE, targets=["leaks-1"])[0]
     twin, mpc = adapt_run(trial, 0, "twin"), adapt_run(trial, 0, "mpc-twin")
     assert twin.library == ("leaks-2",) and mpc.library == ()  # MPC on the twin ranks nothing
@@ -76,6 +79,12 @@ def test_adapt_runs_key_on_their_library_and_settings_and_leave_other_keys_alone
     assert run_hash(twin, CONFIG, tiny_library) != run_hash(twin, other, tiny_library)
     finetune = Run("finetune", "leaks-2", "leaks-1", 0)
     assert run_hash(finetune, CONFIG, tiny_library) == run_hash(finetune, other, tiny_library)
+    # the rehearsal's own defaults key the rehearsed methods, and only them
+    keys = {run: run_hash(run, CONFIG, tiny_library) for run in (twin, mpc, finetune)}
+    monkeypatch.setattr(fmatrix, "rehearsal_fingerprint", lambda: {"imitation_rounds": 99})
+    assert run_hash(twin, CONFIG, tiny_library) != keys[twin]
+    assert run_hash(mpc, CONFIG, tiny_library) == keys[mpc]
+    assert run_hash(finetune, CONFIG, tiny_library) == keys[finetune]
     with pytest.raises(ValueError, match="unknown adaptation"):
         Run("adapt", "sideways", "leaks-1", 0)
     with pytest.raises(ValueError, match="only adapt runs"):
