@@ -490,10 +490,10 @@ def _twin_markdown(summary: dict[str, Any], cfg: Any) -> list[str]:
              "policy is fine-tuned live "
              "(Twin (no exploration): flown "
              "deterministically), a gated rule flies to the end of the budget. When the family does not "
-             "explain the buffer, the twin is not trusted: the pick is the seed-return scorer's; flown "
-             "unlearned, it is judged live against the extant policy's reward per step over the buffer "
-             "and rolled back to the extant policy after 3 clearly worse episodes in a row (the "
-             "controller's live gate; fine-tuned live, it has no live gate here).",
+             "explain the buffer, the twin is not trusted: the pick is the seed-return scorer's; "
+             "fine-tuned live or flown unlearned, it is judged live against the extant policy's reward "
+             "per step over the buffer and rolled back to the extant policy (flown deterministically, "
+             "no more fine-tuning) after 3 clearly worse episodes in a row (the controller's live gate).",
              "",
              "Paired differences per unit in % of Vanilla's AuC, with 95 % bootstrap intervals. Targets: "
              "vs Vanilla lower bound >= -0.25 %, above Closed and Average; >= Oracle and normalised >= 0.8 "

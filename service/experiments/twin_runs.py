@@ -31,14 +31,14 @@ the rewards are the true levels'. Then:
 When the family does not explain the buffer, the twin is not trusted (issue 13, point 5): the twin
 methods fall back to the ``seed-return`` scorer over the extant policy and L (model-free), and the pick
 is fine-tuned (or, ``twin-noexplore``, flown) as above; ``mpc-twin`` still plans with the identified fault.
-A pick flown unlearned is watched by the controller's live gate (:class:`_LiveGate`): whole episodes
-judged on their reward per step against the extant policy's over the buffer; after M clearly worse ones
-in a row the extant policy's deterministic action flies the rest of the budget (``live_gate`` in the
-result records the episodes and the rollback).
+A pick other than the extant policy is watched by the controller's live gate (:class:`_LiveGate`), fine-tuned
+live or not: whole episodes judged on their reward per step against the extant policy's over the buffer;
+after M clearly worse ones in a row the extant policy's deterministic action flies the rest of the budget
+and a fine-tuning stops (``live_gate`` in the result records the episodes and the rollback).
 
 What a real controller would also do and these runs do not: learning on the twin while a rule flies
-(the rule flies to the end here), the live monitor of a trusted twin and its rollback, the live gate of a
-pick fine-tuned live (the PPO cohort learns to the end here), re-identification from live data.
+(the rule flies to the end here), the live monitor of a trusted twin and its rollback, re-identification
+from live data.
 
 Each result has the curves of every other learning run (over the span, buffer included) plus the
 decision: ``decision`` (a JSON string: identification, ranking, rehearsal, gate, interim), and the wall
@@ -213,9 +213,10 @@ def _decide(methods: Sequence[str], buffer: Any, identification: Any, run: Run, 
         pick = _controller(ranking.chosen, identification)
         record = {"identification": ident, "fallback": "seed-return", "ranking": ranking.records,
                   "choice": ranking.chosen.name}
+        watched = ranking.chosen.name != EXTANT  # the extant policy is its own reference: no live gate
         for method in wanted:
-            learns = method != "twin-noexplore"
-            flights[method] = Flight(pick, learns=learns, record=record, live_gate=not learns)
+            flights[method] = Flight(pick, learns=method != "twin-noexplore", record=record,
+                                     live_gate=watched)
         return flights
     ranked_at = time.perf_counter()
     ranking = RankStage("twin", rules=TWIN_RULES, mpc_horizon=config.mpc_horizon).run(inputs, candidates)
@@ -406,7 +407,7 @@ def _fly(runs: Sequence[Run], flights: Sequence[Flight], config: ExperimentConfi
                for run, flight in zip(runs, flights, strict=True)]
     cohort = PPOCohort(members, n_envs=1, sensor_noise=config.sensor_noise)
     recorder = _Recorder()
-    gate = _LiveGate(recorder, [f.live_gate and not learn for f in flights])
+    gate = _LiveGate(recorder, [f.live_gate for f in flights])
     _buffer_phase(cohort, extant, config.buffer_steps, gate)
     gate.phase = "interim"
 
@@ -425,7 +426,17 @@ def _fly(runs: Sequence[Run], flights: Sequence[Flight], config: ExperimentConfi
     remaining = config.budget - interim
     if remaining > 0 and learn:
         cohort.reset(cohort.state())
-        cohort.learn(remaining, on_step=recorder)
+        gate.start_final()
+
+        def on_step(out: dict[str, Any]) -> None:
+            for row in gate(out):  # its fine-tuning stops: the extant policy's deterministic action flies
+                cohort.fixed[row] = extant_actor
+
+        def extant_actor(levels: np.ndarray) -> np.ndarray:
+            logits = _actor_logits(extant, torch.as_tensor(levels, dtype=torch.float32))
+            return (logits > 0).numpy().astype(np.float32)
+
+        cohort.learn(remaining, on_step=on_step)
     elif remaining > 0:
         gate.start_final()
         fly([f.final for f in flights], remaining)
@@ -455,7 +466,7 @@ def _signature(run: Run, flight: Flight) -> tuple[Any, ...]:
     if interim == of(flight.final) and not flight.learns:  # one controller throughout
         interim = ()
     return (run.target, run.seed, flight.learns, of(flight.final), interim, flight.interim_steps if interim
-            else 0, flight.live_gate and not flight.learns)
+            else 0, flight.live_gate)
 
 
 def execute_adapt(runs: Sequence[Run], config: ExperimentConfig, policies: Mapping[str, bytes]

@@ -188,6 +188,10 @@ class PPOCohort:
         self.updates = 0
         self._last_levels: np.ndarray | None = None
         self._last_dones = np.ones(self.n_runs * self.n_envs, dtype=bool)
+        #: runs that a fixed controller flies from now on (a live gate's rollback): ``fixed[r]`` maps the
+        #: run's levels (n_envs, 6) to its valves (n_envs, 6). Their samples are still drawn, so their
+        #: streams stay in step, and their weights still take updates, but those weights no longer fly.
+        self.fixed: dict[int, Callable[[np.ndarray], np.ndarray]] = {}
 
     # ------------------------------------------------------------------ networks
     def _mlp(self, layers: Sequence[str], x: torch.Tensor) -> torch.Tensor:
@@ -258,6 +262,8 @@ class PPOCohort:
             logits = self.logits(obs)
             value = self.values(obs)
             valves = self.sample(torch.sigmoid(logits).numpy())
+            for r, controller in self.fixed.items():
+                valves[r] = controller(np.asarray(self._last_levels).reshape(R, E, N_VALVES)[r])
             action = torch.from_numpy(valves)
             log_prob = -F.binary_cross_entropy_with_logits(logits, action, reduction="none").sum(-1)
             levels[:, t], actions[:, t], values[:, t], log_probs[:, t] = obs, action, value, log_prob

@@ -221,14 +221,16 @@ def test_an_unwatched_run_never_rolls_back() -> None:
 
 
 @pytest.mark.slow
-def test_an_untrusted_twins_unlearned_pick_rolls_back_to_the_extant_policy(tiny_library, monkeypatch) -> None:
-    """Twin (no exploration) on an unexplained buffer flies the model-free pick unlearned under the live
-    gate: once it rolls back, the extant policy's deterministic action flies the rest of the budget."""
+@pytest.mark.parametrize("method", ["twin-noexplore", "twin"])
+def test_an_untrusted_twins_pick_rolls_back_to_the_extant_policy(tiny_library, monkeypatch, method) -> None:
+    """On an unexplained buffer the twin methods fly the model-free pick, unlearned (Twin (no
+    exploration)) or fine-tuned live (Twin), under the live gate: once it rolls back, the extant policy's
+    deterministic action flies the rest of the budget (a fine-tuning stops), as in the controller."""
     from service.experiments import twin_runs
 
     config = ExperimentConfig(budget=1500, buffer_steps=300, zero_shot_episodes=1, rehearsal_steps=0)
     trial = make_trials("single-mode", categories=CATS, faults_by_category=TABLE, targets=["leaks-1"])[0]
-    run = adapt_run(trial, 0, "twin-noexplore")
+    run = adapt_run(trial, 0, method)
     real_identify = twin_runs.identify_buffer
 
     def unexplained(buffer, kinds=(), sensor_noise=0.0):
@@ -258,7 +260,7 @@ def test_an_untrusted_twins_unlearned_pick_rolls_back_to_the_extant_policy(tiny_
     monkeypatch.setattr(twin_runs, "live_gate_settings", lambda: (1, -1e6))  # every live episode is "worse"
     gated = execute_adapt([run], config, zips)[0]
     decision = json.loads(str(gated["decision"]))
-    assert decision["fallback"] == "seed-return" and not bool(gated["learns"])
+    assert decision["fallback"] == "seed-return" and bool(gated["learns"]) == (method == "twin")
     record = json.loads(str(gated["live_gate"]))
     assert record["basis"] == "extant" and record["rollback"] is not None
     # the same flight without a live gate, and the extant policy flown deterministically all along

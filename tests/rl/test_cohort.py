@@ -143,6 +143,27 @@ def test_a_run_does_not_depend_on_its_cohort() -> None:
     np.testing.assert_allclose(alone.state()[0], together.state()[0][10:20])
 
 
+
+def test_a_fixed_run_flies_its_controller_and_leaves_the_others_alone() -> None:
+    """A live gate's rollback in a learning cohort: from the step it is fixed, the run's valves are its
+    controller's (here: every valve closed, given the levels it sees); the other runs' rollouts are the
+    ones they collect without it."""
+    torch.set_num_threads(1)
+    runs = [CohortRun("leaks-2", 1), CohortRun("pumps-1", 0)]
+    free, fixed = PPOCohort(runs, n_envs=2), PPOCohort(runs, n_envs=2)
+    seen: list[np.ndarray] = []
+
+    def closed(levels: np.ndarray) -> np.ndarray:
+        seen.append(levels.copy())
+        return np.zeros((2, 6), dtype=np.float32)
+
+    fixed.fixed[1] = closed
+    a, b = free.collect(), fixed.collect()
+    assert not torch.any(b.actions[1]) and torch.any(a.actions[1])  # the free run opens valves
+    np.testing.assert_array_equal(a.actions[0].numpy(), b.actions[0].numpy())
+    np.testing.assert_array_equal(a.rewards[0].numpy(), b.rewards[0].numpy())
+    assert len(seen) == fixed.n_steps
+    np.testing.assert_allclose(np.stack(seen), b.levels[1].numpy(), atol=1e-6)  # the run's own levels
 def test_per_plant_parameters_reach_the_plants_and_last_across_resets() -> None:
     from simulator.faults import parse_fault
 
