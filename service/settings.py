@@ -49,7 +49,13 @@ class Settings(BaseSettings):
     finetune_steps: int = Field(
         default=FINETUNE_BUDGET, ge=0, description="Online fine-tuning budget after a fault."
     )
-    scorer: str = "seed-return"
+    scorer: str = Field(default="seed-return", description="paper: the scorer that ranks the library.")
+    untrusted_scorer: str = Field(
+        default="importance",
+        description="twin: the model-free scorer that ranks the library when the twin is not trusted "
+        "(identification failed or did not explain the buffer); importance keeps the extant policy unless "
+        "the buffer's importance-weighted lower bound shows a policy is better.",
+    )
     adaptation: AdaptationMethod = Field(
         default=AdaptationMethod.TWIN,
         description="twin (the default): rank policies and rules on the identified twin, rehearse, gate what "

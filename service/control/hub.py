@@ -41,6 +41,11 @@ class ControllerHub:
     """
 
     def __init__(self, store: LibraryStore, settings: Settings, *, pick: str | None = None) -> None:
+        from service.reuse.scorers import SCORERS
+
+        if settings.untrusted_scorer not in SCORERS:
+            raise ValueError(f"FTC_UNTRUSTED_SCORER names no scorer: {settings.untrusted_scorer!r} "
+                             f"(known: {', '.join(sorted(SCORERS))})")
         self.store = store
         self.settings = settings
         #: the candidate (by library name) every ranking picks whatever the scores: the experiments

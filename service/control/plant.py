@@ -59,9 +59,9 @@ kept (``progress.reidentification``: the latest entries). The controller that fl
 re-identification, but MPC on the twin plans with the new twin from the next step (``mpc_replanned`` in
 the entry; so do a fallback MPC and the rounds' gate). When
 identification failed or the fault family does not explain the buffer, the twin is not trusted: the
-library is ranked model-free (``settings.scorer``), the pick flies as in the paper's path, and a live gate
-(the monitor, judging its episodes against the extant policy's reward per step in the buffer) rolls back
-to the extant policy.
+library is ranked model-free (``settings.untrusted_scorer``), the pick flies as in the paper's path,
+and a live gate (the monitor, judging its episodes against the extant policy's reward per step in the
+buffer) rolls back to the extant policy.
 
 Restart: every plant resumes its active policy; an adaptation that was adapting resumes from its last
 checkpoint (same id, remaining budget), any other unfinished one (rehearsing, gating, or flying a
@@ -160,8 +160,9 @@ MONITOR_SAMPLES = 4
 MONITOR_STARTS = 2
 #: the live monitor's judged episodes kept in the adaptation's record (the latest)
 MONITOR_KEPT = 20
-#: ``FTC_ADAPTATION=twin`` with an untrusted twin: the model-free scorer when ``FTC_SCORER`` names the twin's
-UNTRUSTED_SCORER = "seed-return"
+#: ``FTC_ADAPTATION=twin`` with an untrusted twin: the model-free scorer when ``FTC_UNTRUSTED_SCORER`` names
+#: the twin's (which needs the twin)
+UNTRUSTED_SCORER = "importance"
 
 
 def predicted_episode_returns(controllers: list[Any], identification: Any) -> list[dict[str, float]]:
@@ -969,11 +970,13 @@ class PlantController:
         """``FTC_ADAPTATION=twin`` when identification failed or the fault family does not explain the
         buffer (issue 13, point 5): the twin is not trusted, so neither its ranking, its rules, its
         rehearsal nor its gate are. The library and the extant policy are ranked model-free with
-        ``FTC_SCORER`` (``seed-return`` when that names the twin's), the pick flies as the paper's path
+        ``FTC_UNTRUSTED_SCORER`` (``importance`` by default, and when that names the twin's: it keeps the
+        extant policy unless the buffer shows another is better), the pick flies as the paper's path
         does (fine-tuned live; or, without live exploration, its deterministic action), and a live gate
         against the extant policy watches it (:meth:`_new_live_gate`)."""
         settings = self.hub.settings
-        scorer = settings.scorer if settings.scorer != TWIN_SCORER else UNTRUSTED_SCORER
+        named = settings.untrusted_scorer
+        scorer = named if named != TWIN_SCORER else UNTRUSTED_SCORER
         ranking = RankStage(scorer).run(StageInput(buffer, adaptation.fault), candidates)
         pick = ranking.chosen
         extant = candidates[0] if has_extant else None

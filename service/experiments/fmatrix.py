@@ -61,6 +61,7 @@ from service.experiments.runs import (  # noqa: F401 - re-exported for their use
     Run,
     _jsonable,
     rehearsal_fingerprint,
+    untrusted_fingerprint,
 )
 
 logger = logging.getLogger(__name__)
@@ -97,6 +98,8 @@ def run_hash(run: Run, config: ExperimentConfig, policies: PolicySet) -> str:
     payload = {"config": fingerprint, "run": run.identity(), "policies": used}
     if run.kind == "adapt" and run.start in REHEARSED_METHODS:
         payload["rehearsal"] = rehearsal_fingerprint()
+    if run.kind == "adapt" and run.start != "mpc-twin":  # the pipelines that fall back when untrusted
+        payload["untrusted"] = untrusted_fingerprint()
     if run.kind in ("buffer", "rule", "zero-shot"):  # no PPO involved
         payload["config"] = {k: v for k, v in payload["config"].items() if k != "ppo"}
     blob = json.dumps(payload, sort_keys=True).encode()

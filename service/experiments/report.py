@@ -490,7 +490,9 @@ def _twin_markdown(summary: dict[str, Any], cfg: Any) -> list[str]:
              "policy is fine-tuned live "
              "(Twin (no exploration): flown "
              "deterministically), a gated rule flies to the end of the budget. When the family does not "
-             "explain the buffer, the twin is not trusted: the pick is the seed-return scorer's; "
+             "explain the buffer, the twin is not trusted: the pick is the importance scorer's (the "
+             "extant policy unless an importance-weighted lower bound from the buffer shows another is "
+             "better; before 2026-12-22, the seed-return scorer's); "
              "fine-tuned live or flown unlearned, it is judged live against the extant policy's reward "
              "per step over the buffer and rolled back to the extant policy (flown deterministically, "
              "no more fine-tuning) after 3 clearly worse episodes in a row (the controller's live gate).",

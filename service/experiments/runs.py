@@ -161,6 +161,18 @@ def rehearsal_fingerprint() -> dict[str, Any]:
     return {k: v for k, v in asdict(RehearsalSettings()).items() if k not in own}
 
 
+def untrusted_fingerprint() -> dict[str, Any]:
+    """What an adapt run of a twin pipeline does when the twin is not trusted: the model-free scorer
+    (``FTC_UNTRUSTED_SCORER``'s default) and the live gate's M and tolerance (``FTC_MONITOR_EPISODES``,
+    ``FTC_MONITOR_TOLERANCE``), the controller's defaults; in the key, so a run that fell back the old way
+    is not reused."""
+    from service.settings import Settings
+
+    fields = Settings.model_fields
+    live_gate = [int(fields["monitor_episodes"].default), float(fields["monitor_tolerance"].default)]
+    return {"scorer": fields["untrusted_scorer"].default, "live_gate": live_gate}
+
+
 @dataclass(frozen=True)
 class Run:
     """One entry of the F-matrix (or of its reference rows)."""

@@ -29,7 +29,9 @@ the rewards are the true levels'. Then:
   deterministic action (as-flown); a policy flies deterministically, nothing learns on the live plant.
 
 When the family does not explain the buffer, the twin is not trusted (issue 13, point 5): the twin
-methods fall back to the ``seed-return`` scorer over the extant policy and L (model-free), and the pick
+methods fall back to the controller's model-free scorer (``FTC_UNTRUSTED_SCORER``'s default, ``importance``:
+the extant policy unless the buffer's importance-weighted lower bound shows another is better) over the
+extant policy and L, and the pick
 is fine-tuned (or, ``twin-noexplore``, flown) as above; ``mpc-twin`` still plans with the identified fault.
 A pick other than the extant policy is watched by the controller's live gate (:class:`_LiveGate`), fine-tuned
 live or not: whole episodes judged on their reward per step against the extant policy's over the buffer;
@@ -61,7 +63,7 @@ import torch
 
 from service.experiments.cohort_runs import _actor_logits, _buffer_phase, _Recorder, _state_dict
 from service.experiments.protocol import EXTANT
-from service.experiments.runs import ExperimentConfig, Run
+from service.experiments.runs import ExperimentConfig, Run, untrusted_fingerprint
 from service.reuse.twin import POLICY_ACTIONS
 from service.rl.cohort import N_VALVES, CohortRun, PPOCohort
 from simulator.episode import MAX_EPISODE_STEPS
@@ -209,9 +211,10 @@ def _decide(methods: Sequence[str], buffer: Any, identification: Any, run: Run, 
     candidates = [Candidate(None, _policy_of(name, policies), name) for name in names]
     inputs = StageInput(buffer, identification=identification)
     if not identification.explained:  # the twin is not trusted: a model-free pick, fine-tuned live
-        ranking = RankStage("seed-return").run(inputs, candidates)
+        scorer = untrusted_fingerprint()["scorer"]
+        ranking = RankStage(scorer).run(inputs, candidates)
         pick = _controller(ranking.chosen, identification)
-        record = {"identification": ident, "fallback": "seed-return", "ranking": ranking.records,
+        record = {"identification": ident, "fallback": scorer, "ranking": ranking.records,
                   "choice": ranking.chosen.name}
         watched = ranking.chosen.name != EXTANT  # the extant policy is its own reference: no live gate
         for method in wanted:
@@ -295,10 +298,8 @@ class _Actors:
 def live_gate_settings() -> tuple[int, float]:
     """M and the tolerance of the untrusted twin's live gate: the controller's defaults
     (``FTC_MONITOR_EPISODES``, ``FTC_MONITOR_TOLERANCE``)."""
-    from service.settings import Settings
-
-    fields = Settings.model_fields
-    return int(fields["monitor_episodes"].default), float(fields["monitor_tolerance"].default)
+    episodes, tolerance = untrusted_fingerprint()["live_gate"]
+    return int(episodes), float(tolerance)
 
 
 class _LiveGate:

@@ -6,4 +6,5 @@ Importing the package registers every scorer, so :func:`service.reuse.scorers.ge
 which use the distances, which use the scorers): an import back from ``scorers`` would be a cycle.
 """
 
+import service.reuse.importance  # noqa: F401  (registers the "importance" scorer)
 import service.reuse.twin_scorer  # noqa: F401  (registers the "twin" scorer)

@@ -61,8 +61,9 @@ def prefers_leak_0() -> Iterator[str]:
 
 
 def _hub(hub_factory, scorer: str, **overrides: Any):
-    values = {"adaptation": "twin", "scorer": scorer, "buffer_steps": BUFFER, "finetune_steps": 2 * ROLLOUT,
-              "rehearsal_steps": 1_000, "monitor_episodes": 1, "monitor_tolerance": 0.2, "seed": 3}
+    values = {"adaptation": "twin", "untrusted_scorer": scorer, "buffer_steps": BUFFER,
+              "finetune_steps": 2 * ROLLOUT, "rehearsal_steps": 1_000, "monitor_episodes": 1,
+              "monitor_tolerance": 0.2, "seed": 3}
     values.update(overrides)
     return hub_factory(**values)
 
@@ -160,17 +161,32 @@ def test_a_failed_identification_ranks_model_free_and_gates_live(
     assert replies[-1].flying == "policy"
 
 
-def test_an_unexplained_twin_falls_back_to_the_paper_scorer_when_ftc_scorer_names_the_twins(
-    store: LibraryStore, library: dict[str, int], hub_factory, unexplained: None,
+@pytest.mark.parametrize("named", [None, "twin"], ids=["default", "names-the-twins"])
+def test_an_unexplained_twin_ranks_with_the_importance_scorer_by_default(
+    store: LibraryStore, library: dict[str, int], hub_factory, unexplained: None, named: str | None,
 ) -> None:
-    hub = _hub(hub_factory, "twin", buffer_steps=100)
+    overrides = {} if named is None else {"untrusted_scorer": named}
+    hub = hub_factory(adaptation="twin", buffer_steps=100, finetune_steps=2 * ROLLOUT, seed=3, **overrides)
     controller = hub.get(new_plant_id())
     loop, adaptation_id = _fault(controller)
     loop.run(105)
     assert hub.flush(timeout=60)
     record = store.get_adaptation(adaptation_id)
-    assert record.scorer == "seed-return" and all("interval" not in entry for entry in record.scores)
-    assert record.progress["gate"]["twin_trusted"] is False
+    assert record.scorer == "importance" and all("interval" in entry for entry in record.scores)
+    extant = next(entry for entry in record.scores if entry["name"] == "nominal")
+    assert extant["score"] == 0.0 and extant["interval"] == [0.0, 0.0]  # the behaviour policy's own bound
+    best = max(record.scores, key=lambda entry: entry["score"])
+    gate = record.progress["gate"]
+    assert gate["twin_trusted"] is False and gate["scorer"] == "importance"
+    assert gate["choice"] == best["name"]
+    assert (gate["live_gate"] is None) == (best["name"] == "nominal")
+
+
+def test_an_unknown_untrusted_scorer_is_refused_when_the_hub_starts(
+    store: LibraryStore, library: dict[str, int], hub_factory,
+) -> None:
+    with pytest.raises(ValueError, match="FTC_UNTRUSTED_SCORER names no scorer: 'crystal-ball'"):
+        hub_factory(adaptation="twin", untrusted_scorer="crystal-ball")
 
 
 def test_a_fine_tuning_resumed_from_its_checkpoint_keeps_its_live_gate(
