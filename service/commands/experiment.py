@@ -242,7 +242,7 @@ def _run(
 _OPTIONS: tuple[tuple[str, object, object], ...] = (
     ("seeds", SeedsOpt, 5),
     ("steps", StepsOpt, FINETUNE_BUDGET),
-    ("scorers", ScorersOpt, "seed-critic,seed-return,twin"),
+    ("scorers", ScorersOpt, "seed-critic,seed-return,importance,twin"),
     ("workers", WorkersOpt, 2),
     ("ray_address", RayOpt, None),
     ("out", OutOpt, Path("results")),
