@@ -51,10 +51,11 @@ class Settings(BaseSettings):
     )
     scorer: str = Field(default="seed-return", description="paper: the scorer that ranks the library.")
     untrusted_scorer: str = Field(
-        default="importance",
+        default="extant",
         description="twin: the model-free scorer that ranks the library when the twin is not trusted "
-        "(identification failed or did not explain the buffer); importance keeps the extant policy unless "
-        "the buffer's importance-weighted lower bound shows a policy is better.",
+        "(identification failed or did not explain the buffer); extant keeps the extant policy (never worse "
+        "than doing nothing); importance swaps in a policy when the buffer's importance-weighted lower bound "
+        "says it is better (it gained on some mismatched faults and lost on others: docs/results).",
     )
     adaptation: AdaptationMethod = Field(
         default=AdaptationMethod.TWIN,

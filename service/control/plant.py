@@ -162,7 +162,7 @@ MONITOR_STARTS = 2
 MONITOR_KEPT = 20
 #: ``FTC_ADAPTATION=twin`` with an untrusted twin: the model-free scorer when ``FTC_UNTRUSTED_SCORER`` names
 #: the twin's (which needs the twin)
-UNTRUSTED_SCORER = "importance"
+UNTRUSTED_SCORER = "extant"
 
 
 def predicted_episode_returns(controllers: list[Any], identification: Any) -> list[dict[str, float]]:
@@ -970,10 +970,10 @@ class PlantController:
         """``FTC_ADAPTATION=twin`` when identification failed or the fault family does not explain the
         buffer (issue 13, point 5): the twin is not trusted, so neither its ranking, its rules, its
         rehearsal nor its gate are. The library and the extant policy are ranked model-free with
-        ``FTC_UNTRUSTED_SCORER`` (``importance`` by default, and when that names the twin's: it keeps the
-        extant policy unless the buffer shows another is better), the pick flies as the paper's path
-        does (fine-tuned live; or, without live exploration, its deterministic action), and a live gate
-        against the extant policy watches it (:meth:`_new_live_gate`)."""
+        ``FTC_UNTRUSTED_SCORER`` (``extant`` by default, and when that names the twin's: the extant
+        policy keeps the plant; ``importance`` swaps when the buffer shows another is better), the pick
+        flies as the paper's path does (fine-tuned live; or, without live exploration, its deterministic
+        action), and a live gate against the extant policy watches it (:meth:`_new_live_gate`)."""
         settings = self.hub.settings
         named = settings.untrusted_scorer
         scorer = named if named != TWIN_SCORER else UNTRUSTED_SCORER

@@ -29,6 +29,7 @@ from service.experiments.evaluation import RULE_METHODS, UnitOutcome, learning_s
 from service.experiments.fmatrix import COMPONENTS
 from service.experiments.pipeline import ExperimentResult, estimate_seconds, full_protocol_runs
 from service.experiments.protocol import EXTANT
+from service.experiments.runs import untrusted_fingerprint
 from service.experiments.twin_runs import METHOD_NAMES, json_default
 from simulator.plotting import pyplot
 
@@ -490,9 +491,9 @@ def _twin_markdown(summary: dict[str, Any], cfg: Any) -> list[str]:
              "policy is fine-tuned live "
              "(Twin (no exploration): flown "
              "deterministically), a gated rule flies to the end of the budget. When the family does not "
-             "explain the buffer, the twin is not trusted: the pick is the importance scorer's (the "
-             "extant policy unless an importance-weighted lower bound from the buffer shows another is "
-             "better; before 2026-12-22, the seed-return scorer's); "
+             "explain the buffer, the twin is not trusted: the pick is the "
+             f"{untrusted_fingerprint()['scorer']} scorer's (the controller's FTC_UNTRUSTED_SCORER "
+             "default; before 2026-12-22, seed-return); "
              "fine-tuned live or flown unlearned, it is judged live against the extant policy's reward "
              "per step over the buffer and rolled back to the extant policy (flown deterministically, "
              "no more fine-tuning) after 3 clearly worse episodes in a row (the controller's live gate).",

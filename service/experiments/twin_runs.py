@@ -29,8 +29,8 @@ the rewards are the true levels'. Then:
   deterministic action (as-flown); a policy flies deterministically, nothing learns on the live plant.
 
 When the family does not explain the buffer, the twin is not trusted (issue 13, point 5): the twin
-methods fall back to the controller's model-free scorer (``FTC_UNTRUSTED_SCORER``'s default, ``importance``:
-the extant policy unless the buffer's importance-weighted lower bound shows another is better) over the
+methods fall back to the controller's model-free scorer (``FTC_UNTRUSTED_SCORER``'s default, ``extant``: the
+extant policy, so these methods are Vanilla there; ``importance`` in a reduced run of 2026-12-22) over the
 extant policy and L, and the pick
 is fine-tuned (or, ``twin-noexplore``, flown) as above; ``mpc-twin`` still plans with the identified fault.
 A pick other than the extant policy is watched by the controller's live gate (:class:`_LiveGate`), fine-tuned

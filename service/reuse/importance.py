@@ -1,5 +1,5 @@
-"""The ``importance`` scorer: a model-free ranking that keeps the behaviour policy unless the buffer shows
-another candidate is better.
+"""Model-free rankings for an untrusted twin: ``importance``, which keeps the behaviour policy unless the
+buffer shows another candidate is better, and ``extant``, which always keeps it.
 
 The paper's equation 3 (``seed-return``) weighs the buffer's returns by each candidate's probability of
 the buffered valves; it never divides by the behaviour policy's probability, so it measures how alike a
@@ -19,9 +19,10 @@ log-probabilities (the extant policy, when it is offered); without one the basel
 
 The score is a lower confidence bound of ``D_l`` from a moving-block bootstrap over the buffer (blocks of
 consecutive steps, since returns are correlated in time): a candidate displaces the behaviour policy only
-when the bound is above 0. It is the untrusted twin's fallback (``FTC_UNTRUSTED_SCORER``): when the twin
-cannot be trusted, doing what the extant policy does is the safe default, and a library policy must earn
-its swap from the buffer alone.
+when the bound is above 0. It is a first-order estimate (the candidate's valves in the extant policy's
+states, not the states its own valves would lead to), and on the mismatch split it is biased: it gains on
+pump and leak faults and loses on stuck valves (docs/results). So the untrusted twin's default
+(``FTC_UNTRUSTED_SCORER``) is ``extant``; ``importance`` is the setting that looks for a gain.
 """
 
 from __future__ import annotations
@@ -135,3 +136,34 @@ class ImportanceScorer(Scorer):
         diagnostics["baseline"] = "behaviour critic" if behaviour.any() else "mean return"
         return ScoreResult(scores=[float(s) for s in low], diagnostics=diagnostics,
                            intervals=[(float(a), float(b)) for a, b in zip(low, high, strict=True)])
+
+
+@register_scorer
+class ExtantScorer(Scorer):
+    """Keep the behaviour policy: the candidate that reproduces the buffer's log-probabilities (the extant
+    policy) scores 0, every other -1; without one, the first candidate scores 0 (the controller and the
+    experiments offer the extant policy first).
+
+    The untrusted twin's default (``FTC_UNTRUSTED_SCORER``): with no model to trust, the adaptation that is
+    never worse than doing nothing is fine-tuning the extant policy. ``importance`` is the alternative that
+    looks for a better policy in the buffer, and on the mismatch split gains on some faults and loses on
+    others (docs/results).
+    """
+
+    name = "extant"
+    description = "the extant (behaviour) policy keeps the plant: 0 for it, -1 for every other candidate"
+
+    def score(self, candidates: Sequence[Candidate], buffer: TransitionBuffer) -> ScoreResult:
+        self._check(candidates, buffer)
+        refuse_rules(candidates, f"the {self.name} scorer")
+        started = time.perf_counter()
+        behaviour = np.zeros(len(candidates), dtype=bool)
+        if np.all(np.isfinite(buffer.log_probs)):
+            stack = PolicyStack([c.policy for c in candidates])
+            log_ratios = stack.action_log_probs(buffer.levels, buffer.valves) - buffer.log_probs[None, :]
+            behaviour = np.max(np.abs(log_ratios), axis=1) < BEHAVIOUR_TOLERANCE
+        kept = int(np.flatnonzero(behaviour)[0]) if behaviour.any() else 0
+        scores = [0.0 if i == kept else -1.0 for i in range(len(candidates))]
+        diagnostics = _diagnostics(candidates, started, behaviour=behaviour.astype(float))
+        diagnostics["kept"] = "behaviour policy" if behaviour.any() else "first candidate"
+        return ScoreResult(scores=scores, diagnostics=diagnostics)

@@ -162,11 +162,30 @@ def test_a_failed_identification_ranks_model_free_and_gates_live(
 
 
 @pytest.mark.parametrize("named", [None, "twin"], ids=["default", "names-the-twins"])
-def test_an_unexplained_twin_ranks_with_the_importance_scorer_by_default(
+def test_an_unexplained_twin_keeps_the_extant_policy_by_default(
     store: LibraryStore, library: dict[str, int], hub_factory, unexplained: None, named: str | None,
 ) -> None:
     overrides = {} if named is None else {"untrusted_scorer": named}
     hub = hub_factory(adaptation="twin", buffer_steps=100, finetune_steps=2 * ROLLOUT, seed=3, **overrides)
+    controller = hub.get(new_plant_id())
+    loop, adaptation_id = _fault(controller)
+    loop.run(105)
+    assert hub.flush(timeout=60)
+    record = store.get_adaptation(adaptation_id)
+    assert record.scorer == "extant"
+    assert {entry["name"]: entry["score"] for entry in record.scores} == {
+        "nominal": 0.0, "leak-0": -1.0, "pump-1": -1.0}
+    gate = record.progress["gate"]
+    assert gate["twin_trusted"] is False and gate["scorer"] == "extant" and gate["choice"] == "nominal"
+    assert gate["live_gate"] is None and gate["live_gate_off"] == "the pick is the extant policy"
+    assert record.chosen_policy_id == library["nominal"]
+
+
+def test_an_unexplained_twin_can_rank_with_the_importance_scorer(
+    store: LibraryStore, library: dict[str, int], hub_factory, unexplained: None,
+) -> None:
+    hub = hub_factory(adaptation="twin", untrusted_scorer="importance", buffer_steps=100,
+                      finetune_steps=2 * ROLLOUT, seed=3)
     controller = hub.get(new_plant_id())
     loop, adaptation_id = _fault(controller)
     loop.run(105)

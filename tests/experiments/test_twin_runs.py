@@ -260,7 +260,7 @@ def test_an_untrusted_twins_pick_rolls_back_to_the_extant_policy(tiny_library, m
     monkeypatch.setattr(twin_runs, "live_gate_settings", lambda: (1, -1e6))  # every live episode is "worse"
     gated = execute_adapt([run], config, zips)[0]
     decision = json.loads(str(gated["decision"]))
-    assert decision["fallback"] == "importance" and bool(gated["learns"]) == (method == "twin")
+    assert decision["fallback"] == "extant" and bool(gated["learns"]) == (method == "twin")
     record = json.loads(str(gated["live_gate"]))
     assert record["basis"] == "extant" and record["rollback"] is not None
     # the same flight without a live gate, and the extant policy flown deterministically all along

@@ -1,5 +1,5 @@
-"""The importance scorer: the behaviour policy keeps the plant unless the buffer shows another candidate's
-valve choices earn more, at a lower confidence bound."""
+"""The untrusted twin's model-free scorers: ``importance`` keeps the behaviour policy unless the buffer shows
+another candidate's valve choices earn more, at a lower confidence bound; ``extant`` always keeps it."""
 
 from __future__ import annotations
 
@@ -73,14 +73,16 @@ def test_a_critic_off_by_a_constant_changes_no_estimate() -> None:
 
 
 def test_returns_are_bootstrapped_where_the_buffer_ends_mid_episode() -> None:
-    buffer = TransitionBuffer.from_arrays(levels=np.ones((3, 6)), valves=np.zeros((3, 6)), rewards=[1.0, 2.0, 3.0],
-                                          next_levels=np.ones((3, 6)), dones=[0, 1, 0], log_probs=[0.0] * 3)
+    buffer = TransitionBuffer.from_arrays(levels=np.ones((3, 6)), valves=np.zeros((3, 6)),
+                                          rewards=[1.0, 2.0, 3.0], next_levels=np.ones((3, 6)),
+                                          dones=[0, 1, 0], log_probs=[0.0] * 3)
     np.testing.assert_allclose(bootstrapped_returns(buffer, 0.5, tail_value=10.0), [2.0, 2.0, 8.0])
 
 
 def test_block_bootstrap_sums_are_the_sum_when_one_block_covers_the_buffer() -> None:
     x = np.arange(12, dtype=float).reshape(2, 6)
-    np.testing.assert_allclose(block_bootstrap_sums(x, block=6, resamples=4, seed=0), [[15.0] * 4, [51.0] * 4])
+    sums = block_bootstrap_sums(x, block=6, resamples=4, seed=0)
+    np.testing.assert_allclose(sums, [[15.0] * 4, [51.0] * 4])
     assert block_bootstrap_sums(x, block=2, resamples=50, seed=3).shape == (2, 50)
 
 
@@ -93,3 +95,13 @@ def test_the_importance_scorer_refuses_rules_and_buffers_without_behaviour_proba
         get_scorer("importance").score(_candidates(), buffer)
     with pytest.raises(ValueError, match="clip"):
         get_scorer("importance", clip=1.0)
+
+
+def test_the_extant_scorer_keeps_the_behaviour_policy_wherever_it_is_offered() -> None:
+    buffer = _buffer(100, reward_of_valve_0=1.0)  # opens-0 would earn more: extant does not look
+    candidates = _candidates()
+    result = get_scorer("extant").score([candidates[1], candidates[0], candidates[2]], buffer)
+    assert result.scores == [-1.0, 0.0, -1.0] and result.diagnostics["kept"] == "behaviour policy"
+    # no candidate reproduces the buffer's probabilities: the first one offered (the extant, by order)
+    result = get_scorer("extant").score([candidates[2], candidates[1]], buffer)
+    assert result.scores == [0.0, -1.0] and result.diagnostics["kept"] == "first candidate"
