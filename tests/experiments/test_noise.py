@@ -39,8 +39,10 @@ KEYS_BEFORE_NOISE = {
     Run("zero-shot", "leaks-2", "leaks-1", 0): "a68c22de62fde5b7",
     Run("finetune", "leaks-2", "leaks-1", 2): "a42dd8ccae406951",
     Run("scratch", "scratch", "leaks-1", 0): "d803e2523ee3f19c",
-    # a rehearsed method's key also carries the rehearsal's defaults (since 2026-12-22, DAgger rounds)
-    Run("adapt", "twin", "leaks-1", 0, ("leaks-2", "pumps-1")): "2bf4d7542841d817",
+    # a rehearsed method's key also carries the rehearsal's defaults (since 2026-12-22, DAgger rounds), and
+    # a twin pipeline's its untrusted fallback (since 2026-12-22: the scorer, FTC_UNTRUSTED_SCORER's
+    # default, and the live gate's M and tolerance); MPC (twin) never falls back, its key is unchanged
+    Run("adapt", "twin", "leaks-1", 0, ("leaks-2", "pumps-1")): "ef6762f2bfe0eb3a",
     Run("adapt", "mpc-twin", "leaks-1", 0, (), ("pump",)): "4f7a9f149b16f75f",
 }
 
