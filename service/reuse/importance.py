@@ -49,6 +49,12 @@ from service.rl.ppo import GAMMA
 BEHAVIOUR_TOLERANCE = 1e-4
 
 
+def behaviour_rows(log_probs: np.ndarray, buffer: TransitionBuffer) -> np.ndarray:
+    """Which candidates (rows of ``log_probs``, their log-probabilities of the buffered valves) are the
+    buffer's behaviour policy: all within ``BEHAVIOUR_TOLERANCE`` of what the buffer recorded."""
+    return np.max(np.abs(log_probs - buffer.log_probs[None, :]), axis=1) < BEHAVIOUR_TOLERANCE
+
+
 def bootstrapped_returns(buffer: TransitionBuffer, gamma: float, tail_value: float) -> np.ndarray:
     """``G[t] = r[t] + gamma (1 - done[t]) G[t+1]``, the row after the last being ``tail_value`` (the
     behaviour's value of the buffer's last next state, 0 when unknown) unless the last step ended an
@@ -106,7 +112,7 @@ class ImportanceScorer(Scorer):
         stack = PolicyStack([c.policy for c in candidates])
         log_probs = stack.action_log_probs(buffer.levels, buffer.valves)
         log_ratios = log_probs - buffer.log_probs[None, :]
-        behaviour = np.max(np.abs(log_ratios), axis=1) < BEHAVIOUR_TOLERANCE
+        behaviour = behaviour_rows(log_probs, buffer)
         ratios = np.exp(np.minimum(log_ratios, np.log(self.clip)))
         ratios[behaviour] = 1.0
         if behaviour.any():
@@ -160,8 +166,7 @@ class ExtantScorer(Scorer):
         behaviour = np.zeros(len(candidates), dtype=bool)
         if np.all(np.isfinite(buffer.log_probs)):
             stack = PolicyStack([c.policy for c in candidates])
-            log_ratios = stack.action_log_probs(buffer.levels, buffer.valves) - buffer.log_probs[None, :]
-            behaviour = np.max(np.abs(log_ratios), axis=1) < BEHAVIOUR_TOLERANCE
+            behaviour = behaviour_rows(stack.action_log_probs(buffer.levels, buffer.valves), buffer)
         kept = int(np.flatnonzero(behaviour)[0]) if behaviour.any() else 0
         scores = [0.0 if i == kept else -1.0 for i in range(len(candidates))]
         diagnostics = _diagnostics(candidates, started, behaviour=behaviour.astype(float))
