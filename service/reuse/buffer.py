@@ -109,14 +109,16 @@ class TransitionBuffer:
     def __len__(self) -> int:
         return len(self.rewards)
 
-    def discounted_returns(self, gamma: float = GAMMA) -> np.ndarray:
+    def discounted_returns(self, gamma: float = GAMMA, tail_value: float = 0.0) -> np.ndarray:
         """Monte-Carlo return following each action, reset at episode ends.
 
-        ``G[t] = rewards[t] + gamma * (1 - dones[t]) * G[t+1]``; the last row is not bootstrapped (the
-        buffer ends there). This is the paper's G_{t+1} for the action u_t.
+        ``G[t] = rewards[t] + gamma * (1 - dones[t]) * G[t+1]``; the row after the last is ``tail_value``
+        (0 by default: the last row is not bootstrapped, the buffer ends there; a value estimate of the
+        last next state bootstraps it, unless the last step ended an episode). With the default this is
+        the paper's G_{t+1} for the action u_t.
         """
         returns = np.zeros_like(self.rewards)
-        running = 0.0
+        running = float(tail_value)
         for t in range(len(self.rewards) - 1, -1, -1):
             running = self.rewards[t] + gamma * (1.0 - self.dones[t]) * running
             returns[t] = running

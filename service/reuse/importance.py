@@ -55,18 +55,6 @@ def behaviour_rows(log_probs: np.ndarray, buffer: TransitionBuffer) -> np.ndarra
     return np.max(np.abs(log_probs - buffer.log_probs[None, :]), axis=1) < BEHAVIOUR_TOLERANCE
 
 
-def bootstrapped_returns(buffer: TransitionBuffer, gamma: float, tail_value: float) -> np.ndarray:
-    """``G[t] = r[t] + gamma (1 - done[t]) G[t+1]``, the row after the last being ``tail_value`` (the
-    behaviour's value of the buffer's last next state, 0 when unknown) unless the last step ended an
-    episode."""
-    returns = np.zeros_like(buffer.rewards)
-    running = tail_value
-    for t in range(len(buffer) - 1, -1, -1):
-        running = buffer.rewards[t] + gamma * (1.0 - buffer.dones[t]) * running
-        returns[t] = running
-    return returns
-
-
 def block_bootstrap_sums(per_step: np.ndarray, block: int, resamples: int, seed: int) -> np.ndarray:
     """Moving-block bootstrap of each row's sum over ``T`` steps, ``(rows, resamples)``: ``ceil(T / block)``
     blocks of ``block`` consecutive steps drawn with replacement per resample, scaled to ``T`` steps. The
@@ -118,10 +106,10 @@ class ImportanceScorer(Scorer):
         if behaviour.any():
             row = int(np.flatnonzero(behaviour)[0])
             values = stack.values(np.vstack([buffer.levels, buffer.next_levels[-1:]]))[row]
-            returns = bootstrapped_returns(buffer, self.gamma, float(values[-1]))
+            returns = buffer.discounted_returns(self.gamma, tail_value=float(values[-1]))
             baseline: np.ndarray | float = values[:-1]
         else:
-            returns = bootstrapped_returns(buffer, self.gamma, 0.0)
+            returns = buffer.discounted_returns(self.gamma)
             baseline = float(returns.mean())
         advantages = (returns - baseline)[None, :]
         estimate = (ratios * advantages).sum(axis=1) / ratios.sum(axis=1) - advantages.mean()

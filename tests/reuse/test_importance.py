@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from service.reuse.buffer import TransitionBuffer
-from service.reuse.importance import block_bootstrap_sums, bootstrapped_returns
+from service.reuse.importance import block_bootstrap_sums
 from service.reuse.rules import ClosedValves
 from service.reuse.scorers import Candidate, get_scorer
 from tests.reuse import constant_policy
@@ -76,7 +76,8 @@ def test_returns_are_bootstrapped_where_the_buffer_ends_mid_episode() -> None:
     buffer = TransitionBuffer.from_arrays(levels=np.ones((3, 6)), valves=np.zeros((3, 6)),
                                           rewards=[1.0, 2.0, 3.0], next_levels=np.ones((3, 6)),
                                           dones=[0, 1, 0], log_probs=[0.0] * 3)
-    np.testing.assert_allclose(bootstrapped_returns(buffer, 0.5, tail_value=10.0), [2.0, 2.0, 8.0])
+    np.testing.assert_allclose(buffer.discounted_returns(0.5, tail_value=10.0), [2.0, 2.0, 8.0])
+    np.testing.assert_allclose(buffer.discounted_returns(0.5), [2.0, 2.0, 3.0])  # the paper's G
 
 
 def test_block_bootstrap_sums_are_the_sum_when_one_block_covers_the_buffer() -> None:
