@@ -154,6 +154,8 @@ def main() -> None:
     parser.add_argument("--no-mpc", action="store_true", help="FTC_MAX_MPC_PLANTS=0: no plant flies MPC")
     parser.add_argument("--mpc-inline", action="store_true",
                         help="FTC_MPC_PLANNER=false: MPC plans each step inline in the serving process")
+    parser.add_argument("--settle", type=float, default=0.0,
+                        help="seconds between the flyer's rehearsal starting and the probe steps")
     parser.add_argument("--database-url", default=None)
     args = parser.parse_args()
 
@@ -196,6 +198,7 @@ def main() -> None:
                     time.sleep(2.0)
                     idle, seq = probe_run(probe, args.steps, seq)
                     wait_for(client, flyer, {"rehearsing"}, 300)
+                    time.sleep(args.settle)
                     busy, seq = probe_run(probe, args.steps, seq)
                     still = adaptation_of(client, flyer)
                     counted = still is not None and still["status"] == "rehearsing"

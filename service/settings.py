@@ -9,7 +9,7 @@ from __future__ import annotations
 from functools import lru_cache
 from pathlib import Path
 
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from library_store.database import DEFAULT_DATA_DIR, resolve_url
@@ -78,6 +78,12 @@ class Settings(BaseSettings):
         default=True,
         description="twin: plan MPC-flown steps one step ahead in a planner process, off the serving "
         "process (false: plan each MPC step inline, holding the interpreter lock 2-4 ms). Never in lockstep.",
+    )
+    helper_cpus: str = Field(
+        default="auto",
+        description="the CPUs of the helper processes (PPO learner, rehearsals, MPC planner): auto (every "
+        "CPU but the first, when there are two or more: the first is left to the serving process), any "
+        "(wherever the kernel puts them) or a list such as 1,3-5.",
     )
     mpc_plan_tolerance: float = Field(
         default=1e-4, ge=0.0, le=0.1, allow_inf_nan=False,
@@ -159,6 +165,14 @@ class Settings(BaseSettings):
     def resolved_database_url(self) -> str:
         """The database URL in use: FTC_DATABASE_URL, or SQLite inside the data directory."""
         return resolve_url(self.database_url, self.data_dir)
+
+    @field_validator("helper_cpus")
+    @classmethod
+    def _helper_cpus_resolve(cls, value: str) -> str:
+        from service.scheduling import resolve_helper_cpus
+
+        resolve_helper_cpus(value)  # a ValueError names what is wrong
+        return value.strip().lower()
 
 
 @lru_cache(maxsize=1)

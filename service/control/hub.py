@@ -21,6 +21,7 @@ from service.control.rehearsal_worker import RehearsalRunner
 from service.rl.learner_process import LearnerProcess
 from service.rl.online import BehaviourPolicy
 from service.rl.training import PPO_CONFIG
+from service.scheduling import resolve_helper_cpus
 from service.settings import Settings
 
 logger = logging.getLogger(__name__)
@@ -69,7 +70,10 @@ class ControllerHub:
         self._learner: LearnerProcess | None = None
         self._planner: MPCPlanner | None = None
         #: the plants' rehearsals on the twin (``FTC_MAX_REHEARSALS`` at once; inline in lockstep)
-        self.rehearsals = RehearsalRunner(settings.max_rehearsals, in_process=settings.lockstep)
+        #: the CPUs the helper processes are kept on (``FTC_HELPER_CPUS``; service.scheduling)
+        self.helper_cpus = resolve_helper_cpus(settings.helper_cpus)
+        self.rehearsals = RehearsalRunner(settings.max_rehearsals, in_process=settings.lockstep,
+                                          cpus=self.helper_cpus)
         self._learner_lock = threading.Lock()
         self.nominal_policy_id: int | None = self._find_nominal()
         self.active_policies()  # remembered, so ranking and exact matches work while the database is away
@@ -200,7 +204,7 @@ class ControllerHub:
         again when it has died (the tuners it served have failed; see service.rl.learner_process)."""
         with self._learner_lock:
             if self._learner is None or not self._learner.alive:
-                self._learner = LearnerProcess(name="ftc-learner")
+                self._learner = LearnerProcess(name="ftc-learner", cpus=self.helper_cpus)
             return self._learner
 
     def mpc_flight(self, mpc: Any) -> PlannedMPC | None:
@@ -220,7 +224,7 @@ class ControllerHub:
             return None
         with self._learner_lock:
             if self._planner is None or not self._planner.alive:
-                self._planner = MPCPlanner()
+                self._planner = MPCPlanner(cpus=self.helper_cpus)
             return self._planner
 
     # -------------------------------------------------------------------------------------- plants

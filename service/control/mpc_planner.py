@@ -25,7 +25,9 @@ ticket, valves)`` (None: superseded or unknown key). The planner drains its pipe
 plans only the newest request of each key (an older one is a plan ahead that missed).
 
 One planner per controller (:class:`service.control.hub.ControllerHub`), started on first use, at the
-serving process's priority (it is on the control path), a daemon that reads end-of-file and exits when the
+serving process's priority (it is on the control path) but as batch work (:mod:`service.scheduling`:
+without it, each request's ``send`` woke the planner onto the serving thread's CPU and the thread waited
+out the plan, 3 ms at p90), a daemon that reads end-of-file and exits when the
 serving process dies; ``FTC_MAX_MPC_PLANTS`` bounds the plants it plans for. Lockstep runs never use it.
 """
 
@@ -67,14 +69,17 @@ class _Ticket:
 class MPCPlanner:
     """The planner process and the serving side of its pipe (thread-safe)."""
 
-    def __init__(self, name: str = "ftc-mpc-planner") -> None:
+    def __init__(self, name: str = "ftc-mpc-planner", cpus: frozenset[int] | None = None) -> None:
+        from service.scheduling import place_helper
+
         context = multiprocessing.get_context("spawn")
         self._conn, child_conn = context.Pipe(duplex=True)
-        self._process = context.Process(target=_serve, args=(child_conn,), name=name, daemon=True)
+        self._process = context.Process(target=_serve, args=(child_conn, cpus), name=name, daemon=True)
         self._process.start()
         child_conn.close()  # only the child holds its end: its death reads as end-of-file here
         assert self._process.pid is not None
         self.pid: int = self._process.pid
+        place_helper(self.pid, cpus=cpus)  # at once: its imports already run there
         self._lock = threading.Lock()
         self._tickets: dict[int, _Ticket] = {}
         self._numbers = itertools.count(1)
@@ -253,9 +258,12 @@ class PlannedMPC:
 
 
 # ---------------------------------------------------------------------- the planner process itself
-def _serve(conn: Connection) -> None:
+def _serve(conn: Connection, cpus: frozenset[int] | None = None) -> None:
     """The planner process: rebuild each key's MPC, answer the newest request of each key."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # a Ctrl-C is the server's to handle; it stops us
+    from service.scheduling import place_helper
+
+    place_helper(cpus=cpus)  # a request that wakes us must not preempt the serving thread that sent it
     from service.reuse.rules import ModelPredictive
 
     mpcs: dict[int, Any] = {}

@@ -7,8 +7,9 @@ kernels and the control steps' latency tail would grow while it runs (the learne
 same reason, :mod:`service.rl.learner_process`). Why not the learner process: it serialises the PPO updates
 of every adapting plant, and a rehearsal of tens of seconds would stall all of them. So each of the
 ``settings.max_rehearsals`` slots has a rehearsal process of its own at a lower priority (nice
-+``LEARNER_NICE``, one thread per pool), started at a fault event and reused: its start-up (a fresh
-interpreter importing torch) takes seconds, and up to minutes at nice +15 on a loaded machine, so it
++``LEARNER_NICE``, batch scheduling as :mod:`service.scheduling` says, one thread per pool), started at
+a fault event and reused: its start-up (a fresh interpreter importing torch) takes seconds, and up to
+minutes at nice +15 on a loaded machine, so it
 overlaps buffering and ranking. A process is killed when its rehearsal is no longer wanted (the adaptation
 superseded, the controller closing) or overruns its wall bound by more than a grace. A wait for a process
 still starting counts in the rehearsal's recorded wall time (``process_wall_s``) and is taken out of its
@@ -114,7 +115,7 @@ def run_job(job: RehearsalJob) -> RehearsalOutcome:
     )
 
 
-def _serve(conn: Connection, nice: int) -> None:
+def _serve(conn: Connection, nice: int, cpus: frozenset[int] | None = None) -> None:
     """A rehearsal process: for each ``(payload, started_at)`` received, run the job and send back
     ``("ok", outcome)`` or ``("error", traceback)``; ends on ``None`` or when the controller is gone.
 
@@ -125,9 +126,9 @@ def _serve(conn: Connection, nice: int) -> None:
     """
     for variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[variable] = "1"
-    from service.rl.learner_process import _set_priority
+    from service.scheduling import place_helper
 
-    _set_priority(0, nice)
+    place_helper(0, nice, cpus)
     import torch
 
     torch.set_num_threads(1)
@@ -156,12 +157,17 @@ def _serve(conn: Connection, nice: int) -> None:
 class _Worker:
     """One rehearsal process and the controller's end of its pipe."""
 
-    def __init__(self, nice: int) -> None:
+    def __init__(self, nice: int, cpus: frozenset[int] | None = None) -> None:
+        from service.scheduling import place_helper
+
         context = multiprocessing.get_context("spawn")
         self.conn, child = context.Pipe(duplex=True)
-        self.process = context.Process(target=_serve, args=(child, nice), name="ftc-rehearsal", daemon=True)
+        self.process = context.Process(target=_serve, args=(child, nice, cpus), name="ftc-rehearsal",
+                                       daemon=True)
         self.process.start()
         child.close()
+        if self.process.pid is not None:
+            place_helper(self.process.pid, nice, cpus)  # at once: its imports already run there
         self.ready = False
 
     @property
@@ -191,9 +197,11 @@ class RehearsalRunner:
         (:meth:`acquire` returns False) rather than queued, so a fault's swap is never delayed by another's
     :param in_process: run each job in the calling thread (lockstep: reproducible, nothing killed)
     :param nice_increment: how much lower than the serving process's the rehearsal processes' priority is
+    :param cpus: the CPUs the rehearsal processes are kept on (None: anywhere; ``FTC_HELPER_CPUS``)
     """
 
-    def __init__(self, slots: int, *, in_process: bool = False, nice_increment: int | None = None) -> None:
+    def __init__(self, slots: int, *, in_process: bool = False, nice_increment: int | None = None,
+                 cpus: frozenset[int] | None = None) -> None:
         if slots < 0:
             raise ValueError(f"slots must be >= 0, got {slots}")
         from service.rl.ppo_update import LEARNER_NICE
@@ -201,6 +209,7 @@ class RehearsalRunner:
         self.slots = int(slots)
         self.in_process = in_process
         self.nice_increment = LEARNER_NICE if nice_increment is None else int(nice_increment)
+        self.cpus = cpus
         self._lock = threading.Lock()
         self._running = 0
         self._idle: list[_Worker] = []
@@ -239,7 +248,7 @@ class RehearsalRunner:
                 return
             missing = self.slots - self._running - len(self._idle)
             for _ in range(max(0, missing)):
-                self._idle.append(_Worker(self._nice()))
+                self._idle.append(_Worker(self._nice(), self.cpus))
 
     def acquire(self) -> bool:
         """Take a slot; False when ``slots`` rehearsals already run (or the runner is closed)."""
@@ -278,7 +287,7 @@ class RehearsalRunner:
         with self._lock:
             if self._closed:
                 raise RehearsalCancelled("the controller is closing")
-            worker = self._idle.pop() if self._idle else _Worker(self._nice())
+            worker = self._idle.pop() if self._idle else _Worker(self._nice(), self.cpus)
             self._busy.add(worker)
         keep = False
         sent = False

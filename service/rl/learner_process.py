@@ -4,7 +4,8 @@ Why a process: a PPO update is hundreds of small torch calls, each holding the i
 kernels. As a thread of the serving process it made every control step wait for the lock now and then, and
 the step latency's tail doubled while an update ran. In its own process it shares no lock with the steps;
 it only competes for a CPU core, and it runs at a lower priority (nice +``LEARNER_NICE``, one torch
-thread), so the kernel favours the steps.
+thread) as batch work (:mod:`service.scheduling`: a rollout that wakes it does not preempt the serving
+thread that sent it), so the kernel favours the steps.
 
 Why one process for all the plants of a controller rather than one per adapting plant: on a machine with
 few cores, two updates running at once would only share the same cores; one learner bounds the CPU that
@@ -46,6 +47,8 @@ from collections.abc import Callable
 from multiprocessing.connection import Connection
 from typing import Any
 
+from service.scheduling import place_helper
+
 logger = logging.getLogger(__name__)
 
 #: ``handler(kind, payload)``: kind ``update`` (payload ``(report, state)``), ``error`` and ``died``
@@ -59,25 +62,17 @@ class LearnerProcessError(RuntimeError):
     """The learner process failed: an update raised an exception there, or the process died."""
 
 
-def _set_priority(pid: int, nice: int) -> None:
-    """Set the nice value of process ``pid`` (0: the caller) to ``nice``; a no-op where not permitted.
-
-    (SCHED_IDLE instead was tried on the 2-core machine: within the benchmark's run-to-run noise.)"""
-    try:
-        os.setpriority(os.PRIO_PROCESS, pid, nice)
-    except (AttributeError, OSError):  # not Linux/Unix, or not permitted: keep the default priority
-        logger.debug("could not lower the learner process's priority")
-
-
 class LearnerProcess:
     """A learner process and the serving side of its pipe (thread-safe).
 
     :param name: process name (shown by ``ps``)
     :param nice_increment: how much lower than the serving process's its priority is (default
         ``service.rl.ppo_update.LEARNER_NICE``)
+    :param cpus: the CPUs it is kept on (None: wherever the kernel puts it; ``FTC_HELPER_CPUS``)
     """
 
-    def __init__(self, name: str = "ftc-learner", nice_increment: int | None = None) -> None:
+    def __init__(self, name: str = "ftc-learner", nice_increment: int | None = None,
+                 cpus: frozenset[int] | None = None) -> None:
         from service.rl.ppo_update import LEARNER_NICE
 
         increment = LEARNER_NICE if nice_increment is None else nice_increment
@@ -87,12 +82,13 @@ class LearnerProcess:
             nice = increment
         context = multiprocessing.get_context("spawn")
         self._conn, child_conn = context.Pipe(duplex=True)
-        self._process = context.Process(target=_serve, args=(child_conn, nice), name=name, daemon=True)
+        self._process = context.Process(target=_serve, args=(child_conn, nice, cpus), name=name,
+                                             daemon=True)
         self._process.start()
         child_conn.close()  # only the child holds its end: its death reads as end-of-file here
         assert self._process.pid is not None
         self.pid: int = self._process.pid
-        _set_priority(self.pid, nice)  # at once, so the child's imports already run at the lower priority
+        place_helper(self.pid, nice, cpus)  # at once, so the child's imports already run there
         self._cond = threading.Condition()
         self._outgoing: deque[tuple[Any, ...]] = deque()
         self._handlers: dict[int, Handler] = {}
@@ -240,10 +236,10 @@ class LearnerProcess:
 
 
 # ---------------------------------------------------------------------- the learner process itself
-def _serve(conn: Connection, nice: int) -> None:
+def _serve(conn: Connection, nice: int, cpus: frozenset[int] | None = None) -> None:
     """The learner process: open channels, train on their rollouts in order, send back each update."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # a Ctrl-C is the server's to handle; it stops us
-    _set_priority(0, nice)
+    place_helper(0, nice, cpus)  # every thread, those started before the parent's call included
     import torch
 
     # One intra-op thread: a PPO update on minibatches of 100 gains little from more, and it leaves the

@@ -101,6 +101,9 @@ def _fly_until_mpc(hub, steps_after: int):
     loop = PlantLoop(controller, seed=4)
     loop.inject(LEAK_1)
     controller.fault_event("leak", LEAK_1.to_dict())
+    planner = hub.mpc_planner()  # the fault event started it; its start-up overlaps the buffer's steps,
+    if planner is not None:  # which this loop flies flat out, far faster than a plant's 1 step/s
+        assert planner.wait_ready(120.0), "the planner process did not start"
     loop.run(BUFFER + 1)
     assert controller.wait_idle(timeout=120)
     assert loop.run(1)[0].flying == "mpc"  # the untrained test library loses to MPC on the twin
