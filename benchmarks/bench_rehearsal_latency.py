@@ -20,7 +20,10 @@ The probe is policy-flown throughout. While the flyer rehearses, the ranking's b
 (MPC when it ranks first, unless ``--no-mpc`` sets ``FTC_MAX_MPC_PLANTS=0``): that compute is part of what
 the probe sees. MPC plans in the planner process, a step ahead (service.control.mpc_planner), unless
 ``--mpc-inline`` sets ``FTC_MPC_PLANNER=false`` (each MPC step planned in the serving process, as
-before). Lines end with the load averages; figures compare only on a quiet machine.
+before). ``--helper-cpus`` sets ``FTC_HELPER_CPUS`` (``any``: the helper processes run wherever the kernel
+puts them, as before it existed). ``--settle S`` waits S seconds after the rehearsal starts before the
+rehearsing phase's probe steps. Lines end with the load averages; figures compare only on a quiet
+machine.
 
     nice -n 10 .venv/bin/python benchmarks/bench_rehearsal_latency.py --pairs 5
 """
@@ -154,6 +157,8 @@ def main() -> None:
     parser.add_argument("--no-mpc", action="store_true", help="FTC_MAX_MPC_PLANTS=0: no plant flies MPC")
     parser.add_argument("--mpc-inline", action="store_true",
                         help="FTC_MPC_PLANNER=false: MPC plans each step inline in the serving process")
+    parser.add_argument("--helper-cpus", default=None,
+                        help="FTC_HELPER_CPUS: auto (the default), any or a CPU list")
     parser.add_argument("--settle", type=float, default=0.0,
                         help="seconds between the flyer's rehearsal starting and the probe steps")
     parser.add_argument("--database-url", default=None)
@@ -170,6 +175,8 @@ def main() -> None:
             overrides["FTC_MAX_MPC_PLANTS"] = "0"
         if args.mpc_inline:
             overrides["FTC_MPC_PLANNER"] = "false"
+        if args.helper_cpus is not None:
+            overrides["FTC_HELPER_CPUS"] = args.helper_cpus
         server = LiveServer(database_url=database_url, data_dir=Path(workdir) / "data",
                             env_overrides=overrides)
         server.start()
@@ -179,7 +186,8 @@ def main() -> None:
         planning: dict[str, int] = {}
         try:
             print(f"controller at {server.base_url} (twin adaptation, rehearsal wall "
-                  f"{args.rehearsal_wall:.0f} s, MPC {'off' if args.no_mpc else 'allowed'}); flyer at "
+                  f"{args.rehearsal_wall:.0f} s, MPC {'off' if args.no_mpc else 'allowed'}, helper CPUs "
+                  f"{args.helper_cpus or 'auto'}); flyer at "
                   f"{args.rate:.0f} steps/s, fault "
                   f"{args.fault}; {args.steps} probe steps per phase")
             headers = {API_KEY_HEADER: server.api_key or ""}
