@@ -1186,7 +1186,10 @@ class PlantController:
         model = serialization.load_ppo(outcome.archive)
         rehearsed = Candidate(start.policy_id, model, f"rehearsed {start.name}")
         ranked = {**self._ranked_scores(ranking), id(rehearsed): float(outcome.score)}
-        pool = [rehearsed] + ([extant] if extant is not None else [])
+        # the start policy stays a candidate: a rehearsal only adds one (on 3 of 20 composite faults its
+        # rehearsed copy scored below MPC on the twin while the start itself beat MPC live)
+        pool = [rehearsed] + [c for c in (start, extant) if c is not None and c.kind == "policy"]
+        pool = list({id(c): c for c in pool}.values())  # the start may be the extant policy
         decision, final = self._gate(twin_gate, pool, ranked)
         decision.record.update(stage="after rehearsal", interim=gate.record)
         assert final.result is not None

@@ -242,9 +242,12 @@ def _decide(methods: Sequence[str], buffer: Any, identification: Any, run: Run, 
     rehearsal = rehearse(start.policy, identification, settings, buffer=buffer)
     twin_steps = rehearsal.steps + rehearsal.imitation_steps
     interim_steps = min(config.budget, math.ceil(twin_steps / config.twin_rate))
+    # the start policy stays a candidate: a rehearsal only adds one (its copy may do worse on the twin)
     pool = [Candidate(None, rehearsal.model.policy, f"rehearsed {start.name}")]
     if start.name != EXTANT:
-        pool.append(next(c for c in candidates if c.name == EXTANT))
+        pool += [start, next(c for c in candidates if c.name == EXTANT)]
+    else:
+        pool.append(start)
     rehearsed = {"rehearsal": _rehearsal_record(rehearsal), "rehearsed_from": start.name,
                  "interim": interim.name, "interim_steps": interim_steps, "twin_steps": twin_steps}
     decided: dict[str, tuple[Controller, dict[str, Any]]] = {}  # by gate mode: one gate for each
