@@ -114,6 +114,9 @@ def test_adapt_runs_fly_the_buffer_then_the_decision(tiny_library: PolicySet) ->
     assert str(results["twin-norehearsal"]["flies"]) == gate["choice"]
     twin = json.loads(str(results["twin"]["decision"]))
     assert twin["rehearsal"]["imitation_steps"] > 0
+    # the gate after the rehearsal keeps the unrehearsed start and the extant policy beside the rules
+    start = twin["rehearsed_from"]
+    assert set(twin["gate"]["scores"]) == {f"rehearsed {start}", start, "nominal", "closed", "mpc"}
     assert twin["interim_steps"] == int(results["twin"]["interim_steps"])
     assert twin["interim_steps"] == int(np.ceil(twin["twin_steps"] / CONFIG.twin_rate))
     # without exploration the ranking and rehearsal are the same; the gate scores the policies as each
