@@ -31,7 +31,7 @@ class AdaptationStatus(StrEnum):
     RANKING = "ranking"
     #: fine-tuning candidates on the twin, off the live plant (issue 13)
     REHEARSING = "rehearsing"
-    #: choosing what flies among the rehearsed policy, the rules and the extant policy (issue 13)
+    #: choosing what flies among the rehearsed policy, its start, the rules and the extant policy (issue 13)
     GATING = "gating"
     ADAPTING = "adapting"
     COMPLETED = "completed"

@@ -7,7 +7,7 @@ One adaptation goes through these stages; its state is an :class:`~simulator.pro
     IDENTIFYING  IdentifyStage     StageInput -> Identified (the fault's parameters, the verdicts)
     RANKING      RankStage         StageInput + candidates -> Ranking (every score, the pick)
     REHEARSING   (issue 13)        fine-tune on the twin, off the live plant
-    GATING       (issue 13)        choose what flies among the rehearsed policy, the rules, the extant
+    GATING       (issue 13)        choose what flies: the rehearsed policy, its start, the extant, the rules
     ADAPTING     FineTuneStage     the pick's PPO model -> an OnlineFineTuner, for the budget
                  ReidentifyStage   (a controller flying unchanged on a trusted twin) the latest live
                                    window (LiveWindow) + the current twin -> Reidentified, every K steps

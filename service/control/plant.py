@@ -38,30 +38,30 @@ between consecutive ``seq`` values of one episode; the same ``seq`` again return
 one raises :class:`SeqOutOfOrderError`. After the step that ends an episode, one more step carries the final
 levels with ``terminated`` or ``truncated`` set; its answer is not applied.
 
-``FTC_ADAPTATION=twin`` (the default; ``paper`` is the paper's path above) ranks on the twin and adds,
-after ranking (the plant's mode stays ``ranking``; the adaptation's status says ``rehearsing``, then
-``gating``): a gate (:class:`~service.control.pipeline.TwinGate`: every candidate re-scored on the twin
-over ``settings.gate_horizon`` steps, in the adaptation's worker) chooses what flies while the best-ranked
-PPO policy is rehearsed on the twin in a rehearsal process (:mod:`service.control.rehearsal_worker`);
-the gate then chooses among the rehearsed policy, the rules and the extant policy; what it chose is
-fine-tuned live, or (``settings.live_exploration`` off) flies unchanged, as a rule does, watched by the
-live monitor, which rolls back to the gate's fallback (docs/protocol.md has every case). While a rule
-or (no live exploration) a PPO policy flies unchanged, the rehearsed policy goes on learning on the twin
-for ``settings.twin_learning_rounds`` rounds in the rehearsal process (in lockstep: one round inline at
-each live episode end), each followed by the gate; a policy the gate chooses takes over from a rule, and
-a round's policy takes over from a flying policy when its gate score beats that policy's. Meanwhile,
-every ``settings.reidentify_every`` live steps (K; 0: never) the fault is re-identified from the latest
+``FTC_ADAPTATION=twin`` (the default; ``paper`` is the paper's path above) ranks on the twin and adds, after
+ranking (the plant's mode stays ``ranking``; the adaptation's status says ``rehearsing``, then ``gating``):
+a gate (:class:`~service.control.pipeline.TwinGate`: every candidate re-scored on the twin over
+``settings.gate_horizon`` steps, in the adaptation's worker) chooses what flies while the best-ranked PPO
+policy is rehearsed on the twin in a rehearsal process (:mod:`service.control.rehearsal_worker`); the gate
+then chooses among the rehearsed policy, its unrehearsed start, the rules and the extant policy; what it
+chose is fine-tuned live, or (``settings.live_exploration`` off) flies unchanged, as a rule does, watched by
+the live monitor, which rolls back to the gate's fallback (docs/protocol.md has every case). While a rule or
+(no live exploration) a PPO policy flies unchanged, the rehearsed policy goes on learning on the twin for
+``settings.twin_learning_rounds`` rounds in the rehearsal process (in lockstep: one round inline at each
+live episode end), each followed by the gate; a policy the gate chooses takes over from a rule, and a
+round's policy takes over from a flying policy when its gate score beats that policy's. Meanwhile, every
+``settings.reidentify_every`` live steps (K; 0: never) the fault is re-identified from the latest
 ``settings.buffer_steps`` live transitions (:class:`~service.control.pipeline.ReidentifyStage`, in the
-adaptation's worker; inline in lockstep), the parameters the window did not excite carried from the
-current twin; an explained fit becomes the twin (the reward's parameters, the monitor's predicted returns
-and the later rounds' gate are recomputed on it), an unexplained or failed one is recorded and the twin
-kept (``progress.reidentification``: the latest entries). The controller that flies is not changed by a
-re-identification, but MPC on the twin plans with the new twin from the next step (``mpc_replanned`` in
-the entry; so do a fallback MPC and the rounds' gate). When
-identification failed or the fault family does not explain the buffer, the twin is not trusted: the
-library is ranked model-free (``settings.untrusted_scorer``), the pick flies as in the paper's path,
-and a live gate (the monitor, judging its episodes against the extant policy's reward per step in the
-buffer) rolls back to the extant policy.
+adaptation's worker; inline in lockstep), the parameters the window did not excite carried from the current
+twin; an explained fit becomes the twin (the reward's parameters, the monitor's predicted returns and the
+later rounds' gate are recomputed on it), an unexplained or failed one is recorded and the twin kept
+(``progress.reidentification``: the latest entries). The controller that flies is not changed by a
+re-identification, but MPC on the twin plans with the new twin from the next step (``mpc_replanned`` in the
+entry; so do a fallback MPC and the rounds' gate). When identification failed or the fault family does not
+explain the buffer, the twin is not trusted: the library is ranked model-free
+(``settings.untrusted_scorer``), the pick flies as in the paper's path, and a live gate (the monitor,
+judging its episodes against the extant policy's reward per step in the buffer) rolls back to the extant
+policy.
 
 Restart: every plant resumes its active policy; an adaptation that was adapting resumes from its last
 checkpoint (same id, remaining budget), any other unfinished one (rehearsing, gating, or flying a
@@ -1122,8 +1122,8 @@ class PlantController:
     ) -> None:
         """REHEARSING: fine-tune the best-ranked PPO policy on the twin, off the serving thread and the
         plant's lock (a process of its own; inline in lockstep), while the first gate's choice flies;
-        then GATING among the rehearsed policy, the rules and the extant policy (``twin_gate``: scored
-        over the gate's horizon; ``scored``: the first gate's pool, what flies when no rehearsal
+        then GATING among the rehearsed policy, its start, the rules and the extant policy (``twin_gate``:
+        scored over the gate's horizon; ``scored``: the first gate's pool, what flies when no rehearsal
         comes back)."""
         settings = self.hub.settings
         start = ranking.chosen

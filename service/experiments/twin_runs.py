@@ -23,7 +23,8 @@ the rewards are the true levels'. Then:
   steps; no wall bound here, so the result does not depend on the machine); meanwhile the live plant
   flies the ranking's best controller (deterministic policy or rule) for the interim: the twin steps the
   rehearsal spent divided by ``twin_rate`` (twin steps per live second, a live step being 1 s). Then the
-  gate over {the rehearsed policy, the extant policy, closed valves, MPC on the twin}, scored by the same
+  gate over {the rehearsed policy, its unrehearsed start, the extant policy, closed valves, MPC on the twin},
+  scored by the same
   twin scorer; a policy learns online for the rest of the budget, a rule flies it.
 - ``twin-noexplore``: the same ranking and rehearsal as ``twin``, the gate scoring the policies by their
   deterministic action (as-flown); a policy flies deterministically, nothing learns on the live plant.
