@@ -1188,8 +1188,7 @@ class PlantController:
         ranked = {**self._ranked_scores(ranking), id(rehearsed): float(outcome.score)}
         # the start policy stays a candidate: a rehearsal only adds one (on 3 of 20 composite faults its
         # rehearsed copy scored below MPC on the twin while the start itself beat MPC live)
-        pool = [rehearsed] + [c for c in (start, extant) if c is not None and c.kind == "policy"]
-        pool = list({id(c): c for c in pool}.values())  # the start may be the extant policy
+        pool = [rehearsed, start] + ([extant] if extant is not None and extant is not start else [])
         decision, final = self._gate(twin_gate, pool, ranked)
         decision.record.update(stage="after rehearsal", interim=gate.record)
         assert final.result is not None

@@ -244,11 +244,9 @@ def _decide(methods: Sequence[str], buffer: Any, identification: Any, run: Run, 
     twin_steps = rehearsal.steps + rehearsal.imitation_steps
     interim_steps = min(config.budget, math.ceil(twin_steps / config.twin_rate))
     # the start policy stays a candidate: a rehearsal only adds one (its copy may do worse on the twin)
-    pool = [Candidate(None, rehearsal.model.policy, f"rehearsed {start.name}")]
+    pool = [Candidate(None, rehearsal.model.policy, f"rehearsed {start.name}"), start]
     if start.name != EXTANT:
-        pool += [start, next(c for c in candidates if c.name == EXTANT)]
-    else:
-        pool.append(start)
+        pool.append(next(c for c in candidates if c.name == EXTANT))
     rehearsed = {"rehearsal": _rehearsal_record(rehearsal), "rehearsed_from": start.name,
                  "interim": interim.name, "interim_steps": interim_steps, "twin_steps": twin_steps}
     decided: dict[str, tuple[Controller, dict[str, Any]]] = {}  # by gate mode: one gate for each
