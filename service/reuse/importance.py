@@ -49,10 +49,16 @@ from service.rl.ppo import GAMMA
 BEHAVIOUR_TOLERANCE = 1e-4
 
 
-def behaviour_rows(log_probs: np.ndarray, buffer: TransitionBuffer) -> np.ndarray:
-    """Which candidates (rows of ``log_probs``, their log-probabilities of the buffered valves) are the
-    buffer's behaviour policy: all within ``BEHAVIOUR_TOLERANCE`` of what the buffer recorded."""
-    return np.max(np.abs(log_probs - buffer.log_probs[None, :]), axis=1) < BEHAVIOUR_TOLERANCE
+def log_ratios_to_behaviour(log_probs: np.ndarray, buffer: TransitionBuffer) -> np.ndarray:
+    """Each candidate's log importance ratio per buffered step, ``(candidates, steps)``: its
+    log-probability of the buffered valves (rows of ``log_probs``) less the one the buffer recorded."""
+    return log_probs - buffer.log_probs[None, :]
+
+
+def behaviour_rows(log_ratios: np.ndarray) -> np.ndarray:
+    """Which candidates are the buffer's behaviour policy: every log ratio (``log_ratios_to_behaviour``)
+    within ``BEHAVIOUR_TOLERANCE`` of 0."""
+    return np.max(np.abs(log_ratios), axis=1) < BEHAVIOUR_TOLERANCE
 
 
 def block_bootstrap_sums(per_step: np.ndarray, block: int, resamples: int, seed: int) -> np.ndarray:
@@ -98,9 +104,8 @@ class ImportanceScorer(Scorer):
                              "of the buffered valves")
         started = time.perf_counter()
         stack = PolicyStack([c.policy for c in candidates])
-        log_probs = stack.action_log_probs(buffer.levels, buffer.valves)
-        log_ratios = log_probs - buffer.log_probs[None, :]
-        behaviour = behaviour_rows(log_probs, buffer)
+        log_ratios = log_ratios_to_behaviour(stack.action_log_probs(buffer.levels, buffer.valves), buffer)
+        behaviour = behaviour_rows(log_ratios)
         ratios = np.exp(np.minimum(log_ratios, np.log(self.clip)))
         ratios[behaviour] = 1.0
         if behaviour.any():
@@ -154,7 +159,8 @@ class ExtantScorer(Scorer):
         behaviour = np.zeros(len(candidates), dtype=bool)
         if np.all(np.isfinite(buffer.log_probs)):
             stack = PolicyStack([c.policy for c in candidates])
-            behaviour = behaviour_rows(stack.action_log_probs(buffer.levels, buffer.valves), buffer)
+            log_probs = stack.action_log_probs(buffer.levels, buffer.valves)
+            behaviour = behaviour_rows(log_ratios_to_behaviour(log_probs, buffer))
         kept = int(np.flatnonzero(behaviour)[0]) if behaviour.any() else 0
         scores = [0.0 if i == kept else -1.0 for i in range(len(candidates))]
         diagnostics = _diagnostics(candidates, started, behaviour=behaviour.astype(float))

@@ -19,7 +19,7 @@ from service.control.pipeline import TwinGate
 from service.control.plant import Mode
 from service.settings import Settings
 from service.vocabulary import AdaptationMethod
-from tests.control import BUFFER, LEAK_1, ROLLOUT, PlantLoop, modes, new_plant_id
+from tests.control import BUFFER, LEAK_1, ROLLOUT, PlantLoop, leak_fault, modes, new_plant_id
 
 #: The adaptation pipeline, not the store, is under test here, so SQLite only (tests/conftest.py):
 #: tests/library_store and tests/api run both backends, the controller's restart and outage tests included.
@@ -27,7 +27,7 @@ DATABASE_BACKENDS = ("sqlite",)
 
 
 def _twin_hub(hub_factory, **overrides):
-    return hub_factory(adaptation="twin", finetune_steps=ROLLOUT, rehearsal_steps=0, **overrides)
+    return hub_factory(**{"adaptation": "twin", "finetune_steps": ROLLOUT, "rehearsal_steps": 0, **overrides})
 
 
 def test_the_twin_ranks_policies_and_rules_and_a_rule_the_gate_chooses_flies(
@@ -160,3 +160,27 @@ def test_the_gate_runs_in_the_adaptation_worker_while_the_extant_policy_flies(
     gate = store.get_adaptation(adaptation_id).progress["gate"]
     assert gate["horizon"] == 20
     assert loop.run(1)[0].flying == (gate["choice"] if gate["choice"] in ("mpc", "closed") else "policy")
+
+
+def test_after_a_rehearsal_from_a_library_policy_the_gate_weighs_its_start_and_the_extant_policy(
+    store: LibraryStore, library: dict[str, int], hub_factory
+) -> None:
+    """With the default ranking the leak policy, not the extant nominal one, starts the rehearsal; the
+    gate after it must still weigh that start unrehearsed (a rehearsal can lose on the gate's horizon) and
+    the extant policy, each once, beside the rules."""
+    hub = _twin_hub(hub_factory, rehearsal_steps=1, rehearsal_imitation=False, seed=3)
+    controller = hub.get(new_plant_id())
+    loop, adaptation_id = leak_fault(controller)
+    loop.run(BUFFER + 5)
+    assert hub.flush(timeout=60)
+
+    record = store.get_adaptation(adaptation_id)
+    rehearsal = record.progress["rehearsal"]
+    assert rehearsal["status"] == "done" and rehearsal["start"] == "leak-0"
+    gate = record.progress["gate"]
+    assert gate["stage"] == "after rehearsal"
+    names = [c["name"] for c in gate["candidates"]]
+    assert sorted(names) == sorted(["rehearsed leak-0", "leak-0", "nominal", "closed", "mpc"])
+    ranked = {entry["name"]: entry["score"] for entry in record.scores}
+    scores = {c["name"]: c["score"] for c in gate["candidates"]}
+    assert scores["leak-0"] == ranked["leak-0"] and scores["nominal"] == ranked["nominal"]
