@@ -10,7 +10,9 @@ rule ran before), and prints the medians and their ratio:
 2. with ``--data-dir`` (an ``FTC_DATA_DIR`` holding a trained library), one ranking of 31 candidates
    (29 library policies, repeated as needed, all valves closed and MPC on the identified fault) with the
    ``twin`` scorer's default settings, the identification given, one torch thread: issue 13's <= 1 s
-   target. The same ranking is run with an MPC planning by the plain loop, as the baseline.
+   target, on two faults. The same ranking is run with an MPC planning by the plain loop, as the
+   baseline; and the MPC decisions one ranking made are counted against its roll-out's steps (the
+   roll-out stops asking MPC once MPC's own episodes all ended, while the policies' go on).
 
     .venv/bin/python benchmarks/bench_mpc_lookahead.py [--data-dir D] [--repeats 5]
 """
@@ -30,6 +32,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import service.reuse.twin as twin_module  # noqa: E402
 from service.reuse.rules import ModelPredictive  # noqa: E402
 from simulator.faults import parse_fault  # noqa: E402
 from simulator.lookahead import plain_returns  # noqa: E402
@@ -39,6 +42,13 @@ FAULTS = {
     "stuck valve + pump": [{"kind": "valve_stuck", "tanks": [2], "magnitude": 0.4},
                            {"kind": "pump", "tanks": [4], "magnitude": 0.3}],
     "leak": {"kind": "leak", "tanks": [1], "magnitude": 0.006},
+}
+
+#: the faults of the ranking: the decisions' composite one, and the first composite trial's (two leaks
+#: and a stuck valve: MPC's episodes there end about 100 steps before a library policy's)
+RANKING_FAULTS = {
+    "stuck valve + pump": FAULTS["stuck valve + pump"],
+    "2 leaks + stuck valve": "leak[1,5]@0.00213+leak[2,3]@0.00853+valve_stuck[3,5]@0.4647",
 }
 
 
@@ -91,29 +101,56 @@ def _ranking(data_dir: str, repeats: int) -> None:
     models = {r.id: store.load_policy(r.id) for r in records}
     nominal = next((r for r in records if r.name == "nominal"), records[0])
     policies = [Candidate(r.id, models[r.id].policy, r.name) for r in records]
-    fault = parse_fault(FAULTS["stuck valve + pump"])
-    buffer = collect_buffer(models[nominal.id], fault, steps=500, seed=0)
-    identification = identify(buffer, seed=0)
-    rules = rule_candidates(identification)
-    plain_rules = [Candidate(None, PlainMPC(identification.fault), "mpc") if c.name == "mpc" else c
-                   for c in rules]
     pool = (policies * (29 // len(policies) + 1))[:29]
     scorer = TwinScorer(TwinScoreSettings())
     settings = scorer.settings
-    print(f"\nranking of {len(pool) + len(rules)} candidates ({len(pool)} policies, closed, mpc), "
-          f"horizon {settings.horizon} from {settings.starts_from}s x {settings.starts}, "
-          f"{settings.samples} posterior plants, {settings.policy_actions} PPO valves, {settings.objective}; "
-          f"fault {fault.key}, identified {identification.fault.key}")
+    print(f"\nranking of 31 candidates ({len(pool)} policies, closed, mpc), horizon {settings.horizon} from "
+          f"{settings.starts_from}s x {settings.starts}, {settings.samples} posterior plants, "
+          f"{settings.policy_actions} PPO valves, {settings.objective}; median of {repeats}, 1 torch thread")
+    print(f"{'fault':<22}{'plain s':>8}{'look-ahead s':>13}{'ratio':>7}{'no MPC s':>9}"
+          f"{'MPC decisions / roll-out steps':>32}")
+    for label, spec in RANKING_FAULTS.items():
+        fault = parse_fault(spec)
+        buffer = collect_buffer(models[nominal.id], fault, steps=500, seed=0)
+        identification = identify(buffer, seed=0)
+        rules = rule_candidates(identification)
+        plain_rules = [Candidate(None, PlainMPC(identification.fault), "mpc") if c.name == "mpc" else c
+                       for c in rules]
 
-    def rank(candidates: list[Candidate]) -> Any:
-        return scorer.score(candidates, buffer, identification=identification)
+        def rank(candidates: list[Candidate], buffer: Any = buffer, ident: Any = identification) -> Any:
+            return scorer.score(candidates, buffer, identification=ident)
 
-    assert rank(pool + rules).scores == rank(pool + plain_rules).scores, "the look-ahead changed a score"
-    t_plain = _median(lambda: rank(pool + plain_rules), repeats)
-    t_fast = _median(lambda: rank(pool + rules), repeats)
-    t_policies = _median(lambda: rank(pool + rules[:1]), repeats)
-    print(f"  plain MPC {t_plain:.3f} s, look-ahead MPC {t_fast:.3f} s (ratio {t_plain / t_fast:.2f}); "
-          f"without MPC {t_policies:.3f} s; median of {repeats}, 1 torch thread")
+        assert rank(pool + rules).scores == rank(pool + plain_rules).scores, "the look-ahead changed a score"
+        t_plain = _median(lambda r=plain_rules: rank(pool + r), repeats)
+        t_fast = _median(lambda r=rules: rank(pool + r), repeats)
+        t_policies = _median(lambda r=rules: rank(pool + r[:1]), repeats)
+        decisions, steps = _mpc_decisions(lambda r=rules: rank(pool + r))
+        print(f"{label:<22}{t_plain:>8.3f}{t_fast:>13.3f}{t_plain / t_fast:>7.2f}{t_policies:>9.3f}"
+              f"{f'{decisions} / {steps}':>32}", flush=True)
+
+
+def _mpc_decisions(call: Any) -> tuple[int, int]:
+    """How many MPC decisions one ranking made, and how many steps its roll-out ran (the last episode's
+    end): ``Twin.returns`` stops asking a rule once its own episodes all ended."""
+    decisions, steps = 0, 0
+    act, step = ModelPredictive.act, twin_module.step_batch
+
+    def counting_act(self: ModelPredictive, levels: np.ndarray) -> np.ndarray:
+        nonlocal decisions
+        decisions += 1
+        return act(self, levels)
+
+    def counting_step(*args: Any, **kwargs: Any) -> Any:
+        nonlocal steps
+        steps += 1
+        return step(*args, **kwargs)
+
+    ModelPredictive.act, twin_module.step_batch = counting_act, counting_step  # type: ignore[method-assign]
+    try:
+        call()
+    finally:
+        ModelPredictive.act, twin_module.step_batch = act, step  # type: ignore[method-assign]
+    return decisions, steps
 
 
 def main() -> None:

@@ -185,7 +185,8 @@ class Twin:
                     by_policy[stacked] = uniforms[None] < probs.astype(np.float64)
             for i in others:
                 rows = slice(i * per, (i + 1) * per)
-                valves[rows] = _act(controllers[i], x[rows], uniforms)
+                if alive[rows].any():  # a rule whose episodes all ended is not asked (MPC's plans are costly)
+                    valves[rows] = _act(controllers[i], x[rows], uniforms)
             out = step_batch(x, valves, params)
             reward, _ = compute_reward(out.levels, valves, out.supplied, params)
             total += np.where(alive, reward, 0.0)

@@ -54,6 +54,32 @@ def test_episodes_end_when_a_wing_runs_dry_and_at_the_horizon() -> None:
     assert 0 < short[0, 0, 0] < long[0, 0, 0]
 
 
+def test_a_rule_is_not_asked_for_valves_after_its_own_episodes_ended() -> None:
+    """MPC's plans are most of a ranking's cost and its episodes often end before a library policy's:
+    the roll-out stops asking a rule once all its episodes ended, and its returns stay what they are
+    alone."""
+    calls = []
+
+    class CountingClosed(ClosedValves):
+        def act(self, levels: np.ndarray) -> np.ndarray:
+            calls.append(len(levels))
+            return super().act(levels)
+
+    twin = Twin.from_fault("leak[1]@0.006")
+    starts = start_levels(range(2))
+    rule = CountingClosed()
+    alone = twin.returns([rule], starts)
+    asked_alone = len(calls)
+    opened = constant_policy([0.9] * 6, 0.0)  # every valve open: on this leak it flies longer
+    calls.clear()
+    both = twin.returns([opened, rule], starts, objective="rate")
+    lasted_open = both[0] / twin.returns([opened], starts)[0]  # rate x horizon / return = 300 / steps
+    assert np.all(lasted_open < 300 / asked_alone)  # the policy's episodes outlast the rule's
+    assert len(calls) == asked_alone
+    calls.clear()
+    np.testing.assert_array_equal(twin.returns([opened, rule], starts)[1], alone[0])
+
+
 def test_a_twin_of_an_identification_predicts_the_true_plants_returns() -> None:
     fault = CATALOGUE[10]
     noise = 0.002
