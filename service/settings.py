@@ -25,6 +25,9 @@ FINETUNE_BUDGET = 40_000
 #: light: no torch)
 GATE_HORIZON = 300
 GATE_MARGIN = 0.005
+#: twin: standard errors of the start-by-start difference a PPO policy's lead over a rule must survive at
+#: the gate (service.control.pipeline.GateStage; 0: the gate before 2026-12-25)
+GATE_EVIDENCE = 1.0
 #: twin: K, live steps between re-identifications of the twin while a controller flies unchanged
 REIDENTIFY_EVERY = 2_000
 
@@ -65,6 +68,11 @@ class Settings(BaseSettings):
     gate_margin: float = Field(
         default=GATE_MARGIN, ge=0.0, le=1.0, allow_inf_nan=False,
         description="twin: a PPO policy flies unless a rule's gate score beats it by more than this share.",
+    )
+    gate_evidence: float = Field(
+        default=GATE_EVIDENCE, ge=0.0, le=10.0, allow_inf_nan=False,
+        description="twin: a PPO policy's gate lead over a rule, less this many standard errors of the "
+        "start-by-start difference of their twin returns, must stay within the margin (0: the lead alone).",
     )
     gate_horizon: int = Field(
         default=GATE_HORIZON, ge=1,

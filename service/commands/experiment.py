@@ -82,6 +82,11 @@ MarginOpt = Annotated[
     float, typer.Option("--gate-margin", min=0.0, max=0.99, help="The gate prefers a PPO policy within this "
                         "share of the best rule's twin return.")
 ]
+EvidenceOpt = Annotated[
+    float, typer.Option("--gate-evidence", min=0.0, max=10.0, help="Standard errors of the start-by-start "
+                        "difference of twin returns a PPO policy's lead over the best rule must survive at "
+                        "the gate (0: the lead alone, the gate before 2026-12-25).")
+]
 GatePolicyActionsOpt = Annotated[
     str, typer.Option("--gate-policy-actions", help="How the gate scores a PPO policy: 'as-flown' (sampled "
                       "where it is fine-tuned live, deterministic for Twin (no exploration)), "
@@ -190,6 +195,7 @@ def _run(
     gate_margin: float = 0.005,
     gate_policy_actions: str = "as-flown",
     gate_objective: str = "rate",
+    gate_evidence: float = 1.0,
     composite: tuple[str, ...] | None = None,
     custom: tuple[str, ...] | None = None,
     method_seeds: int | None = None,
@@ -208,7 +214,8 @@ def _run(
         config = ExperimentConfig(budget=steps, buffer_steps=buffer_steps, mpc_horizon=mpc_horizon,
                                   plants=plants, engine=engine.value, rehearsal_steps=rehearsal_steps,
                                   twin_rate=twin_rate, gate_margin=gate_margin, sensor_noise=sensor_noise,
-                                  gate_policy_actions=gate_policy_actions, gate_objective=gate_objective)
+                                  gate_policy_actions=gate_policy_actions, gate_objective=gate_objective,
+                                  gate_evidence=gate_evidence)
         plan = ExperimentPlan(
             splits=splits,
             seeds=tuple(range(seeds)),
@@ -260,6 +267,7 @@ _OPTIONS: tuple[tuple[str, object, object], ...] = (
     ("gate_margin", MarginOpt, 0.005),
     ("gate_policy_actions", GatePolicyActionsOpt, "as-flown"),
     ("gate_objective", GateObjectiveOpt, "rate"),
+    ("gate_evidence", EvidenceOpt, 1.0),
     ("method_seeds", MethodSeedsOpt, None),
     ("sensor_noise", SensorNoiseOpt, 0.0),
 )

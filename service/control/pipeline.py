@@ -58,7 +58,7 @@ import numpy as np
 from service.reuse import identification as fault_identification
 from service.reuse.buffer import TransitionBuffer
 from service.reuse.scorers import Candidate, ScoreResult, get_scorer
-from service.settings import GATE_HORIZON, GATE_MARGIN
+from service.settings import GATE_EVIDENCE, GATE_HORIZON, GATE_MARGIN
 from simulator.plant import PlantParams
 from simulator.protocol import AdaptationStatus
 
@@ -438,45 +438,75 @@ class GateStage:
     The best policy flies unless the best rule's score beats it by more than ``margin`` (relative to the
     rule's score): a PPO policy is preferred within the margin, because it can go on learning. ``mpc``
     is left out when ``allow_mpc`` is False (the controller caps the plants that fly MPC at once).
+
+    When the scores come with each candidate's return from each start state (``ScoreResult.per_start``:
+    the twin scorer's, the same starts for all), the policy's lead over the rule must hold on that
+    evidence: the lead less ``evidence`` standard errors of the start-by-start difference must stay
+    within the margin. The twin's posterior bounds each score against what identification could not pin
+    down, but not against which starts the roll-outs drew: on leak[3]@0.00514+pump[1,2]@0.3866 the
+    library's valves25-2 (sampled) was 0.40 % below MPC from the gate's 4 resets, inside the 0.5 % margin,
+    with a paired standard error of 0.68 %, and 1.2 % below it from 32 or 64 resets; chosen, it ended
+    2.3 % below MPC live in all three seeds (docs/results/composite20). ``evidence=0`` is the gate before.
     """
 
-    def __init__(self, margin: float = GATE_MARGIN, allow_mpc: bool = True) -> None:
+    def __init__(self, margin: float = GATE_MARGIN, allow_mpc: bool = True,
+                 evidence: float = GATE_EVIDENCE) -> None:
         if margin < 0:
             raise ValueError(f"the gate's margin must be >= 0, got {margin}")
+        if evidence < 0:
+            raise ValueError(f"the gate's evidence width must be >= 0, got {evidence}")
         self.margin = float(margin)
         self.allow_mpc = allow_mpc
+        self.evidence = float(evidence)
 
     def run(self, ranking: Ranking) -> Gate:
         if ranking.result is None:
             raise ValueError("the gate needs a ranking with scores")
         scores = ranking.result.scores
-        policies = [(scores[i], c) for i, c in enumerate(ranking.candidates) if c.kind == "policy"]
-        rules = [(scores[i], c) for i, c in enumerate(ranking.candidates)
+        policies = [i for i, c in enumerate(ranking.candidates) if c.kind == "policy"]
+        rules = [i for i, c in enumerate(ranking.candidates)
                  if c.kind == "rule" and (self.allow_mpc or c.name != "mpc")]
-        best_policy = max(policies, key=lambda item: item[0]) if policies else None
-        best_rule = max(rules, key=lambda item: item[0]) if rules else None
+        best_policy = max(policies, key=lambda i: scores[i]) if policies else None
+        best_rule = max(rules, key=lambda i: scores[i]) if rules else None
         if best_policy is None and best_rule is None:
             raise RuntimeError("nothing to fly: the ranking has no candidate the gate may choose")
+        paired_se = None
         if best_rule is None:
-            choice = best_policy[1]  # type: ignore[index]
+            chosen = best_policy
         elif best_policy is None:
-            choice = best_rule[1]
+            chosen = best_rule
         else:
-            threshold = best_rule[0] - self.margin * abs(best_rule[0])
-            choice = best_policy[1] if best_policy[0] >= threshold else best_rule[1]
+            paired_se = self._paired_se(ranking.result.per_start, best_policy, best_rule)
+            lead = scores[best_policy] - scores[best_rule] - self.evidence * (paired_se or 0.0)
+            chosen = best_policy if lead >= -self.margin * abs(scores[best_rule]) else best_rule
+        choice = ranking.candidates[chosen]  # type: ignore[index]
         record = {
             "choice": choice.name,
             "kind": choice.kind,
             "policy_id": choice.policy_id,
-            "best_policy": None if best_policy is None else {"name": best_policy[1].name,
-                                                            "policy_id": best_policy[1].policy_id,
-                                                            "score": float(best_policy[0])},
-            "best_rule": None if best_rule is None else {"name": best_rule[1].name,
-                                                        "score": float(best_rule[0])},
+            "best_policy": None if best_policy is None else {
+                "name": ranking.candidates[best_policy].name,
+                "policy_id": ranking.candidates[best_policy].policy_id,
+                "score": float(scores[best_policy])},
+            "best_rule": None if best_rule is None else {"name": ranking.candidates[best_rule].name,
+                                                        "score": float(scores[best_rule])},
             "margin": self.margin,
+            "evidence": self.evidence,
+            "paired_se": paired_se,
             "mpc_allowed": self.allow_mpc,
         }
         return Gate(choice, record)
+
+    @staticmethod
+    def _paired_se(per_start: list[list[float]] | None, policy: int, rule: int) -> float | None:
+        """The standard error of the mean start-by-start difference between two candidates' returns
+        (None without per-start returns or with fewer than two starts)."""
+        if per_start is None:
+            return None
+        difference = np.asarray(per_start[policy], dtype=float) - np.asarray(per_start[rule], dtype=float)
+        if difference.size < 2:
+            return None
+        return float(difference.std(ddof=1) / np.sqrt(difference.size))
 
 
 #: The rules the twin ranks and gates beside the policies
@@ -524,6 +554,7 @@ class TwinGate:
         self, buffer: TransitionBuffer, identification: Any, *, horizon: int = GATE_HORIZON,
         margin: float = GATE_MARGIN, rules: Sequence[Candidate] | None = None, mpc_horizon: int = 10,
         policy_actions: str = "deterministic", objective: str = GATE_OBJECTIVE,
+        evidence: float = GATE_EVIDENCE,
     ) -> None:
         if horizon < 1:
             raise ValueError(f"the gate's horizon must be >= 1, got {horizon}")
@@ -532,15 +563,15 @@ class TwinGate:
 
             rules = rule_candidates(identification, TWIN_RULES, mpc_horizon=mpc_horizon)
         self.buffer, self.identification = buffer, identification
-        self.horizon, self.margin = int(horizon), float(margin)
+        self.horizon, self.margin, self.evidence = int(horizon), float(margin), float(evidence)
         self.policy_actions, self.objective = str(policy_actions), str(objective)
         self.scorer = get_scorer("twin", horizon=self.horizon, starts_from=GATE_STARTS_FROM,
                                  policy_actions=self.policy_actions, objective=self.objective)
         self.rules = list(rules)
         self._rules_scored: dict[str, ScoreResult] = {}  # shared with the siblings
-        #: (policy_actions, id(candidate)) -> (candidate, score, interval) adopted from a ranking (shared
-        #: too; the candidate is held, so its id is not reused by another object while the gate lives)
-        self._policies_scored: dict[tuple[str, int], tuple[Candidate, float, Any]] = {}
+        #: (policy_actions, id(candidate)) -> (candidate, score, interval, per-start returns) adopted from a
+        #: ranking (shared too; the candidate is held, so its id is not reused while the gate lives)
+        self._policies_scored: dict[tuple[str, int], tuple[Candidate, float, Any, Any]] = {}
 
     def adopt(self, ranking: Ranking) -> bool:
         """Take the scores of a ranking that scored as this gate does (the same twin settings, the same
@@ -558,15 +589,20 @@ class TwinGate:
         if theirs != mine or [id(c) for c in rules] != [id(c) for c in self.rules]:
             return False
         intervals = result.intervals or [None] * len(ranking.candidates)
-        rule_scores, rule_intervals = [], []
-        for c, score, interval in zip(ranking.candidates, result.scores, intervals, strict=True):
+        starts = result.per_start or [None] * len(ranking.candidates)
+        rule_scores, rule_intervals, rule_starts = [], [], []
+        for c, score, interval, start in zip(ranking.candidates, result.scores, intervals, starts,
+                                             strict=True):
             if c.kind == "rule":
                 rule_scores.append(float(score))
                 rule_intervals.append(interval)
+                rule_starts.append(start)
             else:
-                self._policies_scored[(actions, id(c))] = (c, float(score), interval)
+                self._policies_scored[(actions, id(c))] = (c, float(score), interval, start)
         if self.rules and "rules" not in self._rules_scored:
-            self._rules_scored["rules"] = ScoreResult(scores=rule_scores, intervals=rule_intervals)
+            self._rules_scored["rules"] = ScoreResult(
+                scores=rule_scores, intervals=rule_intervals,
+                per_start=rule_starts if result.per_start is not None else None)
         return True
 
     def with_policy_actions(self, policy_actions: str) -> TwinGate:
@@ -590,20 +626,25 @@ class TwinGate:
         if len(policies) != len(candidates):
             raise ValueError("the gate's candidates are PPO policies; it adds the rules itself")
         if "rules" not in self._rules_scored:
-            self._rules_scored["rules"] = self._score(self.rules) if self.rules else ScoreResult(scores=[])
+            self._rules_scored["rules"] = (self._score(self.rules) if self.rules
+                                           else ScoreResult(scores=[], per_start=[]))
         rule_scores = self._rules_scored["rules"]
         adopted = {id(c): self._policies_scored.get((self.policy_actions, id(c))) for c in policies}
         known = {key: entry[1:] for key, entry in adopted.items() if entry is not None}
         fresh = [c for c in policies if id(c) not in known]
-        scored = self._score(fresh) if fresh else ScoreResult(scores=[])
+        scored = self._score(fresh) if fresh else ScoreResult(scores=[], per_start=[])
         fresh_intervals = scored.intervals or [None] * len(fresh)
-        for c, score, interval in zip(fresh, scored.scores, fresh_intervals, strict=True):
-            known[id(c)] = (float(score), interval)
+        fresh_starts = scored.per_start or [None] * len(fresh)
+        for c, score, interval, start in zip(fresh, scored.scores, fresh_intervals, fresh_starts,
+                                             strict=True):
+            known[id(c)] = (float(score), interval, start)
         pool = [*policies, *self.rules]
         rule_intervals = rule_scores.intervals or [None] * len(self.rules)
         intervals = [*(known[id(c)][1] for c in policies), *rule_intervals]
+        starts = [*(known[id(c)][2] for c in policies), *(rule_scores.per_start or [None] * len(self.rules))]
         result = ScoreResult(scores=[*(known[id(c)][0] for c in policies), *rule_scores.scores],
-                             intervals=intervals)
+                             intervals=intervals,
+                             per_start=starts if all(start is not None for start in starts) else None)
         best = max(range(len(policies)), key=lambda i: result.scores[i]) if policies else 0
         return Ranking(pool, result, pool[best], "twin")
 
@@ -613,7 +654,7 @@ class TwinGate:
         The decision's record adds ``scores`` (each candidate's gate score by name), ``horizon``,
         ``starts_from`` and ``policy_actions`` (how the PPO candidates were scored)."""
         ranking = self.score(candidates)
-        gate = GateStage(self.margin, allow_mpc=allow_mpc).run(ranking)
+        gate = GateStage(self.margin, allow_mpc=allow_mpc, evidence=self.evidence).run(ranking)
         assert ranking.result is not None
         gate.record["scores"] = {c.name: float(score)
                                  for c, score in zip(ranking.candidates, ranking.result.scores, strict=True)}

@@ -930,7 +930,7 @@ class PlantController:
         if twin:
             # a PPO policy is scored as it will fly: sampled when it is fine-tuned live (exploring)
             twin_gate = TwinGate(buffer, identification, horizon=settings.gate_horizon,
-                                 margin=settings.gate_margin,
+                                 margin=settings.gate_margin, evidence=settings.gate_evidence,
                                  rules=[c for c in ranking.candidates if c.kind == "rule"],
                                  policy_actions="sampled" if settings.live_exploration else "deterministic")
             twin_gate.adopt(ranking)  # scored as the gate scores (the default settings): not rolled out again
@@ -1690,7 +1690,8 @@ class PlantController:
                     old = learning.twin_gate
                     rules = [replanned.get(id(c.policy), c) for c in old.rules]
                     gate = TwinGate(window, out.identification, horizon=old.horizon, margin=old.margin,
-                                    rules=rules, policy_actions=old.policy_actions, objective=old.objective)
+                                    rules=rules, policy_actions=old.policy_actions, objective=old.objective,
+                                    evidence=old.evidence)
         except Exception as exc:  # noqa: BLE001 - the plant flies on whatever a refit does
             logger.exception("plant %s: re-identification of adaptation %d failed", self.plant_id,
                              adaptation.ref.id)

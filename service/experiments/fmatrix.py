@@ -95,6 +95,8 @@ def run_hash(run: Run, config: ExperimentConfig, policies: PolicySet) -> str:
     fingerprint = config.fingerprint()
     if run.kind != "adapt":
         fingerprint = {k: v for k, v in fingerprint.items() if k not in ADAPT_FIELDS}
+    elif run.start == "mpc-twin":  # no gate: its runs keep the keys they had before the gate's evidence
+        fingerprint = {k: v for k, v in fingerprint.items() if k != "gate_evidence"}
     payload = {"config": fingerprint, "run": run.identity(), "policies": used}
     if run.kind == "adapt" and run.start in REHEARSED_METHODS:
         payload["rehearsal"] = rehearsal_fingerprint()

@@ -469,6 +469,15 @@ def _policy_actions_text(cfg: Any) -> str:
     return f"every PPO policy scored by its {mode} actions"
 
 
+def _evidence_text(cfg: Any) -> str:
+    """How the gate weighs a PPO policy's lead over a rule, as the configuration says."""
+    evidence = getattr(cfg, "gate_evidence", 0.0)  # results written before the option: the gate without it
+    if not evidence:
+        return ""
+    return (f" when its lead less {evidence:g} standard error(s) of the start-by-start difference "
+            "stays within it")
+
+
 def _objective_text(cfg: Any) -> str:
     """What the gate's roll-outs measured, in words."""
     if getattr(cfg, "gate_objective", "return") == "rate":
@@ -488,7 +497,8 @@ def _twin_markdown(summary: dict[str, Any], cfg: Any) -> list[str]:
              f"live second), then gates over the rehearsed policy, its unrehearsed start, the extant one "
              f"and the rules "
              f"(twin return over {cfg.gate_horizon} steps, a policy preferred within "
-             f"{cfg.gate_margin:.1%}, {_policy_actions_text(cfg)}, {_objective_text(cfg)}); a gated "
+             f"{cfg.gate_margin:.1%}{_evidence_text(cfg)}, {_policy_actions_text(cfg)}, "
+             f"{_objective_text(cfg)}); a gated "
              "policy is fine-tuned live "
              "(Twin (no exploration): flown "
              "deterministically), a gated rule flies to the end of the budget. When the family does not "

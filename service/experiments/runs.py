@@ -33,7 +33,7 @@ ADAPT_METHODS = ("mpc-twin", "twin-norehearsal", "twin", "twin-noexplore")
 REHEARSED_METHODS = ("twin", "twin-noexplore")
 #: ExperimentConfig fields only ``adapt`` runs depend on (left out of every other run's cache key).
 ADAPT_FIELDS = frozenset({"rehearsal_steps", "twin_rate", "gate_margin", "gate_horizon",
-                          "gate_policy_actions", "gate_objective", "rank"})
+                          "gate_policy_actions", "gate_objective", "gate_evidence", "rank"})
 #: How the twin pipelines' gate scores a PPO candidate (``ExperimentConfig.gate_policy_actions``):
 #: ``as-flown`` (sampled actions where the gated policy is fine-tuned live, Twin and Twin (no rehearsal);
 #: deterministic where it flies unlearned, Twin (no exploration)), or one way for every method.
@@ -74,8 +74,10 @@ class ExperimentConfig:
     method will fly it live; ``deterministic`` is the gate before the option existed).
     ``gate_objective`` says what a gate roll-out measures (``rate``, the default: its reward per step
     times the horizon, what a live plant earns when it restarts after an early end; ``return``: the
-    episode return, the gate before 2026-12-20; :class:`~service.control.pipeline.TwinGate`). Both are in
-    every ``adapt`` run's cache key, so runs of an old gate are not reused.
+    episode return, the gate before 2026-12-20; :class:`~service.control.pipeline.TwinGate`).
+    ``gate_evidence`` is how many standard errors of the start-by-start difference a PPO policy's lead
+    over a rule must survive (:class:`~service.control.pipeline.GateStage`; 0: the gate before
+    2026-12-25). All are in every ``adapt`` run's cache key, so runs of an old gate are not reused.
 
     ``sensor_noise`` (m) is the standard deviation of every plant's level sensors in every run (0: noise-
     free). The policies, rules and buffers see the readings (true level + N(0, sigma^2), clipped to the
@@ -97,6 +99,7 @@ class ExperimentConfig:
     sensor_noise: float = 0.0
     gate_policy_actions: str = "as-flown"
     gate_objective: str = "rate"
+    gate_evidence: float = 1.0
 
     def __post_init__(self) -> None:
         if self.engine not in ENGINES:
@@ -116,6 +119,8 @@ class ExperimentConfig:
         if not 0 <= self.gate_margin < 1 or self.gate_horizon < 1:
             raise ValueError(f"gate_margin must be in [0, 1) and gate_horizon >= 1, got {self.gate_margin}, "
                              f"{self.gate_horizon}")
+        if not 0 <= self.gate_evidence <= 10:
+            raise ValueError(f"gate_evidence must be in [0, 10] standard errors, got {self.gate_evidence}")
         if self.gate_objective not in ("rate", "return"):
             raise ValueError(f"gate_objective must be one of rate, return, got {self.gate_objective!r}")
         if self.gate_policy_actions not in GATE_POLICY_ACTIONS:

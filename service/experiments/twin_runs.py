@@ -180,7 +180,8 @@ class _Gate:
 
         rules = None if ranking is None else [c for c in ranking.candidates if c.kind == "rule"]
         self.gate = TwinGate(buffer, identification, horizon=config.gate_horizon, margin=config.gate_margin,
-                             mpc_horizon=config.mpc_horizon, objective=config.gate_objective, rules=rules)
+                             mpc_horizon=config.mpc_horizon, objective=config.gate_objective, rules=rules,
+                             evidence=config.gate_evidence)
         if ranking is not None:  # its scores, where it scored as the gate does (the controller does the same)
             self.gate.adopt(ranking)
 

@@ -78,12 +78,16 @@ class ScoreResult:
 
     ``intervals``, when the scorer gives them, holds one ``(low, high)`` per candidate around its
     score (the ``twin`` scorer: its confidence interval of the predicted return, the score being the
-    lower end); None for scorers without one (the paper's).
+    lower end); None for scorers without one (the paper's). ``per_start``, when given (the ``twin``
+    scorer), holds each candidate's predicted return from each of its roll-outs' start states (the mean
+    over the posterior plants), the same starts for every candidate, so that two candidates can be
+    compared start by start (the gate's paired evidence, :class:`~service.control.pipeline.GateStage`).
     """
 
     scores: list[float]
     diagnostics: dict[str, Any] = field(default_factory=dict)
     intervals: list[tuple[float, float]] | None = None
+    per_start: list[list[float]] | None = None
 
     def best_index(self) -> int:
         """Index of the highest-scoring candidate (the first one on ties)."""

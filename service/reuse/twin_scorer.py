@@ -280,6 +280,7 @@ class TwinScorer(Scorer):
             scores=[float(v) for v in low],
             diagnostics=diagnostics,
             intervals=[(float(a), float(b)) for a, b in zip(low, high, strict=True)],
+            per_start=returns.mean(axis=1).tolist(),
         )
 
 
