@@ -41,8 +41,9 @@ KEYS_BEFORE_NOISE = {
     Run("scratch", "scratch", "leaks-1", 0): "d803e2523ee3f19c",
     # a rehearsed method's key also carries the rehearsal's defaults (since 2026-12-22, DAgger rounds), and
     # a twin pipeline's its untrusted fallback (since 2026-12-22: the scorer, FTC_UNTRUSTED_SCORER's
-    # default, and the live gate's M and tolerance); MPC (twin) never falls back, its key is unchanged
-    Run("adapt", "twin", "leaks-1", 0, ("leaks-2", "pumps-1")): "ef6762f2bfe0eb3a",
+    # default, and the live gate's M and tolerance), and a gated one the gate's evidence width (since
+    # 2026-12-25); MPC (twin) never falls back and has no gate, its key is unchanged
+    Run("adapt", "twin", "leaks-1", 0, ("leaks-2", "pumps-1")): "a49077fba2fe3b62",
     Run("adapt", "mpc-twin", "leaks-1", 0, (), ("pump",)): "4f7a9f149b16f75f",
 }
 
