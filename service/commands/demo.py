@@ -681,11 +681,15 @@ def gate_lines(adaptation: dict[str, Any]) -> list[str]:
             if entry and entry.get("name") == gate.get("choice"):
                 chosen_score = entry.get("score")
     what = _what(gate.get("choice"), gate.get("kind"), gate.get("policy_id"))
+    evidence = ""
+    if gate.get("evidence") and gate.get("paired_se") is not None:
+        evidence = (f", its lead less {float(gate['evidence']):g} paired standard error"
+                    f" ({_num(gate['paired_se'])}) of the start-by-start difference")
     lines = [
         f"  gate ({stage}; pessimistic twin returns"
         + (f" over {horizon} steps" if horizon else "")
-        + f", a policy preferred within {100 * float(gate.get('margin') or 0):.1f} %): {what} flies,"
-        f" score {_num(chosen_score)}",
+        + f", a policy preferred within {100 * float(gate.get('margin') or 0):.1f} %{evidence}):"
+        f" {what} flies, score {_num(chosen_score)}",
         "    best policy "
         + (f"{best_policy.get('name')} {_num(best_policy.get('score'))}" if best_policy else "none")
         + "; best rule "

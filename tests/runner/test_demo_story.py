@@ -91,6 +91,7 @@ def _adaptation(choice: str = "mpc", interim: str = "mpc") -> dict[str, Any]:
                 "choice": choice, "kind": "rule" if rule else "policy", "policy_id": None if rule else 3,
                 "best_policy": {"name": "rehearsed nominal", "policy_id": 3, "score": 199.46},
                 "best_rule": {"name": "mpc", "score": 217.02}, "margin": 0.005, "horizon": 300,
+                "evidence": 1.0, "paired_se": 4.25,
                 "scores": {"rehearsed nominal": 199.46, "nominal": 139.67, "closed": 139.67, "mpc": 217.02},
                 "stage": "after rehearsal",
                 "interim": {"choice": interim, "horizon": 300, "candidates": [
@@ -135,6 +136,7 @@ def test_a_kept_rule_has_flown_since_the_interim_step_and_the_story_says_so() ->
     assert "3000 steps imitating MPC" in text and "stopped by wall" in text
     assert "twin return 139.67 before -> 199.46 after (improved)" in text
     assert "mpc (rule) flies, score 217.02" in text
+    assert "its lead less 1 paired standard error (4.25) of the start-by-start difference" in text
     assert "best policy rehearsed nominal 199.46; best rule mpc 217.02; fallback rehearsed nominal" in text
     assert "the gate chose a rule: MPC on the identified twin flies the plant" in text
     assert "is 17.56 (8.1 %) behind it on the twin" in text
