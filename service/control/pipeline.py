@@ -446,7 +446,8 @@ class GateStage:
     down, but not against which starts the roll-outs drew: on leak[3]@0.00514+pump[1,2]@0.3866 the
     library's valves25-2 (sampled) was 0.40 % below MPC from the gate's 4 resets, inside the 0.5 % margin,
     with a paired standard error of 0.68 %, and 1.2 % below it from 32 or 64 resets; chosen, it ended
-    2.3 % below MPC live in all three seeds (docs/results/composite20). ``evidence=0`` is the gate before.
+    1.7-2.3 % below MPC live in every seed (docs/results: the composite split's 3 seeds, composite20's 2;
+    with ``evidence=1`` MPC flies there). ``evidence=0`` is the gate before.
     """
 
     def __init__(self, margin: float = GATE_MARGIN, allow_mpc: bool = True,
