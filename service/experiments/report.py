@@ -63,6 +63,18 @@ def _paired(units: Sequence[UnitOutcome], method: str, reference: str) -> dict[s
     return _ci(np.array(values, dtype=np.float64))
 
 
+def held_back_by_evidence(gate: dict[str, Any]) -> bool:
+    """Whether a gate record chose a rule over a PPO policy whose lead was within the margin, so that only
+    the paired evidence (``GateStage``: the lead less ``evidence`` paired standard errors) decided it."""
+    best_policy, best_rule = gate.get("best_policy"), gate.get("best_rule")
+    if gate.get("kind") != "rule" or not best_policy or not best_rule:
+        return False
+    if not gate.get("evidence") or gate.get("paired_se") is None:
+        return False
+    lead = best_policy["score"] - best_rule["score"]
+    return bool(lead >= -float(gate.get("margin") or 0.0) * abs(best_rule["score"]))
+
+
 def _twin_rows(units: Sequence[UnitOutcome], methods: Sequence[str]) -> dict[str, Any]:
     """Per twin pipeline: paired differences to the references, what flew, the decision's costs."""
     out: dict[str, Any] = {}
@@ -80,6 +92,7 @@ def _twin_rows(units: Sequence[UnitOutcome], methods: Sequence[str]) -> dict[str
             flies[kind] = flies.get(kind, 0) + 1
         fallback = sum(1 for a in adapted if a["decision"].get("fallback"))
         rollbacks = sum(1 for a in adapted if (a.get("live_gate") or {}).get("rollback"))
+        held_back = sum(1 for a in adapted if held_back_by_evidence(a["decision"].get("gate") or {}))
         # how far the gate's best PPO policy is behind MPC on the twin (% of MPC's pessimistic return)
         gaps = []
         for a in adapted:
@@ -99,6 +112,7 @@ def _twin_rows(units: Sequence[UnitOutcome], methods: Sequence[str]) -> dict[str
             "rehearsed_flies": float(np.mean([a["flies"].startswith("rehearsed") for a in adapted])),
             "fallback": fallback,
             "rollbacks": rollbacks,
+            "held_back": held_back,
             "policy_gap_pct": float(np.median(gaps)) if gaps else float("nan"),
             "interim_steps": float(np.median([a["interim_steps"] for a in adapted])),
             "decide_seconds": float(np.median([a["decide_seconds"] for a in adapted])),
@@ -514,12 +528,14 @@ def _twin_markdown(summary: dict[str, Any], cfg: Any) -> list[str]:
              "(catalogue and composite rows, where the MPC margin over Closed is >= 1 %). Normalised: "
              "the mean of the per-unit ratios (J - J_closed) / (J_mpc - J_closed), and the ratio of the "
              "row's means (mean J - mean J_closed) / (mean J_mpc - mean J_closed), which a unit where "
-             "MPC is barely above closed valves cannot swing.", "",
+             "MPC is barely above closed valves cannot swing. A rule by the evidence: the units where "
+             "the gate flew a rule although the best PPO policy's lead was within the margin, because "
+             "the lead less the gate's paired standard errors was not.", "",
              "| split/category | method | units | vs Vanilla % | vs Closed | vs Average | vs Oracle "
              "| vs MPC (true) | normalised (per unit) | normalised (row means) | flies (policy / closed / "
-             "MPC) | best policy behind MPC on the twin % (median) | fallbacks (rolled back) | decision s "
-             "(median) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "MPC) | a rule by the evidence | best policy behind MPC on the twin % (median) | fallbacks "
+             "(rolled back) | decision s (median) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for key, group in summary.items():
         twin = group.get("twin", {})
         for name, row in twin.items():
@@ -533,7 +549,7 @@ def _twin_markdown(summary: dict[str, Any], cfg: Any) -> list[str]:
                 f"{_fmt(row['vs']['Average'])} | {_fmt(row['vs']['Oracle'])} | {_fmt(row['vs']['MPC'])} | "
                 f"{_fmt(m['normalised'], 3, False)} | {_fmt(row['normalised_of_means'], 3, False)} | "
                 f"{flies.get('policy', 0)} / {flies.get('closed', 0)} / "
-                f"{flies.get('mpc', 0)} | {_gap(row['policy_gap_pct'])} | "
+                f"{flies.get('mpc', 0)} | {row.get('held_back', 0)} | {_gap(row['policy_gap_pct'])} | "
                 f"{row['fallback']} ({row.get('rollbacks', 0)}) | "
                 f"{row['decide_seconds']:.1f} |")
     lines += ["", "MPC margin over Closed (% of Closed's AuC, mean over units): " + ", ".join(

@@ -53,6 +53,21 @@ def test_a_steady_lead_or_a_clear_one_keeps_the_policy() -> None:
     assert GateStage(margin=0.005, evidence=0.0).run(_ranking(behind, [100.0] * 4)).choice is RULE
 
 
+def test_the_report_counts_the_rules_that_flew_by_the_evidence_alone() -> None:
+    from service.experiments.report import held_back_by_evidence
+
+    lucky, rule = [100.2, 98.6, 100.6, 99.0], [100.0] * 4  # within the margin, but not start by start
+    assert held_back_by_evidence(GateStage(margin=0.005, evidence=1.0).run(_ranking(lucky, rule)).record)
+    # the policy flew, the lead was outside the margin anyway, or the gate had no evidence to weigh
+    assert not held_back_by_evidence(GateStage(margin=0.005, evidence=1.0).run(
+        _ranking([99.6] * 4, rule)).record)
+    assert not held_back_by_evidence(GateStage(margin=0.005, evidence=1.0).run(
+        _ranking([98.0, 97.0, 99.0, 98.0], rule)).record)
+    assert not held_back_by_evidence(GateStage(margin=0.005, evidence=0.0).run(
+        _ranking(lucky, rule)).record)
+    assert not held_back_by_evidence({})
+
+
 def test_the_twin_gate_carries_each_start_into_the_decision_adopted_or_not() -> None:
     buffer = random_valve_buffer(LEAK.apply(), steps=300, seed=0)
     identification = identify(buffer, seed=0)
