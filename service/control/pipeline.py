@@ -479,7 +479,7 @@ class GateStage:
         else:
             paired_se = self._paired_se(ranking.result.per_start, best_policy, best_rule)
             lead = scores[best_policy] - scores[best_rule] - self.evidence * (paired_se or 0.0)
-            chosen = best_policy if lead >= -self.margin * abs(scores[best_rule]) else best_rule
+            chosen = best_policy if self.within_margin(lead, scores[best_rule], self.margin) else best_rule
         choice = ranking.candidates[chosen]  # type: ignore[index]
         record = {
             "choice": choice.name,
@@ -497,6 +497,12 @@ class GateStage:
             "mpc_allowed": self.allow_mpc,
         }
         return Gate(choice, record)
+
+    @staticmethod
+    def within_margin(lead: float, rule_score: float, margin: float) -> bool:
+        """Whether a policy's lead over the best rule (negative: behind it) keeps the policy: it may be
+        behind by at most ``margin`` of the rule's score."""
+        return bool(lead >= -margin * abs(rule_score))
 
     @staticmethod
     def _paired_se(per_start: list[list[float]] | None, policy: int, rule: int) -> float | None:

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 import service.experiments.metrics as metrics
+from service.control.pipeline import GateStage
 from service.experiments.evaluation import RULE_METHODS, UnitOutcome, learning_speed_window, ours
 from service.experiments.fmatrix import COMPONENTS
 from service.experiments.pipeline import ExperimentResult, estimate_seconds, full_protocol_runs
@@ -72,7 +73,7 @@ def held_back_by_evidence(gate: dict[str, Any]) -> bool:
     if not gate.get("evidence") or gate.get("paired_se") is None:
         return False
     lead = best_policy["score"] - best_rule["score"]
-    return bool(lead >= -float(gate.get("margin") or 0.0) * abs(best_rule["score"]))
+    return GateStage.within_margin(lead, best_rule["score"], float(gate.get("margin") or 0.0))
 
 
 def _twin_rows(units: Sequence[UnitOutcome], methods: Sequence[str]) -> dict[str, Any]:
