@@ -87,6 +87,12 @@ EvidenceOpt = Annotated[
                         "difference of twin returns a PPO policy's lead over the best rule must survive at "
                         "the gate (0: the lead alone, the gate before 2026-12-25).")
 ]
+LiveMonitorOpt = Annotated[
+    bool, typer.Option("--live-monitor/--no-live-monitor", help="Model the controller's live monitor of a "
+                       "controller flying unchanged on a trusted twin (a rule; a policy without live "
+                       "exploration): M episodes clearly below the twin's prediction roll back to the gate's "
+                       "fallback (off: the runs before 2026-12-25).")
+]
 GatePolicyActionsOpt = Annotated[
     str, typer.Option("--gate-policy-actions", help="How the gate scores a PPO policy: 'as-flown' (sampled "
                       "where it is fine-tuned live, deterministic for Twin (no exploration)), "
@@ -196,6 +202,7 @@ def _run(
     gate_policy_actions: str = "as-flown",
     gate_objective: str = "rate",
     gate_evidence: float = 1.0,
+    live_monitor: bool = True,
     composite: tuple[str, ...] | None = None,
     custom: tuple[str, ...] | None = None,
     method_seeds: int | None = None,
@@ -215,7 +222,7 @@ def _run(
                                   plants=plants, engine=engine.value, rehearsal_steps=rehearsal_steps,
                                   twin_rate=twin_rate, gate_margin=gate_margin, sensor_noise=sensor_noise,
                                   gate_policy_actions=gate_policy_actions, gate_objective=gate_objective,
-                                  gate_evidence=gate_evidence)
+                                  gate_evidence=gate_evidence, live_monitor=live_monitor)
         plan = ExperimentPlan(
             splits=splits,
             seeds=tuple(range(seeds)),
@@ -268,6 +275,7 @@ _OPTIONS: tuple[tuple[str, object, object], ...] = (
     ("gate_policy_actions", GatePolicyActionsOpt, "as-flown"),
     ("gate_objective", GateObjectiveOpt, "rate"),
     ("gate_evidence", EvidenceOpt, 1.0),
+    ("live_monitor", LiveMonitorOpt, True),
     ("method_seeds", MethodSeedsOpt, None),
     ("sensor_noise", SensorNoiseOpt, 0.0),
 )

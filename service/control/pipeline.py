@@ -516,6 +516,49 @@ class GateStage:
         return float(difference.std(ddof=1) / np.sqrt(difference.size))
 
 
+def gate_fallback(ranking: Ranking, choice: Candidate, margin: float, allow_mpc: bool = True
+                  ) -> tuple[Candidate, float] | None:
+    """The live monitor's rollback target: the gate's best other controller, the gate's rule
+    (:class:`GateStage`, ``margin``, MPC only when ``allow_mpc``) applied to the scored pool ``ranking``
+    less ``choice``, on the scores alone (no start-by-start evidence). None when nothing else may fly.
+    The controller and the experiments (:mod:`service.experiments.twin_runs`) both take it from here."""
+    if ranking.result is None:
+        raise ValueError("the fallback needs the gate's scored pool")
+    others = [(c, float(s)) for c, s in zip(ranking.candidates, ranking.result.scores, strict=True)
+              if c is not choice]
+    if not others:
+        return None
+    rest = Ranking([c for c, _ in others], ScoreResult([s for _, s in others]), others[0][0], ranking.scorer)
+    try:
+        picked = GateStage(margin, allow_mpc=allow_mpc).run(rest).choice
+    except RuntimeError:  # nothing the gate may choose among the others
+        return None
+    return next((c, s) for c, s in others if c is picked)
+
+
+#: the live monitor's prediction: whole episodes on this many posterior plants of the twin, from this
+#: many reset start states (FuelTanks-v0 resets seeded 0, 1, ...), pessimistic by one standard deviation
+MONITOR_SAMPLES = 4
+MONITOR_STARTS = 2
+
+
+def predicted_episode_returns(controllers: list[Any], identification: Any) -> list[dict[str, float]]:
+    """The live monitor's prediction of each controller's live episode return: whole episodes (up to
+    the time limit, or the plant's own end) on ``MONITOR_SAMPLES`` posterior plants of the twin from
+    ``MONITOR_STARTS`` reset states, deterministic actions; per plant the mean over the starts, then the
+    posterior ``mean`` and ``low`` = mean - one standard deviation (pessimism, as the ranking's)."""
+    from service.reuse.twin import Twin, start_levels
+    from simulator.episode import MAX_EPISODE_STEPS
+
+    twin = Twin.from_identification(identification, samples=MONITOR_SAMPLES, seed=0)
+    returns = twin.returns(controllers, start_levels(range(MONITOR_STARTS)), MAX_EPISODE_STEPS).mean(axis=2)
+    out = []
+    for per_plant in returns:
+        spread = float(per_plant.std(ddof=1)) if len(per_plant) > 1 else 0.0
+        out.append({"mean": float(per_plant.mean()), "low": float(per_plant.mean()) - spread})
+    return out
+
+
 #: The rules the twin ranks and gates beside the policies
 TWIN_RULES = ("closed", "mpc")
 

@@ -110,7 +110,6 @@ from service.control.pipeline import (
     ConsolidateStage,
     FineTuneStage,
     Gate,
-    GateStage,
     Identified,
     IdentifyStage,
     LiveWindow,
@@ -119,6 +118,8 @@ from service.control.pipeline import (
     ReidentifyStage,
     StageInput,
     TwinGate,
+    gate_fallback,
+    predicted_episode_returns,
     seed_everything,
 )
 from service.control.rehearsal import RehearsalSettings
@@ -132,7 +133,7 @@ from service.control.rehearsal_worker import (
 from service.control.telemetry_ring import TelemetryRing
 from service.reuse.buffer import TransitionBuffer
 from service.reuse.rules import ModelPredictive
-from service.reuse.scorers import Candidate, ScoreResult, get_scorer
+from service.reuse.scorers import Candidate, get_scorer
 from service.rl.online import BehaviourPolicy, Decision, OnlineFineTuner, UpdateReport
 from service.rl.training import scale_reward
 from service.vocabulary import AdaptationMethod
@@ -154,32 +155,11 @@ CLOSED_VALVES = [0, 0, 0, 0, 0, 0]
 #: ``FTC_ADAPTATION=twin``: the scorer, and the rules it ranks beside the library's policies
 TWIN_SCORER = "twin"
 TWIN_RULES = ("closed", "mpc")
-#: the live monitor's prediction: whole episodes on this many posterior plants of the twin, from this
-#: many reset start states (FuelTanks-v0 resets seeded 0, 1, ...), pessimistic by one standard deviation
-MONITOR_SAMPLES = 4
-MONITOR_STARTS = 2
 #: the live monitor's judged episodes kept in the adaptation's record (the latest)
 MONITOR_KEPT = 20
 #: ``FTC_ADAPTATION=twin`` with an untrusted twin: the model-free scorer when ``FTC_UNTRUSTED_SCORER`` names
 #: the twin's (which needs the twin)
 UNTRUSTED_SCORER = "extant"
-
-
-def predicted_episode_returns(controllers: list[Any], identification: Any) -> list[dict[str, float]]:
-    """The twin's prediction of each controller's live episode return: whole episodes (up to the time
-    limit, or the plant's own end) on ``MONITOR_SAMPLES`` posterior plants from ``MONITOR_STARTS`` reset
-    states, deterministic actions; per plant the mean over the starts, then the posterior ``mean`` and
-    ``low`` = mean - one standard deviation (pessimism, as the ranking's)."""
-    from service.reuse.twin import Twin, start_levels
-    from simulator.episode import MAX_EPISODE_STEPS
-
-    twin = Twin.from_identification(identification, samples=MONITOR_SAMPLES, seed=0)
-    returns = twin.returns(controllers, start_levels(range(MONITOR_STARTS)), MAX_EPISODE_STEPS).mean(axis=2)
-    out = []
-    for per_plant in returns:
-        spread = float(per_plant.std(ddof=1)) if len(per_plant) > 1 else 0.0
-        out.append({"mean": float(per_plant.mean()), "low": float(per_plant.mean()) - spread})
-    return out
 
 
 @dataclass
@@ -1421,21 +1401,12 @@ class PlantController:
         """What the gate chose flies: a rule; a PPO policy fine-tuned live; or, without live exploration,
         a PPO policy's deterministic action. The gate's best other controller is the monitor's fallback."""
         choice = gate.choice
-        scores = ranking.result.scores  # type: ignore[union-attr]
-        others = [(c, float(scores[i])) for i, c in enumerate(ranking.candidates) if c is not choice]
         fallback = None
-        if others:
-            rest = Ranking([c for c, _ in others], ScoreResult([s for _, s in others]), others[0][0],
-                           ranking.scorer)
-            try:
-                picked = GateStage(self.hub.settings.gate_margin,
-                                   allow_mpc=gate.record.get("mpc_allowed", True)).run(rest).choice
-            except RuntimeError:  # nothing the gate may choose among the others
-                picked = None
-            for candidate, score in others:
-                if candidate is picked:
-                    fallback_model = candidate.policy if candidate is rehearsed else None
-                    fallback = (candidate, score, fallback_model)
+        other = gate_fallback(ranking, choice, self.hub.settings.gate_margin,
+                              allow_mpc=gate.record.get("mpc_allowed", True))
+        if other is not None:
+            candidate, score = other
+            fallback = (candidate, score, candidate.policy if candidate is rehearsed else None)
         model = rehearsed.policy if rehearsed is not None and choice is rehearsed else None
         watched = choice.kind == "rule" or not self.hub.settings.live_exploration
         monitor = self._new_monitor(choice, fallback, identification) if watched else None

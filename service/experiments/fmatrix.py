@@ -60,6 +60,7 @@ from service.experiments.runs import (  # noqa: F401 - re-exported for their use
     ExperimentConfig,
     Run,
     _jsonable,
+    monitor_fingerprint,
     rehearsal_fingerprint,
     untrusted_fingerprint,
 )
@@ -102,6 +103,8 @@ def run_hash(run: Run, config: ExperimentConfig, policies: PolicySet) -> str:
         payload["rehearsal"] = rehearsal_fingerprint()
     if run.kind == "adapt" and run.start != "mpc-twin":  # the pipelines that fall back when untrusted
         payload["untrusted"] = untrusted_fingerprint()
+        if config.live_monitor:  # the live monitor of a trusted twin (off: the keys from before it)
+            payload["monitor"] = monitor_fingerprint()
     if run.kind in ("buffer", "rule", "zero-shot"):  # no PPO involved
         payload["config"] = {k: v for k, v in payload["config"].items() if k != "ppo"}
     blob = json.dumps(payload, sort_keys=True).encode()

@@ -76,6 +76,17 @@ def held_back_by_evidence(gate: dict[str, Any]) -> bool:
     return GateStage.within_margin(lead, best_rule["score"], float(gate.get("margin") or 0.0))
 
 
+def _monitor_text(cfg: Any) -> str:
+    """How the runs modelled the live monitor of a trusted twin (the controller's)."""
+    if not cfg.live_monitor:
+        return " (the controller's live monitor of a trusted twin not modelled)"
+    episodes, tolerance = untrusted_fingerprint()["live_gate"]
+    return (f"; what flies unchanged on a trusted twin (a rule; a policy without live exploration) is "
+            f"watched by the controller's live monitor: after {episodes} whole episodes in a row more than "
+            f"{tolerance:.0%} below the twin's pessimistic prediction of their return, the gate's fallback "
+            "(its best other controller) flies the rest of the budget")
+
+
 def _twin_rows(units: Sequence[UnitOutcome], methods: Sequence[str]) -> dict[str, Any]:
     """Per twin pipeline: paired differences to the references, what flew, the decision's costs."""
     out: dict[str, Any] = {}
@@ -516,7 +527,8 @@ def _twin_markdown(summary: dict[str, Any], cfg: Any) -> list[str]:
              f"{_objective_text(cfg)}); a gated "
              "policy is fine-tuned live "
              "(Twin (no exploration): flown "
-             "deterministically), a gated rule flies to the end of the budget. When the family does not "
+             "deterministically), a gated rule flies to the end of the budget"
+             f"{_monitor_text(cfg)}. When the family does not "
              "explain the buffer, the twin is not trusted: the pick is the "
              f"{untrusted_fingerprint()['scorer']} scorer's (the controller's FTC_UNTRUSTED_SCORER "
              "default; before 2026-12-22, seed-return); "
@@ -595,6 +607,7 @@ def write_report(result: ExperimentResult, out: Path) -> dict[str, Path]:
             "methods": list(result.plan.methods),
             "config": {k: v for k, v in result.plan.config.fingerprint().items()},
             "sensor_noise": result.plan.config.sensor_noise,
+            "live_monitor": result.plan.config.live_monitor,
         },
         "timing": result.timing,
         "wall_seconds": result.wall_seconds,

@@ -41,6 +41,9 @@ GATE_POLICY_ACTIONS = ("as-flown", "deterministic", "sampled")
 #: ExperimentConfig fields left out of every run's cache key at their zero default, so that the keys of
 #: the runs computed before those fields existed (noise-free sensors) stay what they were.
 ZERO_DEFAULT_FIELDS = frozenset({"sensor_noise"})
+#: ExperimentConfig fields that enter an adapt run's cache key in a payload of their own (where they
+#: apply), not through :meth:`ExperimentConfig.fingerprint`.
+KEYED_APART = frozenset({"live_monitor"})
 #: The largest sensor noise (m) a run takes: the controller's own bound (``FTC_SENSOR_NOISE``).
 MAX_SENSOR_NOISE = 0.1
 #: PPO_CONFIG keys that do not affect any run of the F-matrix (library training only; it never calls
@@ -78,6 +81,9 @@ class ExperimentConfig:
     ``gate_evidence`` is how many standard errors of the start-by-start difference a PPO policy's lead
     over a rule must survive (:class:`~service.control.pipeline.GateStage`; 0: the gate before
     2026-12-25). All are in every ``adapt`` run's cache key, so runs of an old gate are not reused.
+    ``live_monitor`` models the controller's live monitor of a controller flying unchanged on a trusted
+    twin (:func:`monitor_fingerprint`; False: the runs before 2026-12-25, whose keys it leaves as they
+    were).
 
     ``sensor_noise`` (m) is the standard deviation of every plant's level sensors in every run (0: noise-
     free). The policies, rules and buffers see the readings (true level + N(0, sigma^2), clipped to the
@@ -100,6 +106,7 @@ class ExperimentConfig:
     gate_policy_actions: str = "as-flown"
     gate_objective: str = "rate"
     gate_evidence: float = 1.0
+    live_monitor: bool = True
 
     def __post_init__(self) -> None:
         if self.engine not in ENGINES:
@@ -150,7 +157,8 @@ class ExperimentConfig:
         from service.reuse.twin_scorer import TwinScoreSettings
 
         ppo = {k: v for k, v in PPO_CONFIG.items() if k not in NOT_IN_FINGERPRINT}
-        fields = {k: v for k, v in asdict(self).items() if not (k in ZERO_DEFAULT_FIELDS and v == 0)}
+        fields = {k: v for k, v in asdict(self).items()
+                  if not (k in ZERO_DEFAULT_FIELDS and v == 0) and k not in KEYED_APART}
         # the twin scorer's settings, which the adapt runs' rank stage uses (and so the rehearsal's start)
         rank = asdict(TwinScoreSettings())
         return {"schema": CACHE_SCHEMA, **fields, "rank": rank, "ppo": _jsonable(ppo)}
@@ -176,6 +184,18 @@ def untrusted_fingerprint() -> dict[str, Any]:
     fields = Settings.model_fields
     live_gate = [int(fields["monitor_episodes"].default), float(fields["monitor_tolerance"].default)]
     return {"scorer": fields["untrusted_scorer"].default, "live_gate": live_gate}
+
+
+def monitor_fingerprint() -> dict[str, Any]:
+    """The live monitor of a trusted twin that a twin pipeline's adapt run models
+    (``ExperimentConfig.live_monitor``): M and the tolerance (``FTC_MONITOR_EPISODES``,
+    ``FTC_MONITOR_TOLERANCE``, the controller's defaults) and the prediction's posterior plants and
+    starts; in the key of the runs that model it."""
+    from service.control.pipeline import MONITOR_SAMPLES, MONITOR_STARTS
+
+    episodes, tolerance = untrusted_fingerprint()["live_gate"]
+    return {"episodes": episodes, "tolerance": tolerance, "samples": MONITOR_SAMPLES,
+            "starts": MONITOR_STARTS}
 
 
 @dataclass(frozen=True)

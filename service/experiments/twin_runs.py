@@ -39,9 +39,16 @@ live or not: whole episodes judged on their reward per step against the extant p
 after M clearly worse ones in a row the extant policy's deterministic action flies the rest of the budget
 and a fine-tuning stops (``live_gate`` in the result records the episodes and the rollback).
 
+With a trusted twin, what flies unchanged after the gate (a rule; Twin (no exploration)'s policy) is
+watched by the controller's live monitor (``ExperimentConfig.live_monitor``, on by default): each whole
+episode's return against the twin's pessimistic prediction of it
+(:func:`~service.control.pipeline.predicted_episode_returns`), and after M clearly worse ones in a row the
+gate's fallback (:func:`~service.control.pipeline.gate_fallback`) flies the rest of the budget (the
+``live_gate`` record, ``basis`` ``twin``). A policy fine-tuned live is not watched, as in the controller.
+
 What a real controller would also do and these runs do not: learning on the twin while a rule flies
-(the rule flies to the end here), the live monitor of a trusted twin and its rollback, re-identification
-from live data.
+(the rule flies to the end here) and re-identification from live data (which moves the monitor's
+prediction and MPC's twin).
 
 Each result has the curves of every other learning run (over the span, buffer included) plus the
 decision: ``decision`` (a JSON string: identification, ranking, rehearsal, gate, interim), and the wall
@@ -105,6 +112,10 @@ class Flight:
     record: dict[str, Any] = field(default_factory=dict)
     #: judged live against the extant policy (an untrusted twin's live gate, :class:`_LiveGate`)
     live_gate: bool = False
+    #: judged live against the twin's prediction (the live monitor of a controller flying unchanged on a
+    #: trusted twin, :func:`_monitor`): ``predicted_return``, ``fallback`` (a :class:`Controller` or None)
+    #: and what the record shows
+    monitor: dict[str, Any] | None = None
 
 
 def buffer_of(arrays: Mapping[str, np.ndarray]) -> Any:
@@ -185,10 +196,36 @@ class _Gate:
         if ranking is not None:  # its scores, where it scored as the gate does (the controller does the same)
             self.gate.adopt(ranking)
 
-    def __call__(self, candidates: Sequence[Any], policy_actions: str) -> tuple[Any, dict[str, Any]]:
-        """The chosen candidate (a policy of ``candidates`` or a rule) and the gate's record."""
-        gate, _ = self.gate.with_policy_actions(policy_actions).run(candidates)
-        return gate.choice, dict(gate.record)
+    def __call__(self, candidates: Sequence[Any], policy_actions: str) -> tuple[Any, dict[str, Any], Any]:
+        """The chosen candidate (a policy of ``candidates`` or a rule), the gate's record and the scored
+        pool it chose from."""
+        gate, scored = self.gate.with_policy_actions(policy_actions).run(candidates)
+        return gate.choice, dict(gate.record), scored
+
+
+def _monitor(choice: Any, scored: Any, record: Mapping[str, Any], identification: Any,
+             config: ExperimentConfig) -> dict[str, Any] | None:
+    """The controller's live monitor of ``choice`` flying unchanged on the trusted twin (None when
+    ``config.live_monitor`` is off or ``FTC_MONITOR_EPISODES`` is 0): the twin's pessimistic prediction of
+    its episode return and of the gate's fallback's (:func:`~service.control.pipeline.gate_fallback`,
+    :func:`~service.control.pipeline.predicted_episode_returns`, as the controller computes them)."""
+    from service.control.pipeline import gate_fallback, predicted_episode_returns
+
+    episodes, _ = live_gate_settings()
+    if not config.live_monitor or episodes <= 0:
+        return None
+    other = gate_fallback(scored, choice, config.gate_margin, allow_mpc=record.get("mpc_allowed", True))
+    controllers = [choice.policy] + ([other[0].policy] if other is not None else [])
+    started = time.perf_counter()
+    predictions = predicted_episode_returns(controllers, identification)
+    return {
+        "flying": choice.name, "predicted_return": predictions[0]["low"],
+        "predicted_mean": predictions[0]["mean"],
+        "fallback": None if other is None else _controller(other[0], identification),
+        "fallback_score": None if other is None else other[1],
+        "fallback_predicted_return": predictions[1]["low"] if other is not None else None,
+        "prediction_s": time.perf_counter() - started,
+    }
 
 
 def _decide(methods: Sequence[str], buffer: Any, identification: Any, run: Run, config: ExperimentConfig,
@@ -229,10 +266,11 @@ def _decide(methods: Sequence[str], buffer: Any, identification: Any, run: Run, 
     base = {"identification": ident, "ranking": ranking.records, "rank_s": rank_s}
     gates = _Gate(buffer, identification, config, ranking)
     if "twin-norehearsal" in wanted:
-        choice, gate = gates(candidates, gate_policy_actions("twin-norehearsal", config))
+        choice, gate, scored = gates(candidates, gate_policy_actions("twin-norehearsal", config))
         final = _controller(choice, identification)
+        watch = None if final.kind == "policy" else _monitor(choice, scored, gate, identification, config)
         flights["twin-norehearsal"] = Flight(final, learns=final.kind == "policy",
-                                             record={**base, "gate": gate})
+                                             record={**base, "gate": gate}, monitor=watch)
     rehearsed_methods = [m for m in wanted if m in ("twin", "twin-noexplore")]
     if not rehearsed_methods:
         return flights
@@ -250,15 +288,22 @@ def _decide(methods: Sequence[str], buffer: Any, identification: Any, run: Run, 
         pool.append(next(c for c in candidates if c.name == EXTANT))
     rehearsed = {"rehearsal": _rehearsal_record(rehearsal), "rehearsed_from": start.name,
                  "interim": interim.name, "interim_steps": interim_steps, "twin_steps": twin_steps}
-    decided: dict[str, tuple[Controller, dict[str, Any]]] = {}  # by gate mode: one gate for each
+    decided: dict[str, tuple[Controller, dict[str, Any], Any, Any]] = {}  # by gate mode: one gate each
+    monitors: dict[str, dict[str, Any] | None] = {}
     for method in rehearsed_methods:
         mode = gate_policy_actions(method, config)
         if mode not in decided:
-            choice, gate = gates(pool, mode)
-            decided[mode] = (_controller(choice, identification), {**base, **rehearsed, "gate": gate})
-        final, record = decided[mode]
-        flights[method] = Flight(final, learns=method == "twin" and final.kind == "policy",
-                                 interim=interim, interim_steps=interim_steps, record=record)
+            choice, gate, scored = gates(pool, mode)
+            decided[mode] = (_controller(choice, identification), {**base, **rehearsed, "gate": gate},
+                             choice, scored)
+        final, record, choice, scored = decided[mode]
+        learns = method == "twin" and final.kind == "policy"
+        # what flies unchanged (a rule; a policy without live exploration) is watched, as in the controller
+        if not learns and mode not in monitors:
+            monitors[mode] = _monitor(choice, scored, record["gate"], identification, config)
+        watch = None if learns else monitors[mode]
+        flights[method] = Flight(final, learns=learns, interim=interim, interim_steps=interim_steps,
+                                 record=record, monitor=watch)
     return flights
 
 
@@ -306,22 +351,35 @@ def live_gate_settings() -> tuple[int, float]:
 
 
 class _LiveGate:
-    """The live gate of an untrusted twin, as the controller runs it (``FTC_MONITOR_EPISODES`` and
-    ``FTC_MONITOR_TOLERANCE`` at their defaults): each episode the final controller flies whole is judged
-    on its reward per step against the extant policy's over the buffer, an episode that ends early
-    counting the steps it missed (up to ``MAX_EPISODE_STEPS``) as steps of no reward on both sides; M
-    clearly worse episodes in a row (below by more than the tolerance of the reference's magnitude) and
-    the extant policy's deterministic action flies that run from then on.
+    """The controller's live judgement of what flies after the gate, both kinds at their defaults
+    (``FTC_MONITOR_EPISODES``, ``FTC_MONITOR_TOLERANCE``), one per run of the group:
 
-    It wraps the run group's recorder: every step of every phase passes through :meth:`__call__`, which
-    keeps each plant's step within its episode; :attr:`phase` says what the step belongs to.
+    - an untrusted twin's live gate (``watched``): each episode the final controller flies whole is
+      judged on its reward per step against the extant policy's over the buffer, an episode that ends
+      early counting the steps it missed (up to ``MAX_EPISODE_STEPS``) as steps of no reward on both
+      sides; M clearly worse episodes in a row (below by more than the tolerance of the reference's
+      magnitude) and the extant policy's deterministic action flies that run from then on;
+    - a trusted twin's live monitor (``monitors``, :func:`_monitor`): each whole episode's return against
+      the twin's pessimistic prediction of it; M clearly worse in a row and the gate's fallback flies from
+      then on (nothing changes when the gate had none).
+
+    Either rolls back once. It wraps the run group's recorder: every step of every phase passes through
+    :meth:`__call__`, which keeps each plant's step within its episode; :attr:`phase` says what the step
+    belongs to.
     """
 
-    def __init__(self, recorder: _Recorder, watched: Sequence[bool]) -> None:
+    def __init__(self, recorder: _Recorder, watched: Sequence[bool],
+                 monitors: Sequence[dict[str, Any] | None] | None = None) -> None:
         self.recorder = recorder
         self.watched = np.asarray(watched, dtype=bool)
-        self.episodes_needed, self.tolerance = live_gate_settings()
         n = len(self.watched)
+        self.monitors = list(monitors) if monitors is not None else [None] * n
+        if len(self.monitors) != n:
+            raise ValueError(f"{len(self.monitors)} monitors for {n} runs")
+        if any(w and m is not None for w, m in zip(self.watched, self.monitors, strict=True)):
+            raise ValueError("one judgement per run: the live gate or the monitor")
+        self.judged = self.watched | np.array([m is not None for m in self.monitors], dtype=bool)
+        self.episodes_needed, self.tolerance = live_gate_settings()
         self.phase = "buffer"
         self.t = np.ones(n, dtype=np.int64)  # the plant's first step (before the event) is behind it
         self.buffer_reward = np.zeros(n)
@@ -347,7 +405,7 @@ class _LiveGate:
         self.whole[:] = self.t == 0
 
     def __call__(self, out: dict[str, Any]) -> list[int]:
-        """Record one step of every plant; the rows that roll back to the extant policy now."""
+        """Record one step of every plant; the rows that roll back now."""
         self.recorder(out)
         reward = np.asarray(out["reward"], dtype=np.float64)
         terminated, truncated = np.asarray(out["terminated"]), np.asarray(out["truncated"])
@@ -364,7 +422,7 @@ class _LiveGate:
         if self.phase == "final":
             self.episode_return += reward
             self.episode_steps += 1
-            for row in np.flatnonzero(done & self.watched).tolist():
+            for row in np.flatnonzero(done & self.judged).tolist():
                 if self.whole[row] and self.rollback[row] is None:
                     rolled += self._judge(row, int(missing[row]))
         self.t[done] = 0
@@ -375,22 +433,51 @@ class _LiveGate:
 
     def _judge(self, row: int, missing: int) -> list[int]:
         steps, total = int(self.episode_steps[row]), float(self.episode_return[row])
-        reference = self.reference(row)
-        per_step = total / (steps + missing)
-        worse = per_step < reference - self.tolerance * abs(reference)
-        self.episodes[row].append({"steps": steps, "missing_steps": missing, "live_return": total,
-                                   "reward_per_step": per_step, "clearly_worse": bool(worse)})
+        monitor = self.monitors[row]
+        if monitor is None:  # the untrusted twin's live gate
+            reference = self.reference(row)
+            per_step = total / (steps + missing)
+            worse = per_step < reference - self.tolerance * abs(reference)
+            self.episodes[row].append({"steps": steps, "missing_steps": missing, "live_return": total,
+                                       "reward_per_step": per_step, "clearly_worse": bool(worse)})
+        else:  # the trusted twin's live monitor
+            predicted = float(monitor["predicted_return"])
+            worse = total < predicted - self.tolerance * abs(predicted)
+            self.episodes[row].append({"steps": steps, "live_return": total, "predicted_return": predicted,
+                                       "clearly_worse": bool(worse)})
         self.worse_in_a_row[row] = self.worse_in_a_row[row] + 1 if worse else 0
         if self.worse_in_a_row[row] < self.episodes_needed:
             return []
-        self.rollback[row] = {"after_steps": self.steps_done, "episodes": int(self.worse_in_a_row[row]),
-                              "extant_reward_per_step": reference,
-                              "reward_per_step": [e["reward_per_step"] for e in
-                                                  self.episodes[row][-self.episodes_needed:]]}
-        return [row]
+        judged = self.episodes[row][-self.episodes_needed:]
+        event: dict[str, Any] = {"after_steps": self.steps_done, "episodes": int(self.worse_in_a_row[row])}
+        if monitor is None:
+            event.update(extant_reward_per_step=self.reference(row),
+                         reward_per_step=[e["reward_per_step"] for e in judged])
+        else:
+            fallback = monitor["fallback"]
+            event.update(predicted_return=float(monitor["predicted_return"]),
+                         live_returns=[e["live_return"] for e in judged], **{"from": monitor["flying"]},
+                         to=None if fallback is None else fallback.name)
+        self.rollback[row] = event
+        return [row] if monitor is None or monitor["fallback"] is not None else []
+
+    def replacement(self, row: int, extant: Mapping[str, torch.Tensor]) -> Controller:
+        """What flies ``row`` after its rollback: the gate's fallback (a trusted twin's monitor) or the
+        extant policy's deterministic action (an untrusted twin's live gate)."""
+        monitor = self.monitors[row]
+        if monitor is not None:
+            return monitor["fallback"]
+        return Controller("policy", EXTANT, weights=dict(extant))
 
     def record(self, row: int) -> dict[str, Any] | None:
-        """The run's live gate record (None when it was not watched)."""
+        """The run's live gate (or monitor) record (None when it was not judged)."""
+        monitor = self.monitors[row]
+        if monitor is not None:
+            shown = {k: v for k, v in monitor.items() if k != "fallback"}
+            fallback = monitor["fallback"]
+            return {"basis": "twin", **shown, "fallback": None if fallback is None else fallback.name,
+                    "tolerance": self.tolerance, "episodes_needed": self.episodes_needed,
+                    "episodes": self.episodes[row], "rollback": self.rollback[row]}
         if not self.watched[row]:
             return None
         return {"basis": "extant", "extant_reward_per_step": self.reference(row),
@@ -407,11 +494,13 @@ def _fly(runs: Sequence[Run], flights: Sequence[Flight], config: ExperimentConfi
     if len(interims) != 1:
         raise ValueError(f"a flight group shares one interim length, got {sorted(interims)}")
     interim = interims.pop()
+    if learn and any(f.monitor is not None for f in flights):
+        raise ValueError("the live monitor watches a controller flying unchanged, not one learning live")
     members = [CohortRun(run.target, run.seed, flight.final.weights if learn else None)
                for run, flight in zip(runs, flights, strict=True)]
     cohort = PPOCohort(members, n_envs=1, sensor_noise=config.sensor_noise)
     recorder = _Recorder()
-    gate = _LiveGate(recorder, [f.live_gate for f in flights])
+    gate = _LiveGate(recorder, [f.live_gate for f in flights], [f.monitor for f in flights])
     _buffer_phase(cohort, extant, config.buffer_steps, gate)
     gate.phase = "interim"
 
@@ -420,9 +509,9 @@ def _fly(runs: Sequence[Run], flights: Sequence[Flight], config: ExperimentConfi
         for _ in range(steps):
             levels, _ = cohort.state()
             rolled = gate(cohort.step_plants(actors.act(levels).reshape(-1, 1, N_VALVES)))
-            if rolled:  # the extant policy's deterministic action flies those runs from now on
+            if rolled:  # the fallback (untrusted: the extant policy, deterministic) flies from now on
                 for row in rolled:
-                    controllers[row] = Controller("policy", EXTANT, weights=dict(extant))
+                    controllers[row] = gate.replacement(row, extant)
                 actors = _Actors(controllers, config.mpc_horizon)
 
     if interim:
@@ -469,8 +558,10 @@ def _signature(run: Run, flight: Flight) -> tuple[Any, ...]:
     interim = of(flight.interim) if flight.interim_steps else ()
     if interim == of(flight.final) and not flight.learns:  # one controller throughout
         interim = ()
+    monitor = flight.monitor
+    watched = () if monitor is None else (monitor["predicted_return"], of(monitor["fallback"]))
     return (run.target, run.seed, flight.learns, of(flight.final), interim, flight.interim_steps if interim
-            else 0, flight.live_gate)
+            else 0, flight.live_gate, watched)
 
 
 def execute_adapt(runs: Sequence[Run], config: ExperimentConfig, policies: Mapping[str, bytes]

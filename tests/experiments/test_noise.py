@@ -42,8 +42,10 @@ KEYS_BEFORE_NOISE = {
     # a rehearsed method's key also carries the rehearsal's defaults (since 2026-12-22, DAgger rounds), and
     # a twin pipeline's its untrusted fallback (since 2026-12-22: the scorer, FTC_UNTRUSTED_SCORER's
     # default, and the live gate's M and tolerance), and a gated one the gate's evidence width (since
-    # 2026-12-25); MPC (twin) never falls back and has no gate, its key is unchanged
-    Run("adapt", "twin", "leaks-1", 0, ("leaks-2", "pumps-1")): "a49077fba2fe3b62",
+    # 2026-12-25), and the live monitor of a trusted twin (since 2026-12-25, ``live_monitor``; without it
+    # the key before, test_the_live_monitor_keys_only_the_runs_it_watches); MPC (twin) never falls back and
+    # has no gate or monitor, its key is unchanged
+    Run("adapt", "twin", "leaks-1", 0, ("leaks-2", "pumps-1")): "3fb5a6a42b06a13e",
     Run("adapt", "mpc-twin", "leaks-1", 0, (), ("pump",)): "4f7a9f149b16f75f",
 }
 
@@ -128,6 +130,20 @@ def test_noise_free_keys_are_the_keys_before_the_option_and_noise_keys_every_run
         noisy_keys.add(noisy)
     assert len(noisy_keys) == len(KEYS_BEFORE_NOISE)
     assert "sensor_noise" not in CONFIG.fingerprint() and NOISY.fingerprint()["sensor_noise"] == SIGMA
+
+
+def test_the_live_monitor_keys_only_the_runs_it_watches() -> None:
+    """``--no-live-monitor`` gives the keys before the option; MPC (twin), which the controller's pipeline
+    does not fly, and every other kind of run keep theirs either way."""
+    import dataclasses
+
+    unwatched = dataclasses.replace(CONFIG, live_monitor=False)
+    twin = Run("adapt", "twin", "leaks-1", 0, ("leaks-2", "pumps-1"))
+    assert run_hash(twin, unwatched, KEY_POLICIES) == "a49077fba2fe3b62"  # the key before the monitor
+    for run, key in KEYS_BEFORE_NOISE.items():
+        if run != twin:
+            assert run_hash(run, unwatched, KEY_POLICIES) == key == run_hash(run, CONFIG, KEY_POLICIES), run
+    assert "live_monitor" not in CONFIG.fingerprint()
 
 
 @pytest.mark.parametrize("sigma", [-0.001, float("nan"), float("inf"), 0.2, True])

@@ -274,3 +274,72 @@ def test_an_untrusted_twins_pick_rolls_back_to_the_extant_policy(tiny_library, m
     np.testing.assert_array_equal(gated["reward"][:switch], ungated["reward"][:switch])
     assert decision["choice"] == "leaks-2"  # after the rollback the extant policy flies, not the pick
     assert not np.array_equal(gated["reward"][switch:], ungated["reward"][switch:])
+
+
+def test_the_live_monitor_of_a_trusted_twin_rolls_back_to_the_gates_fallback() -> None:
+    """A controller flying unchanged on a trusted twin, as the controller watches it: each whole
+    episode's return against the twin's pessimistic prediction; M clearly worse in a row (below by more
+    than the tolerance of the prediction) and the gate's fallback flies; without a fallback the rollback
+    is recorded and nothing changes."""
+    from service.experiments import twin_runs
+
+    fallback = twin_runs.Controller("closed", "closed")
+    monitors = [{"flying": "mpc", "predicted_return": 100.0, "fallback": fallback},
+                {"flying": "mpc", "predicted_return": 100.0, "fallback": None}, None]
+    gate = twin_runs._LiveGate(lambda out: None, [False, False, False], monitors)
+    for _ in range(50):  # the buffer and the interim are not judged
+        gate(_step(3, 0.0))
+    gate.start_final()
+    assert _episode(gate, 3, 0.1, steps=99) == []  # under way when the final controller took over
+    assert _episode(gate, 3, 80 / 300) == []  # 80 of a predicted 100: within the 25 % tolerance
+    assert _episode(gate, 3, 70 / 300) == [] and _episode(gate, 3, 70 / 300) == []  # worse, twice
+    assert _episode(gate, 3, 70 / 300) == [0]  # the third in a row: row 0 flies its fallback
+    assert gate.replacement(0, {}) is fallback
+    record = gate.record(0)
+    assert record["basis"] == "twin" and record["fallback"] == "closed"
+    assert [e["clearly_worse"] for e in record["episodes"]] == [False, True, True, True]
+    assert record["rollback"]["to"] == "closed" and record["rollback"]["from"] == "mpc"
+    assert record["rollback"]["after_steps"] == 50 + 99 + 4 * 300 - 50
+    assert gate.record(1)["rollback"]["to"] is None  # nothing to roll back to: recorded, nothing flies
+    assert gate.record(2) is None  # not watched
+    assert _episode(gate, 3, 0.0) == []  # once only
+    with pytest.raises(ValueError, match="one judgement per run"):
+        twin_runs._LiveGate(lambda out: None, [True], [monitors[0]])
+
+
+@pytest.mark.slow
+def test_a_trusted_twins_unchanged_flight_rolls_back_when_it_does_worse_than_predicted(
+        tiny_library, monkeypatch) -> None:
+    """Twin (no exploration) on an explained buffer: what the gate chose flies under the live monitor;
+    a prediction no live episode can reach rolls it back to the gate's fallback after M episodes, the
+    curves equal to the unwatched flight's up to then; ``--no-live-monitor`` flies the runs before."""
+    import dataclasses
+
+    from service.control import pipeline
+    from service.experiments import twin_runs
+
+    config = ExperimentConfig(budget=1500, buffer_steps=300, zero_shot_episodes=1, rehearsal_steps=0)
+    trial = make_trials("single-mode", categories=CATS, faults_by_category=TABLE, targets=["leaks-1"])[0]
+    run = adapt_run(trial, 0, "twin-noexplore")
+    monkeypatch.setattr(twin_runs, "live_gate_settings", lambda: (1, 0.25))
+    watched = execute_adapt([run], config, tiny_library.zips)[0]
+    honest = json.loads(str(watched["live_gate"]))
+    assert honest["basis"] == "twin" and honest["flying"] == str(watched["flies"])
+    assert honest["predicted_return"] <= honest["predicted_mean"] and honest["fallback"] is not None
+
+    def unreachable(controllers, identification):
+        return [{"mean": 1e6, "low": 1e6} for _ in controllers]
+
+    monkeypatch.setattr(pipeline, "predicted_episode_returns", unreachable)
+    rolled = execute_adapt([run], config, tiny_library.zips)[0]
+    record = json.loads(str(rolled["live_gate"]))
+    assert record["rollback"]["to"] == honest["fallback"] and record["rollback"]["episodes"] == 1
+    unwatched = execute_adapt([run], dataclasses.replace(config, live_monitor=False), tiny_library.zips)[0]
+    assert "live_gate" not in unwatched
+    switch = config.buffer_steps + int(record["rollback"]["after_steps"])
+    np.testing.assert_array_equal(rolled["reward"][:switch], unwatched["reward"][:switch])
+    assert not np.array_equal(rolled["reward"][switch:], unwatched["reward"][switch:])  # the fallback flies
+    if honest["rollback"] is None:  # the honest prediction held: the watched flight is the unwatched one
+        np.testing.assert_array_equal(watched["reward"], unwatched["reward"])
+    assert run_hash(run, config, PolicySet(tiny_library.zips)) != run_hash(
+        run, dataclasses.replace(config, live_monitor=False), PolicySet(tiny_library.zips))
