@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 import logging
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -76,6 +76,15 @@ def held_back_by_evidence(gate: dict[str, Any]) -> bool:
     return GateStage.within_margin(lead, best_rule["score"], float(gate.get("margin") or 0.0))
 
 
+def rolled_back(live_gate: Mapping[str, Any] | None) -> bool:
+    """Whether a run's live gate (untrusted twin) or live monitor (trusted twin) changed what flies: a
+    monitor whose gate had no fallback records its rollback and changes nothing."""
+    event = (live_gate or {}).get("rollback")
+    if not event:
+        return False
+    return (live_gate or {}).get("basis") != "twin" or event.get("to") is not None
+
+
 def _monitor_text(cfg: Any) -> str:
     """How the runs modelled the live monitor of a trusted twin (the controller's)."""
     if not cfg.live_monitor:
@@ -84,7 +93,8 @@ def _monitor_text(cfg: Any) -> str:
     return (f"; what flies unchanged on a trusted twin (a rule; a policy without live exploration) is "
             f"watched by the controller's live monitor: after {episodes} whole episodes in a row more than "
             f"{tolerance:.0%} below the twin's pessimistic prediction of their return, the gate's fallback "
-            "(its best other controller) flies the rest of the budget")
+            "(its best other controller) flies the rest of the budget (the prediction is not refitted: "
+            "the controller's re-identification from live data is not modelled)")
 
 
 def _twin_rows(units: Sequence[UnitOutcome], methods: Sequence[str]) -> dict[str, Any]:
@@ -103,7 +113,7 @@ def _twin_rows(units: Sequence[UnitOutcome], methods: Sequence[str]) -> dict[str
             kind = a["flies"] if a["flies"] in ("mpc", "closed") else "policy"
             flies[kind] = flies.get(kind, 0) + 1
         fallback = sum(1 for a in adapted if a["decision"].get("fallback"))
-        rollbacks = sum(1 for a in adapted if (a.get("live_gate") or {}).get("rollback"))
+        rollbacks = sum(1 for a in adapted if rolled_back(a.get("live_gate")))
         held_back = sum(1 for a in adapted if held_back_by_evidence(a["decision"].get("gate") or {}))
         # how far the gate's best PPO policy is behind MPC on the twin (% of MPC's pessimistic return)
         gaps = []

@@ -378,7 +378,8 @@ class _LiveGate:
             raise ValueError(f"{len(self.monitors)} monitors for {n} runs")
         if any(w and m is not None for w, m in zip(self.watched, self.monitors, strict=True)):
             raise ValueError("one judgement per run: the live gate or the monitor")
-        self.judged = self.watched | np.array([m is not None for m in self.monitors], dtype=bool)
+        self.monitored = np.array([m is not None for m in self.monitors], dtype=bool)
+        self.judged = self.watched | self.monitored
         self.episodes_needed, self.tolerance = live_gate_settings()
         self.phase = "buffer"
         self.t = np.ones(n, dtype=np.int64)  # the plant's first step (before the event) is behind it
@@ -402,7 +403,9 @@ class _LiveGate:
         self.phase = "final"
         self.episode_return[:] = 0.0
         self.episode_steps[:] = 0
-        self.whole[:] = self.t == 0
+        # (the untrusted twin's live gate judges an episode that starts at the switch; the controller's
+        # monitor never judges the first episode that ends after the gate)
+        self.whole[:] = (self.t == 0) & ~self.monitored
 
     def __call__(self, out: dict[str, Any]) -> list[int]:
         """Record one step of every plant; the rows that roll back now."""
@@ -559,7 +562,9 @@ def _signature(run: Run, flight: Flight) -> tuple[Any, ...]:
     if interim == of(flight.final) and not flight.learns:  # one controller throughout
         interim = ()
     monitor = flight.monitor
-    watched = () if monitor is None else (monitor["predicted_return"], of(monitor["fallback"]))
+    # a watched flight's judging starts after its interim, whatever flew it: the interim length stays in
+    watched = () if monitor is None else (monitor["predicted_return"], of(monitor["fallback"]),
+                                          flight.interim_steps)
     return (run.target, run.seed, flight.learns, of(flight.final), interim, flight.interim_steps if interim
             else 0, flight.live_gate, watched)
 

@@ -287,10 +287,14 @@ def test_the_live_monitor_of_a_trusted_twin_rolls_back_to_the_gates_fallback() -
     monitors = [{"flying": "mpc", "predicted_return": 100.0, "fallback": fallback},
                 {"flying": "mpc", "predicted_return": 100.0, "fallback": None}, None]
     gate = twin_runs._LiveGate(lambda out: None, [False, False, False], monitors)
-    for _ in range(50):  # the buffer and the interim are not judged
+    for _ in range(40):  # the buffer is not judged
         gate(_step(3, 0.0))
+    gate.phase = "interim"
+    assert _episode(gate, 3, 0.0, steps=10) == []  # nor is the interim, an episode ending in it included
     gate.start_final()
-    assert _episode(gate, 3, 0.1, steps=99) == []  # under way when the final controller took over
+    # the first episode that ends after the gate is not judged, even when the gate fell on an episode's
+    # start (as the controller's monitor)
+    assert _episode(gate, 3, 0.1, steps=99) == []
     assert _episode(gate, 3, 80 / 300) == []  # 80 of a predicted 100: within the 25 % tolerance
     assert _episode(gate, 3, 70 / 300) == [] and _episode(gate, 3, 70 / 300) == []  # worse, twice
     assert _episode(gate, 3, 70 / 300) == [0]  # the third in a row: row 0 flies its fallback
@@ -299,7 +303,7 @@ def test_the_live_monitor_of_a_trusted_twin_rolls_back_to_the_gates_fallback() -
     assert record["basis"] == "twin" and record["fallback"] == "closed"
     assert [e["clearly_worse"] for e in record["episodes"]] == [False, True, True, True]
     assert record["rollback"]["to"] == "closed" and record["rollback"]["from"] == "mpc"
-    assert record["rollback"]["after_steps"] == 50 + 99 + 4 * 300 - 50
+    assert record["rollback"]["after_steps"] == 10 + 99 + 4 * 300  # steps since the buffer
     assert gate.record(1)["rollback"]["to"] is None  # nothing to roll back to: recorded, nothing flies
     assert gate.record(2) is None  # not watched
     assert _episode(gate, 3, 0.0) == []  # once only
@@ -325,7 +329,9 @@ def test_a_trusted_twins_unchanged_flight_rolls_back_when_it_does_worse_than_pre
     watched = execute_adapt([run], config, tiny_library.zips)[0]
     honest = json.loads(str(watched["live_gate"]))
     assert honest["basis"] == "twin" and honest["flying"] == str(watched["flies"])
-    assert honest["predicted_return"] <= honest["predicted_mean"] and honest["fallback"] is not None
+    assert honest["fallback"] is not None and honest["fallback"] != honest["flying"]
+    assert [e["predicted_return"] for e in honest["episodes"]] == [honest["predicted_return"]] * len(
+        honest["episodes"]) and len(honest["episodes"]) >= 3
 
     def unreachable(controllers, identification):
         return [{"mean": 1e6, "low": 1e6} for _ in controllers]
@@ -343,3 +349,31 @@ def test_a_trusted_twins_unchanged_flight_rolls_back_when_it_does_worse_than_pre
         np.testing.assert_array_equal(watched["reward"], unwatched["reward"])
     assert run_hash(run, config, PolicySet(tiny_library.zips)) != run_hash(
         run, dataclasses.replace(config, live_monitor=False), PolicySet(tiny_library.zips))
+
+
+def test_watched_flights_that_start_judging_at_different_steps_are_not_shared() -> None:
+    """Equal flights are flown once; a watched flight's judging starts after its interim, so MPC flying
+    throughout with and without an MPC interim are two flights once watched (one when unwatched)."""
+    from service.experiments import twin_runs
+
+    fault = parse_fault("leaks-1")
+    mpc = twin_runs.Controller("mpc", "mpc", fault=fault)
+    run = Run("adapt", "twin", "leaks-1", 0, ("leaks-2",))
+    closed = twin_runs.Controller("closed", "closed")
+    monitor = {"flying": "mpc", "predicted_return": 100.0, "fallback": closed}
+    plain = twin_runs.Flight(mpc, learns=False)
+    interim = twin_runs.Flight(mpc, learns=False, interim=mpc, interim_steps=16)
+    assert twin_runs._signature(run, plain) == twin_runs._signature(run, interim)
+    watched = twin_runs.Flight(mpc, learns=False, monitor=monitor)
+    watched_interim = twin_runs.Flight(mpc, learns=False, interim=mpc, interim_steps=16, monitor=monitor)
+    assert twin_runs._signature(run, watched) != twin_runs._signature(run, watched_interim)
+    assert twin_runs._signature(run, watched) != twin_runs._signature(run, plain)
+
+
+def test_the_report_counts_the_rollbacks_that_changed_what_flies() -> None:
+    from service.experiments.report import rolled_back
+
+    assert not rolled_back(None) and not rolled_back({"basis": "twin", "rollback": None})
+    assert rolled_back({"basis": "extant", "rollback": {"after_steps": 900}})  # to the extant policy
+    assert rolled_back({"basis": "twin", "rollback": {"to": "closed"}})
+    assert not rolled_back({"basis": "twin", "rollback": {"to": None}})  # no fallback: nothing changed
