@@ -559,6 +559,21 @@ def predicted_episode_returns(controllers: list[Any], identification: Any) -> li
     return out
 
 
+def monitor_prediction(choice: Candidate, fallback: Candidate | None, identification: Any) -> dict[str, Any]:
+    """What the live monitor of ``choice`` flying unchanged judges against (the controller's and the
+    experiments'): the twin's pessimistic (``low``) and mean prediction of its episode return, the
+    pessimistic one of ``fallback``'s (None without one) and the seconds the prediction took."""
+    controllers = [choice.policy] + ([fallback.policy] if fallback is not None else [])
+    started = time.perf_counter()
+    predictions = predicted_episode_returns(controllers, identification)
+    return {
+        "flying": choice.name, "predicted_return": predictions[0]["low"],
+        "predicted_mean": predictions[0]["mean"],
+        "fallback_predicted_return": predictions[1]["low"] if fallback is not None else None,
+        "prediction_s": time.perf_counter() - started,
+    }
+
+
 #: The rules the twin ranks and gates beside the policies
 TWIN_RULES = ("closed", "mpc")
 

@@ -119,6 +119,7 @@ from service.control.pipeline import (
     StageInput,
     TwinGate,
     gate_fallback,
+    monitor_prediction,
     predicted_episode_returns,
     seed_everything,
 )
@@ -1472,14 +1473,8 @@ class PlantController:
         settings = self.hub.settings
         if settings.monitor_episodes <= 0 or identification is None:
             return None
-        controllers = [choice.policy] + ([fallback[0].policy] if fallback is not None else [])
-        started = time.perf_counter()
-        predictions = predicted_episode_returns(controllers, identification)
         return {
-            "flying": choice.name, "predicted_return": predictions[0]["low"],
-            "predicted_mean": predictions[0]["mean"],
-            "fallback_predicted_return": predictions[1]["low"] if fallback is not None else None,
-            "prediction_s": time.perf_counter() - started,
+            **monitor_prediction(choice, fallback[0] if fallback is not None else None, identification),
             "tolerance": settings.monitor_tolerance, "episodes_needed": settings.monitor_episodes,
             "episodes": [], "consecutive_worse": 0, "rollback": None,
             "_return": 0.0, "_steps": 0, "_whole": False,

@@ -209,22 +209,16 @@ def _monitor(choice: Any, scored: Any, record: Mapping[str, Any], identification
     ``config.live_monitor`` is off or ``FTC_MONITOR_EPISODES`` is 0): the twin's pessimistic prediction of
     its episode return and of the gate's fallback's (:func:`~service.control.pipeline.gate_fallback`,
     :func:`~service.control.pipeline.predicted_episode_returns`, as the controller computes them)."""
-    from service.control.pipeline import gate_fallback, predicted_episode_returns
+    from service.control.pipeline import gate_fallback, monitor_prediction
 
     episodes, _ = live_gate_settings()
     if not config.live_monitor or episodes <= 0:
         return None
     other = gate_fallback(scored, choice, config.gate_margin, allow_mpc=record.get("mpc_allowed", True))
-    controllers = [choice.policy] + ([other[0].policy] if other is not None else [])
-    started = time.perf_counter()
-    predictions = predicted_episode_returns(controllers, identification)
     return {
-        "flying": choice.name, "predicted_return": predictions[0]["low"],
-        "predicted_mean": predictions[0]["mean"],
+        **monitor_prediction(choice, other[0] if other is not None else None, identification),
         "fallback": None if other is None else _controller(other[0], identification),
         "fallback_score": None if other is None else other[1],
-        "fallback_predicted_return": predictions[1]["low"] if other is not None else None,
-        "prediction_s": time.perf_counter() - started,
     }
 
 
