@@ -559,6 +559,12 @@ def predicted_episode_returns(controllers: list[Any], identification: Any) -> li
     return out
 
 
+def clearly_worse(live: float, reference: float, tolerance: float) -> bool:
+    """The live monitor's (and the untrusted twin's live gate's) verdict on one whole episode: ``live``
+    below ``reference`` by more than ``tolerance`` of the reference's magnitude."""
+    return bool(live < reference - tolerance * abs(reference))
+
+
 def monitor_prediction(choice: Candidate, fallback: Candidate | None, identification: Any) -> dict[str, Any]:
     """What the live monitor of ``choice`` flying unchanged judges against (the controller's and the
     experiments'): the twin's pessimistic (``low``) and mean prediction of its episode return, the

@@ -118,6 +118,7 @@ from service.control.pipeline import (
     ReidentifyStage,
     StageInput,
     TwinGate,
+    clearly_worse,
     gate_fallback,
     monitor_prediction,
     predicted_episode_returns,
@@ -1500,13 +1501,13 @@ class PlantController:
                 return  # the extant policy flies again: it is its own reference
             reference = monitor["extant_reward_per_step"]
             per_step = total / (steps + missing)
-            worse = per_step < reference - monitor["tolerance"] * abs(reference)
+            worse = clearly_worse(per_step, reference, monitor["tolerance"])
             monitor["episodes"].append({"steps": steps, "missing_steps": missing, "live_return": total,
                                         "reward_per_step": per_step, "extant_reward_per_step": reference,
                                         "clearly_worse": worse, "flying": monitor["flying"]})
         else:
             predicted = monitor["predicted_return"]
-            worse = total < predicted - monitor["tolerance"] * abs(predicted)
+            worse = clearly_worse(total, predicted, monitor["tolerance"])
             monitor["episodes"].append({"steps": steps, "live_return": total, "predicted_return": predicted,
                                         "clearly_worse": worse, "flying": monitor["flying"]})
         del monitor["episodes"][:-MONITOR_KEPT]

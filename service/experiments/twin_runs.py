@@ -69,6 +69,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from service.control.pipeline import clearly_worse
 from service.experiments.cohort_runs import _actor_logits, _buffer_phase, _Recorder, _state_dict
 from service.experiments.protocol import EXTANT
 from service.experiments.runs import ExperimentConfig, Run, untrusted_fingerprint
@@ -434,12 +435,12 @@ class _LiveGate:
         if monitor is None:  # the untrusted twin's live gate
             reference = self.reference(row)
             per_step = total / (steps + missing)
-            worse = per_step < reference - self.tolerance * abs(reference)
+            worse = clearly_worse(per_step, reference, self.tolerance)
             self.episodes[row].append({"steps": steps, "missing_steps": missing, "live_return": total,
                                        "reward_per_step": per_step, "clearly_worse": bool(worse)})
         else:  # the trusted twin's live monitor
             predicted = float(monitor["predicted_return"])
-            worse = total < predicted - self.tolerance * abs(predicted)
+            worse = clearly_worse(total, predicted, self.tolerance)
             self.episodes[row].append({"steps": steps, "live_return": total, "predicted_return": predicted,
                                        "clearly_worse": bool(worse)})
         self.worse_in_a_row[row] = self.worse_in_a_row[row] + 1 if worse else 0

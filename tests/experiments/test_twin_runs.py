@@ -345,8 +345,9 @@ def test_a_trusted_twins_unchanged_flight_rolls_back_when_it_does_worse_than_pre
     switch = config.buffer_steps + int(record["rollback"]["after_steps"])
     np.testing.assert_array_equal(rolled["reward"][:switch], unwatched["reward"][:switch])
     assert not np.array_equal(rolled["reward"][switch:], unwatched["reward"][switch:])  # the fallback flies
-    if honest["rollback"] is None:  # the honest prediction held: the watched flight is the unwatched one
-        np.testing.assert_array_equal(watched["reward"], unwatched["reward"])
+    # the honest prediction held: the watched flight is the unwatched one, bit for bit
+    assert honest["rollback"] is None
+    np.testing.assert_array_equal(watched["reward"], unwatched["reward"])
     assert run_hash(run, config, PolicySet(tiny_library.zips)) != run_hash(
         run, dataclasses.replace(config, live_monitor=False), PolicySet(tiny_library.zips))
 
