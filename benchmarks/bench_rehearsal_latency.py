@@ -21,7 +21,8 @@ The probe is policy-flown throughout. While the flyer rehearses, the ranking's b
 the probe sees. MPC plans in the planner process, a step ahead (service.control.mpc_planner), unless
 ``--mpc-inline`` sets ``FTC_MPC_PLANNER=false`` (each MPC step planned in the serving process, as
 before). ``--helper-cpus`` sets ``FTC_HELPER_CPUS`` (``any``: the helper processes run wherever the kernel
-puts them, as before it existed). ``--settle S`` waits S seconds after the rehearsal starts before the
+puts them, as before it existed). ``--background idle`` sets ``FTC_BACKGROUND_SCHEDULING`` (the learner
+and the rehearsals under ``SCHED_IDLE``). ``--settle S`` waits S seconds after the rehearsal starts before the
 rehearsing phase's probe steps. Lines end with the load averages; figures compare only on a quiet
 machine.
 
@@ -159,6 +160,8 @@ def main() -> None:
                         help="FTC_MPC_PLANNER=false: MPC plans each step inline in the serving process")
     parser.add_argument("--helper-cpus", default=None,
                         help="FTC_HELPER_CPUS: auto (the default), any or a CPU list")
+    parser.add_argument("--background", choices=("batch", "idle"), default=None,
+                        help="FTC_BACKGROUND_SCHEDULING: the learner's and the rehearsals' scheduling class")
     parser.add_argument("--settle", type=float, default=0.0,
                         help="seconds between the flyer's rehearsal starting and the probe steps")
     parser.add_argument("--database-url", default=None)
@@ -177,6 +180,8 @@ def main() -> None:
             overrides["FTC_MPC_PLANNER"] = "false"
         if args.helper_cpus is not None:
             overrides["FTC_HELPER_CPUS"] = args.helper_cpus
+        if args.background is not None:
+            overrides["FTC_BACKGROUND_SCHEDULING"] = args.background
         server = LiveServer(database_url=database_url, data_dir=Path(workdir) / "data",
                             env_overrides=overrides)
         server.start()
@@ -187,7 +192,7 @@ def main() -> None:
         try:
             print(f"controller at {server.base_url} (twin adaptation, rehearsal wall "
                   f"{args.rehearsal_wall:.0f} s, MPC {'off' if args.no_mpc else 'allowed'}, helper CPUs "
-                  f"{args.helper_cpus or 'auto'}); flyer at "
+                  f"{args.helper_cpus or 'auto'}, background helpers {args.background or 'batch'}); flyer at "
                   f"{args.rate:.0f} steps/s, fault "
                   f"{args.fault}; {args.steps} probe steps per phase")
             headers = {API_KEY_HEADER: server.api_key or ""}

@@ -24,6 +24,8 @@ logger = logging.getLogger(__name__)
 
 #: ``FTC_HELPER_CPUS`` values that are not CPU lists.
 AUTO, ANY = "auto", "any"
+#: ``FTC_BACKGROUND_SCHEDULING`` values: the scheduling class of the background helpers (learner, rehearsals)
+BATCH, IDLE = "batch", "idle"
 
 
 def available_cpus() -> frozenset[int]:
@@ -79,11 +81,16 @@ def _tasks(pid: int) -> list[int]:
         return [pid]
 
 
-def place_helper(pid: int = 0, nice: int | None = None, cpus: Iterable[int] | None = None) -> bool:
+def place_helper(pid: int = 0, nice: int | None = None, cpus: Iterable[int] | None = None,
+                 policy: str = BATCH) -> bool:
     """Make process ``pid`` (0: this one; every thread it has, and the threads they start later) batch
-    work (``SCHED_BATCH``), at ``nice`` when given and on ``cpus`` when given. What the platform lacks or
-    does not permit is left as it was; returns whether the batch policy was set."""
-    batch = getattr(os, "SCHED_BATCH", None)
+    work (``SCHED_BATCH``; ``policy="idle"``: ``SCHED_IDLE``, which runs only on CPU time no other task
+    wants and is preempted at once by any that wakes), at ``nice`` when given (``SCHED_IDLE`` ignores it)
+    and on ``cpus`` when given. What the platform lacks or does not permit is left as it was; returns
+    whether the policy was set."""
+    if policy not in (BATCH, IDLE):
+        raise ValueError(f"scheduling policy {policy!r}: expected {BATCH!r} or {IDLE!r}")
+    batch = getattr(os, "SCHED_IDLE" if policy == IDLE else "SCHED_BATCH", None)
     placed = batch is not None
     for tid in _tasks(pid):
         if nice is not None:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from functools import lru_cache
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -92,6 +93,15 @@ class Settings(BaseSettings):
         description="the CPUs of the helper processes (PPO learner, rehearsals, MPC planner): auto (every "
         "CPU but the first, when there are two or more: the first is left to the serving process), any "
         "(wherever the kernel puts them) or a list such as 1,3-5.",
+    )
+    background_scheduling: Literal["batch", "idle"] = Field(
+        default="batch",
+        description="the scheduling class of the background helpers (PPO learner, rehearsals; the MPC "
+        "planner, on the control path, stays batch): batch (SCHED_BATCH at lower nice: a fair share of "
+        "CPU, never preempting on wake-up) or idle (SCHED_IDLE: only CPU time no other task wants, "
+        "preempted at once by any task that wakes; best for a controller on a machine of its own, where "
+        "it lowered the other plants' step p99 beside MPC and a rehearsal; on a machine busy with other "
+        "work, the learner and the rehearsals may get almost no CPU).",
     )
     mpc_plan_tolerance: float = Field(
         default=1e-4, ge=0.0, le=0.1, allow_inf_nan=False,

@@ -73,7 +73,7 @@ class ControllerHub:
         #: the CPUs the helper processes are kept on (``FTC_HELPER_CPUS``; service.scheduling)
         self.helper_cpus = resolve_helper_cpus(settings.helper_cpus)
         self.rehearsals = RehearsalRunner(settings.max_rehearsals, in_process=settings.lockstep,
-                                          cpus=self.helper_cpus)
+                                          cpus=self.helper_cpus, policy=settings.background_scheduling)
         self._learner_lock = threading.Lock()
         self.nominal_policy_id: int | None = self._find_nominal()
         self.active_policies()  # remembered, so ranking and exact matches work while the database is away
@@ -204,7 +204,8 @@ class ControllerHub:
         again when it has died (the tuners it served have failed; see service.rl.learner_process)."""
         with self._learner_lock:
             if self._learner is None or not self._learner.alive:
-                self._learner = LearnerProcess(name="ftc-learner", cpus=self.helper_cpus)
+                self._learner = LearnerProcess(name="ftc-learner", cpus=self.helper_cpus,
+                                               policy=self.settings.background_scheduling)
             return self._learner
 
     def mpc_flight(self, mpc: Any) -> PlannedMPC | None:

@@ -115,7 +115,7 @@ def run_job(job: RehearsalJob) -> RehearsalOutcome:
     )
 
 
-def _serve(conn: Connection, nice: int, cpus: frozenset[int] | None = None) -> None:
+def _serve(conn: Connection, nice: int, cpus: frozenset[int] | None = None, policy: str = "batch") -> None:
     """A rehearsal process: for each ``(payload, started_at)`` received, run the job and send back
     ``("ok", outcome)`` or ``("error", traceback)``; ends on ``None`` or when the controller is gone.
 
@@ -128,7 +128,7 @@ def _serve(conn: Connection, nice: int, cpus: frozenset[int] | None = None) -> N
         os.environ[variable] = "1"
     from service.scheduling import place_helper
 
-    place_helper(0, nice, cpus)
+    place_helper(0, nice, cpus, policy)
     import torch
 
     torch.set_num_threads(1)
@@ -157,17 +157,17 @@ def _serve(conn: Connection, nice: int, cpus: frozenset[int] | None = None) -> N
 class _Worker:
     """One rehearsal process and the controller's end of its pipe."""
 
-    def __init__(self, nice: int, cpus: frozenset[int] | None = None) -> None:
+    def __init__(self, nice: int, cpus: frozenset[int] | None = None, policy: str = "batch") -> None:
         from service.scheduling import place_helper
 
         context = multiprocessing.get_context("spawn")
         self.conn, child = context.Pipe(duplex=True)
-        self.process = context.Process(target=_serve, args=(child, nice, cpus), name="ftc-rehearsal",
+        self.process = context.Process(target=_serve, args=(child, nice, cpus, policy), name="ftc-rehearsal",
                                        daemon=True)
         self.process.start()
         child.close()
         if self.process.pid is not None:
-            place_helper(self.process.pid, nice, cpus)  # at once: its imports already run there
+            place_helper(self.process.pid, nice, cpus, policy)  # at once: its imports already run there
         self.ready = False
 
     @property
@@ -198,10 +198,12 @@ class RehearsalRunner:
     :param in_process: run each job in the calling thread (lockstep: reproducible, nothing killed)
     :param nice_increment: how much lower than the serving process's the rehearsal processes' priority is
     :param cpus: the CPUs the rehearsal processes are kept on (None: anywhere; ``FTC_HELPER_CPUS``)
+    :param policy: their scheduling class, ``batch`` or ``idle`` (``FTC_BACKGROUND_SCHEDULING``;
+        service.scheduling)
     """
 
     def __init__(self, slots: int, *, in_process: bool = False, nice_increment: int | None = None,
-                 cpus: frozenset[int] | None = None) -> None:
+                 cpus: frozenset[int] | None = None, policy: str = "batch") -> None:
         if slots < 0:
             raise ValueError(f"slots must be >= 0, got {slots}")
         from service.rl.ppo_update import LEARNER_NICE
@@ -210,6 +212,7 @@ class RehearsalRunner:
         self.in_process = in_process
         self.nice_increment = LEARNER_NICE if nice_increment is None else int(nice_increment)
         self.cpus = cpus
+        self.policy = policy
         self._lock = threading.Lock()
         self._running = 0
         self._idle: list[_Worker] = []
@@ -248,7 +251,7 @@ class RehearsalRunner:
                 return
             missing = self.slots - self._running - len(self._idle)
             for _ in range(max(0, missing)):
-                self._idle.append(_Worker(self._nice(), self.cpus))
+                self._idle.append(_Worker(self._nice(), self.cpus, self.policy))
 
     def acquire(self) -> bool:
         """Take a slot; False when ``slots`` rehearsals already run (or the runner is closed)."""
@@ -287,7 +290,7 @@ class RehearsalRunner:
         with self._lock:
             if self._closed:
                 raise RehearsalCancelled("the controller is closing")
-            worker = self._idle.pop() if self._idle else _Worker(self._nice(), self.cpus)
+            worker = self._idle.pop() if self._idle else _Worker(self._nice(), self.cpus, self.policy)
             self._busy.add(worker)
         keep = False
         sent = False

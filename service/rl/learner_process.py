@@ -69,10 +69,12 @@ class LearnerProcess:
     :param nice_increment: how much lower than the serving process's its priority is (default
         ``service.rl.ppo_update.LEARNER_NICE``)
     :param cpus: the CPUs it is kept on (None: wherever the kernel puts it; ``FTC_HELPER_CPUS``)
+    :param policy: its scheduling class, ``batch`` or ``idle`` (``FTC_BACKGROUND_SCHEDULING``;
+        service.scheduling)
     """
 
     def __init__(self, name: str = "ftc-learner", nice_increment: int | None = None,
-                 cpus: frozenset[int] | None = None) -> None:
+                 cpus: frozenset[int] | None = None, policy: str = "batch") -> None:
         from service.rl.ppo_update import LEARNER_NICE
 
         increment = LEARNER_NICE if nice_increment is None else nice_increment
@@ -82,13 +84,13 @@ class LearnerProcess:
             nice = increment
         context = multiprocessing.get_context("spawn")
         self._conn, child_conn = context.Pipe(duplex=True)
-        self._process = context.Process(target=_serve, args=(child_conn, nice, cpus), name=name,
+        self._process = context.Process(target=_serve, args=(child_conn, nice, cpus, policy), name=name,
                                              daemon=True)
         self._process.start()
         child_conn.close()  # only the child holds its end: its death reads as end-of-file here
         assert self._process.pid is not None
         self.pid: int = self._process.pid
-        place_helper(self.pid, nice, cpus)  # at once, so the child's imports already run there
+        place_helper(self.pid, nice, cpus, policy)  # at once, so the child's imports already run there
         self._cond = threading.Condition()
         self._outgoing: deque[tuple[Any, ...]] = deque()
         self._handlers: dict[int, Handler] = {}
@@ -236,10 +238,10 @@ class LearnerProcess:
 
 
 # ---------------------------------------------------------------------- the learner process itself
-def _serve(conn: Connection, nice: int, cpus: frozenset[int] | None = None) -> None:
+def _serve(conn: Connection, nice: int, cpus: frozenset[int] | None = None, policy: str = "batch") -> None:
     """The learner process: open channels, train on their rollouts in order, send back each update."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # a Ctrl-C is the server's to handle; it stops us
-    place_helper(0, nice, cpus)  # every thread, those started before the parent's call included
+    place_helper(0, nice, cpus, policy)  # every thread, those started before the parent's call included
     import torch
 
     # One intra-op thread: a PPO update on minibatches of 100 gains little from more, and it leaves the

@@ -1,5 +1,6 @@
-"""Where the helper processes run (service.scheduling, ``FTC_HELPER_CPUS``): batch work, kept off the CPU
-the serving process needs, every thread of them; bad CPU lists are refused with a clear error."""
+"""Where the helper processes run (service.scheduling, ``FTC_HELPER_CPUS``, ``FTC_BACKGROUND_SCHEDULING``):
+batch work (the learner and the rehearsals idle work when asked), kept off the CPU the serving process
+needs, every thread of them; bad CPU lists and policies are refused with a clear error."""
 
 from __future__ import annotations
 
@@ -105,3 +106,51 @@ def test_the_hub_resolves_the_setting_once_for_its_helpers(hub_factory) -> None:
     cpus = str(max(available_cpus()))
     hub = hub_factory(helper_cpus=cpus)
     assert hub.helper_cpus == {int(cpus)} and hub.rehearsals.cpus == {int(cpus)}
+
+
+def test_the_background_scheduling_setting_takes_batch_or_idle() -> None:
+    assert Settings().background_scheduling == "batch"
+    assert Settings(background_scheduling="idle").background_scheduling == "idle"
+    with pytest.raises(ValidationError, match="'batch' or 'idle'"):
+        Settings(background_scheduling="realtime")
+    with pytest.raises(ValueError, match="scheduling policy 'fifo'"):
+        place_helper(0, policy="fifo")
+
+
+@linux_only
+def test_idle_background_helpers_run_under_sched_idle_and_the_planner_stays_batch() -> None:
+    """``FTC_BACKGROUND_SCHEDULING=idle``: the learner and the rehearsal processes, every thread, are
+    ``SCHED_IDLE`` on the helper CPUs; the MPC planner (on the control path) stays ``SCHED_BATCH``."""
+    from service.control.mpc_planner import MPCPlanner
+    from service.control.rehearsal_worker import RehearsalRunner
+    from service.rl.learner_process import LearnerProcess
+
+    cpus = frozenset({max(available_cpus())})
+    learner = LearnerProcess(name="ftc-learner-test", cpus=cpus, policy="idle")
+    runner = RehearsalRunner(1, cpus=cpus, policy="idle")
+    planner = MPCPlanner(name="ftc-mpc-planner-test", cpus=cpus)
+    try:
+        runner.warm()
+        (pid,) = runner.pids
+        assert planner.wait_ready(120.0)
+        expected = {learner.pid: os.SCHED_IDLE, pid: os.SCHED_IDLE, planner.pid: os.SCHED_BATCH}
+        for process, policy in expected.items():
+            _wait_for_threads(process, 1)
+            for tid in _threads(process):
+                assert os.sched_getscheduler(tid) == policy, (process, tid)
+                assert os.sched_getaffinity(tid) == cpus, (process, tid)
+        assert os.sched_getscheduler(0) == os.SCHED_OTHER
+    finally:
+        learner.stop()
+        planner.stop()
+        runner.close()
+
+
+@linux_only
+def test_the_hub_hands_the_background_setting_to_its_helpers(hub_factory) -> None:
+    assert hub_factory().rehearsals.policy == "batch"
+    hub = hub_factory(background_scheduling="idle")
+    assert hub.rehearsals.policy == "idle"
+    learner = hub.learner_process()  # stopped with the hub
+    for tid in _threads(learner.pid):
+        assert os.sched_getscheduler(tid) == os.SCHED_IDLE
