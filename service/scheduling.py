@@ -12,6 +12,12 @@ plants' steps needed, and the other plants' step p99 stayed 4-6x its idle value 
 during a rehearsal; with the helpers kept off one CPU it was 1.5-1.7x (docs/performance.md, "The control
 step during a rehearsal"). So by default (``FTC_HELPER_CPUS=auto``) the helpers run on every CPU the
 server may use but the first, when it may use two or more.
+
+``FTC_BACKGROUND_SCHEDULING=idle`` makes the learner and the rehearsals ``SCHED_IDLE`` instead (the
+planner, on the control path, stays batch): a serving thread woken on their CPU then preempts them at
+once, which lowered the other plants' step p99 beside a plant flying MPC while it rehearsed from
+2.1-3.6x to 1.6x its idle value on Linux 7.3; it is not the default because idle work gets almost no
+CPU where anything else runs on the machine.
 """
 
 from __future__ import annotations
