@@ -35,6 +35,8 @@ from dataclasses import dataclass, replace
 from multiprocessing.connection import Connection
 from typing import Any
 
+from service.scheduling import BATCH
+
 logger = logging.getLogger(__name__)
 
 #: How often a waiting caller checks whether the rehearsal is still wanted (s).
@@ -115,7 +117,7 @@ def run_job(job: RehearsalJob) -> RehearsalOutcome:
     )
 
 
-def _serve(conn: Connection, nice: int, cpus: frozenset[int] | None = None, policy: str = "batch") -> None:
+def _serve(conn: Connection, nice: int, cpus: frozenset[int] | None = None, policy: str = BATCH) -> None:
     """A rehearsal process: for each ``(payload, started_at)`` received, run the job and send back
     ``("ok", outcome)`` or ``("error", traceback)``; ends on ``None`` or when the controller is gone.
 
@@ -157,7 +159,7 @@ def _serve(conn: Connection, nice: int, cpus: frozenset[int] | None = None, poli
 class _Worker:
     """One rehearsal process and the controller's end of its pipe."""
 
-    def __init__(self, nice: int, cpus: frozenset[int] | None = None, policy: str = "batch") -> None:
+    def __init__(self, nice: int, cpus: frozenset[int] | None = None, policy: str = BATCH) -> None:
         from service.scheduling import place_helper
 
         context = multiprocessing.get_context("spawn")
@@ -203,7 +205,7 @@ class RehearsalRunner:
     """
 
     def __init__(self, slots: int, *, in_process: bool = False, nice_increment: int | None = None,
-                 cpus: frozenset[int] | None = None, policy: str = "batch") -> None:
+                 cpus: frozenset[int] | None = None, policy: str = BATCH) -> None:
         if slots < 0:
             raise ValueError(f"slots must be >= 0, got {slots}")
         from service.rl.ppo_update import LEARNER_NICE

@@ -47,7 +47,7 @@ from collections.abc import Callable
 from multiprocessing.connection import Connection
 from typing import Any
 
-from service.scheduling import place_helper
+from service.scheduling import BATCH, place_helper
 
 logger = logging.getLogger(__name__)
 
@@ -74,7 +74,7 @@ class LearnerProcess:
     """
 
     def __init__(self, name: str = "ftc-learner", nice_increment: int | None = None,
-                 cpus: frozenset[int] | None = None, policy: str = "batch") -> None:
+                 cpus: frozenset[int] | None = None, policy: str = BATCH) -> None:
         from service.rl.ppo_update import LEARNER_NICE
 
         increment = LEARNER_NICE if nice_increment is None else nice_increment
@@ -238,7 +238,7 @@ class LearnerProcess:
 
 
 # ---------------------------------------------------------------------- the learner process itself
-def _serve(conn: Connection, nice: int, cpus: frozenset[int] | None = None, policy: str = "batch") -> None:
+def _serve(conn: Connection, nice: int, cpus: frozenset[int] | None = None, policy: str = BATCH) -> None:
     """The learner process: open channels, train on their rollouts in order, send back each update."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # a Ctrl-C is the server's to handle; it stops us
     place_helper(0, nice, cpus, policy)  # every thread, those started before the parent's call included
