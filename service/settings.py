@@ -31,6 +31,8 @@ GATE_MARGIN = 0.005
 GATE_EVIDENCE = 1.0
 #: twin: K, live steps between re-identifications of the twin while a controller flies unchanged
 REIDENTIFY_EVERY = 2_000
+#: twin: live steps between the fine-tuning checks of a PPO policy fine-tuned live on a trusted twin
+FINETUNE_CHECK_EVERY = 4_000
 
 
 class Settings(BaseSettings):
@@ -138,6 +140,14 @@ class Settings(BaseSettings):
         "episodes: 20 refits over the default 40,000-step budget from windows of N = 500 that never "
         "overlap, each fit 0.5-2 s of one core (docs/performance.md), and longer than the 900 steps the "
         "monitor's M = 3 episodes take, so each prediction can be judged before the next refit.",
+    )
+    finetune_check_every: int = Field(
+        default=FINETUNE_CHECK_EVERY, ge=0,
+        description="twin: while the gated PPO policy is fine-tuned live on a trusted twin, every this many "
+        "live steps the gate is asked again, in the adaptation's worker, between the policy as it now is "
+        "and the rules; when a rule now beats it by more than the gate's margin, fine-tuning stops and "
+        "that rule flies, watched by the live monitor (0: off). 4000 = 8 PPO updates, 10 checks over the "
+        "default budget, each a few tenths of a second of one core (docs/performance.md).",
     )
     max_rehearsals: int = Field(
         default=1, ge=0, description="twin: most rehearsals at once; a fault past it skips its rehearsal."

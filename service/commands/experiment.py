@@ -18,7 +18,7 @@ from typing import Annotated, Any, NoReturn
 
 import typer
 
-from service.settings import BUFFER_STEPS, FINETUNE_BUDGET
+from service.settings import BUFFER_STEPS, FINETUNE_BUDGET, FINETUNE_CHECK_EVERY
 from service.vocabulary import DEFAULT_COHORT_SIZE, Engine
 
 app = typer.Typer(no_args_is_help=True, help="Reproduce the paper's experiments (tables 2/3, figures 4/5).")
@@ -92,6 +92,12 @@ LiveMonitorOpt = Annotated[
                        "controller flying unchanged on a trusted twin (a rule; a policy without live "
                        "exploration): M episodes clearly below the twin's prediction roll back to the gate's "
                        "fallback (off: the runs before 2026-12-25).")
+]
+FinetuneCheckOpt = Annotated[
+    int, typer.Option("--finetune-check-every", min=0, help="Model the controller's fine-tuning check: "
+                      "every this many live steps a policy fine-tuned live on a trusted twin is put to its "
+                      "gate again, and a rule that now beats it beyond the margin flies the rest of the "
+                      "budget (FTC_FINETUNE_CHECK_EVERY's default; 0: off, the runs before 2026-12-25).")
 ]
 GatePolicyActionsOpt = Annotated[
     str, typer.Option("--gate-policy-actions", help="How the gate scores a PPO policy: 'as-flown' (sampled "
@@ -203,6 +209,7 @@ def _run(
     gate_objective: str = "rate",
     gate_evidence: float = 1.0,
     live_monitor: bool = True,
+    finetune_check_every: int = FINETUNE_CHECK_EVERY,
     composite: tuple[str, ...] | None = None,
     custom: tuple[str, ...] | None = None,
     method_seeds: int | None = None,
@@ -222,7 +229,8 @@ def _run(
                                   plants=plants, engine=engine.value, rehearsal_steps=rehearsal_steps,
                                   twin_rate=twin_rate, gate_margin=gate_margin, sensor_noise=sensor_noise,
                                   gate_policy_actions=gate_policy_actions, gate_objective=gate_objective,
-                                  gate_evidence=gate_evidence, live_monitor=live_monitor)
+                                  gate_evidence=gate_evidence, live_monitor=live_monitor,
+                                  finetune_check_every=finetune_check_every)
         plan = ExperimentPlan(
             splits=splits,
             seeds=tuple(range(seeds)),
@@ -276,6 +284,7 @@ _OPTIONS: tuple[tuple[str, object, object], ...] = (
     ("gate_objective", GateObjectiveOpt, "rate"),
     ("gate_evidence", EvidenceOpt, 1.0),
     ("live_monitor", LiveMonitorOpt, True),
+    ("finetune_check_every", FinetuneCheckOpt, FINETUNE_CHECK_EVERY),
     ("method_seeds", MethodSeedsOpt, None),
     ("sensor_noise", SensorNoiseOpt, 0.0),
 )

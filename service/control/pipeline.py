@@ -736,6 +736,37 @@ class TwinGate:
         return gate, ranking
 
 
+def finetune_check(twin_gate: TwinGate, policy: Candidate, allow_mpc: bool = True
+                   ) -> tuple[Candidate | None, dict[str, Any]]:
+    """The fine-tuning check of a PPO policy fine-tuned live on a trusted twin (``FTC_FINETUNE_CHECK_EVERY``):
+    the gate's decision taken again between the policy as it is now and the rules, their scores the
+    gate's (``twin_gate``, the one that chose the policy, so the same roll-outs, margin and evidence; the
+    policy scored as the gate scored it, sampled when it explores live).
+
+    The gate prefers a PPO policy within its margin of the best rule because it can go on learning; the
+    check asks whether it did: once the policy, as fine-tuning has moved it, is behind the best rule by
+    more than the margin (its lead less ``evidence`` paired standard errors), the rule should fly.
+    On the composite split a rehearsed library policy chosen 0.3 % below MPC on the twin ended 1.4-2.2 %
+    below MPC with the true fault after 40,000 live steps (docs/results/composite20); nothing else
+    watches a policy fine-tuned live, whose sampled episodes move as it learns.
+
+    Returns the rule that should fly instead (None: the policy keeps learning) and the check's record.
+    """
+    started = time.perf_counter()
+    gate, _ = twin_gate.run([policy], allow_mpc=allow_mpc)
+    record = gate.record
+    best_policy, best_rule = record["best_policy"] or {}, record["best_rule"] or {}
+    out = {
+        "score": best_policy.get("score"),
+        "rule": best_rule.get("name"),
+        "rule_score": best_rule.get("score"),
+        "paired_se": record.get("paired_se"),
+        "keeps": gate.choice is policy,
+        "wall_s": round(time.perf_counter() - started, 6),
+    }
+    return (None if gate.choice is policy else gate.choice), out
+
+
 def fresh_optimizer(model: Any) -> None:
     """Replace ``model``'s optimiser by a new one of the same class and settings (zero moments)."""
     policy = model.policy

@@ -154,6 +154,7 @@ def evaluate_unit(
             "interim_steps": int(run["interim_steps"]), "decide_seconds": float(run["decide_seconds"]),
             "decision": json.loads(str(run["decision"])),
             "live_gate": json.loads(str(run["live_gate"])) if "live_gate" in run else None,
+            "finetune_check": json.loads(str(run["finetune_check"])) if "finetune_check" in run else None,
         }
 
     rows = {name: curve_metrics(run, jump_window, asymptote_window) for name, run in chosen.items()}

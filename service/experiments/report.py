@@ -97,6 +97,16 @@ def _monitor_text(cfg: Any) -> str:
             "the controller's re-identification from live data is not modelled)")
 
 
+def _check_text(cfg: Any) -> str:
+    """How the runs modelled the fine-tuning check of a policy fine-tuned live on a trusted twin."""
+    every = getattr(cfg, "finetune_check_every", 0)
+    if not every:
+        return " (the controller's fine-tuning check not modelled)"
+    return (f"; a policy fine-tuned live on a trusted twin is put to its gate again every {every:,} live "
+            "steps (the controller's fine-tuning check), as PPO has moved it, and when a rule now beats "
+            "it beyond the margin that rule flies the rest of the budget")
+
+
 def _twin_rows(units: Sequence[UnitOutcome], methods: Sequence[str]) -> dict[str, Any]:
     """Per twin pipeline: paired differences to the references, what flew, the decision's costs."""
     out: dict[str, Any] = {}
@@ -114,6 +124,8 @@ def _twin_rows(units: Sequence[UnitOutcome], methods: Sequence[str]) -> dict[str
             flies[kind] = flies.get(kind, 0) + 1
         fallback = sum(1 for a in adapted if a["decision"].get("fallback"))
         rollbacks = sum(1 for a in adapted if rolled_back(a.get("live_gate")))
+        checked = [a["finetune_check"] for a in adapted if a.get("finetune_check")]
+        switched = [c["switch"]["after_steps"] for c in checked if c.get("switch")]
         held_back = sum(1 for a in adapted if held_back_by_evidence(a["decision"].get("gate") or {}))
         # how far the gate's best PPO policy is behind MPC on the twin (% of MPC's pessimistic return)
         gaps = []
@@ -134,6 +146,9 @@ def _twin_rows(units: Sequence[UnitOutcome], methods: Sequence[str]) -> dict[str
             "rehearsed_flies": float(np.mean([a["flies"].startswith("rehearsed") for a in adapted])),
             "fallback": fallback,
             "rollbacks": rollbacks,
+            "checked": len(checked),
+            "switched": len(switched),
+            "switched_after_steps": float(np.median(switched)) if switched else float("nan"),
             "held_back": held_back,
             "policy_gap_pct": float(np.median(gaps)) if gaps else float("nan"),
             "interim_steps": float(np.median([a["interim_steps"] for a in adapted])),
@@ -538,7 +553,7 @@ def _twin_markdown(summary: dict[str, Any], cfg: Any) -> list[str]:
              "policy is fine-tuned live "
              "(Twin (no exploration): flown "
              "deterministically), a gated rule flies to the end of the budget"
-             f"{_monitor_text(cfg)}. When the family does not "
+             f"{_monitor_text(cfg)}{_check_text(cfg)}. When the family does not "
              "explain the buffer, the twin is not trusted: the pick is the "
              f"{untrusted_fingerprint()['scorer']} scorer's (the controller's FTC_UNTRUSTED_SCORER "
              "default; before 2026-12-22, seed-return); "
@@ -557,8 +572,8 @@ def _twin_markdown(summary: dict[str, Any], cfg: Any) -> list[str]:
              "| split/category | method | units | vs Vanilla % | vs Closed | vs Average | vs Oracle "
              "| vs MPC (true) | normalised (per unit) | normalised (row means) | flies (policy / closed / "
              "MPC) | a rule by the evidence | best policy behind MPC on the twin % (median) | fallbacks "
-             "(rolled back) | decision s (median) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "(rolled back) | fine-tuned live: checked (switched to a rule) | decision s (median) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for key, group in summary.items():
         twin = group.get("twin", {})
         for name, row in twin.items():
@@ -574,6 +589,7 @@ def _twin_markdown(summary: dict[str, Any], cfg: Any) -> list[str]:
                 f"{flies.get('policy', 0)} / {flies.get('closed', 0)} / "
                 f"{flies.get('mpc', 0)} | {row.get('held_back', 0)} | {_gap(row['policy_gap_pct'])} | "
                 f"{row['fallback']} ({row.get('rollbacks', 0)}) | "
+                f"{row.get('checked', 0)} ({row.get('switched', 0)}) | "
                 f"{row['decide_seconds']:.1f} |")
     lines += ["", "MPC margin over Closed (% of Closed's AuC, mean over units): " + ", ".join(
         f"{key} {group['twin']['mpc_margin_pct']:+.2f}" for key, group in summary.items() if "twin" in group),

@@ -14,7 +14,7 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 from service.rl.ppo import PPO_CONFIG
-from service.settings import BUFFER_STEPS, FINETUNE_BUDGET
+from service.settings import BUFFER_STEPS, FINETUNE_BUDGET, FINETUNE_CHECK_EVERY
 from service.vocabulary import DEFAULT_COHORT_SIZE, Engine  # noqa: F401 - re-exported
 from simulator.episode import MAX_EPISODE_STEPS
 from simulator.reward import COMPONENTS  # noqa: F401 - the reward components the runs record
@@ -43,7 +43,10 @@ GATE_POLICY_ACTIONS = ("as-flown", "deterministic", "sampled")
 ZERO_DEFAULT_FIELDS = frozenset({"sensor_noise"})
 #: ExperimentConfig fields that enter an adapt run's cache key in a payload of their own (where they
 #: apply), not through :meth:`ExperimentConfig.fingerprint`.
-KEYED_APART = frozenset({"live_monitor"})
+KEYED_APART = frozenset({"live_monitor", "finetune_check_every"})
+#: The adapt methods whose gated PPO policy is fine-tuned live (it flies PPO's sampled actions), and so
+#: is watched by the fine-tuning check (``ExperimentConfig.finetune_check_every``)
+LIVE_LEARNING = ("twin-norehearsal", "twin")
 #: The largest sensor noise (m) a run takes: the controller's own bound (``FTC_SENSOR_NOISE``).
 MAX_SENSOR_NOISE = 0.1
 #: PPO_CONFIG keys that do not affect any run of the F-matrix (library training only; it never calls
@@ -83,7 +86,9 @@ class ExperimentConfig:
     2026-12-25). All are in every ``adapt`` run's cache key, so runs of an old gate are not reused.
     ``live_monitor`` models the controller's live monitor of a controller flying unchanged on a trusted
     twin (:func:`monitor_fingerprint`; False: the runs before 2026-12-25, whose keys it leaves as they
-    were).
+    were). ``finetune_check_every`` models the controller's fine-tuning check of a PPO policy fine-tuned
+    live on a trusted twin (``FTC_FINETUNE_CHECK_EVERY``, its default; 0: off, the runs before
+    2026-12-25, whose keys it leaves as they were; it enters only the keys of :data:`LIVE_LEARNING`).
 
     ``sensor_noise`` (m) is the standard deviation of every plant's level sensors in every run (0: noise-
     free). The policies, rules and buffers see the readings (true level + N(0, sigma^2), clipped to the
@@ -107,6 +112,7 @@ class ExperimentConfig:
     gate_objective: str = "rate"
     gate_evidence: float = 1.0
     live_monitor: bool = True
+    finetune_check_every: int = FINETUNE_CHECK_EVERY
 
     def __post_init__(self) -> None:
         if self.engine not in ENGINES:
@@ -128,6 +134,9 @@ class ExperimentConfig:
                              f"{self.gate_horizon}")
         if not 0 <= self.gate_evidence <= 10:
             raise ValueError(f"gate_evidence must be in [0, 10] standard errors, got {self.gate_evidence}")
+        if isinstance(self.finetune_check_every, bool) or self.finetune_check_every < 0:
+            raise ValueError(f"finetune_check_every must be a number of live steps >= 0 (0: off), got "
+                             f"{self.finetune_check_every!r}")
         if self.gate_objective not in ("rate", "return"):
             raise ValueError(f"gate_objective must be one of rate, return, got {self.gate_objective!r}")
         if self.gate_policy_actions not in GATE_POLICY_ACTIONS:

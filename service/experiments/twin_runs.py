@@ -72,7 +72,7 @@ import torch
 from service.control.pipeline import clearly_worse
 from service.experiments.cohort_runs import _actor_logits, _buffer_phase, _Recorder, _state_dict
 from service.experiments.protocol import EXTANT
-from service.experiments.runs import ExperimentConfig, Run, untrusted_fingerprint
+from service.experiments.runs import LIVE_LEARNING, ExperimentConfig, Run, untrusted_fingerprint
 from service.reuse.twin import POLICY_ACTIONS
 from service.rl.cohort import N_VALVES, CohortRun, PPOCohort
 from simulator.episode import MAX_EPISODE_STEPS
@@ -117,6 +117,10 @@ class Flight:
     #: trusted twin, :func:`_monitor`): ``predicted_return``, ``fallback`` (a :class:`Controller` or None)
     #: and what the record shows
     monitor: dict[str, Any] | None = None
+    #: the fine-tuning check of a policy fine-tuned live on a trusted twin (:func:`_check`): the gate
+    #: (``gate``), whether MPC may fly (``allow_mpc``), a policy to load the run's weights into
+    #: (``template``) and the identified fault the rules fly with
+    check: dict[str, Any] | None = field(default=None, repr=False)
 
 
 def buffer_of(arrays: Mapping[str, np.ndarray]) -> Any:
@@ -163,10 +167,6 @@ def _policy_of(name: str, zips: Mapping[str, bytes]) -> Any:
     from stable_baselines3 import PPO
 
     return PPO.load(io.BytesIO(zips[name]), device="cpu").policy
-
-
-#: The methods whose gated PPO policy is fine-tuned live (it flies sampled actions)
-LIVE_LEARNING = ("twin-norehearsal", "twin")
 
 
 def gate_policy_actions(method: str, config: ExperimentConfig) -> str:
@@ -223,6 +223,19 @@ def _monitor(choice: Any, scored: Any, record: Mapping[str, Any], identification
     }
 
 
+def _check(gates: _Gate, mode: str, gate: Mapping[str, Any], choice: Any, identification: Any,
+           config: ExperimentConfig) -> dict[str, Any] | None:
+    """The controller's fine-tuning check of ``choice``, a PPO policy fine-tuned live on the trusted twin
+    (None when ``config.finetune_check_every`` is 0): the gate that chose it, scoring policies as
+    ``mode``, asked again every K live steps (:func:`~service.control.pipeline.finetune_check`)."""
+    if config.finetune_check_every <= 0:
+        return None
+    import copy
+
+    return {"gate": gates.gate.with_policy_actions(mode), "allow_mpc": gate.get("mpc_allowed", True),
+            "template": copy.deepcopy(choice.policy), "name": choice.name, "fault": identification.fault}
+
+
 def _decide(methods: Sequence[str], buffer: Any, identification: Any, run: Run, config: ExperimentConfig,
             policies: Mapping[str, bytes]) -> dict[str, Flight]:
     """Ranking, rehearsal and gate for one buffer and library: the flight of each method."""
@@ -264,8 +277,10 @@ def _decide(methods: Sequence[str], buffer: Any, identification: Any, run: Run, 
         choice, gate, scored = gates(candidates, gate_policy_actions("twin-norehearsal", config))
         final = _controller(choice, identification)
         watch = None if final.kind == "policy" else _monitor(choice, scored, gate, identification, config)
+        mode = gate_policy_actions("twin-norehearsal", config)
+        check = _check(gates, mode, gate, choice, identification, config) if final.kind == "policy" else None
         flights["twin-norehearsal"] = Flight(final, learns=final.kind == "policy",
-                                             record={**base, "gate": gate}, monitor=watch)
+                                             record={**base, "gate": gate}, monitor=watch, check=check)
     rehearsed_methods = [m for m in wanted if m in ("twin", "twin-noexplore")]
     if not rehearsed_methods:
         return flights
@@ -297,8 +312,9 @@ def _decide(methods: Sequence[str], buffer: Any, identification: Any, run: Run, 
         if not learns and mode not in monitors:
             monitors[mode] = _monitor(choice, scored, record["gate"], identification, config)
         watch = None if learns else monitors[mode]
+        check = _check(gates, mode, record["gate"], choice, identification, config) if learns else None
         flights[method] = Flight(final, learns=learns, interim=interim, interim_steps=interim_steps,
-                                 record=record, monitor=watch)
+                                 record=record, monitor=watch, check=check)
     return flights
 
 
@@ -515,6 +531,7 @@ def _fly(runs: Sequence[Run], flights: Sequence[Flight], config: ExperimentConfi
     if interim:
         fly([f.interim for f in flights], interim)
     remaining = config.budget - interim
+    checks: _FinetuneChecks | None = None
     if remaining > 0 and learn:
         cohort.reset(cohort.state())
         gate.start_final()
@@ -527,7 +544,8 @@ def _fly(runs: Sequence[Run], flights: Sequence[Flight], config: ExperimentConfi
             logits = _actor_logits(extant, torch.as_tensor(levels, dtype=torch.float32))
             return (logits > 0).numpy().astype(np.float32)
 
-        cohort.learn(remaining, on_step=on_step)
+        checks = _FinetuneChecks([f.check for f in flights], config, cohort)
+        cohort.learn(remaining, on_step=on_step, on_update=checks)
     elif remaining > 0:
         gate.start_final()
         fly([f.final for f in flights], remaining)
@@ -536,7 +554,58 @@ def _fly(runs: Sequence[Run], flights: Sequence[Flight], config: ExperimentConfi
         record = gate.record(row)
         if record is not None:
             result["live_gate"] = np.array(json.dumps(record, default=json_default))
+        if checks is not None and (check := checks.record(row)) is not None:
+            result["finetune_check"] = np.array(json.dumps(check, default=json_default))
     return results
+
+
+class _FinetuneChecks:
+    """The controller's fine-tuning check of each run of a learning group that has one
+    (:attr:`Flight.check`), as ``cohort.learn``'s ``on_update``: every ``config.finetune_check_every``
+    live steps of the final phase, the run's policy as PPO has moved it is put to its gate again
+    (:func:`~service.control.pipeline.finetune_check`); when a rule now beats it beyond the margin, that
+    rule flies the run from the next step on (``cohort.fixed``) and nothing more is checked."""
+
+    def __init__(self, checks: Sequence[dict[str, Any] | None], config: ExperimentConfig,
+                 cohort: PPOCohort) -> None:
+        self.checks = list(checks)
+        self.every = int(config.finetune_check_every)
+        self.mpc_horizon = config.mpc_horizon
+        self.start = cohort.num_timesteps
+        self.next_at = self.every
+        self.done: list[list[dict[str, Any]]] = [[] for _ in self.checks]
+        self.switched: list[dict[str, Any] | None] = [None] * len(self.checks)
+
+    def __call__(self, cohort: PPOCohort) -> None:
+        from service.control.pipeline import finetune_check
+        from service.reuse.scorers import Candidate
+
+        steps = cohort.num_timesteps - self.start
+        if self.every <= 0 or steps < self.next_at:
+            return
+        while self.next_at <= steps:
+            self.next_at += self.every
+        for row, check in enumerate(self.checks):
+            if check is None or row in cohort.fixed:
+                continue
+            policy = check["template"]
+            policy.load_state_dict(cohort.state_dict(row))
+            rule, record = finetune_check(check["gate"], Candidate(None, policy, check["name"]),
+                                          allow_mpc=check["allow_mpc"])
+            self.done[row].append({"after_steps": steps, **record})
+            if rule is not None:
+                self.switched[row] = {"after_steps": steps, "to": rule.name, "score": record["score"],
+                                      "rule_score": record["rule_score"], "paired_se": record["paired_se"]}
+                actors = _Actors([Controller(rule.name, rule.name, fault=check["fault"])], self.mpc_horizon)
+                cohort.fixed[row] = actors.act
+
+    def record(self, row: int) -> dict[str, Any] | None:
+        """The run's check record (None when it had none): every check and the switch to a rule."""
+        check = self.checks[row]
+        if check is None:
+            return None
+        return {"every": self.every, "policy": check["name"], "checks": self.done[row],
+                "switch": self.switched[row]}
 
 
 def _signature(run: Run, flight: Flight) -> tuple[Any, ...]:
@@ -557,11 +626,12 @@ def _signature(run: Run, flight: Flight) -> tuple[Any, ...]:
     if interim == of(flight.final) and not flight.learns:  # one controller throughout
         interim = ()
     monitor = flight.monitor
+    checked = flight.check is not None  # (its gate's rules are the buffer's: the same for one plant)
     # a watched flight's judging starts after its interim, whatever flew it: the interim length stays in
     watched = () if monitor is None else (monitor["predicted_return"], of(monitor["fallback"]),
                                           flight.interim_steps)
     return (run.target, run.seed, flight.learns, of(flight.final), interim, flight.interim_steps if interim
-            else 0, flight.live_gate, watched)
+            else 0, flight.live_gate, watched, checked)
 
 
 def execute_adapt(runs: Sequence[Run], config: ExperimentConfig, policies: Mapping[str, bytes]
