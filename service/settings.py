@@ -149,6 +149,12 @@ class Settings(BaseSettings):
         "that rule flies, watched by the live monitor (0: off). 4000 = 8 PPO updates, 10 checks over the "
         "default budget, each a few tenths of a second of one core (docs/performance.md).",
     )
+    finetune_check_margin: float | None = Field(
+        default=None, ge=0.0, lt=1.0, allow_inf_nan=False,
+        description="twin: how far (a share of the rule's twin score) the policy fine-tuned live may fall "
+        "behind the best rule at a fine-tuning check and keep learning (unset: FTC_GATE_MARGIN, the "
+        "gate's own).",
+    )
     max_rehearsals: int = Field(
         default=1, ge=0, description="twin: most rehearsals at once; a fault past it skips its rehearsal."
     )

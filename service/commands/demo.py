@@ -762,6 +762,27 @@ def monitor_lines(adaptation: dict[str, Any]) -> list[str]:
     return [text]
 
 
+def finetune_check_lines(adaptation: dict[str, Any]) -> list[str]:
+    """The fine-tuning checks of a policy fine-tuned live (``FTC_FINETUNE_CHECK_EVERY``): how many, and
+    whether a rule took over."""
+    check = _progress(adaptation).get("finetune_check")
+    if not check:
+        return []
+    checks = check.get("checks") or []
+    text = (f"  fine-tuning checks: {len(checks)} (every {check.get('every')} live steps) of "
+            f"{check.get('policy')}")
+    switch = check.get("switch")
+    if switch:
+        text += (f"; after {switch.get('after_steps')} steps {switch.get('to')} beat it on the twin "
+                 f"({_num(switch.get('rule_score'))} against {_num(switch.get('score'))}): it flies from "
+                 "then on")
+    elif checks:
+        last = checks[-1]
+        text += (f"; it kept learning (last: {_num(last.get('score'))} against {last.get('rule')}'s "
+                 f"{_num(last.get('rule_score'))})")
+    return [text]
+
+
 def twin_learning_lines(adaptation: dict[str, Any]) -> list[str]:
     """The learning rounds on the twin while a rule or a deterministic policy flies
     (``FTC_TWIN_LEARNING_ROUNDS``): each round's twin score against the flying controller's, and whether a
@@ -811,6 +832,7 @@ def story_lines(
         lines += gate_lines(adaptation)
         lines += swap_lines(swap)
         lines += twin_learning_lines(adaptation)
+        lines += finetune_check_lines(adaptation)
         lines += monitor_lines(adaptation)
         progress = _progress(adaptation)
         resulting = adaptation.get("resulting_policy_id")

@@ -111,6 +111,15 @@ class Adaptation:
     fallback: Any = None  # (Candidate, score, fixed BehaviourPolicy | None) | None
     #: the live monitor's state and record (``FTC_ADAPTATION=twin``, a controller flying unchanged)
     monitor: dict[str, Any] | None = None
+    #: the fine-tuning check of a PPO policy fine-tuned live on a trusted twin (FTC_FINETUNE_CHECK_EVERY):
+    #: its record (``every``, ``policy``, the latest ``checks``, the ``switch`` to a rule), once set up
+    finetune_check: dict[str, Any] | None = None
+    #: its state: the gate it asks again (a TwinGate; None once it ended), the twin's identification,
+    #: the live step of the next check and whether a check runs now
+    check_gate: Any = None
+    check_identification: Any = None
+    check_next: int = 0
+    checking: bool = False
     #: the steps the buffer's episodes that ended early (a wing empty) did not have, up to a whole
     #: episode: an untrusted twin's live gate counts them as steps of no reward (its per-step basis)
     buffer_missing_steps: int = 0
@@ -165,6 +174,10 @@ class Adaptation:
             progress["twin_learning"] = copy.deepcopy(self.twin_learning)
         if self.best_ppo is not None:
             progress["best_ppo_twin"] = dict(self.best_ppo["twin"])
+        if self.finetune_check is not None:
+            progress["finetune_check"] = copy.deepcopy(self.finetune_check)
+            if self.finetune_check.get("switch") is not None:  # the event itself (the dashboard's)
+                progress["switch"] = progress["finetune_check"]["switch"]
         if self.monitor is not None:
             shown = {k: v for k, v in self.monitor.items() if not k.startswith("_")}
             progress["monitor"] = copy.deepcopy(shown)

@@ -736,8 +736,8 @@ class TwinGate:
         return gate, ranking
 
 
-def finetune_check(twin_gate: TwinGate, policy: Candidate, allow_mpc: bool = True
-                   ) -> tuple[Candidate | None, dict[str, Any]]:
+def finetune_check(twin_gate: TwinGate, policy: Candidate, allow_mpc: bool = True,
+                   margin: float | None = None) -> tuple[Candidate | None, dict[str, Any]]:
     """The fine-tuning check of a PPO policy fine-tuned live on a trusted twin (``FTC_FINETUNE_CHECK_EVERY``):
     the gate's decision taken again between the policy as it is now and the rules, their scores the
     gate's (``twin_gate``, the one that chose the policy, so the same roll-outs, margin and evidence; the
@@ -750,10 +750,12 @@ def finetune_check(twin_gate: TwinGate, policy: Candidate, allow_mpc: bool = Tru
     below MPC with the true fault after 40,000 live steps (docs/results/composite20); nothing else
     watches a policy fine-tuned live, whose sampled episodes move as it learns.
 
+    ``margin`` (None: the gate's) is how far behind the best rule the policy may be and keep learning.
     Returns the rule that should fly instead (None: the policy keeps learning) and the check's record.
     """
     started = time.perf_counter()
-    gate, _ = twin_gate.run([policy], allow_mpc=allow_mpc)
+    margin = twin_gate.margin if margin is None else float(margin)
+    gate = GateStage(margin, allow_mpc=allow_mpc, evidence=twin_gate.evidence).run(twin_gate.score([policy]))
     record = gate.record
     best_policy, best_rule = record["best_policy"] or {}, record["best_rule"] or {}
     out = {
@@ -762,6 +764,7 @@ def finetune_check(twin_gate: TwinGate, policy: Candidate, allow_mpc: bool = Tru
         "rule_score": best_rule.get("score"),
         "paired_se": record.get("paired_se"),
         "keeps": gate.choice is policy,
+        "margin": margin,
         "wall_s": round(time.perf_counter() - started, 6),
     }
     return (None if gate.choice is policy else gate.choice), out

@@ -49,7 +49,10 @@ the live monitor, which rolls back to the gate's fallback (docs/protocol.md has 
 (no live exploration) a PPO policy flies unchanged, the rehearsed policy goes on learning on the twin for
 ``settings.twin_learning_rounds`` rounds in the rehearsal process (in lockstep: one round inline at each
 live episode end), each followed by the gate; a policy the gate chooses takes over from a rule, and a
-round's policy takes over from a flying policy when its gate score beats that policy's. Meanwhile, every
+round's policy takes over from a flying policy when its gate score beats that policy's. A PPO policy
+fine-tuned live is put to the gate again every ``settings.finetune_check_every`` live steps (the
+fine-tuning check, in the adaptation's worker; inline in lockstep): when a rule now beats it beyond the
+margin, the tuner is dropped and that rule flies unchanged, watched as a rule the gate chose. Meanwhile, every
 ``settings.reidentify_every`` live steps (K; 0: never) the fault is re-identified from the latest
 ``settings.buffer_steps`` live transitions (:class:`~service.control.pipeline.ReidentifyStage`, in the
 adaptation's worker; inline in lockstep), the parameters the window did not excite carried from the current
@@ -119,6 +122,7 @@ from service.control.pipeline import (
     StageInput,
     TwinGate,
     clearly_worse,
+    finetune_check,
     gate_fallback,
     monitor_prediction,
     predicted_episode_returns,
@@ -511,6 +515,9 @@ class PlantController:
                     if adaptation.steps_offset + adaptation.steps >= adaptation.budget:
                         self._finish_fixed(adaptation)
                     return
+            self._due_finetune_check(adaptation, tuner)
+            if adaptation.tuner is not tuner:  # (lockstep) switched to a rule: it flies from the next step
+                return
             if adaptation.identify_pending:  # an exact match: its first N transitions are identified
                 adaptation.record(
                     pending.levels, valves, reward, levels, done, pending.decision.log_prob, req.supplied
@@ -940,7 +947,7 @@ class PlantController:
                     if not self._current(adaptation):
                         return
                     adaptation.rehearsal = {"status": "skipped", "reason": skip}
-                self._gated(adaptation, scored, gate, identification)
+                self._gated(adaptation, scored, gate, identification, twin_gate=twin_gate)
             return
         if best.policy_id is None:
             raise RuntimeError("the chosen (extant) policy is not in the library, so it cannot be fine-tuned")
@@ -1126,7 +1133,7 @@ class PlantController:
                 }
             logger.info("plant %s: adaptation %d skips its rehearsal (%s)", self.plant_id, adaptation.ref.id,
                         adaptation.rehearsal["reason"])
-            self._gated(adaptation, scored, gate, identification)
+            self._gated(adaptation, scored, gate, identification, twin_gate=twin_gate)
             return
         job = RehearsalJob(
             start=self._start_archive(start), start_name=start.name, identification=identification,
@@ -1161,7 +1168,7 @@ class PlantController:
             adaptation.state = AdaptationStatus.GATING
         self._update_adaptation(adaptation, status=AdaptationStatus.GATING, progress=adaptation.progress())
         if outcome is None:
-            self._gated(adaptation, scored, gate, identification)
+            self._gated(adaptation, scored, gate, identification, twin_gate=twin_gate)
             return
         from library_store import serialization
 
@@ -1194,7 +1201,7 @@ class PlantController:
             self.plant_id, adaptation.ref.id, start.name, record.get("stopped_by"), record["process_wall_s"],
             outcome.score, decision.choice.name,
         )
-        self._gated(adaptation, final, decision, identification, rehearsed=rehearsed)
+        self._gated(adaptation, final, decision, identification, rehearsed=rehearsed, twin_gate=twin_gate)
         flies_unchanged = decision.choice.kind == "rule" or not settings.live_exploration
         if flies_unchanged and settings.twin_learning_rounds > 0:
             is_rule = decision.choice.kind == "rule"
@@ -1386,7 +1393,8 @@ class PlantController:
                     policy_score, flying.name, flying_score, decision.choice.name)
         if take:
             self.telemetry.mark("takeover", decision.choice.name, dict(record["took_over"]))
-            self._gated(adaptation, final, decision, learning.identification, rehearsed=policy)
+            self._gated(adaptation, final, decision, learning.identification, rehearsed=policy,
+                        twin_gate=twin_gate)
             return False
         return round_ < record["rounds_planned"]
 
@@ -1398,10 +1406,11 @@ class PlantController:
 
     def _gated(
         self, adaptation: Adaptation, ranking: Ranking, gate: Gate, identification: Any, *,
-        rehearsed: Candidate | None = None,
+        rehearsed: Candidate | None = None, twin_gate: TwinGate | None = None,
     ) -> None:
-        """What the gate chose flies: a rule; a PPO policy fine-tuned live; or, without live exploration,
-        a PPO policy's deterministic action. The gate's best other controller is the monitor's fallback."""
+        """What the gate chose flies: a rule; a PPO policy fine-tuned live (put to ``twin_gate`` again by
+        the fine-tuning check); or, without live exploration, a PPO policy's deterministic action. The
+        gate's best other controller is the monitor's fallback."""
         choice = gate.choice
         fallback = None
         other = gate_fallback(ranking, choice, self.hub.settings.gate_margin,
@@ -1438,6 +1447,7 @@ class PlantController:
                     "the chosen (extant) policy is not in the library, so it cannot be fine-tuned"
                 )
             self._prepare_tuner(adaptation, choice.policy_id, model=model)
+            self._start_finetune_checks(adaptation, twin_gate, choice, identification)
 
     def _fly_policy(self, adaptation: Adaptation, policy_id: int | None, model: Any) -> None:
         """No live exploration: the gated PPO policy flies its deterministic action for the budget (nothing
@@ -1465,6 +1475,110 @@ class PlantController:
             )
             if adaptation.steps_offset + adaptation.steps >= adaptation.budget:
                 self._finish_fixed(adaptation)
+
+    # ------------------------------------------------------------------------ fine-tuning check
+    def _start_finetune_checks(
+        self, adaptation: Adaptation, twin_gate: TwinGate | None, choice: Candidate, identification: Any
+    ) -> None:
+        """The gated PPO policy is fine-tuned live on the trusted twin: every ``FTC_FINETUNE_CHECK_EVERY``
+        live steps (0: never) its gate is asked again (:meth:`_finetune_check`)."""
+        every = self.hub.settings.finetune_check_every
+        if every <= 0 or twin_gate is None or identification is None:
+            return
+        with self._lock:
+            if not self._current(adaptation) or adaptation.tuner is None or adaptation.finishing:
+                return
+            adaptation.check_gate, adaptation.check_identification = twin_gate, identification
+            adaptation.check_next = adaptation.steps + every
+            adaptation.finetune_check = {
+                "every": every, "policy": choice.name, "policy_id": choice.policy_id,
+                "margin": self._check_margin(twin_gate), "checks": [], "switch": None,
+            }
+
+    def _check_margin(self, twin_gate: TwinGate) -> float:
+        margin = self.hub.settings.finetune_check_margin
+        return twin_gate.margin if margin is None else float(margin)
+
+    def _due_finetune_check(self, adaptation: Adaptation, tuner: OnlineFineTuner) -> None:
+        """Count a fine-tuned live step for the check (under the plant's lock); launch one when it is due
+        and none runs (in the adaptation's worker; inline in lockstep)."""
+        if adaptation.check_gate is None or adaptation.checking or adaptation.steps < adaptation.check_next:
+            return
+        if adaptation.steps_offset + adaptation.steps >= adaptation.budget:
+            return  # the budget is spent: fine-tuning ends here anyway
+        record = adaptation.finetune_check
+        assert record is not None
+        adaptation.checking = True
+        adaptation.check_next = adaptation.steps + int(record["every"])
+        behaviour, steps = tuner.behaviour, adaptation.steps_offset + adaptation.steps
+        self._launch(adaptation, lambda: self._finetune_check(adaptation, tuner, behaviour, steps))
+
+    def _finetune_check(
+        self, adaptation: Adaptation, tuner: OnlineFineTuner, behaviour: BehaviourPolicy, steps: int
+    ) -> None:
+        """One fine-tuning check (:func:`~service.control.pipeline.finetune_check`): the policy as PPO has
+        moved it (the weights answering steps when it was due) against the rules on the twin; when a
+        rule now beats it beyond the margin, fine-tuning stops and the rule flies, watched by the live
+        monitor, for the rest of the budget (recorded in ``finetune_check``, the telemetry and the log)."""
+        gate, record = adaptation.check_gate, adaptation.finetune_check
+        if gate is None or record is None:
+            return
+        try:
+            candidate = Candidate(record["policy_id"], behaviour.policy, record["policy"])
+            rule, outcome = finetune_check(gate, candidate, allow_mpc=self._mpc_allowed(),
+                                           margin=record["margin"])
+            monitor = None
+            if rule is not None:  # the rule's live monitor: its prediction, off the plant's lock
+                monitor = self._new_monitor(rule, None, adaptation.check_identification)
+        except Exception as exc:  # noqa: BLE001 - a check that cannot run leaves the fine-tuning as it is
+            logger.exception("plant %s: adaptation %d: the fine-tuning check failed; no more checks",
+                             self.plant_id, adaptation.ref.id)
+            with self._lock:
+                adaptation.checking = False
+                if self._current(adaptation):
+                    adaptation.check_gate = None
+                    record["error"] = f"{type(exc).__name__}: {exc}"[-2000:]
+            return
+        with self._lock:
+            adaptation.checking = False
+            if not self._current(adaptation) or adaptation.tuner is not tuner or adaptation.finishing:
+                return
+            entry = {"after_steps": steps, "weights_version": behaviour.version, **outcome}
+            record["checks"].append(entry)
+            del record["checks"][:-MONITOR_KEPT]
+            if rule is None:
+                self._write_progress(adaptation)
+                return
+            self._switch_to_rule(adaptation, rule, entry, monitor)
+
+    def _switch_to_rule(
+        self, adaptation: Adaptation, rule: Candidate, entry: dict[str, Any], monitor: dict[str, Any] | None
+    ) -> None:
+        """A fine-tuning check found a rule ahead (under the plant's lock): the tuner is dropped and the
+        rule flies unchanged from the next step, as a rule the gate chose does (the live monitor, the
+        re-identification from live data); the best PPO policy found is still consolidated at the end."""
+        record = adaptation.finetune_check
+        assert record is not None
+        event = {"after_steps": entry["after_steps"], "from": record["policy"], "to": rule.name,
+                 "score": entry["score"], "rule_score": entry["rule_score"], "paired_se": entry["paired_se"],
+                 "margin": entry["margin"], "weights_version": entry["weights_version"]}
+        record["switch"] = event
+        identification = adaptation.check_identification
+        adaptation.check_gate = None  # nothing more to check: nothing learns live from now on
+        adaptation.rule, adaptation.fixed_policy = rule, None
+        adaptation.fallback = None
+        adaptation.monitor = monitor
+        self._drop_tuner(adaptation)  # (its write carries the record)
+        self._watch_twin(adaptation, identification, rule.policy, None)
+        self._pending = None
+        self.telemetry.mark("switch", rule.name, dict(event))
+        metrics.ADAPTATIONS.labels(state="switched").inc()
+        logger.warning("plant %s: adaptation %d stops fine-tuning %s after %d steps: on the twin %s now "
+                       "beats it beyond the margin (%.2f against %.2f); %s flies", self.plant_id,
+                       adaptation.ref.id, record["policy"], event["after_steps"], rule.name,
+                       event["rule_score"], event["score"], rule.name)
+        if adaptation.steps_offset + adaptation.steps >= adaptation.budget:
+            self._finish_fixed(adaptation)
 
     # ------------------------------------------------------------------------------ live monitor
     def _new_monitor(self, choice: Candidate, fallback: Any, identification: Any) -> dict[str, Any] | None:
@@ -1570,6 +1684,7 @@ class PlantController:
         dropped = adaptation.tuner
         assert dropped is not None
         adaptation.tuner = None
+        adaptation.updates_offset += dropped.updates  # the updates it made stay counted
         adaptation.token = next(self._tokens)  # the dropped tuner's updates are ignored from now on
         adaptation.generation += 1  # and its queued checkpoints are not written
         dropped.close(wait=False)
@@ -2057,6 +2172,8 @@ class PlantController:
             # the twin adaptation's records still hold (the checkpoint descends from what the gate chose)
             adaptation.gate = progress.get("gate")
             adaptation.rehearsal = progress.get("rehearsal")
+            if progress.get("finetune_check") is not None:  # its record stays; no more checks (no twin gate)
+                adaptation.finetune_check = {**progress["finetune_check"], "stopped_by": "restart"}
             if progress.get("twin_learning") is not None:
                 adaptation.twin_learning = dict(progress["twin_learning"])
             if progress.get("best_ppo_twin") is not None:

@@ -44,7 +44,10 @@ watched by the controller's live monitor (``ExperimentConfig.live_monitor``, on 
 episode's return against the twin's pessimistic prediction of it
 (:func:`~service.control.pipeline.predicted_episode_returns`), and after M clearly worse ones in a row the
 gate's fallback (:func:`~service.control.pipeline.gate_fallback`) flies the rest of the budget (the
-``live_gate`` record, ``basis`` ``twin``). A policy fine-tuned live is not watched, as in the controller.
+``live_gate`` record, ``basis`` ``twin``). A policy fine-tuned live on a trusted twin is not watched by
+the monitor but put to its gate again every ``config.finetune_check_every`` live steps, as the
+controller's fine-tuning check does (:class:`_FinetuneChecks`): a rule that now beats it beyond the
+margin flies the rest of the budget (the ``finetune_check`` record).
 
 What a real controller would also do and these runs do not: learning on the twin while a rule flies
 (the rule flies to the end here) and re-identification from live data (which moves the monitor's
@@ -544,7 +547,7 @@ def _fly(runs: Sequence[Run], flights: Sequence[Flight], config: ExperimentConfi
             logits = _actor_logits(extant, torch.as_tensor(levels, dtype=torch.float32))
             return (logits > 0).numpy().astype(np.float32)
 
-        checks = _FinetuneChecks([f.check for f in flights], config, cohort)
+        checks = _FinetuneChecks([f.check for f in flights], config, cohort, remaining)
         cohort.learn(remaining, on_step=on_step, on_update=checks)
     elif remaining > 0:
         gate.start_final()
@@ -567,8 +570,9 @@ class _FinetuneChecks:
     rule flies the run from the next step on (``cohort.fixed``) and nothing more is checked."""
 
     def __init__(self, checks: Sequence[dict[str, Any] | None], config: ExperimentConfig,
-                 cohort: PPOCohort) -> None:
+                 cohort: PPOCohort, steps: int) -> None:
         self.checks = list(checks)
+        self.steps = int(steps)  # the final phase's budget: no check once it is spent
         self.every = int(config.finetune_check_every)
         self.mpc_horizon = config.mpc_horizon
         self.start = cohort.num_timesteps
@@ -581,7 +585,7 @@ class _FinetuneChecks:
         from service.reuse.scorers import Candidate
 
         steps = cohort.num_timesteps - self.start
-        if self.every <= 0 or steps < self.next_at:
+        if self.every <= 0 or steps < self.next_at or steps >= self.steps:
             return
         while self.next_at <= steps:
             self.next_at += self.every

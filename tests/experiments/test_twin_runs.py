@@ -378,3 +378,52 @@ def test_the_report_counts_the_rollbacks_that_changed_what_flies() -> None:
     assert rolled_back({"basis": "extant", "rollback": {"after_steps": 900}})  # to the extant policy
     assert rolled_back({"basis": "twin", "rollback": {"to": "closed"}})
     assert not rolled_back({"basis": "twin", "rollback": {"to": None}})  # no fallback: nothing changed
+
+
+@pytest.mark.slow
+def test_the_finetune_check_switches_a_policy_fine_tuned_live_to_the_rule_that_beats_it(
+        tiny_library, monkeypatch) -> None:
+    """Twin (no rehearsal) with a margin that always prefers a policy: it is fine-tuned live and put to its
+    gate again every rollout. A check that keeps it changes nothing, bit for bit; a check with no margin
+    (MPC beats the untrained policy on the twin) switches to MPC at the first check, the curves equal to
+    the unchecked run's up to there; 0 turns the check off and leaves the run's key as before."""
+    import dataclasses
+
+    from service.control import pipeline
+    from service.experiments.runs import KEYED_APART
+
+    config = ExperimentConfig(budget=1500, buffer_steps=200, zero_shot_episodes=1, gate_margin=0.99,
+                              finetune_check_every=500)
+    unchecked_config = dataclasses.replace(config, finetune_check_every=0)
+    trial = make_trials("single-mode", categories=CATS, faults_by_category=TABLE, targets=["leaks-1"])[0]
+    run = adapt_run(trial, 0, "twin-norehearsal")
+    kept = execute_adapt([run], config, tiny_library.zips)[0]
+    unchecked = execute_adapt([run], unchecked_config, tiny_library.zips)[0]
+    assert bool(kept["learns"]) and "finetune_check" not in unchecked
+    record = json.loads(str(kept["finetune_check"]))
+    assert record["every"] == 500 and record["policy"] == str(kept["flies"]) and record["switch"] is None
+    assert [c["after_steps"] for c in record["checks"]] == [500, 1000]  # none once the budget is spent
+    assert all(c["keeps"] and c["rule"] == "mpc" for c in record["checks"])
+    np.testing.assert_array_equal(kept["reward"], unchecked["reward"])
+
+    strict = pipeline.finetune_check
+
+    def without_margin(gate, policy, allow_mpc=True, margin=None):
+        return strict(gate, policy, allow_mpc, 0.0)
+
+    monkeypatch.setattr(pipeline, "finetune_check", without_margin)
+    switched = execute_adapt([run], config, tiny_library.zips)[0]
+    record = json.loads(str(switched["finetune_check"]))
+    assert record["switch"]["to"] == "mpc" and record["switch"]["after_steps"] == 500
+    assert len(record["checks"]) == 1 and not record["checks"][0]["keeps"]
+    at = config.buffer_steps + 500
+    np.testing.assert_array_equal(switched["reward"][:at], unchecked["reward"][:at])
+    assert not np.array_equal(switched["reward"][at:], unchecked["reward"][at:])  # MPC flies
+    # keys: the check is in the learning methods' keys when on, and nowhere when off
+    policies = PolicySet(tiny_library.zips)
+    assert "finetune_check_every" in KEYED_APART
+    assert run_hash(run, config, policies) != run_hash(run, unchecked_config, policies)
+    noexplore = adapt_run(trial, 0, "twin-noexplore")
+    assert run_hash(noexplore, config, policies) == run_hash(noexplore, unchecked_config, policies)
+    with pytest.raises(ValueError, match="finetune_check_every"):
+        ExperimentConfig(finetune_check_every=-1)

@@ -290,3 +290,20 @@ def test_the_story_names_the_flying_policy_when_the_rounds_run_under_a_determini
     (line,) = twin_learning_lines(adaptation)
     assert line == ("  learning on the twin while rehearsed nominal flies: 1 of 2 round(s) (policy / flying "
                     "policy: 201.00 / 204.50); rehearsed nominal still flies (rounds)")
+
+
+def test_the_story_tells_the_fine_tuning_checks_and_a_switch_to_a_rule() -> None:
+    from service.commands.demo import finetune_check_lines
+
+    checks = [{"after_steps": 4000, "score": 508.81, "rule": "mpc", "rule_score": 510.24, "keeps": True}]
+    record = {"every": 4000, "policy": "rehearsed pumps-3", "checks": checks, "switch": None}
+    adaptation: dict[str, Any] = {"progress": {"finetune_check": record}}
+    (line,) = finetune_check_lines(adaptation)
+    assert line == ("  fine-tuning checks: 1 (every 4000 live steps) of rehearsed pumps-3; it kept learning "
+                    "(last: 508.81 against mpc's 510.24)")
+    checks.append({"after_steps": 8000, "score": 504.35, "rule": "mpc", "rule_score": 510.24, "keeps": False})
+    record["switch"] = {"after_steps": 8000, "to": "mpc", "score": 504.35, "rule_score": 510.24}
+    (line,) = finetune_check_lines(adaptation)
+    assert line.endswith("; after 8000 steps mpc beat it on the twin (510.24 against 504.35): it flies from "
+                         "then on")
+    assert finetune_check_lines({"progress": {}}) == []

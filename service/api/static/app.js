@@ -753,7 +753,7 @@ function drawCurves(canvas, curves, xLabel, yLabel) {
 
 function renderGate(progress) {
   const items = [];
-  for (const key of ['rehearsal', 'gate', 'monitor', 'rollback']) {
+  for (const key of ['rehearsal', 'gate', 'finetune_check', 'switch', 'monitor', 'rollback']) {
     const value = progress[key];
     if (value === undefined || value === null) continue;
     const shown = typeof value === 'object'
