@@ -22,9 +22,12 @@ from service.experiments.cohort_runs import execute_cohort
 from service.experiments.fmatrix import ExperimentConfig, PolicySet, Run, execute_run, run_hash
 
 SIGMA = 0.002
-CONFIG = ExperimentConfig(budget=600, buffer_steps=200, zero_shot_episodes=1, rehearsal_steps=0)
+#: (without the fine-tuning check, which keys the learning twin pipelines since 2026-12-25: the keys
+#: below are the ones from before it; tests/experiments/test_twin_runs.py checks what it keys)
+CONFIG = ExperimentConfig(budget=600, buffer_steps=200, zero_shot_episodes=1, rehearsal_steps=0,
+                          finetune_check_every=0)
 NOISY = ExperimentConfig(budget=600, buffer_steps=200, zero_shot_episodes=1, rehearsal_steps=0,
-                         sensor_noise=SIGMA)
+                         sensor_noise=SIGMA, finetune_check_every=0)
 #: Fixed policy bytes (a run's key hashes them), so the digests below do not depend on training.
 KEY_POLICIES = PolicySet(zips={"nominal": b"extant policy", "leaks-2": b"candidate policy",
                                "pumps-1": b"another"})
@@ -118,9 +121,9 @@ def test_run_takes_the_noise_into_its_configuration(tmp_path: Path, monkeypatch:
 
 def test_noise_free_keys_are_the_keys_before_the_option_and_noise_keys_every_run() -> None:
     explicit = ExperimentConfig(budget=600, buffer_steps=200, zero_shot_episodes=1, rehearsal_steps=0,
-                                sensor_noise=0.0)
+                                sensor_noise=0.0, finetune_check_every=0)
     other = ExperimentConfig(budget=600, buffer_steps=200, zero_shot_episodes=1, rehearsal_steps=0,
-                             sensor_noise=0.005)
+                             sensor_noise=0.005, finetune_check_every=0)
     noisy_keys = set()
     for run, before in KEYS_BEFORE_NOISE.items():
         assert run_hash(run, CONFIG, KEY_POLICIES) == before, run
