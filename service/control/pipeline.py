@@ -744,30 +744,54 @@ def finetune_check(twin_gate: TwinGate, policy: Candidate, allow_mpc: bool = Tru
     policy scored as the gate scored it, sampled when it explores live).
 
     The gate prefers a PPO policy within its margin of the best rule because it can go on learning; the
-    check asks whether it did: once the policy, as fine-tuning has moved it, is behind the best rule by
-    more than the margin (its lead less ``evidence`` paired standard errors), the rule should fly.
-    On the composite split a rehearsed library policy chosen 0.3 % below MPC on the twin ended 1.4-2.2 %
-    below MPC with the true fault after 40,000 live steps (docs/results/composite20); nothing else
-    watches a policy fine-tuned live, whose sampled episodes move as it learns.
+    check asks whether it did: once the best rule beats the policy, as fine-tuning has moved it, by more
+    than the margin on the evidence (:func:`check_keeps`), the rule should fly. On the composite split
+    a rehearsed library policy chosen 0.3 % below MPC on the twin ended 1.4-2.2 % below MPC with the true
+    fault after 40,000 live steps (docs/results/composite20); nothing else watches a policy fine-tuned
+    live, whose sampled episodes move as it learns.
 
     ``margin`` (None: the gate's) is how far behind the best rule the policy may be and keep learning.
     Returns the rule that should fly instead (None: the policy keeps learning) and the check's record.
     """
     started = time.perf_counter()
     margin = twin_gate.margin if margin is None else float(margin)
-    gate = GateStage(margin, allow_mpc=allow_mpc, evidence=twin_gate.evidence).run(twin_gate.score([policy]))
+    ranking = twin_gate.score([policy])
+    # the gate without evidence names the best rule and the paired error; the check weighs them itself
+    gate = GateStage(margin, allow_mpc=allow_mpc, evidence=0.0).run(ranking)
     record = gate.record
     best_policy, best_rule = record["best_policy"] or {}, record["best_rule"] or {}
+    rule = None
+    if best_rule:
+        rule = next(c for c in ranking.candidates if c.kind == "rule" and c.name == best_rule["name"])
+    keeps = rule is None or check_keeps(float(best_policy["score"]), float(best_rule["score"]),
+                                        record.get("paired_se"), margin, twin_gate.evidence)
     out = {
         "score": best_policy.get("score"),
         "rule": best_rule.get("name"),
         "rule_score": best_rule.get("score"),
         "paired_se": record.get("paired_se"),
-        "keeps": gate.choice is policy,
+        "keeps": keeps,
         "margin": margin,
+        "evidence": twin_gate.evidence,
         "wall_s": round(time.perf_counter() - started, 6),
     }
-    return (None if gate.choice is policy else gate.choice), out
+    return (None if keeps else rule), out
+
+
+def check_keeps(score: float, rule_score: float, paired_se: float | None, margin: float,
+                evidence: float) -> bool:
+    """The fine-tuning check's decision: the policy keeps learning unless the rule's lead over it, less
+    ``evidence`` paired standard errors, is more than ``margin`` of the rule's score.
+
+    The gate puts the burden of proof on the policy (its lead less the evidence must stay within the
+    margin) because nothing has flown yet; the check puts it on the rule, because switching ends the
+    fine-tuning for good. With the gate's direction 18 of 33 checked flights on four composite targets
+    switched, 16 of them from a policy 0.2-0.9 % behind the rule on one check's 4 start states, inside
+    one paired standard error of the margin; on the three targets that combine leaks with stuck valves
+    the 15 switched flights changed by -2.0 to +1.2 % (mean -0.27 %) against no check
+    (docs/results: the fine-tuning check).
+    """
+    return GateStage.within_margin(score - rule_score + evidence * (paired_se or 0.0), rule_score, margin)
 
 
 def fresh_optimizer(model: Any) -> None:

@@ -107,7 +107,8 @@ def run_hash(run: Run, config: ExperimentConfig, policies: PolicySet) -> str:
         if config.live_monitor:  # the live monitor of a trusted twin (off: the keys from before it)
             payload["monitor"] = monitor_fingerprint()
     if run.kind == "adapt" and run.start in LIVE_LEARNING and config.finetune_check_every:
-        payload["finetune_check"] = {"every": config.finetune_check_every}  # (off: the keys from before it)
+        # (off: the keys from before it; "burden": the rule must prove its lead, pipeline.check_keeps)
+        payload["finetune_check"] = {"every": config.finetune_check_every, "burden": "rule"}
     if run.kind in ("buffer", "rule", "zero-shot"):  # no PPO involved
         payload["config"] = {k: v for k, v in payload["config"].items() if k != "ppo"}
     blob = json.dumps(payload, sort_keys=True).encode()

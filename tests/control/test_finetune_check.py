@@ -113,3 +113,19 @@ def test_bad_check_settings_are_refused(field: str, value: float) -> None:
 
     with pytest.raises(ValidationError, match=field):
         Settings(**{field: value})
+
+
+def test_the_check_puts_the_burden_of_proof_on_the_rule() -> None:
+    """A rule takes over only when its lead, less the evidence's paired standard errors, is beyond the
+    margin: the reverse of the gate, which makes the policy prove its place (switching ends fine-tuning)."""
+    from service.control.pipeline import GateStage, check_keeps
+
+    rule, margin = 500.0, 0.005  # the margin: 2.5 behind the rule
+    assert check_keeps(499.0, rule, 0.3, margin, 1.0)  # inside the margin
+    # 3.0 behind with a paired error of 1.0: the gate would not choose the policy, the check keeps it
+    assert not GateStage.within_margin(497.0 - rule - 1.0, rule, margin)
+    assert check_keeps(497.0, rule, 1.0, margin, 1.0)
+    assert not check_keeps(496.0, rule, 1.0, margin, 1.0)  # 4.0 behind: beyond the margin on the evidence
+    assert not check_keeps(497.0, rule, None, margin, 1.0)  # no paired error: the scores alone
+    assert not check_keeps(497.0, rule, 1.0, margin, 0.0)  # evidence 0: the scores alone
+    assert check_keeps(510.0, rule, 50.0, 0.0, 1.0)  # a policy ahead of the rule always keeps learning
