@@ -96,7 +96,8 @@ LiveMonitorOpt = Annotated[
 FinetuneCheckOpt = Annotated[
     int, typer.Option("--finetune-check-every", min=0, help="Model the controller's fine-tuning check: "
                       "every this many live steps a policy fine-tuned live on a trusted twin is put to its "
-                      "gate again, and a rule that now beats it beyond the margin flies the rest of the "
+                      "gate again, and a rule whose lead over it (less the gate's paired standard errors) "
+                      "is now beyond the margin flies the rest of the "
                       "budget (FTC_FINETUNE_CHECK_EVERY's default; 0: off, the runs before 2026-12-25).")
 ]
 GatePolicyActionsOpt = Annotated[

@@ -103,8 +103,9 @@ def _check_text(cfg: Any) -> str:
     if not every:
         return " (the controller's fine-tuning check not modelled)"
     return (f"; a policy fine-tuned live on a trusted twin is put to its gate again every {every:,} live "
-            "steps (the controller's fine-tuning check), as PPO has moved it, and when a rule now beats "
-            "it beyond the margin that rule flies the rest of the budget")
+            "steps (the controller's fine-tuning check), as PPO has moved it, and when a rule's lead over "
+            "it, less the gate's paired standard errors, is now beyond the margin that rule flies the rest "
+            "of the budget")
 
 
 def _twin_rows(units: Sequence[UnitOutcome], methods: Sequence[str]) -> dict[str, Any]:
