@@ -755,16 +755,14 @@ def finetune_check(twin_gate: TwinGate, policy: Candidate, allow_mpc: bool = Tru
     """
     started = time.perf_counter()
     margin = twin_gate.margin if margin is None else float(margin)
-    ranking = twin_gate.score([policy])
-    # the gate without evidence names the best rule and the paired error; the check weighs them itself
-    gate = GateStage(margin, allow_mpc=allow_mpc, evidence=0.0).run(ranking)
+    # the gate without evidence names the best rule and the paired error; the check weighs them itself.
+    # A rule the check lets take over is ahead beyond the margin on the scores alone, so it is this
+    # gate's choice too (the evidence only ever adds to the policy's side)
+    gate = GateStage(margin, allow_mpc=allow_mpc, evidence=0.0).run(twin_gate.score([policy]))
     record = gate.record
     best_policy, best_rule = record["best_policy"] or {}, record["best_rule"] or {}
-    rule = None
-    if best_rule:
-        rule = next(c for c in ranking.candidates if c.kind == "rule" and c.name == best_rule["name"])
-    keeps = rule is None or check_keeps(float(best_policy["score"]), float(best_rule["score"]),
-                                        record.get("paired_se"), margin, twin_gate.evidence)
+    keeps = not best_rule or check_keeps(float(best_policy["score"]), float(best_rule["score"]),
+                                         record.get("paired_se"), margin, twin_gate.evidence)
     out = {
         "score": best_policy.get("score"),
         "rule": best_rule.get("name"),
@@ -775,7 +773,10 @@ def finetune_check(twin_gate: TwinGate, policy: Candidate, allow_mpc: bool = Tru
         "evidence": twin_gate.evidence,
         "wall_s": round(time.perf_counter() - started, 6),
     }
-    return (None if keeps else rule), out
+    if keeps:
+        return None, out
+    assert gate.choice.kind == "rule", "the check switched to a rule the gate did not choose"
+    return gate.choice, out
 
 
 def check_keeps(score: float, rule_score: float, paired_se: float | None, margin: float,

@@ -277,10 +277,10 @@ def _decide(methods: Sequence[str], buffer: Any, identification: Any, run: Run, 
     base = {"identification": ident, "ranking": ranking.records, "rank_s": rank_s}
     gates = _Gate(buffer, identification, config, ranking)
     if "twin-norehearsal" in wanted:
-        choice, gate, scored = gates(candidates, gate_policy_actions("twin-norehearsal", config))
+        mode = gate_policy_actions("twin-norehearsal", config)
+        choice, gate, scored = gates(candidates, mode)
         final = _controller(choice, identification)
         watch = None if final.kind == "policy" else _monitor(choice, scored, gate, identification, config)
-        mode = gate_policy_actions("twin-norehearsal", config)
         check = _check(gates, mode, gate, choice, identification, config) if final.kind == "policy" else None
         flights["twin-norehearsal"] = Flight(final, learns=final.kind == "policy",
                                              record={**base, "gate": gate}, monitor=watch, check=check)
